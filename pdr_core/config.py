@@ -1,0 +1,164 @@
+"""One frozen configuration object for every constant, and the error-state layout.
+
+Defaults are the paper's settings (``docs/method.md``, "Constants"). Variances are stored as the
+diagonal entries (sigma^2) of P0, Q and N0. A configuration loads from a TOML file whose keys are
+the field names; an unknown key or a value of the wrong shape is an :class:`~pdr_core.errors.InputError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pdr_core.errors import InputError
+
+# --- the 18-dim error state, declared once -------------------------------------------------------
+STATE_DIM = 18
+NOISE_DIM = 15
+MEAS_DIM = 3
+
+
+class ErrorState:
+    """Slices of the 18-dim right-invariant error state (orientation, velocity, position, biases, R_bi)."""
+
+    R = slice(0, 3)  # orientation, world frame (right-invariant)
+    V = slice(3, 6)  # velocity, world frame (right-invariant)
+    P = slice(6, 9)  # position, world frame (right-invariant)
+    BG = slice(9, 12)  # gyro bias, IMU frame (additive)
+    BA = slice(12, 15)  # accelerometer bias, IMU frame (additive)
+    RBI = slice(15, 18)  # IMU-to-body misalignment, right-multiplicative: R_bi = R_bi_hat exp(xi)
+
+
+class ProcessNoise:
+    """Slices of the 15-dim process noise (blocks of Q and columns of G)."""
+
+    GYRO = slice(0, 3)
+    ACC = slice(3, 6)
+    BG_WALK = slice(6, 9)
+    BA_WALK = slice(9, 12)
+    RBI_WALK = slice(12, 15)
+
+
+# IMU channel order used everywhere (sequence files, the adapter's input, the torch replica).
+IMU_CHANNELS = ("gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z")
+IMU_UNITS = ("rad/s",) * 3 + ("m/s^2",) * 3
+
+ACC_MODES = ("linear", "raw")
+
+
+def _triple(x: Any, name: str) -> tuple[float, float, float]:
+    a = np.asarray(x, dtype=float)
+    if a.ndim == 0:
+        a = np.full(3, float(a))
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be a finite number or a list of 3 numbers")
+    return tuple(float(v) for v in a)  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Every constant of the filter (paper defaults). Variances are sigma^2 values."""
+
+    # P0 diagonal blocks (sigma^2): orientation rad^2, velocity (m/s)^2, position m^2, gyro bias (rad/s)^2,
+    # acc bias (m/s^2)^2, misalignment rad^2
+    p0_rot_rad2: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
+    p0_vel_m2_s2: tuple[float, float, float] = (1e-5, 1e-5, 1e-5)
+    p0_pos_m2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    p0_bg_rad2_s2: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
+    p0_ba_m2_s4: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    p0_rbi_rad2: tuple[float, float, float] = (1e-5, 1e-5, 1e-5)
+    # Q diagonal blocks (continuous-time spectral densities, multiplied by dt in the propagation)
+    q_gyro: tuple[float, float, float] = (2e-4, 2e-4, 2e-4)
+    q_acc: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    q_bg_walk: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
+    q_ba_walk: tuple[float, float, float] = (2e-5, 2e-5, 2e-5)
+    q_rbi_walk: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    # N0: pseudo-measurement variances (forward, lateral, up), (m/s)^2
+    n0_m2_s2: tuple[float, float, float] = (3.0, 2.0, 0.2)
+    # forward speed pseudo-measurement
+    speed_window_s: float = 5.0
+    speed_cap_m_s: float = 2.0
+    # sampling
+    rate_hz: float = 200.0
+    # acceleration input: "linear" (gravity-free, g = 0) or "raw" (with gravity, g in the propagation)
+    acc_mode: str = "linear"
+    gravity_m_s2: float = 9.81
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            if f.type in ("tuple[float, float, float]",):
+                object.__setattr__(self, f.name, _triple(getattr(self, f.name), f.name))
+        if self.acc_mode not in ACC_MODES:
+            raise ValueError(f"acc_mode must be one of {ACC_MODES}, not {self.acc_mode!r}")
+        for name in ("speed_window_s", "speed_cap_m_s", "rate_hz", "gravity_m_s2"):
+            v = float(getattr(self, name))
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number")
+            object.__setattr__(self, name, v)
+        for f in dataclasses.fields(self):
+            if f.name.startswith(("p0_", "q_", "n0_")) and min(getattr(self, f.name)) < 0:
+                raise ValueError(f"{f.name} must not be negative")
+
+    # --- derived matrices --------------------------------------------------------------------------
+    @property
+    def P0(self) -> np.ndarray:
+        """Initial covariance, (18, 18)."""
+        return np.diag(
+            np.concatenate(
+                [self.p0_rot_rad2, self.p0_vel_m2_s2, self.p0_pos_m2, self.p0_bg_rad2_s2, self.p0_ba_m2_s4, self.p0_rbi_rad2]
+            )
+        )
+
+    @property
+    def Q(self) -> np.ndarray:
+        """Process noise spectral density, (15, 15)."""
+        return np.diag(np.concatenate([self.q_gyro, self.q_acc, self.q_bg_walk, self.q_ba_walk, self.q_rbi_walk]))
+
+    @property
+    def N0(self) -> np.ndarray:
+        """Nominal pseudo-measurement noise diagonal, (3,)."""
+        return np.asarray(self.n0_m2_s2, dtype=float)
+
+    @property
+    def gravity_w(self) -> np.ndarray:
+        """Gravity in the world frame used by the propagation: zero in ``linear`` mode."""
+        g = self.gravity_m_s2 if self.acc_mode == "raw" else 0.0
+        return np.array([0.0, 0.0, -g])
+
+    def replace(self, **changes: Any) -> "FilterConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: "str | os.PathLike[str] | None" = None) -> "FilterConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise InputError(source, f"unknown configuration key(s): {', '.join(unknown)}")
+        try:
+            return cls(**d)
+        except (TypeError, ValueError) as e:
+            raise InputError(source, f"bad configuration: {e}") from None
+
+    @classmethod
+    def from_toml(cls, path: "str | os.PathLike[str]") -> "FilterConfig":
+        """Load a configuration from a TOML file (keys = field names; missing keys keep the defaults)."""
+        try:
+            with open(path, "rb") as fh:
+                d = tomllib.load(fh)
+        except FileNotFoundError:
+            raise InputError(path, "no such configuration file") from None
+        except IsADirectoryError:
+            raise InputError(path, "is a folder, not a configuration file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise InputError(path, f"not valid TOML ({e})") from None
+        if "filter" in d and isinstance(d["filter"], dict) and len(d) == 1:
+            d = d["filter"]
+        return cls.from_dict(d, source=path)
