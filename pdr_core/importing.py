@@ -1,0 +1,142 @@
+"""Library entry point of ``pdr-import``: raw recordings -> sequence files, one per recording."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from pdr_core.errors import InputError
+from pdr_core.importers import get_importer
+from pdr_core.importers._sync import DEFAULT_RATE_HZ
+from pdr_core.sequence import Sequence, write_sequence
+
+
+@dataclass
+class ImportRow:
+    """One line of the import summary."""
+
+    name: str
+    path: Path | None
+    duration_s: float = float("nan")
+    rate_hz: float = float("nan")
+    valid_fraction: float = float("nan")
+    path_length_m: float = float("nan")
+    acc_lin_source: str = ""
+    error: str | None = None
+
+
+@dataclass
+class ImportSummary:
+    rows: list[ImportRow] = field(default_factory=list)
+    notices: list[str] = field(default_factory=list)
+
+    @property
+    def failed(self) -> list[ImportRow]:
+        return [r for r in self.rows if r.error is not None]
+
+    def table(self) -> str:
+        """The summary as a Markdown table."""
+        head = "| recording | duration (s) | rate (Hz) | valid reference | path length (m) | acc_lin from |"
+        lines = [head, "|---|---:|---:|---:|---:|---|"]
+        for r in self.rows:
+            if r.error is not None:
+                lines.append(f"| {r.name} | failed: {r.error} | | | | |")
+                continue
+            vf = "none" if np.isnan(r.valid_fraction) else f"{100 * r.valid_fraction:.1f}%"
+            pl = "" if np.isnan(r.path_length_m) else f"{r.path_length_m:.1f}"
+            lines.append(f"| {r.name} | {r.duration_s:.1f} | {r.rate_hz:.0f} | {vf} | {pl} | {r.acc_lin_source} |")
+        return "\n".join(lines)
+
+
+def reference_path_length_m(seq: Sequence) -> float:
+    """Horizontal length of the reference path (valid samples, sampled once a second), m."""
+    if seq.gt is None or not np.any(seq.gt.valid):
+        return float("nan")
+    g = seq.gt
+    t = np.arange(g.t_s[0], g.t_s[-1], 1.0)
+    v = g.valid
+    p = np.stack([np.interp(t, g.t_s[v], g.p_m[v, j]) for j in range(2)], axis=1)
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+def summarise(seq: Sequence, path: Path | None) -> ImportRow:
+    return ImportRow(
+        name=seq.name,
+        path=path,
+        duration_s=seq.duration_s,
+        rate_hz=seq.rate_hz,
+        valid_fraction=seq.gt.valid_fraction if seq.gt is not None else float("nan"),
+        path_length_m=reference_path_length_m(seq),
+        acc_lin_source=str(seq.attrs.get("acc_lin_source", "")),
+    )
+
+
+def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike[str]") -> tuple[list[tuple[Path, str, Path]], list[str]]:
+    """Find the recordings under ``src`` and where each goes: ``[(recording, name, output path)]`` and notices.
+
+    ``out`` ending in ``.h5`` names one output file (``src`` must hold exactly one recording); otherwise it is a
+    folder that receives ``NAME.h5`` per recording.
+    """
+    imp = get_importer(fmt)
+    src = Path(src)
+    out = Path(out)
+    if not src.exists():
+        raise InputError(src, "no such file or folder")
+    recs, notices = imp.find(src)
+    if not recs:
+        raise InputError(src, f"no {fmt} recording found")
+    root = src if src.is_dir() else src.parent
+    names = [imp.name_for(r, root) for r in recs]
+    if out.suffix.lower() in (".h5", ".hdf5"):
+        if len(recs) != 1:
+            raise InputError(out, f"is a file name but {src} holds {len(recs)} recordings: give a folder")
+        if out.is_dir():
+            raise InputError(out, "is a folder; a .h5 output names a file")
+        return [(recs[0], names[0], out)], notices
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise InputError(src, f"two recordings would get the same name: {sorted(dup)[0]}")
+    return [(r, n, out / f"{n}.h5") for r, n in zip(recs, names)], notices
+
+
+def import_recordings(
+    fmt: str,
+    src: "str | os.PathLike[str]",
+    out: "str | os.PathLike[str]",
+    rate_hz: float = DEFAULT_RATE_HZ,
+    force: bool = False,
+    progress: Callable[[Iterable], Iterable] | None = None,
+) -> ImportSummary:
+    """Import every recording of format ``fmt`` under ``src`` into ``out``.
+
+    A recording that fails (bad file, existing output without ``force``) is reported in its summary row and
+    skipped; the others are imported. Outputs are written atomically; inputs are never modified.
+    """
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise InputError(None, f"--rate must be a positive number of Hz, not {rate_hz}")
+    imp = get_importer(fmt)
+    plan, notices = plan_import(fmt, src, out)
+    summary = ImportSummary(notices=list(notices))
+    items = progress(plan) if progress is not None else plan
+    for rec, name, dest in items:
+        if dest.exists() and not force:
+            summary.rows.append(ImportRow(name, dest, error=f"{dest} exists (use --force to overwrite)"))
+            continue
+        try:
+            seq = imp.load(rec, rate_hz=rate_hz)
+            seq.name = name
+            write_sequence(seq, dest)
+        except InputError as e:
+            summary.rows.append(ImportRow(name, None, error=str(e)))
+            continue
+        except OSError as e:
+            summary.rows.append(ImportRow(name, None, error=f"{dest}: cannot write ({e.strerror or e})"))
+            continue
+        summary.rows.append(summarise(seq, dest))
+    return summary
