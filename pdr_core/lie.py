@@ -153,3 +153,108 @@ def quat_slerp(t_query: np.ndarray, t: np.ndarray, q_wxyz: np.ndarray) -> np.nda
     rel = quat_mul(quat_conj(q0), q1)
     rel = np.where(rel[..., :1] < 0, -rel, rel)
     return quat_normalize(quat_mul(q0, rotvec_to_quat(quat_to_rotvec(rel) * u[:, None])))
+
+
+# --- SO(3) left Jacobian, SE_2(3) exponential and logarithm, re-orthonormalisation ----------------
+# Below this angle (rad^2) the trigonometric coefficients are evaluated by their Taylor series; the
+# first neglected term is below 1e-17 there, while the closed forms lose digits to cancellation.
+_SMALL_J = 1e-4
+
+
+def _skew_coefficients(phi: np.ndarray) -> tuple[np.ndarray, ...]:
+    """sin(t)/t, (1-cos t)/t^2, (t-sin t)/t^3 and t^2 for t = |phi|, each (..., 1, 1)."""
+    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    small = th2 < _SMALL_J
+    th = np.sqrt(np.where(small, 1.0, th2))
+    s = np.sin(th)
+    c = np.cos(th)
+    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, s / th)
+    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - c) / (th * th))
+    d = np.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (th - s) / (th * th * th))
+    return a, b, d, th2
+
+
+def so3_exp_left_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exponential and left Jacobian of SO(3) from one evaluation of the coefficients.
+
+    Parameters
+    ----------
+    phi : (..., 3) rotation vector, rad.
+
+    Returns
+    -------
+    R : (..., 3, 3) ``exp(phi) = I + a K + b K^2``.
+    J : (..., 3, 3) left Jacobian ``J(phi) = I + b K + d K^2`` (K = skew(phi)), so that
+        ``exp(phi + dphi) ~ exp(J dphi) exp(phi)``.
+    """
+    phi = np.asarray(phi, dtype=float)
+    a, b, d, _ = _skew_coefficients(phi)
+    K = skew(phi)
+    K2 = K @ K
+    eye = np.eye(3)
+    return eye + a * K + b * K2, eye + b * K + d * K2
+
+
+def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SO(3), (..., 3) rad -> (..., 3, 3); see :func:`so3_exp_left_jacobian`."""
+    return so3_exp_left_jacobian(phi)[1]
+
+
+def so3_left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
+    """Inverse of the SO(3) left Jacobian, (..., 3) rad -> (..., 3, 3), valid for |phi| < 2 pi.
+
+    ``J^-1 = I - K/2 + e K^2`` with ``e = 1/t^2 - (1 + cos t) / (2 t sin t)``.
+    """
+    phi = np.asarray(phi, dtype=float)
+    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    small = th2 < _SMALL_J
+    th = np.sqrt(np.where(small, 1.0, th2))
+    e = np.where(
+        small,
+        1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0,
+        1.0 / (th * th) - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th)),
+    )
+    K = skew(phi)
+    return np.eye(3) - 0.5 * K + e * (K @ K)
+
+
+def se23_exp(xi: np.ndarray) -> np.ndarray:
+    """Exponential of SE_2(3) (extended poses: rotation, velocity, position).
+
+    Parameters
+    ----------
+    xi : (..., 9) tangent vector ``[xi_R (rad), xi_v (m/s), xi_p (m)]``.
+
+    Returns
+    -------
+    (..., 5, 5) matrix ``[[exp(xi_R), J xi_v, J xi_p], [0, 1, 0], [0, 0, 1]]``, J the SO(3) left Jacobian.
+    """
+    xi = np.asarray(xi, dtype=float)
+    R, J = so3_exp_left_jacobian(xi[..., 0:3])
+    T = np.zeros(xi.shape[:-1] + (5, 5))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = (J @ xi[..., 3:6, None])[..., 0]
+    T[..., :3, 4] = (J @ xi[..., 6:9, None])[..., 0]
+    T[..., 3, 3] = 1.0
+    T[..., 4, 4] = 1.0
+    return T
+
+
+def se23_log(T: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`se23_exp`, (..., 5, 5) -> (..., 9), rotation angle in [0, pi]."""
+    T = np.asarray(T, dtype=float)
+    phi = so3_log(T[..., :3, :3])
+    Jinv = so3_left_jacobian_inv(phi)
+    xi_v = (Jinv @ T[..., :3, 3, None])[..., 0]
+    xi_p = (Jinv @ T[..., :3, 4, None])[..., 0]
+    return np.concatenate([phi, xi_v, xi_p], axis=-1)
+
+
+def so3_orthonormalize(R: np.ndarray) -> np.ndarray:
+    """One Newton step towards the nearest rotation: ``R (3 I - R^T R) / 2``, (..., 3, 3).
+
+    For a matrix that is orthonormal up to rounding (error e) the result is orthonormal up to O(e^2);
+    it leaves an exact rotation unchanged up to rounding.
+    """
+    R = np.asarray(R, dtype=float)
+    return R @ (1.5 * np.eye(3) - 0.5 * (np.swapaxes(R, -1, -2) @ R))

@@ -1,0 +1,28 @@
+# Quick start:  make demo   (set up, then track the bundled demo recording)
+#               make test   (set up, then run the test suite)
+# Both create the virtual environment .venv on first use. torch==2.13.0 (CPU build) is installed before the
+# package so that the package's torch range is already satisfied and no CUDA build is pulled in.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.pdr-installed
+
+.PHONY: setup demo test clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e '.[learn,test,plot]'
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/python -m pdr_core.demo
+
+test: setup
+	$(BIN)/python -m pytest
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

@@ -1,0 +1,194 @@
+"""The noise adapter at run time: the model contract, an onnxruntime wrapper that checks it, and the
+constant adapter (N = N0) for runs without a model.
+
+A model maps raw IMU in SI units, input ``imu`` of shape (batch, 6, time) float32 in the channel order
+:data:`~pdr_core.config.IMU_CHANNELS`, to ``z`` of shape (batch, time, 3) in [-3, 3]; the measurement
+variances are ``N = N0 * 10**z`` (``docs/method.md``, "The noise adapter"). The network is causal: output t
+depends on inputs ``t - receptive_field + 1 .. t`` only, so long recordings are processed in chunks with
+``receptive_field - 1`` samples of left context and give the same numbers as one call.
+The contract lives in the ONNX ``metadata_props`` (all values are strings; lists and dicts as JSON).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pdr_core.config import IMU_CHANNELS, IMU_UNITS, FilterConfig
+from pdr_core.errors import InputError
+
+CONTRACT_VERSION = 1
+INPUT_NAME = "imu"
+OUTPUT_NAME = "z"
+Z_MAX = 3.0
+MODEL_MODES = ("paper",)
+# metadata keys every model carries, and how each is parsed
+REQUIRED_METADATA = {
+    "pdr_contract_version": int,
+    "mode": str,
+    "rate_hz": float,
+    "channels": json.loads,
+    "units": json.loads,
+    "acc_input": str,
+    "receptive_field": int,
+    "normalisation": json.loads,
+    "output": str,
+}
+DEFAULT_CHUNK = 200_000  # samples per onnxruntime call for long recordings
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    """What a model promises, read from its metadata."""
+
+    mode: str
+    rate_hz: float
+    acc_input: str  # "linear": gravity-free acc_lin; "raw": specific force with gravity
+    receptive_field: int
+    normalisation: dict[str, Any]
+    metadata: dict[str, str]
+
+
+def contract_metadata(mode: str, rate_hz: float, acc_input: str, receptive_field: int, mean: np.ndarray, std: np.ndarray, extra: dict[str, Any] | None = None) -> dict[str, str]:
+    """The metadata dictionary a model must carry (used by export; values are strings)."""
+    md = {
+        "pdr_contract_version": str(CONTRACT_VERSION),
+        "mode": mode,
+        "rate_hz": repr(float(rate_hz)),
+        "channels": json.dumps(list(IMU_CHANNELS)),
+        "units": json.dumps(list(IMU_UNITS)),
+        "acc_input": acc_input,
+        "receptive_field": str(int(receptive_field)),
+        "normalisation": json.dumps({"mean": [float(x) for x in mean], "std": [float(x) for x in std], "inside_model": True}),
+        "output": f"z in [-{Z_MAX:g}, {Z_MAX:g}] per pseudo-measurement axis (forward, lateral, up); N = N0 * 10**z",
+    }
+    for k, v in (extra or {}).items():
+        md[k] = v if isinstance(v, str) else json.dumps(v)
+    return md
+
+
+def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") -> ModelContract:
+    """Check and parse a model's metadata; :class:`InputError` on anything missing or unsupported."""
+    vals: dict[str, Any] = {}
+    for key, conv in REQUIRED_METADATA.items():
+        if key not in md:
+            raise InputError(path, f"model metadata lacks '{key}' (not a pdr adapter model?)")
+        try:
+            vals[key] = conv(md[key])
+        except (ValueError, TypeError):
+            raise InputError(path, f"model metadata '{key}' is malformed: {md[key]!r}") from None
+    if vals["pdr_contract_version"] != CONTRACT_VERSION:
+        raise InputError(path, f"model contract version {vals['pdr_contract_version']} is not supported (this version reads {CONTRACT_VERSION})")
+    if vals["mode"] not in MODEL_MODES:
+        raise InputError(path, f"model mode {vals['mode']!r} is not supported (known: {', '.join(MODEL_MODES)})")
+    if list(vals["channels"]) != list(IMU_CHANNELS):
+        raise InputError(path, f"model expects channels {vals['channels']}, this version feeds {list(IMU_CHANNELS)}")
+    if list(vals["units"]) != list(IMU_UNITS):
+        raise InputError(path, f"model expects units {vals['units']}, this version feeds {list(IMU_UNITS)}")
+    if vals["acc_input"] not in ("linear", "raw"):
+        raise InputError(path, f"model metadata 'acc_input' must be 'linear' or 'raw', not {vals['acc_input']!r}")
+    if not (1 <= vals["receptive_field"] <= 100_000):
+        raise InputError(path, f"model receptive field {vals['receptive_field']} is not plausible")
+    if not (np.isfinite(vals["rate_hz"]) and vals["rate_hz"] > 0):
+        raise InputError(path, f"model rate {vals['rate_hz']} Hz is not plausible")
+    return ModelContract(vals["mode"], vals["rate_hz"], vals["acc_input"], vals["receptive_field"], vals["normalisation"], dict(md))
+
+
+class ConstantAdapter:
+    """N = N0 at every sample (``--no-model``)."""
+
+    name = "constant"
+    contract: ModelContract | None = None
+
+    def noise_diag(self, gyro_rad_s: np.ndarray, acc_lin_m_s2: np.ndarray, acc_m_s2: np.ndarray | None, cfg: FilterConfig, rate_hz: float | None = None) -> np.ndarray:
+        """(B, N, 3) variances: ``cfg.N0`` broadcast to the shape of the input."""
+        shape = np.shape(gyro_rad_s)[:-1] + (3,)
+        return np.broadcast_to(cfg.N0, shape).astype(float).copy()
+
+    def describe(self) -> dict[str, str]:
+        return {"adapter": "constant"}
+
+
+class OnnxAdapter:
+    """A noise-adapter model run by onnxruntime, checked against the contract when loaded."""
+
+    def __init__(self, path: "str | os.PathLike[str]", chunk: int = DEFAULT_CHUNK, threads: int | None = None):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise InputError(self.path, "no such model file")
+        if self.path.is_dir():
+            raise InputError(self.path, "is a folder, not an ONNX model")
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        if threads:
+            opts.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(self.path, f"not a loadable ONNX model ({first[:200]})") from None
+        md = self.session.get_modelmeta().custom_metadata_map
+        self.contract = parse_contract(md, self.path)
+        ins = self.session.get_inputs()
+        outs = self.session.get_outputs()
+        if len(ins) != 1 or ins[0].name != INPUT_NAME:
+            raise InputError(self.path, f"model must have one input named '{INPUT_NAME}', found {[i.name for i in ins]}")
+        shape = ins[0].shape
+        if len(shape) != 3 or (isinstance(shape[1], int) and shape[1] != len(IMU_CHANNELS)):
+            raise InputError(self.path, f"model input must have shape (batch, {len(IMU_CHANNELS)}, time), found {shape}")
+        if OUTPUT_NAME not in [o.name for o in outs]:
+            raise InputError(self.path, f"model has no output named '{OUTPUT_NAME}' (found {[o.name for o in outs]})")
+        self.chunk = int(chunk)
+        self.name = self.path.name
+
+    def describe(self) -> dict[str, str]:
+        return {"adapter": "onnx", "model_path": str(self.path), **{f"model_{k}": v for k, v in self.contract.metadata.items()}}
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        z = self.session.run([OUTPUT_NAME], {INPUT_NAME: x.astype(np.float32, copy=False)})[0]
+        return np.asarray(z, dtype=np.float64)
+
+    def z(self, imu_b6t: np.ndarray) -> np.ndarray:
+        """Raw model output (B, T, 3) for IMU (B, 6, T), in chunks with receptive-field context."""
+        B, C, T = imu_b6t.shape
+        ctx = self.contract.receptive_field - 1
+        if T <= self.chunk:
+            z = self._run(imu_b6t)
+        else:
+            parts = []
+            for s in range(0, T, self.chunk):
+                a = max(0, s - ctx)
+                e = min(T, s + self.chunk)
+                parts.append(self._run(imu_b6t[:, :, a:e])[:, s - a :])
+            z = np.concatenate(parts, axis=1)
+        if z.shape != (B, T, 3):
+            raise InputError(self.path, f"model output has shape {z.shape}, expected {(B, T, 3)}")
+        if not np.all(np.isfinite(z)):
+            raise InputError(self.path, "model produced non-finite outputs")
+        return z
+
+    def noise_diag(self, gyro_rad_s: np.ndarray, acc_lin_m_s2: np.ndarray, acc_m_s2: np.ndarray | None, cfg: FilterConfig, rate_hz: float | None = None) -> np.ndarray:
+        """(B, N, 3) variances ``N0 * 10**z`` for IMU arrays (B, N, 3)."""
+        if rate_hz is not None and abs(rate_hz - self.contract.rate_hz) > 1e-6 * self.contract.rate_hz:
+            raise InputError(self.path, f"model was trained at {self.contract.rate_hz:g} Hz but the recording is at {rate_hz:g} Hz (re-import it with --rate {self.contract.rate_hz:g})")
+        if self.contract.acc_input == "raw":
+            if acc_m_s2 is None:
+                raise InputError(self.path, "model needs the accelerometer with gravity (/imu/acc), which the recording lacks")
+            acc = acc_m_s2
+        else:
+            acc = acc_lin_m_s2
+        imu = np.concatenate([np.asarray(gyro_rad_s), np.asarray(acc)], axis=-1)  # (B, N, 6)
+        z = self.z(np.ascontiguousarray(np.swapaxes(imu, 1, 2)))
+        return cfg.N0 * 10.0 ** np.clip(z, -Z_MAX, Z_MAX)
+
+
+def load_adapter(model: "str | os.PathLike[str] | None") -> "ConstantAdapter | OnnxAdapter":
+    """An :class:`OnnxAdapter` for a model path, or the :class:`ConstantAdapter` for ``None``."""
+    return ConstantAdapter() if model is None else OnnxAdapter(model)
