@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import click
+import numpy as np
 
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 
@@ -85,4 +86,232 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
     if not quiet:
         click.echo(f"\n{ok} of {len(summary.rows)} recording(s) imported into {out}", err=True)
     if summary.failed:
+        sys.exit(EXIT_BAD_INPUT)
+
+
+# --- shared options -------------------------------------------------------------------------------------
+
+REPO_MODELS = Path(__file__).resolve().parents[1] / "models"
+DEFAULT_MODEL_NAMES = ("paper.onnx",)
+
+
+def default_model() -> Path | None:
+    """The shipped default model (``models/`` beside the package, or ``$PDR_MODEL_DIR``), if present."""
+    root = Path(os.environ.get("PDR_MODEL_DIR", REPO_MODELS))
+    for n in DEFAULT_MODEL_NAMES:
+        if (root / n).is_file():
+            return root / n
+    return None
+
+
+def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
+    """Files as given; folders -> the ``*.h5`` files inside, sorted. Missing paths are an InputError."""
+    files: list[Path] = []
+    for p in inputs:
+        if not p.exists():
+            raise InputError(p, "no such file or folder")
+        if p.is_dir():
+            found = sorted(x for x in p.glob("*.h5") if x.is_file())
+            if not found:
+                raise InputError(p, "folder holds no .h5 sequence file")
+            files.extend(found)
+        else:
+            files.append(p)
+    return files
+
+
+def load_config(config: Path | None, acc_mode: str | None):
+    from pdr_core.config import FilterConfig
+
+    cfg = FilterConfig.from_toml(config) if config is not None else FilterConfig()
+    if acc_mode is not None:
+        cfg = cfg.replace(acc_mode=acc_mode)
+    return cfg
+
+
+def pick_adapter(model: Path | None, no_model: bool, quiet: bool):
+    from pdr_core.adapter import load_adapter
+
+    if model is not None and no_model:
+        raise InputError(None, "--model and --no-model exclude each other")
+    if no_model:
+        return load_adapter(None)
+    if model is None:
+        model = default_model()
+        if model is None:
+            if not quiet:
+                click.echo("notice: no shipped model found; running with the constant adapter (N = N0)", err=True)
+            return load_adapter(None)
+    return load_adapter(model)
+
+
+def read_inputs(files: list[Path], prog: str) -> tuple[list, list[str]]:
+    """Read sequence files; bad ones are reported and skipped."""
+    from pdr_core.sequence import read_sequence
+
+    seqs, errors = [], []
+    for f in files:
+        try:
+            s = read_sequence(f)
+            s.attrs["_path"] = str(f)
+            seqs.append(s)
+        except InputError as e:
+            errors.append(str(e))
+            click.echo(f"{prog}: error: {e}", err=True)
+    return seqs, errors
+
+
+model_options = [
+    click.option("--model", type=click.Path(path_type=Path), default=None, help="Noise-adapter ONNX model (default: the shipped model)."),
+    click.option("--no-model", is_flag=True, help="Constant noise N = N0 (no model)."),
+    click.option("--config", type=click.Path(path_type=Path), default=None, help="Filter configuration (TOML; keys of FilterConfig)."),
+    click.option("--acc-mode", type=click.Choice(["linear", "raw"]), default=None, help="Acceleration input: gravity-free (linear, the paper) or with gravity (raw). Overrides the configuration."),
+]
+
+
+def with_options(options):
+    def deco(fn):
+        for o in reversed(options):
+            fn = o(fn)
+        return fn
+
+    return deco
+
+
+# --- pdr-run --------------------------------------------------------------------------------------------
+
+
+@click.command(name="pdr-run", context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@with_options(model_options)
+@click.option("--out-dir", type=click.Path(path_type=Path), default=Path("out"), show_default=True, help="Folder for the outputs.")
+@click.option("--tum", is_flag=True, help="Also write NAME.tum (IEKF) and NAME.inter.tum (Inter) trajectories.")
+@click.option("--plot", is_flag=True, help="Also write NAME.png (trajectory and speed).")
+@click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt), from the phone alone (device), or gt when a reference exists (auto).")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+@click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
+@guarded("pdr-run")
+def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_mode, force, quiet) -> None:
+    """Track the walker in each INPUT (sequence files, or folders of them).
+
+    Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
+    """
+    from pdr_core.results import write_plot, write_result, write_tum
+    from pdr_core.run import DEFAULT_BATCH, run_sequences
+
+    cfg = load_config(config, acc_mode)
+    adapter = pick_adapter(model, no_model, quiet)
+    files = expand_inputs(inputs)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "exists and is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out_dir, f"cannot create the output folder ({e.strerror})") from None
+    if not os.access(out_dir, os.W_OK):
+        raise InputError(out_dir, "output folder is not writable")
+    failures = 0
+    todo = []
+    for f in files:
+        dest = out_dir / f"{f.stem}.h5"
+        if dest.exists() and not force:
+            click.echo(f"pdr-run: error: {dest}: exists (use --force to overwrite)", err=True)
+            failures += 1
+        else:
+            todo.append(f)
+    rows = []
+    groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
+    bar = progress_bar(range(len(todo)), "tracking") if len(todo) > 1 else None
+    for g in groups:
+        seqs, errs = read_inputs(g, "pdr-run")
+        failures += len(errs)
+        ok_seqs = []
+        for s in seqs:
+            try:
+                from pdr_core.run import _check_rate, filter_acc
+
+                _check_rate(s, cfg)
+                filter_acc(s, cfg)
+                ok_seqs.append(s)
+            except InputError as e:
+                click.echo(f"pdr-run: error: {s.attrs['_path']}: {e.problem}", err=True)
+                failures += 1
+        try:
+            results = run_sequences(ok_seqs, adapter, cfg, init_mode=init_mode) if ok_seqs else []
+        except InputError as e:
+            raise InputError(e.path, e.problem) from None
+        for s, r in zip(ok_seqs, results):
+            src = Path(s.attrs["_path"])
+            r.input_path = src
+            stem = src.stem
+            write_result(r, out_dir / f"{stem}.h5")
+            if tum:
+                write_tum(out_dir / f"{stem}.tum", r.t_s, r.est["p_w"], r.est["q_wi"])
+                write_tum(out_dir / f"{stem}.inter.tum", r.t_s, r.est["p_inter_w"], r.est["q_wi"])
+            if plot:
+                write_plot(out_dir / f"{stem}.png", r, s)
+            if r.status != "ok":
+                click.echo(f"pdr-run: error: {src}: {r.status}", err=True)
+                failures += 1
+            rows.append(r)
+        if bar is not None:
+            bar.update(len(g))
+    if bar is not None:
+        bar.close()
+    if not quiet and rows:
+        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | output |")
+        click.echo("|---|---:|---|---:|---:|---:|---|")
+        for r in rows:
+            m, mi = r.metrics or {}, r.metrics_inter or {}
+            f = lambda d, k: f"{d[k]:.2f}" if k in d and np.isfinite(d[k]) else "n/a"  # noqa: E731
+            click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {out_dir / (Path(r.input_path).stem + '.h5')} |")
+    if failures:
+        sys.exit(EXIT_BAD_INPUT)
+
+
+# --- pdr-eval -------------------------------------------------------------------------------------------
+
+
+@click.command(name="pdr-eval", context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@with_options(model_options)
+@click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True)
+@click.option("--output", "-o", type=click.Path(path_type=Path), default=None, help="Write the report to this file (default: stdout).")
+@click.option("--quiet", "-q", is_flag=True, help="Print only errors and the report.")
+@guarded("pdr-eval")
+def eval_cmd(inputs, model, no_model, config, acc_mode, fmt, output, quiet) -> None:
+    """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
+    with a reference; print a table per recording and the averages per dataset."""
+    from pdr_core.evaluation import evaluate_sequences, format_report
+    from pdr_core.sequence import atomic_output
+
+    cfg = load_config(config, acc_mode)
+    adapter = pick_adapter(model, no_model, quiet)
+    files = expand_inputs(inputs)
+    seqs, errors = read_inputs(files, "pdr-eval")
+    usable = []
+    for s in seqs:
+        if s.gt is None or not np.any(s.gt.valid):
+            click.echo(f"pdr-eval: error: {s.attrs['_path']}: no reference to evaluate against", err=True)
+            errors.append(s.name)
+            continue
+        try:
+            from pdr_core.run import _check_rate, filter_acc
+
+            _check_rate(s, cfg)
+            filter_acc(s, cfg)
+            usable.append(s)
+        except InputError as e:
+            click.echo(f"pdr-eval: error: {s.attrs['_path']}: {e.problem}", err=True)
+            errors.append(s.name)
+    rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating")) if usable else []
+    report = format_report(rows, fmt)
+    if output is not None:
+        with atomic_output(output) as tmp:
+            tmp.write_text(report)
+        if not quiet:
+            click.echo(f"report written to {output}", err=True)
+    else:
+        click.echo(report)
+    if errors:
         sys.exit(EXIT_BAD_INPUT)

@@ -1,0 +1,104 @@
+"""Writing a run's outputs: the result HDF5 file, TUM trajectories and a PNG plot. See ``docs/outputs.md``."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pdr_core.errors import InputError
+from pdr_core.sequence import atomic_output
+
+RESULT_FORMAT = "pdr-result"
+RESULT_VERSION = 1
+# datasets of /est, in the order written: name -> (attribute of RunResult.est, description)
+EST_FIELDS = {
+    "p_w": "IEKF position (the state p), m, world",
+    "p_inter_w": "Inter position (integral of the state v), m, world",
+    "v_w": "velocity, m/s, world",
+    "q_wi": "orientation world-from-phone, w x y z",
+    "bg": "gyro bias, rad/s, phone frame",
+    "ba": "accelerometer bias, m/s^2, phone frame",
+    "q_bi": "misalignment R_bi (body-to-IMU; world-from-body = R_wi R_bi), w x y z",
+    "v_body": "body-frame velocity (R_wi R_bi)^T v, m/s",
+    "noise_diag": "measurement noise variances used (forward, lateral, up), (m/s)^2",
+    "P_diag": "diagonal of the error covariance P (18, layout of docs/method.md)",
+}
+
+
+def write_result(res, path: "str | os.PathLike[str]") -> Path:
+    """Write a :class:`pdr_core.run.RunResult` to ``path`` atomically."""
+    import h5py
+
+    with atomic_output(path) as tmp:
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs["format"] = RESULT_FORMAT
+            fh.attrs["format_version"] = RESULT_VERSION
+            fh.attrs["name"] = res.name
+            fh.attrs["input"] = str(res.input_path or "")
+            fh.attrs["config"] = json.dumps(res.config.to_dict())
+            fh.attrs["adapter"] = json.dumps(res.adapter)
+            fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note})
+            fh.attrs["metrics"] = json.dumps(res.metrics or {})
+            fh.attrs["status"] = res.status
+            g = fh.create_group("est")
+            g.create_dataset("t", data=res.t_s)
+            for k, desc in EST_FIELDS.items():
+                d = g.create_dataset(k, data=np.asarray(res.est[k]), compression="gzip", compression_opts=4)
+                d.attrs["description"] = desc
+    return Path(path)
+
+
+def write_tum(path: "str | os.PathLike[str]", t_s: np.ndarray, p_w: np.ndarray, q_wxyz: np.ndarray) -> Path:
+    """TUM trajectory file: ``t x y z qx qy qz qw`` per line (evo reads it)."""
+    q = np.asarray(q_wxyz)
+    rows = np.column_stack([t_s, p_w, q[:, 1], q[:, 2], q[:, 3], q[:, 0]])
+    with atomic_output(path) as tmp:
+        np.savetxt(tmp, rows, fmt="%.9f")
+    return Path(path)
+
+
+def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None = None) -> Path:
+    """PNG: horizontal trajectory (against the reference when present) and speed over time."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise InputError(None, "--plot needs matplotlib (pip install 'pdr[plot]')") from None
+    from pdr_core.reference import gt_on_clock, velocity_w
+
+    t = res.t_s
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))
+    if seq.gt is not None:
+        p_ref, _, ok = gt_on_clock(seq.gt, t)
+        ax1.plot(p_ref[:, 0], p_ref[:, 1], "k-", lw=1.5, label="reference")
+        v_ref, okv = velocity_w(seq.gt, t)
+        ax2.plot(t - t[0], np.where(okv, np.hypot(v_ref[:, 0], v_ref[:, 1]), np.nan), "k-", lw=1, label="reference")
+    ax1.plot(res.est["p_w"][:, 0], res.est["p_w"][:, 1], "C0-", lw=1.2, label="IEKF")
+    ax1.plot(res.est["p_inter_w"][:, 0], res.est["p_inter_w"][:, 1], "C1--", lw=0.8, label="Inter")
+    for i, (name, p) in enumerate((baselines or {}).items()):
+        ax1.plot(p[:, 0], p[:, 1], f"C{i + 2}:", lw=0.8, label=name)
+    ax1.plot(res.est["p_w"][0, 0], res.est["p_w"][0, 1], "ko", ms=5)
+    ax1.set_aspect("equal", adjustable="datalim")
+    ax1.set_xlabel("x (m)")
+    ax1.set_ylabel("y (m)")
+    ax1.legend(loc="best", fontsize=8)
+    title = res.name
+    if res.metrics:
+        title += f"   ATE {res.metrics['ate']:.2f} m, RTE {res.metrics['rte']:.2f} m"
+    ax1.set_title(title, fontsize=10)
+    v = res.est["v_w"]
+    ax2.plot(t - t[0], np.hypot(v[:, 0], v[:, 1]), "C0-", lw=1, label="IEKF horizontal speed")
+    ax2.plot(t - t[0], res.est["v_body"][:, 0], "C0:", lw=0.8, label="body forward velocity")
+    ax2.set_xlabel("time since start (s)")
+    ax2.set_ylabel("speed (m/s)")
+    ax2.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)

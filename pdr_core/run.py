@@ -1,0 +1,142 @@
+"""Library entry point of ``pdr-run``: sequences in, trajectories (and metrics) out.
+
+``run_sequences`` computes the adapter's noise for each whole recording in one call, then runs the filter over
+recordings of equal rate in lockstep (a leading batch axis; shorter ones are padded with still samples whose
+outputs are dropped).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from pdr_core.config import FilterConfig
+from pdr_core.errors import InputError
+from pdr_core.filter_loop import run_filter
+from pdr_core.iekf import make_state
+from pdr_core.init import InitialState, initial_state
+from pdr_core.lie import rot_to_quat
+from pdr_core.sequence import Sequence
+
+DEFAULT_BATCH = 64
+
+
+@dataclass
+class RunResult:
+    """A run over one recording: per-sample estimates from the first sample of the run (``init.index``)."""
+
+    name: str
+    t_s: np.ndarray  # (N,)
+    est: dict[str, np.ndarray]  # see pdr_core.results.EST_FIELDS
+    init: InitialState
+    config: FilterConfig
+    adapter: dict[str, str]
+    metrics: dict[str, float] | None = None
+    metrics_inter: dict[str, float] | None = None
+    status: str = "ok"
+    input_path: "str | os.PathLike[str] | None" = None
+    extra: dict = field(default_factory=dict)
+
+
+def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
+    """The acceleration the filter propagates with: ``acc_lin`` (linear mode) or ``acc`` (raw mode)."""
+    if cfg.acc_mode == "raw":
+        if seq.acc_m_s2 is None:
+            raise InputError(seq.name or None, "raw acceleration mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
+        return seq.acc_m_s2
+    return seq.acc_lin_m_s2
+
+
+def _check_rate(seq: Sequence, cfg: FilterConfig) -> None:
+    if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
+        raise InputError(seq.name or None, f"recording is at {seq.rate_hz:g} Hz but the filter is configured for {cfg.rate_hz:g} Hz (re-import with --rate {cfg.rate_hz:g} or set rate_hz)")
+
+
+def _pad(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
+    if len(a) == n:
+        return a
+    pad = np.empty((n - len(a),) + a.shape[1:])
+    pad[...] = value
+    return np.concatenate([a, pad], axis=0)
+
+
+def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.ndarray], cfg: FilterConfig) -> list[dict[str, np.ndarray]]:
+    """Run the filter over several recordings in lockstep; per-recording estimate dictionaries."""
+    lens = [len(s) - i.index for s, i in zip(seqs, inits)]
+    n = max(lens)
+    dt = 1.0 / cfg.rate_hz
+    gyro = np.stack([_pad(s.gyro_rad_s[i.index :], n) for s, i in zip(seqs, inits)])
+    accs = []
+    for s, i in zip(seqs, inits):
+        a = filter_acc(s, cfg)[i.index :]
+        # padding: the last sample's acceleration keeps a still phone still in raw mode, zero in linear mode
+        accs.append(_pad(a, n, a[-1] if cfg.acc_mode == "raw" else 0.0))
+    acc = np.stack(accs)
+    # the recording's own clock, extended uniformly over the padding
+    t = np.stack([np.concatenate([s.t_s[i.index :], s.t_s[-1] + dt * np.arange(1, n - L + 1)]) for s, i, L in zip(seqs, inits, lens)])
+    noise = np.stack([_pad(nz[i.index :], n, cfg.N0) for nz, i in zip(noises, inits)])
+    state0 = make_state(
+        R_wi=np.stack([i.R_wi for i in inits]),
+        v_w=np.stack([i.v_w for i in inits]),
+        p_w=np.stack([i.p_w for i in inits]),
+        R_bi=np.stack([i.R_bi for i in inits]),
+    )
+    P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
+    speed0 = np.array([i.speed0_m_s for i in inits])
+    out = run_filter(gyro, acc, t, noise, state0, P0, cfg, v_fw0_m_s=speed0)
+    res = []
+    for b, L in enumerate(lens):
+        res.append(
+            {
+                "p_w": out.p_w[b, :L],
+                "p_inter_w": out.p_inter_w[b, :L],
+                "v_w": out.v_w[b, :L],
+                "q_wi": out.q_wi_wxyz[b, :L],
+                "bg": out.bg[b, :L],
+                "ba": out.ba[b, :L],
+                "q_bi": out.q_bi_wxyz[b, :L],
+                "v_body": out.v_body[b, :L],
+                "noise_diag": out.noise_diag[b, :L],
+                "P_diag": out.P_diag[b, :L],
+            }
+        )
+    return res
+
+
+def run_sequences(
+    seqs: list[Sequence],
+    adapter,
+    cfg: FilterConfig,
+    init_mode: str = "auto",
+    evaluate: bool = True,
+    batch_size: int = DEFAULT_BATCH,
+    progress: Callable[[Iterable], Iterable] | None = None,
+) -> list[RunResult]:
+    """Run the filter over ``seqs`` with the noise of ``adapter``; metrics where a reference exists."""
+    from pdr_core.metrics import evaluate as eval_metrics
+
+    inits, noises = [], []
+    for s in seqs:
+        _check_rate(s, cfg)
+        filter_acc(s, cfg)
+        inits.append(initial_state(s, init_mode))
+        nz = adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0]
+        noises.append(nz)
+    order = np.argsort([len(s) for s in seqs])  # similar lengths share a batch: little padding
+    groups = [order[k : k + batch_size] for k in range(0, len(seqs), max(1, batch_size))]
+    results: list[RunResult | None] = [None] * len(seqs)
+    for g in progress(groups) if progress is not None else groups:
+        ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], [noises[i] for i in g], cfg)
+        for i, est in zip(g, ests):
+            s, ini = seqs[i], inits[i]
+            t = s.t_s[ini.index :]
+            status = "ok" if all(np.all(np.isfinite(v)) for v in est.values()) else "diverged (non-finite estimate)"
+            r = RunResult(s.name, t, est, ini, cfg, adapter.describe(), status=status)
+            if evaluate and s.gt is not None and status == "ok":
+                r.metrics = eval_metrics(t, est["p_w"], s.gt)
+                r.metrics_inter = eval_metrics(t, est["p_inter_w"], s.gt)
+            results[i] = r
+    return results  # type: ignore[return-value]
