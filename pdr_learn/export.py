@@ -1,0 +1,44 @@
+"""Export the adapter to ONNX with the metadata contract that :class:`pdr_core.adapter.OnnxAdapter` checks."""
+
+from __future__ import annotations
+
+import copy
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pdr_core.adapter import INPUT_NAME, OUTPUT_NAME, contract_metadata
+from pdr_core.sequence import atomic_output
+
+
+def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_input: str, mode: str = "paper", extra: dict[str, Any] | None = None) -> Path:
+    """Write ``net`` (in eval mode, float32) to ``path`` with named input ``imu`` (batch, 6, time) and output
+    ``z`` (batch, time, 3), and the contract metadata. Written atomically."""
+    import onnx
+
+    m = copy.deepcopy(net).float().eval()
+    x = torch.zeros(1, 6, 64, dtype=torch.float32)
+    md = contract_metadata(mode, rate_hz, acc_input, m.receptive_field, m.mean.numpy(), m.std.numpy(), extra)
+    with atomic_output(path) as tmp:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                m,
+                (x,),
+                str(tmp),
+                input_names=[INPUT_NAME],
+                output_names=[OUTPUT_NAME],
+                dynamic_axes={INPUT_NAME: {0: "batch", 2: "time"}, OUTPUT_NAME: {0: "batch", 1: "time"}},
+                opset_version=17,
+                dynamo=False,
+            )
+        model = onnx.load(str(tmp))
+        for k, v in md.items():
+            model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+        onnx.checker.check_model(model)
+        onnx.save(model, str(tmp))
+    return Path(path)

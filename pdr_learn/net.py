@@ -1,0 +1,52 @@
+"""The noise-adapter network (``docs/method.md``, "The noise adapter").
+
+Conv1d(6->32, k=6, dilation=2) -> ReLU -> Dropout -> Conv1d(32->32, k=5, dilation=3) -> ReLU -> Dropout ->
+Linear(32->3) -> 3 tanh. Causal (left padding only), receptive field 23 samples. The input normalisation is
+part of the model (buffers ``mean`` and ``std``), so the model takes raw IMU in SI units, (batch, 6, time),
+channel order :data:`pdr_core.config.IMU_CHANNELS`; the output ``z`` is (batch, time, 3), ``N = N0 * 10**z``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from pdr_core.adapter import Z_MAX
+from pdr_core.config import IMU_CHANNELS
+
+N_CHANNELS = len(IMU_CHANNELS)
+
+
+class NoiseAdapterNet(nn.Module):
+    """The paper's adapter; ``head_init_std`` small so an untrained model equals the constant adapter."""
+
+    def __init__(self, hidden: int = 32, dropout: float = 0.5, head_init_std: float = 1e-3, mean=None, std=None):
+        super().__init__()
+        self.k1, self.d1, self.k2, self.d2 = 6, 2, 5, 3
+        self.conv1 = nn.Conv1d(N_CHANNELS, hidden, kernel_size=self.k1, dilation=self.d1)
+        self.conv2 = nn.Conv1d(hidden, hidden, kernel_size=self.k2, dilation=self.d2)
+        self.drop = nn.Dropout(dropout)
+        self.head = nn.Linear(hidden, 3)
+        nn.init.normal_(self.head.weight, std=head_init_std)
+        nn.init.zeros_(self.head.bias)
+        self.register_buffer("mean", torch.zeros(N_CHANNELS, dtype=torch.float64) if mean is None else torch.as_tensor(np.asarray(mean), dtype=torch.float64))
+        self.register_buffer("std", torch.ones(N_CHANNELS, dtype=torch.float64) if std is None else torch.as_tensor(np.asarray(std), dtype=torch.float64))
+
+    @property
+    def receptive_field(self) -> int:
+        return 1 + (self.k1 - 1) * self.d1 + (self.k2 - 1) * self.d2
+
+    def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.mean.copy_(torch.as_tensor(np.asarray(mean), dtype=self.mean.dtype))
+        self.std.copy_(torch.as_tensor(np.maximum(np.asarray(std), 1e-6), dtype=self.std.dtype))
+
+    def forward(self, imu: torch.Tensor) -> torch.Tensor:
+        """``imu`` (B, 6, T) raw SI units -> ``z`` (B, T, 3) in [-3, 3]."""
+        dt = imu.dtype
+        x = (imu - self.mean.to(dt)[None, :, None]) / self.std.to(dt)[None, :, None]
+        x = nn.functional.pad(x, ((self.k1 - 1) * self.d1, 0))
+        x = self.drop(torch.relu(self.conv1(x)))
+        x = nn.functional.pad(x, ((self.k2 - 1) * self.d2, 0))
+        x = self.drop(torch.relu(self.conv2(x)))
+        return Z_MAX * torch.tanh(self.head(x.transpose(1, 2)))
