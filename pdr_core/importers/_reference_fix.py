@@ -38,6 +38,18 @@ def relative_rates(t_s: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
     return quat_to_rotvec(dq) / np.diff(np.asarray(t_s, dtype=float))[:, None]
 
 
+def plausible_rates(omega_a: np.ndarray, omega_b: np.ndarray) -> np.ndarray:
+    """(K,) bool: pairs whose rate magnitudes differ by less than ``1 + |omega_a|`` rad/s.
+
+    A magnitude does not depend on the frame, so this holds for any fixed rotation between a and b;
+    it fails at orientation flips and spikes of a reference (rates of tens to hundreds of rad/s)."""
+    a = np.nan_to_num(np.asarray(omega_a, dtype=float), nan=np.inf)
+    b = np.nan_to_num(np.asarray(omega_b, dtype=float), nan=np.inf)
+    with np.errstate(invalid="ignore"):
+        na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        return np.abs(nb - na) < 1.0 + na
+
+
 def wahba_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The rotation ``R`` (3, 3) minimising ``sum ||b_i - R a_i||^2`` over (K, 3) vector pairs (SVD)."""
     H = np.asarray(b, dtype=float).T @ np.asarray(a, dtype=float)
@@ -80,8 +92,7 @@ def estimate_frame_rotation(omega_a: np.ndarray, omega_b: np.ndarray, ok: np.nda
     if ok is not None:
         use &= np.asarray(ok, dtype=bool)
     n_total = int(np.sum(use))
-    na, nb = np.linalg.norm(np.where(use[:, None], a, 0.0), axis=1), np.linalg.norm(np.where(use[:, None], b, 0.0), axis=1)
-    use &= np.abs(nb - na) < 1.0 + na
+    use &= plausible_rates(a, b)
     if np.sum(use) < 10:
         raise ValueError(f"too few usable angular-rate pairs ({int(np.sum(use))}) to estimate a frame rotation")
     R = np.eye(3)
@@ -215,3 +226,70 @@ def flag_glitches(
             rejected_gate += 1
     counts["gate"] = rejected_gate
     return valid, counts
+
+
+def _moving_average(x: np.ndarray, k: int) -> np.ndarray:
+    if k <= 1:
+        return x
+    ker = np.ones(k) / k
+    return np.stack([np.convolve(x[:, j], ker, mode="same") for j in range(x.shape[1])], axis=1)
+
+
+def estimate_lag(
+    t_s: np.ndarray,
+    omega_ref: np.ndarray,
+    ok: np.ndarray,
+    t_gyro_s: np.ndarray,
+    omega_gyro: np.ndarray,
+    *,
+    max_lag_s: float = 0.5,
+    step_s: float = 0.005,
+    smooth_s: float = 0.09,
+) -> tuple[float, float]:
+    """Clock lag between reference angular rates and the gyro, from the cross-correlation peak.
+
+    Parameters
+    ----------
+    t_s : (K,) s, times of the reference rates (e.g. interval midpoints), nearly uniform.
+    omega_ref : (K, 3) rad/s; ok : (K,) bool, usable reference rates.
+    t_gyro_s : (N,) s; omega_gyro : (N, 3) rad/s, already rotated into the reference's frame, bias removed.
+    max_lag_s : search range +-; step_s : search step; smooth_s : moving-average width applied to
+        both series (the same filter: it does not move the peak) to tame differentiation noise.
+        Reference rates failing :func:`plausible_rates` against the gyro are left out.
+
+    Returns
+    -------
+    lag_s : the shift with ``omega_ref(t) ~ omega_gyro(t + lag_s)`` (refined by a parabola through the
+        peak); corr : the correlation of the stacked axes at the peak.
+    """
+    t = np.asarray(t_s, dtype=float)
+    dt = float(np.median(np.diff(t)))
+    k = max(1, int(round(smooth_s / dt)))
+    ok = np.asarray(ok, dtype=bool) & np.all(np.isfinite(omega_ref), axis=1)
+    tg = np.asarray(t_gyro_s, dtype=float)
+    g = np.asarray(omega_gyro, dtype=float)
+    g_at_t = np.stack([np.interp(t, tg, g[:, j]) for j in range(3)], axis=1)
+    ok &= plausible_rates(g_at_t, omega_ref)
+    ref = _moving_average(np.where(ok[:, None], omega_ref, 0.0), k)
+    frac = np.convolve(ok.astype(float), np.ones(k) / k, mode="same")
+    use = frac > 0.999  # windows made of usable samples only
+    edge = int(np.ceil(max_lag_s / dt)) + k
+    use[:edge] = False
+    use[-edge:] = False
+    if np.sum(use) < 10:
+        raise ValueError("too few usable reference rates to estimate a lag")
+    lags = np.arange(-max_lag_s, max_lag_s + 0.5 * step_s, step_s)
+    a = ref[use].ravel()
+    corr = np.empty(len(lags))
+    for i, lag in enumerate(lags):
+        gi = np.stack([np.interp(t + lag, tg, g[:, j]) for j in range(3)], axis=1)
+        b = _moving_average(gi, k)[use].ravel()
+        corr[i] = np.corrcoef(a, b)[0, 1]
+    i = int(np.argmax(corr))
+    lag = float(lags[i])
+    if 0 < i < len(lags) - 1:
+        c0, c1, c2 = corr[i - 1], corr[i], corr[i + 1]
+        den = c0 - 2 * c1 + c2
+        if den < 0:
+            lag += 0.5 * step_s * (c0 - c2) / den
+    return lag, float(corr[i])
