@@ -1,0 +1,275 @@
+"""The Inria attitude-benchmark importer: layout, clocks, frames and reference quality on the real
+recordings, and clear errors on broken synthetic recordings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.io
+
+from pdr_core.errors import InputError
+from pdr_core.importers import inria
+from pdr_core.lie import quat_slerp, quat_to_rot, so3_log
+from pdr_core.sequence import Reference, Sequence
+
+GRAVITY = 9.81
+# 11 % of this file's mocap frames are lost and bursts of flipped orientations remove 5 % more
+LOW_TRACKING = {"Thibaud_Nexus5_Dist_Phoning": 0.80}
+
+
+# --- real data ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def root(raw_data_dir):
+    return raw_data_dir / "inria-attitude"
+
+
+@pytest.fixture(scope="module")
+def seqs(root):
+    recs, _ = inria.find(root)
+    return {inria.name_for(r, root): inria.load(r) for r in recs}
+
+
+def test_find_root_lists_all_recordings_and_skips_calibration(root):
+    recs, notices = inria.find(root)
+    assert len(recs) == 42
+    assert sum(r.parent.name == "android" for r in recs) == 28
+    assert sum(r.parent.name == "ios" for r in recs) == 14
+    assert recs == sorted(recs)
+    assert not any(r.name.startswith("calib_") for r in recs)
+    assert "calib_acc_Nexus5_d1: static calibration log, no reference: skipped" in notices
+    assert any(n.startswith("calib_gyr_Nexus5_d1:") for n in notices)
+
+
+def test_find_accepts_platform_folder_and_one_recording(root, tmp_path):
+    recs, notices = inria.find(root / "ios")
+    assert len(recs) == 14 and notices == []
+    one = root / "android" / "Thibaud_Nexus5_NoDist_AR"
+    assert inria.find(one) == ([one], [])
+    assert inria.name_for(one, root) == "Thibaud_Nexus5_NoDist_AR"
+    with pytest.raises(InputError, match="calib_acc_Nexus5_d1"):
+        inria.find(root / "android" / "calib_acc_Nexus5_d1")
+    with pytest.raises(InputError, match="no such"):
+        inria.find(tmp_path / "missing")
+    with pytest.raises(InputError, match="no Inria recording"):
+        inria.find(tmp_path)
+
+
+def test_clock_and_imu(seqs):
+    assert len(seqs) == 42
+    for name, s in seqs.items():
+        dt = np.diff(s.t_s)
+        assert s.attrs["rate_hz"] == 200.0, name
+        assert np.allclose(dt, 1 / 200.0, rtol=1e-6), name
+        for a in (s.gyro_rad_s, s.acc_lin_m_s2, s.acc_m_s2, s.q_device_wxyz):
+            assert np.all(np.isfinite(a)), name
+        assert s.duration_s > 60.0, name
+
+
+def test_attributes(seqs, root):
+    for name, s in seqs.items():
+        a = s.attrs
+        ios = "iPhone5" in name
+        assert s.name == name
+        assert a["source_format"] == "inria"
+        assert a["device"] == ("iPhone 5" if ios else "Nexus 5"), name
+        person, _, dist, placement = name.split("_")
+        assert (a["person"], a["placement"]) == (person, placement)
+        assert a["magnetic_disturbance"] is (dist == "Dist")
+        assert a["motion"] == ("running" if placement.startswith("Running") else "walking")
+        assert all((root / f).is_file() for f in a["original_files"]), name
+        assert f"qualisys/{name}.mat" in a["original_files"]
+        rec = root / ("ios" if ios else "android") / name
+        time_diff = float((rec / "timeAlignment.txt").read_text())
+        boot = float((rec / "description.txt").read_text().split("=")[1]) if ios else 0.0
+        assert a["gt_time_offset_s"] == pytest.approx(boot - time_diff, abs=1e-9), name
+        if ios:
+            assert a["acc_lin_source"].startswith("derived"), name
+    sources = {s.attrs["acc_lin_source"] for s in seqs.values() if "Nexus5" in s.name}
+    assert sources == {"device", "derived: acc - R_device^T g"}  # both kinds occur on Android
+
+
+def test_reference_valid_fraction(seqs):
+    for name, s in seqs.items():
+        g = s.gt
+        assert g.valid_fraction > LOW_TRACKING.get(name, 0.85), (name, g.valid_fraction)
+        assert np.all(np.isnan(g.p_m[~g.valid])) and np.all(np.isfinite(g.p_m[g.valid]))
+        # cropped to a little beyond the IMU span
+        assert g.t_s[0] >= s.t_s[0] - 1.0 and g.t_s[-1] <= s.t_s[-1] + 1.0, name
+        assert np.allclose(np.diff(g.t_s), 1 / 60.0, rtol=1e-6), name
+
+
+def test_reference_speed_is_human(seqs):
+    half = 15  # frames: central differences over 0.5 s
+    for name, s in seqs.items():
+        g = s.gt
+        p = g.p_m[:, :2]
+        ok = g.valid[2 * half :] & g.valid[: -2 * half]
+        v = np.linalg.norm(p[2 * half :] - p[: -2 * half], axis=1)[ok] / (g.t_s[2 * half :] - g.t_s[: -2 * half])[ok]
+        hi = 4.0 if s.attrs["motion"] == "running" else 2.0
+        # in the AR recordings the walker mostly stands and turns, looking at the screen: median 0.12-0.19 m/s
+        lo = 0.1 if s.attrs["placement"] == "AR" else 0.3
+        assert lo < np.median(v) < hi, (name, np.median(v))
+        assert np.percentile(v, 99) < 6.0, (name, np.percentile(v, 99))
+
+
+def gyro_vs_reference(seq, max_lag_s: float = 0.5, step_s: float = 0.01) -> tuple[float, float]:
+    """Correlation (peak of the normalised cross-correlation, three axes stacked) and lag (s, positive:
+    the reference is late against the gyro) between the gyro, bias removed by median, and the reference's
+    angular rate in the phone frame ``so3_log(R_k^T R_{k+1}) / dt`` on valid frame pairs."""
+    g = seq.gt
+    R = quat_to_rot(np.where(g.valid[:, None], g.q_wxyz, [1.0, 0, 0, 0]))
+    pair = g.valid[:-1] & g.valid[1:]
+    w_ref = (so3_log(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / np.diff(g.t_s)[:, None])[pair]
+    t_ref = (0.5 * (g.t_s[:-1] + g.t_s[1:]))[pair]
+
+    def smooth(x, n):
+        k = np.ones(n) / n
+        return np.stack([np.convolve(x[:, j], k, mode="same") for j in range(3)], axis=1)
+
+    grid = np.arange(max(t_ref[0], seq.t_s[0]) + 1.0, min(t_ref[-1], seq.t_s[-1]) - 1.0, step_s)
+    gyro = smooth(seq.gyro_rad_s - np.median(seq.gyro_rad_s, axis=0), 5)
+    G = np.stack([np.interp(grid, seq.t_s, gyro[:, j]) for j in range(3)], axis=1)
+    W = smooth(np.stack([np.interp(grid, t_ref, w_ref[:, j]) for j in range(3)], axis=1), 3)
+    j = np.clip(np.searchsorted(t_ref, grid), 1, len(t_ref) - 1)
+    near = np.minimum(np.abs(grid - t_ref[j - 1]), np.abs(t_ref[j] - grid)) < 2 * step_s  # no filled gaps
+    n = int(round(max_lag_s / step_s))
+    lags = np.arange(-n, n + 1)
+    cc = np.empty(len(lags))
+    for k, L in enumerate(lags):
+        a, b, m = (G[L:], W[: len(W) - L], near[: len(W) - L]) if L >= 0 else (G[:L], W[-L:], near[-L:])
+        cc[k] = np.corrcoef(a[m].ravel(), b[m].ravel())[0, 1]
+    best = int(np.argmax(cc))
+    return float(cc[best]), float(-lags[best] * step_s)
+
+
+def test_gyro_matches_reference_rate(seqs):
+    bad = []
+    for name, s in seqs.items():
+        corr, lag = gyro_vs_reference(s)
+        if not (corr > 0.9 and abs(lag) < 0.05):
+            bad.append((name, round(corr, 3), lag))
+    assert not bad
+
+
+def test_gyro_check_detects_a_clock_error(seqs):
+    s = seqs["Thibaud_Nexus5_NoDist_AR"]
+    shifted = Sequence(s.t_s, s.gyro_rad_s, s.acc_lin_m_s2, gt=Reference(s.gt.t_s + 0.2, s.gt.p_m, s.gt.q_wxyz, s.gt.valid))
+    corr, lag = gyro_vs_reference(shifted)
+    assert lag == pytest.approx(0.2 + gyro_vs_reference(s)[1], abs=0.011)
+
+
+def _gt_on_clock(s):
+    v = s.gt.valid
+    inside = (s.t_s >= s.gt.t_s[v][0]) & (s.t_s <= s.gt.t_s[v][-1])
+    return inside, quat_to_rot(quat_slerp(s.t_s[inside], s.gt.t_s[v], s.gt.q_wxyz[v]))
+
+
+def test_specific_force_points_up_and_acc_lin_is_gravity_free(seqs):
+    """Over two minutes the mean acceleration is about zero: the world-frame mean of the specific
+    force is +g up (catches a sign or unit error), of the gravity-free acceleration about zero."""
+    for name, s in seqs.items():
+        inside, R_wi = _gt_on_clock(s)
+        f_w = np.einsum("nij,nj->ni", R_wi, s.acc_m_s2[inside]).mean(axis=0)
+        a_w = np.einsum("nij,nj->ni", R_wi, s.acc_lin_m_s2[inside]).mean(axis=0)
+        if s.attrs["motion"] == "walking":
+            assert 9.2 < f_w[2] < 10.3 and np.hypot(f_w[0], f_w[1]) < 1.0, (name, f_w)
+            assert np.linalg.norm(a_w) < 0.8, (name, a_w)
+        else:  # the Nexus 5 accelerometer clips at 2 g when running
+            assert 6.5 < f_w[2] < 10.3, (name, f_w)
+
+
+def test_device_orientation_frames(seqs):
+    """The phone's orientation agrees with the reference in tilt, and, without magnetic disturbance,
+    iOS and Android see the same yaw between east-north-up and the mocap world (catches a wrong
+    direction of the iOS 90-degree yaw)."""
+    yaw = {"android": [], "ios": []}
+    for name, s in seqs.items():
+        inside, R_wi = _gt_on_clock(s)
+        R_dev = quat_to_rot(s.q_device_wxyz[inside])
+        tilt = np.degrees(np.arccos(np.clip(np.sum(R_wi[:, 2, :] * R_dev[:, 2, :], axis=1), -1, 1)))
+        if s.attrs["motion"] == "walking":
+            assert np.median(tilt) < 6.0, (name, np.median(tilt))
+        if not s.attrs["magnetic_disturbance"]:
+            D = R_wi @ np.swapaxes(R_dev, 1, 2)
+            yaw["ios" if "iPhone" in name else "android"].append(np.angle(np.median(D[:, 0, 0]) + 1j * np.median(D[:, 1, 0])))
+    diff = np.angle(np.exp(1j * (np.median(yaw["ios"]) - np.median(yaw["android"]))))
+    assert abs(np.degrees(diff)) < 20.0
+
+
+# --- synthetic recordings ----------------------------------------------------------------------------
+
+
+def _write(path, rows):
+    path.write_text("".join(" ".join(f"{v:.9g}" for v in r) + "\n" for r in rows))
+
+
+def _synthetic(tmp_path, name="Tester_Nexus5_NoDist_AR", time_diff=0.5):
+    """A 3 s Android recording at rest (phone flat) with its mocap file; returns the folder."""
+    rec = tmp_path / "android" / name
+    rec.mkdir(parents=True)
+    t = 0.1 + np.arange(600) / 200.0
+    z, o = np.zeros_like(t), np.ones_like(t)
+    _write(rec / "gyroscope-calibrated.txt", np.c_[t, z, z, z])
+    _write(rec / "accelerometer.txt", np.c_[t, z, z, GRAVITY * o])
+    _write(rec / "rotation-vector.txt", np.c_[t, z, z, z, o, z])
+    _write(rec / "linear-acceleration.txt", np.c_[t, z, z, z])
+    (rec / "timeAlignment.txt").write_text(f"  {time_diff:.7e}\n")
+    (rec / "record.properties").write_text("[Device]\nManufacturer = LGE\nModel = Nexus 5\n")
+    (tmp_path / "qualisys").mkdir()
+    n = 240
+    pos = np.tile(np.array([100.0, 200.0, 1000.0])[None, :, None], (1, 1, n))
+    rot = np.tile(np.eye(3).reshape(1, 9, 1, order="F"), (1, 1, n))
+    body = {"Bodies": 1.0, "Name": "Phone", "Positions": pos, "Rotations": rot}
+    scipy.io.savemat(tmp_path / "qualisys" / f"{name}.mat", {"another_name": {"FrameRate": 60.0, "Frames": float(n), "RigidBodies": body}})
+    return rec
+
+
+def test_synthetic_recording_loads(tmp_path):
+    s = inria.load(_synthetic(tmp_path))
+    assert s.attrs["acc_lin_source"] == "device"
+    assert s.attrs["gt_time_offset_s"] == pytest.approx(-0.5)
+    k = (s.gt.t_s + 0.5) * 60.0  # mocap frame numbers: reference time = k / 60 - timeDiff
+    assert np.allclose(k, np.round(k), atol=1e-6) and k[-1] == pytest.approx(239)
+    assert np.all(s.gt.valid)
+    assert np.allclose(s.gt.p_m, [0.1, 0.2, 1.0]) and np.allclose(s.gt.q_wxyz, [1, 0, 0, 0])
+    assert np.allclose(s.acc_lin_m_s2, 0) and np.allclose(s.q_device_wxyz, [1, 0, 0, 0])
+
+
+def test_missing_gyroscope(tmp_path):
+    rec = _synthetic(tmp_path)
+    (rec / "gyroscope-calibrated.txt").unlink()
+    with pytest.raises(InputError, match="gyroscope-calibrated.txt"):
+        inria.load(rec)
+
+
+def test_wrong_column_count(tmp_path):
+    rec = _synthetic(tmp_path)
+    _write(rec / "accelerometer.txt", [[0.1 + k / 200, 0.0, 9.81] for k in range(600)])
+    with pytest.raises(InputError, match="accelerometer.txt.*column"):
+        inria.load(rec)
+
+
+def test_time_goes_backwards(tmp_path):
+    rec = _synthetic(tmp_path)
+    t = 0.1 + np.arange(600) / 200.0
+    t[300] = t[100]
+    _write(rec / "gyroscope-calibrated.txt", np.c_[t, np.zeros((600, 3))])
+    with pytest.raises(InputError, match="gyroscope-calibrated.txt.*backwards"):
+        inria.load(rec)
+
+
+def test_empty_file(tmp_path):
+    rec = _synthetic(tmp_path)
+    (rec / "rotation-vector.txt").write_text("")
+    with pytest.raises(InputError, match="rotation-vector.txt.*empty"):
+        inria.load(rec)
+
+
+def test_mat_without_struct(tmp_path):
+    rec = _synthetic(tmp_path)
+    mat = tmp_path / "qualisys" / f"{rec.name}.mat"
+    scipy.io.savemat(mat, {"Positions": np.zeros((3, 10))})
+    with pytest.raises(InputError, match=f"{rec.name}.mat.*struct"):
+        inria.load(rec)
