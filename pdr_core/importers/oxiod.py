@@ -3,7 +3,7 @@
 A recording is ``.../<placement>/<folder>/syn/imuN.csv`` with ``viN.csv`` beside it; rows of the two
 files correspond one to one and the time is the row index / 100 (the stored time column has too few
 digits to be used). The rows are not quite simultaneous: the gyro against the Vicon angular rate shows
-a constant lag of -47 to +31 ms on the development recordings (-47 ms on handheld/data1 #4). By
+a constant lag of -50 to +29 ms on the development recordings (-50 ms on handheld/data1 #4). By
 default that lag, measured per recording (:func:`~pdr_core.importers._reference_fix.estimate_lag`),
 is added to the reference times and recorded in ``attrs["gt_time_offset_s"]``; ``align_clock=False``
 keeps ``row / 100`` (``gt_time_offset_s = 0.0``) and records the lag only in ``gt_lag_estimate_s``.
