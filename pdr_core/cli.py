@@ -60,7 +60,7 @@ def progress_bar(items, desc: str):
 
 
 @click.command(name="pdr-import", context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("fmt", metavar="FORMAT", type=click.Choice(["inria", "oxiod", "ridi", "ronin"]))
+@click.argument("fmt", metavar="FORMAT", type=click.Choice(["auto", "inria", "oxiod", "ridi", "ronin"]))
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--rate", "rate_hz", type=float, default=200.0, show_default=True, help="Output IMU rate (Hz).")
@@ -70,7 +70,8 @@ def progress_bar(items, desc: str):
 def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quiet: bool) -> None:
     """Import raw recordings of FORMAT from SRC into the sequence format.
 
-    SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
+    FORMAT is inria, oxiod, ridi, ronin, or auto (every dataset of a known layout found in SRC or in the
+    folders directly inside it). SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
     file name ending in .h5 when SRC is one recording. Existing outputs are kept unless --force.
     """
     from pdr_core.importing import import_recordings

@@ -75,34 +75,69 @@ def summarise(seq: Sequence, path: Path | None) -> ImportRow:
     )
 
 
-def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike[str]") -> tuple[list[tuple[Path, str, Path]], list[str]]:
-    """Find the recordings under ``src`` and where each goes: ``[(recording, name, output path)]`` and notices.
+AUTO = "auto"
 
-    ``out`` ending in ``.h5`` names one output file (``src`` must hold exactly one recording); otherwise it is a
-    folder that receives ``NAME.h5`` per recording.
+
+def _find_any(src: Path, fmt: str) -> tuple[list[tuple[str, Path, str]], list[str]]:
+    """Recordings of ``fmt`` (or of every known format for ``auto``) under ``src``: ``[(format, recording,
+    name)]`` and notices. ``auto`` tries each format on ``src`` and on each folder directly inside it."""
+    from pdr_core.importers import FORMAT_MODULES
+
+    fmts = list(FORMAT_MODULES) if fmt == AUTO else [fmt]
+    found: list[tuple[str, Path, str]] = []
+    notices: list[str] = []
+    seen: set[Path] = set()
+    candidates = [src] + (sorted(p for p in src.iterdir() if p.is_dir()) if fmt == AUTO and src.is_dir() else [])
+    for cand in candidates:
+        for f in fmts:
+            imp = get_importer(f)
+            try:
+                recs, notes = imp.find(cand)
+            except InputError:
+                if fmt != AUTO:
+                    raise
+                continue
+            root = cand if cand.is_dir() else cand.parent
+            for r in recs:
+                key = r.resolve()
+                if key not in seen:
+                    seen.add(key)
+                    found.append((f, r, imp.name_for(r, root)))
+            notices.extend(n for n in notes if n not in notices)
+    return found, notices
+
+
+def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike[str]") -> tuple[list[tuple[str, Path, str, Path]], list[str]]:
+    """Find the recordings under ``src`` and where each goes: ``[(format, recording, name, output path)]`` and
+    notices.
+
+    ``fmt`` is a format name or ``auto`` (every dataset found under ``src``). ``out`` ending in ``.h5`` names one
+    output file (``src`` must hold exactly one recording); otherwise it is a folder that receives ``NAME.h5`` per
+    recording.
     """
-    imp = get_importer(fmt)
+    if fmt != AUTO:
+        get_importer(fmt)
     src = Path(src)
     out = Path(out)
     if not src.exists():
         raise InputError(src, "no such file or folder")
-    recs, notices = imp.find(src)
-    if not recs:
-        raise InputError(src, f"no {fmt} recording found")
-    root = src if src.is_dir() else src.parent
-    names = [imp.name_for(r, root) for r in recs]
+    found, notices = _find_any(src, fmt)
+    if not found:
+        raise InputError(src, "no recording of a known format found" if fmt == AUTO else f"no {fmt} recording found")
     if out.suffix.lower() in (".h5", ".hdf5"):
-        if len(recs) != 1:
-            raise InputError(out, f"is a file name but {src} holds {len(recs)} recordings: give a folder")
+        if len(found) != 1:
+            raise InputError(out, f"is a file name but {src} holds {len(found)} recordings: give a folder")
         if out.is_dir():
             raise InputError(out, "is a folder; a .h5 output names a file")
-        return [(recs[0], names[0], out)], notices
+        f, r, n = found[0]
+        return [(f, r, n, out)], notices
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a folder")
+    names = [n for _, _, n in found]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise InputError(src, f"two recordings would get the same name: {sorted(dup)[0]}")
-    return [(r, n, out / f"{n}.h5") for r, n in zip(recs, names)], notices
+    return [(f, r, n, out / f"{n}.h5") for f, r, n in found], notices
 
 
 def import_recordings(
@@ -120,16 +155,15 @@ def import_recordings(
     """
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise InputError(None, f"--rate must be a positive number of Hz, not {rate_hz}")
-    imp = get_importer(fmt)
     plan, notices = plan_import(fmt, src, out)
     summary = ImportSummary(notices=list(notices))
     items = progress(plan) if progress is not None else plan
-    for rec, name, dest in items:
+    for f, rec, name, dest in items:
         if dest.exists() and not force:
             summary.rows.append(ImportRow(name, dest, error=f"{dest} exists (use --force to overwrite)"))
             continue
         try:
-            seq = imp.load(rec, rate_hz=rate_hz)
+            seq = get_importer(f).load(rec, rate_hz=rate_hz)
             seq.name = name
             write_sequence(seq, dest)
         except InputError as e:

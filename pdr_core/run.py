@@ -18,7 +18,7 @@ from pdr_core.errors import InputError
 from pdr_core.filter_loop import run_filter
 from pdr_core.iekf import make_state
 from pdr_core.init import InitialState, initial_state
-from pdr_core.lie import rot_to_quat
+from pdr_core.measurements import BodyVelocityPseudo
 from pdr_core.sequence import Sequence
 
 DEFAULT_BATCH = 64
@@ -86,7 +86,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     )
     P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
     speed0 = np.array([i.speed0_m_s for i in inits])
-    out = run_filter(gyro, acc, t, noise, state0, P0, cfg, v_fw0_m_s=speed0)
+    out = run_filter(gyro, acc, t, noise, state0, P0, cfg, model=BodyVelocityPseudo(cfg, v_fw0_m_s=speed0))
     res = []
     for b, L in enumerate(lens):
         res.append(
