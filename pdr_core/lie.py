@@ -156,22 +156,39 @@ def quat_slerp(t_query: np.ndarray, t: np.ndarray, q_wxyz: np.ndarray) -> np.nda
 
 
 # --- SO(3) left Jacobian, SE_2(3) exponential and logarithm, re-orthonormalisation ----------------
-# Below this angle (rad^2) the trigonometric coefficients are evaluated by their Taylor series; the
-# first neglected term is below 1e-17 there, while the closed forms lose digits to cancellation.
+# Below this squared angle (rad^2) the coefficients (t - sin t)/t^3 and that of the inverse Jacobian use
+# their Taylor series (first neglected term below 1e-17 there): their closed forms lose digits to cancellation.
 _SMALL_J = 1e-4
+# generators of so(3): skew(w) = w @ _SO3_GENERATORS, reshaped to 3 x 3 (constant, never written)
+_SO3_GENERATORS = np.array(
+    [[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0], [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=float
+)
+_I3 = np.eye(3)
 
 
-def _skew_coefficients(phi: np.ndarray) -> tuple[np.ndarray, ...]:
-    """sin(t)/t, (1-cos t)/t^2, (t-sin t)/t^3 and t^2 for t = |phi|, each (..., 1, 1)."""
-    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
-    small = th2 < _SMALL_J
-    th = np.sqrt(np.where(small, 1.0, th2))
-    s = np.sin(th)
-    c = np.cos(th)
-    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, s / th)
-    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - c) / (th * th))
-    d = np.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (th - s) / (th * th * th))
-    return a, b, d, th2
+def hat(w: np.ndarray) -> np.ndarray:
+    """The so(3) hat map, equal to :func:`skew`, as one product with the generators: (..., 3) -> (..., 3, 3)."""
+    return (w @ _SO3_GENERATORS).reshape(w.shape[:-1] + (3, 3))
+
+
+def _rotation_coefficients(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``sin(t)/t``, ``(1 - cos t)/t^2 = 2 (sin(t/2)/t)^2`` and ``t^2`` for t = |phi|, each (..., 1, 1).
+
+    Both forms are free of cancellation, so no small-angle branch is needed; t is floored at 1e-150,
+    where they already equal their limits 1 and 1/2.
+    """
+    th2 = (phi * phi).sum(-1)[..., None, None]
+    th = np.sqrt(np.maximum(th2, 1e-300))
+    half_sinc = np.sin(0.5 * th) / th
+    return np.sin(th) / th, 2.0 * half_sinc * half_sinc, th2
+
+
+def so3_exp_small(phi: np.ndarray) -> np.ndarray:
+    """:func:`so3_exp` in fewer operations (no small-angle branch), (..., 3) rad -> (..., 3, 3)."""
+    phi = np.asarray(phi, dtype=float)
+    a, b, _ = _rotation_coefficients(phi)
+    K = hat(phi)
+    return _I3 + a * K + b * (K @ K)
 
 
 def so3_exp_left_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -184,15 +201,16 @@ def so3_exp_left_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     R : (..., 3, 3) ``exp(phi) = I + a K + b K^2``.
-    J : (..., 3, 3) left Jacobian ``J(phi) = I + b K + d K^2`` (K = skew(phi)), so that
-        ``exp(phi + dphi) ~ exp(J dphi) exp(phi)``.
+    J : (..., 3, 3) left Jacobian ``J(phi) = I + b K + d K^2`` (K = skew(phi), d = (1 - a)/t^2,
+        by its series below ``t^2 = 1e-4``), so that ``exp(phi + dphi) ~ exp(J dphi) exp(phi)``.
     """
     phi = np.asarray(phi, dtype=float)
-    a, b, d, _ = _skew_coefficients(phi)
-    K = skew(phi)
+    a, b, th2 = _rotation_coefficients(phi)
+    small = th2 < _SMALL_J
+    d = np.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (1.0 - a) / np.where(small, 1.0, th2))
+    K = hat(phi)
     K2 = K @ K
-    eye = np.eye(3)
-    return eye + a * K + b * K2, eye + b * K + d * K2
+    return _I3 + a * K + b * K2, _I3 + b * K + d * K2
 
 
 def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
@@ -206,7 +224,7 @@ def so3_left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     ``J^-1 = I - K/2 + e K^2`` with ``e = 1/t^2 - (1 + cos t) / (2 t sin t)``.
     """
     phi = np.asarray(phi, dtype=float)
-    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    th2 = (phi * phi).sum(-1)[..., None, None]
     small = th2 < _SMALL_J
     th = np.sqrt(np.where(small, 1.0, th2))
     e = np.where(
@@ -214,8 +232,8 @@ def so3_left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
         1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0,
         1.0 / (th * th) - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th)),
     )
-    K = skew(phi)
-    return np.eye(3) - 0.5 * K + e * (K @ K)
+    K = hat(phi)
+    return _I3 - 0.5 * K + e * (K @ K)
 
 
 def se23_exp(xi: np.ndarray) -> np.ndarray:
@@ -257,4 +275,4 @@ def so3_orthonormalize(R: np.ndarray) -> np.ndarray:
     it leaves an exact rotation unchanged up to rounding.
     """
     R = np.asarray(R, dtype=float)
-    return R @ (1.5 * np.eye(3) - 0.5 * (np.swapaxes(R, -1, -2) @ R))
+    return R @ (1.5 * _I3 - 0.5 * (R.mT @ R))

@@ -1,0 +1,283 @@
+"""The filter loop: propagate then update at every sample, over a whole recording or one sample at a time.
+
+Sample and step indexing (both :func:`run_filter` and :class:`StreamingFilter`): sample 0 is the
+initial state (no propagation, no update). Step n >= 1 propagates with the inputs of sample n - 1 over
+``dt = t[n] - t[n-1]``, then updates with the measurement variances ``noise_diag[:, n]``; the state
+recorded at sample n is the state after that update. ``noise_diag[:, 0]`` is recorded but not used.
+
+Two position estimates (method.md, "Outputs and metrics"): ``p_w`` is the filter state ("IEKF");
+``p_inter_w`` integrates the recorded ``v_w`` by the trapezoid rule from ``p_w[:, 0]`` ("Inter").
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from pdr_core.config import FilterConfig
+from pdr_core.iekf import State, UpdateInfo, propagate, propagate_cov, update
+from pdr_core.lie import rot_to_quat
+from pdr_core.measurements import BodyVelocityPseudo, MeasurementModel, speed_window_samples
+
+# allowed relative difference between the recording's median sample interval and 1 / cfg.rate_hz
+RATE_RTOL = 0.01
+
+
+class Estimate(NamedTuple):
+    """The estimate at one sample, batched over B.
+
+    Attributes
+    ----------
+    t_s : (B,) s.
+    p_w : (B, 3) position, the filter state ("IEKF"), world frame, m.
+    p_inter_w : (B, 3) integral of ``v_w`` from the initial position ("Inter"), m.
+    v_w : (B, 3) velocity, world frame, m/s.
+    q_wi_wxyz : (B, 4) world-from-IMU orientation.
+    bg : (B, 3) gyro bias, rad/s.  ba : (B, 3) accelerometer bias, m/s^2.
+    q_bi_wxyz : (B, 4) misalignment R_bi (body to IMU frame) as a quaternion.
+    v_body : (B, 3) ``h(x)``, the velocity in the body frame after the update, m/s.
+    noise_diag : (B, 3) measurement variances given for this sample, (m/s)^2.
+    P_diag : (B, 18) diagonal of the covariance after the update.
+    y_meas : (B, m) the measured value used by the update (NaN at sample 0: no update).
+    """
+
+    t_s: np.ndarray
+    p_w: np.ndarray
+    p_inter_w: np.ndarray
+    v_w: np.ndarray
+    q_wi_wxyz: np.ndarray
+    bg: np.ndarray
+    ba: np.ndarray
+    q_bi_wxyz: np.ndarray
+    v_body: np.ndarray
+    noise_diag: np.ndarray
+    P_diag: np.ndarray
+    y_meas: np.ndarray
+
+
+class FilterOutput(NamedTuple):
+    """Per-sample outputs of :func:`run_filter`, the fields of :class:`Estimate` with leading axes (B, N),
+    plus the final ``state`` and covariance ``P`` (B, 18, 18)."""
+
+    t_s: np.ndarray
+    p_w: np.ndarray
+    p_inter_w: np.ndarray
+    v_w: np.ndarray
+    q_wi_wxyz: np.ndarray
+    bg: np.ndarray
+    ba: np.ndarray
+    q_bi_wxyz: np.ndarray
+    v_body: np.ndarray
+    noise_diag: np.ndarray
+    P_diag: np.ndarray
+    y_meas: np.ndarray
+    state: State
+    P: np.ndarray
+
+
+def filter_step(
+    state: State,
+    P: np.ndarray,
+    memory: Any,
+    gyro_rad_s: np.ndarray,
+    acc_m_s2: np.ndarray,
+    dt_s: np.ndarray,
+    t_s: np.ndarray,
+    noise_diag: np.ndarray,
+    Q: np.ndarray,
+    cfg: FilterConfig,
+    model: MeasurementModel,
+) -> tuple[State, np.ndarray, Any, np.ndarray, UpdateInfo]:
+    """One step: propagate with the previous sample's inputs over ``dt_s``, then update at time ``t_s``.
+
+    gyro_rad_s, acc_m_s2 (B, 3) of sample n-1; dt_s, t_s (B,); noise_diag (B, m) variances of sample n;
+    Q (15, 15) = ``cfg.Q``. Returns the updated state, P, model memory, the measured value y and the
+    update's info.
+    """
+    state, F, G = propagate(state, gyro_rad_s, acc_m_s2, dt_s, cfg)  # 1. state propagation
+    P = propagate_cov(P, F, G, Q, dt_s)  # 2. covariance propagation
+    y = model.measure(state, memory, t_s)  # 3. measured value (from the propagated state)
+    h, H = model.predict(state)  # 4. prediction and Jacobian
+    state, P, info = update(state, P, y, h, H, noise_diag)  # 5. update
+    memory = model.remember(state, memory, t_s)  # 6. model memory after the update
+    return state, P, memory, y, info
+
+
+def body_velocity(R_wi: np.ndarray, R_bi: np.ndarray, v_w: np.ndarray) -> np.ndarray:
+    """``(R_wi R_bi)^T v_w``, over any leading axes: (..., 3, 3), (..., 3, 3), (..., 3) -> (..., 3)."""
+    return ((R_wi @ R_bi).mT @ v_w[..., None])[..., 0]
+
+
+def _check_inputs(gyro, acc, t, noise_diag, state0, P0, cfg) -> None:
+    B = state0.p_w.shape[0]
+    if gyro.ndim != 3 or gyro.shape[0] != B or gyro.shape[2] != 3:
+        raise ValueError(f"gyro_rad_s must be (B={B}, N, 3), not {gyro.shape}")
+    N = gyro.shape[1]
+    if acc.shape != gyro.shape:
+        raise ValueError(f"acc_m_s2 must have the shape of gyro_rad_s {gyro.shape}, not {acc.shape}")
+    if noise_diag.shape[:2] != (B, N) or noise_diag.ndim != 3:
+        raise ValueError(f"noise_diag must be (B={B}, N={N}, m), not {noise_diag.shape}")
+    if t.shape != (B, N):
+        raise ValueError(f"t_s must be (N={N},) or (B={B}, N={N}), not {t.shape}")
+    if P0.shape != (B, 18, 18):
+        raise ValueError(f"P0 must be (B={B}, 18, 18), not {P0.shape}")
+    if N < 1:
+        raise ValueError("at least one sample is needed")
+    for name, x in (("gyro_rad_s", gyro), ("acc_m_s2", acc), ("t_s", t), ("noise_diag", noise_diag)):
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} contains NaN or infinite values")
+    dt = np.diff(t, axis=1)
+    if N > 1 and not np.all(dt > 0):
+        raise ValueError("t_s must be strictly increasing")
+    if N > 1 and abs(float(np.median(dt)) * cfg.rate_hz - 1.0) > RATE_RTOL:
+        raise ValueError(
+            f"median sample interval {float(np.median(dt)):.6g} s does not match cfg.rate_hz = {cfg.rate_hz:g} Hz "
+            f"(the speed window spans {speed_window_samples(cfg)} samples)"
+        )
+
+
+def run_filter(
+    gyro_rad_s: np.ndarray,
+    acc_m_s2: np.ndarray,
+    t_s: np.ndarray,
+    noise_diag: np.ndarray,
+    state0: State,
+    P0: np.ndarray,
+    cfg: FilterConfig,
+    model: MeasurementModel | None = None,
+) -> FilterOutput:
+    """Run the filter over whole recordings (propagate then update at every step; see the module notes).
+
+    Parameters
+    ----------
+    gyro_rad_s : (B, N, 3) angular velocity, IMU frame, rad/s.
+    acc_m_s2 : (B, N, 3) acceleration, IMU frame, m/s^2 (gravity-free or with gravity per ``cfg.acc_mode``).
+    t_s : (N,) or (B, N) sample times, s, strictly increasing, at about ``cfg.rate_hz``.
+    noise_diag : (B, N, m) measurement variances per sample (``cfg.N0`` everywhere for the constant adapter).
+    state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.
+    cfg : FilterConfig.  model : measurement model, default :class:`BodyVelocityPseudo`.
+
+    Returns
+    -------
+    FilterOutput, per sample n = 0..N-1 the state after the update of step n.
+    """
+    model = BodyVelocityPseudo(cfg) if model is None else model
+    gyro = np.asarray(gyro_rad_s, dtype=float)
+    acc = np.asarray(acc_m_s2, dtype=float)
+    noise_diag = np.asarray(noise_diag, dtype=float)
+    P0 = np.asarray(P0, dtype=float)
+    B = state0.p_w.shape[0]
+    t = np.asarray(t_s, dtype=float)
+    t = np.broadcast_to(t, (B, t.shape[0])) if t.ndim == 1 else t
+    _check_inputs(gyro, acc, t, noise_diag, state0, P0, cfg)
+    N = gyro.shape[1]
+    dt = np.diff(t, axis=1)
+    Q = cfg.Q
+
+    R_wi = np.empty((B, N, 3, 3))
+    R_bi = np.empty((B, N, 3, 3))
+    v_w, p_w, bg, ba = (np.empty((B, N, 3)) for _ in range(4))
+    P_diag = np.empty((B, N, P0.shape[-1]))
+    y_meas = np.full((B, N, model.dim), np.nan)
+
+    state, P = state0, P0
+    memory = model.init_memory(state0, t[:, 0])
+    n = 0
+    while True:
+        R_wi[:, n], v_w[:, n], p_w[:, n], bg[:, n], ba[:, n], R_bi[:, n] = state
+        P_diag[:, n] = np.diagonal(P, axis1=-2, axis2=-1)
+        n += 1
+        if n == N:
+            break
+        state, P, memory, y_meas[:, n], _ = filter_step(
+            state, P, memory, gyro[:, n - 1], acc[:, n - 1], dt[:, n - 1], t[:, n], noise_diag[:, n], Q, cfg, model
+        )
+
+    increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt[..., None]], axis=1)
+    return FilterOutput(
+        t_s=np.array(t),
+        p_w=p_w,
+        p_inter_w=np.cumsum(increments, axis=1),
+        v_w=v_w,
+        q_wi_wxyz=rot_to_quat(R_wi),
+        bg=bg,
+        ba=ba,
+        q_bi_wxyz=rot_to_quat(R_bi),
+        v_body=body_velocity(R_wi, R_bi, v_w),
+        noise_diag=noise_diag.copy(),
+        P_diag=P_diag,
+        y_meas=y_meas,
+        state=state,
+        P=P,
+    )
+
+
+class StreamingFilter:
+    """The filter fed one sample at a time (for an app); gives exactly the numbers of :func:`run_filter`.
+
+    Parameters
+    ----------
+    state0 : State, the estimate at the first pushed sample.  P0 : (B, 18, 18).
+    cfg : FilterConfig.  model : measurement model, default :class:`BodyVelocityPseudo`.
+    """
+
+    def __init__(self, state0: State, P0: np.ndarray, cfg: FilterConfig, model: MeasurementModel | None = None) -> None:
+        self.cfg = cfg
+        self.model = BodyVelocityPseudo(cfg) if model is None else model
+        self._Q = cfg.Q
+        self._state = state0
+        self._P = np.asarray(P0, dtype=float)
+        self._B = state0.p_w.shape[0]
+        self._memory: Any = None
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # t, gyro, acc of the last sample
+        self._p_inter = state0.p_w
+
+    @property
+    def state(self) -> State:
+        return self._state
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._P
+
+    def push(self, t_s: float | np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, noise_diag: np.ndarray) -> Estimate:
+        """Feed one sample: time (scalar or (B,)), gyro (B, 3) rad/s, acc (B, 3) m/s^2, noise_diag (B, m).
+
+        The first push returns the initial state; each later one propagates with the previous sample's
+        inputs, updates with this sample's ``noise_diag`` and returns the updated estimate.
+        """
+        B = self._B
+        t = np.broadcast_to(np.asarray(t_s, dtype=float), (B,))
+        gyro = np.broadcast_to(np.asarray(gyro_rad_s, dtype=float), (B, 3))
+        acc = np.broadcast_to(np.asarray(acc_m_s2, dtype=float), (B, 3))
+        noise = np.broadcast_to(np.asarray(noise_diag, dtype=float), (B, self.model.dim))
+        if self._prev is None:
+            self._memory = self.model.init_memory(self._state, t)
+            y = np.full((B, self.model.dim), np.nan)
+        else:
+            t_prev, gyro_prev, acc_prev = self._prev
+            dt = t - t_prev
+            if not np.all(dt > 0):
+                raise ValueError("sample times must be strictly increasing")
+            v_prev = self._state.v_w
+            self._state, self._P, self._memory, y, _ = filter_step(
+                self._state, self._P, self._memory, gyro_prev, acc_prev, dt, t, noise, self._Q, self.cfg, self.model
+            )
+            self._p_inter = self._p_inter + 0.5 * (v_prev + self._state.v_w) * dt[:, None]
+        self._prev = (t, gyro, acc)
+        s = self._state
+        return Estimate(
+            t_s=t.copy(),
+            p_w=s.p_w,
+            p_inter_w=self._p_inter,
+            v_w=s.v_w,
+            q_wi_wxyz=rot_to_quat(s.R_wi),
+            bg=s.bg,
+            ba=s.ba,
+            q_bi_wxyz=rot_to_quat(s.R_bi),
+            v_body=body_velocity(s.R_wi, s.R_bi, s.v_w),
+            noise_diag=noise.copy(),
+            P_diag=np.diagonal(self._P, axis1=-2, axis2=-1).copy(),
+            y_meas=y,
+        )
