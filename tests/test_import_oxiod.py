@@ -9,7 +9,9 @@ import pytest
 
 from pdr_core.errors import InputError
 from pdr_core.importers import oxiod
-from pdr_core.lie import quat_conj, quat_mul, quat_to_rot, quat_to_rotvec, rot_to_quat, so3_exp, so3_log
+
+from checks import gyro_vs_reference
+from pdr_core.lie import quat_mul, quat_to_rot, rot_to_quat, so3_exp, so3_log
 
 EXPECTED = [
     "oxiod_handheld_data1_2",
@@ -26,40 +28,6 @@ EXPECTED = [
 def _smooth(x: np.ndarray, k: int = 9) -> np.ndarray:
     ker = np.ones(k) / k
     return np.stack([np.convolve(x[:, j], ker, mode="same") for j in range(x.shape[1])], axis=1)
-
-
-def _phone_rates(seq) -> tuple[np.ndarray, np.ndarray]:
-    """Reference angular rate in the phone frame from consecutive gt orientations, and valid pairs."""
-    q = seq.gt.q_wxyz
-    ok = seq.gt.valid[:-1] & seq.gt.valid[1:]
-    dq = quat_mul(quat_conj(np.where(seq.gt.valid[:-1, None], q[:-1], 1.0)), np.where(seq.gt.valid[1:, None], q[1:], 1.0))
-    dq = np.where(dq[:, :1] < 0, -dq, dq)
-    w = quat_to_rotvec(dq) / np.diff(seq.gt.t_s)[:, None]
-    return w, ok
-
-
-def gyro_vs_reference(seq, max_lag_s: float = 0.5, step_s: float = 0.005) -> tuple[float, float]:
-    """(correlation at the peak, lag in s) between the gyro and the reference rate in the phone frame.
-
-    The gyro is interpolated at the midpoints of the reference intervals shifted by each trial lag;
-    both series are smoothed by the same 90 ms moving average (it does not move the peak)."""
-    w_ref, ok = _phone_rates(seq)
-    t_mid = 0.5 * (seq.gt.t_s[:-1] + seq.gt.t_s[1:])
-    ok = ok & (t_mid - max_lag_s > seq.t_s[0]) & (t_mid + max_lag_s < seq.t_s[-1])
-
-    def gyro_at(tq):
-        return np.stack([np.interp(tq, seq.t_s, seq.gyro_rad_s[:, j]) for j in range(3)], axis=1)
-
-    bias = np.mean(gyro_at(t_mid[ok]) - w_ref[ok], axis=0)
-    ref = _smooth(np.where(ok[:, None], w_ref, 0.0))
-    full = np.convolve(ok.astype(float), np.ones(9) / 9, mode="same") > 0.999
-    best = (-2.0, 0.0)
-    for lag in np.arange(-max_lag_s, max_lag_s + step_s / 2, step_s):
-        g = _smooth(gyro_at(t_mid + lag) - bias)
-        c = float(np.corrcoef(ref[full].ravel(), g[full].ravel())[0, 1])
-        if c > best[0]:
-            best = (c, float(lag))
-    return best
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +102,7 @@ def test_clock_values_and_reference_speed(sequences, name):
 @pytest.mark.parametrize("name", EXPECTED)
 def test_gyro_agrees_with_reference_rate(sequences, name):
     seq = sequences[name]
-    corr, lag_s = gyro_vs_reference(seq)
+    corr, lag_s = gyro_vs_reference(seq, step_s=0.005, smooth_s=0.09)  # Vicon rates are jittery
     assert corr > 0.9, f"{name}: gyro vs reference angular rate correlation {corr:.3f}"
     assert abs(lag_s) < 0.05, f"{name}: residual lag {lag_s * 1000:.0f} ms"
     a = seq.attrs
