@@ -60,7 +60,7 @@ def progress_bar(items, desc: str):
 
 
 @click.command(name="pdr-import", context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("fmt", metavar="FORMAT", type=click.Choice(["auto", "inria", "oxiod", "ridi", "ronin"]))
+@click.argument("fmt", metavar="FORMAT")
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--rate", "rate_hz", type=float, default=200.0, show_default=True, help="Output IMU rate (Hz).")

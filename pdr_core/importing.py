@@ -116,7 +116,7 @@ def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike
     recording.
     """
     if fmt != AUTO:
-        get_importer(fmt)
+        get_importer(fmt)  # an unknown format is an InputError
     src = Path(src)
     out = Path(out)
     if not src.exists():

@@ -26,7 +26,9 @@ and times, stop times) comes from ``path_seed`` (default: derived from ``seed``)
 ``path_seed`` with several ``seed`` values gives one walk seen by independent IMUs.
 
 Frames: W world (z up), B body (x along the horizontal walking direction, z up), I the phone's IMU
-(Android axes: x right, y up along the screen, z out of the screen). ``R_wi = R_wb R_bi``.
+(Android axes: x right, y up along the screen, z out of the screen). Internally the placement model
+builds the body-from-phone rotation ``R_b<-i`` (``R_wi = R_wb R_b<-i``); :class:`SimTruth` reports the
+misalignment in the filter's convention, ``R_bi = R_b<-i^T`` so that ``R_wb = R_wi R_bi``.
 """
 
 from __future__ import annotations
@@ -138,7 +140,8 @@ _MIN_GAP_S = 1.0  # shortest straight walk between two events (turns, stops)
 class SimTruth:
     """The exact discrete truth of a simulated walk, per IMU sample (N samples).
 
-    World frame W, z up; body frame B with x along the horizontal walking direction; ``R_wi = R_wb R_bi``.
+    World frame W, z up; body frame B with x along the horizontal walking direction; ``R_wb = R_wi R_bi`` (the filter's
+    convention, ``docs/method.md``).
     """
 
     t_s: np.ndarray  # (N,) s
@@ -146,7 +149,7 @@ class SimTruth:
     v_w: np.ndarray  # (N, 3) phone velocity, m/s
     R_wi: np.ndarray  # (N, 3, 3) world-from-phone
     R_wb: np.ndarray  # (N, 3, 3) world-from-body (a rotation about z by the heading)
-    R_bi: np.ndarray  # (N, 3, 3) body-from-phone (misalignment)
+    R_bi: np.ndarray  # (N, 3, 3) misalignment in the filter's convention: world-from-body = R_wi @ R_bi
     p_body_w: np.ndarray  # (N, 3) walker position (path point plus gait bounce and sway), m
     v_body_w: np.ndarray  # (N, 3) walker velocity, m/s
     gyro_bias_rad_s: np.ndarray  # (N, 3) true gyro bias, phone frame
@@ -403,5 +406,5 @@ def simulate_walk(cfg: SimConfig | None = None) -> tuple[Sequence, SimTruth]:
     }
     gt = Reference(t_s.copy(), p_w.copy(), _continuous_quat(R_wi), np.ones(n, dtype=bool))
     seq = Sequence(t_s, gyro, acc_lin, acc, _continuous_quat(R_dev), gt, attrs, name=f"sim-{cfg.placement}-seed{cfg.seed}")
-    truth = SimTruth(t_s.copy(), p_w, v_w, R_wi, R_wb[:n], R_bi[:n], p_body, v_body, bg, ba, gyro_true, acc_lin_true, R_dev, level[:n])
+    truth = SimTruth(t_s.copy(), p_w, v_w, R_wi, R_wb[:n], np.swapaxes(R_bi[:n], 1, 2), p_body, v_body, bg, ba, gyro_true, acc_lin_true, R_dev, level[:n])
     return validate(seq), truth

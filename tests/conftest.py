@@ -26,3 +26,35 @@ def raw_data_dir() -> Path:
     dest.mkdir(parents=True, exist_ok=True)
     subprocess.run(["bash", str(UNPACK), str(dest)], check=True, stdout=subprocess.DEVNULL)
     return dest
+
+
+def _importer_fingerprint() -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    for p in sorted((REPO / "pdr_core").glob("importers/*.py")) + [REPO / "pdr_core" / "sequence.py", REPO / "pdr_core" / "importing.py"]:
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+@pytest.fixture(scope="session")
+def dev_import(raw_data_dir):
+    """All development recordings imported by ONE command, ``pdr-import auto RAW OUT``, as a user runs it.
+
+    Returns ``(out_folder, completed_process)``; cached in the test cache per version of the importers."""
+    from cli_helpers import run_cli
+
+    out = CACHE / f"seqs-{_importer_fingerprint()}"
+    log = out.with_suffix(".log")
+    if not (out.is_dir() and log.exists()):
+        tmp = out.with_name(out.name + ".tmp")
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+        res = run_cli("pdr-import", "auto", raw_data_dir, tmp)
+        if res.returncode != 0:
+            pytest.fail(f"pdr-import auto failed ({res.returncode}): {res.stderr[-2000:]}")
+        shutil.rmtree(out, ignore_errors=True)
+        tmp.rename(out)
+        log.write_text(res.stdout + "\n--- stderr ---\n" + res.stderr)
+    return out, log.read_text()

@@ -13,6 +13,7 @@ from pdr_core.lie import quat_slerp, quat_to_rot
 from pdr_core.sequence import Reference, Sequence
 
 from checks import gyro_vs_reference
+from synthetic import synthetic_inria_recording, write_rows
 
 GRAVITY = 9.81
 # 11 % of this file's mocap frames are lost and bursts of flipped orientations remove 5 % more
@@ -173,33 +174,8 @@ def test_device_orientation_frames(seqs):
 # --- synthetic recordings ----------------------------------------------------------------------------
 
 
-def _write(path, rows):
-    path.write_text("".join(" ".join(f"{v:.9g}" for v in r) + "\n" for r in rows))
-
-
-def _synthetic(tmp_path, name="Tester_Nexus5_NoDist_AR", time_diff=0.5):
-    """A 3 s Android recording at rest (phone flat) with its mocap file; returns the folder."""
-    rec = tmp_path / "android" / name
-    rec.mkdir(parents=True)
-    t = 0.1 + np.arange(600) / 200.0
-    z, o = np.zeros_like(t), np.ones_like(t)
-    _write(rec / "gyroscope-calibrated.txt", np.c_[t, z, z, z])
-    _write(rec / "accelerometer.txt", np.c_[t, z, z, GRAVITY * o])
-    _write(rec / "rotation-vector.txt", np.c_[t, z, z, z, o, z])
-    _write(rec / "linear-acceleration.txt", np.c_[t, z, z, z])
-    (rec / "timeAlignment.txt").write_text(f"  {time_diff:.7e}\n")
-    (rec / "record.properties").write_text("[Device]\nManufacturer = LGE\nModel = Nexus 5\n")
-    (tmp_path / "qualisys").mkdir()
-    n = 240
-    pos = np.tile(np.array([100.0, 200.0, 1000.0])[None, :, None], (1, 1, n))
-    rot = np.tile(np.eye(3).reshape(1, 9, 1, order="F"), (1, 1, n))
-    body = {"Bodies": 1.0, "Name": "Phone", "Positions": pos, "Rotations": rot}
-    scipy.io.savemat(tmp_path / "qualisys" / f"{name}.mat", {"another_name": {"FrameRate": 60.0, "Frames": float(n), "RigidBodies": body}})
-    return rec
-
-
 def test_synthetic_recording_loads(tmp_path):
-    s = inria.load(_synthetic(tmp_path))
+    s = inria.load(synthetic_inria_recording(tmp_path))
     assert s.attrs["acc_lin_source"] == "device"
     assert s.attrs["gt_time_offset_s"] == pytest.approx(-0.5)
     k = (s.gt.t_s + 0.5) * 60.0  # mocap frame numbers: reference time = k / 60 - timeDiff
@@ -210,37 +186,37 @@ def test_synthetic_recording_loads(tmp_path):
 
 
 def test_missing_gyroscope(tmp_path):
-    rec = _synthetic(tmp_path)
+    rec = synthetic_inria_recording(tmp_path)
     (rec / "gyroscope-calibrated.txt").unlink()
     with pytest.raises(InputError, match="gyroscope-calibrated.txt"):
         inria.load(rec)
 
 
 def test_wrong_column_count(tmp_path):
-    rec = _synthetic(tmp_path)
-    _write(rec / "accelerometer.txt", [[0.1 + k / 200, 0.0, 9.81] for k in range(600)])
+    rec = synthetic_inria_recording(tmp_path)
+    write_rows(rec / "accelerometer.txt", [[0.1 + k / 200, 0.0, 9.81] for k in range(600)])
     with pytest.raises(InputError, match="accelerometer.txt.*column"):
         inria.load(rec)
 
 
 def test_time_goes_backwards(tmp_path):
-    rec = _synthetic(tmp_path)
+    rec = synthetic_inria_recording(tmp_path)
     t = 0.1 + np.arange(600) / 200.0
     t[300] = t[100]
-    _write(rec / "gyroscope-calibrated.txt", np.c_[t, np.zeros((600, 3))])
+    write_rows(rec / "gyroscope-calibrated.txt", np.c_[t, np.zeros((600, 3))])
     with pytest.raises(InputError, match="gyroscope-calibrated.txt.*backwards"):
         inria.load(rec)
 
 
 def test_empty_file(tmp_path):
-    rec = _synthetic(tmp_path)
+    rec = synthetic_inria_recording(tmp_path)
     (rec / "rotation-vector.txt").write_text("")
     with pytest.raises(InputError, match="rotation-vector.txt.*empty"):
         inria.load(rec)
 
 
 def test_mat_without_struct(tmp_path):
-    rec = _synthetic(tmp_path)
+    rec = synthetic_inria_recording(tmp_path)
     mat = tmp_path / "qualisys" / f"{rec.name}.mat"
     scipy.io.savemat(mat, {"Positions": np.zeros((3, 10))})
     with pytest.raises(InputError, match=f"{rec.name}.mat.*struct"):

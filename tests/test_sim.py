@@ -45,8 +45,8 @@ def test_error_free_imu_reproduces_the_reference(placement):
     # the walk is not trivial: the phone moves tens of metres and rotates
     assert np.linalg.norm(seq.gt.p_m[-1] - seq.gt.p_m[0]) > 10.0
     assert np.abs(seq.gyro_rad_s).max() > 0.5
-    # the truth's own frames agree: R_wi = R_wb R_bi, gt is the truth
-    assert np.abs(truth.R_wb @ truth.R_bi - truth.R_wi).max() < 1e-12
+    # the truth's own frames agree: R_wb = R_wi R_bi (the filter's convention), gt is the truth
+    assert np.abs(truth.R_wi @ truth.R_bi - truth.R_wb).max() < 1e-12
     assert np.abs(truth.p_w - seq.gt.p_m).max() == 0.0
 
 
@@ -118,7 +118,7 @@ def test_step_frequency_is_the_vertical_acceleration_peak(placement, step_freq_h
 
 
 def _pitch_range_deg(truth):
-    rel = so3_log(truth.R_bi @ truth.R_bi[0].T)  # misalignment change, body axes
+    rel = so3_log(truth.R_bi.transpose(0, 2, 1) @ truth.R_bi[0])  # misalignment change, body axes
     return np.degrees(np.ptp(rel[:, 1]))
 
 

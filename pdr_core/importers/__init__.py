@@ -18,5 +18,5 @@ def get_importer(fmt: str) -> ModuleType:
     from pdr_core.errors import InputError
 
     if fmt not in FORMAT_MODULES:
-        raise InputError(None, f"unknown format {fmt!r} (known: {', '.join(FORMAT_MODULES)})")
+        raise InputError(None, f"unknown format {fmt!r} (known: auto, {', '.join(FORMAT_MODULES)})")
     return importlib.import_module(f"pdr_core.importers.{FORMAT_MODULES[fmt]}")
