@@ -146,6 +146,7 @@ def run_filter(
     P0: np.ndarray,
     cfg: FilterConfig,
     model: MeasurementModel | None = None,
+    fast: bool = True,
 ) -> FilterOutput:
     """Run the filter over whole recordings (propagate then update at every step; see the module notes).
 
@@ -157,11 +158,18 @@ def run_filter(
     noise_diag : (B, N, m) measurement variances per sample (``cfg.N0`` everywhere for the constant adapter).
     state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.
     cfg : FilterConfig.  model : measurement model, default :class:`BodyVelocityPseudo`.
+    fast : with the default model, run :func:`pdr_core.fastfilter.run_filter_fast` (the same numbers to
+        rounding error); False runs the per-step reference implementation below.
 
     Returns
     -------
     FilterOutput, per sample n = 0..N-1 the state after the update of step n.
     """
+    if fast and (model is None or type(model) is BodyVelocityPseudo):
+        from pdr_core.fastfilter import run_filter_fast
+
+        v_fw0 = None if model is None else model.v_fw0_m_s
+        return run_filter_fast(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s=v_fw0)
     model = BodyVelocityPseudo(cfg) if model is None else model
     gyro = np.asarray(gyro_rad_s, dtype=float)
     acc = np.asarray(acc_m_s2, dtype=float)
