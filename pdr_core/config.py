@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -138,27 +138,42 @@ class FilterConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: "str | os.PathLike[str] | None" = None) -> "FilterConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise InputError(source, f"unknown configuration key(s): {', '.join(unknown)}")
-        try:
-            return cls(**d)
-        except (TypeError, ValueError) as e:
-            raise InputError(source, f"bad configuration: {e}") from None
+        return dataclass_from_dict(cls, d, source)
 
     @classmethod
     def from_toml(cls, path: "str | os.PathLike[str]") -> "FilterConfig":
-        """Load a configuration from a TOML file (keys = field names; missing keys keep the defaults)."""
-        try:
-            with open(path, "rb") as fh:
-                d = tomllib.load(fh)
-        except FileNotFoundError:
-            raise InputError(path, "no such configuration file") from None
-        except IsADirectoryError:
-            raise InputError(path, "is a folder, not a configuration file") from None
-        except tomllib.TOMLDecodeError as e:
-            raise InputError(path, f"not valid TOML ({e})") from None
-        if "filter" in d and isinstance(d["filter"], dict) and len(d) == 1:
-            d = d["filter"]
-        return cls.from_dict(d, source=path)
+        """Load from a TOML file: its ``[filter]`` table, or its top level when there is no such table
+        (keys = field names; missing keys keep the defaults)."""
+        return dataclass_from_dict(cls, toml_section(path, "filter"), path)
+
+
+def toml_section(path: "str | os.PathLike[str]", section: str) -> dict[str, Any]:
+    """The table ``section`` of a TOML file, or the whole file when it has no tables at all."""
+    try:
+        with open(path, "rb") as fh:
+            d = tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError(path, "no such configuration file") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a configuration file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(path, f"not valid TOML ({e})") from None
+    tables = [k for k, v in d.items() if isinstance(v, dict)]
+    if not tables:
+        return d
+    if set(d) - set(tables):
+        loose = sorted(set(d) - set(tables))
+        raise InputError(path, f"key(s) outside a table: {', '.join(loose)} (put them under [{section}])")
+    return dict(d.get(section, {}))
+
+
+def dataclass_from_dict(cls, d: dict[str, Any], source: "str | os.PathLike[str] | None" = None):
+    """``cls(**d)`` for a frozen configuration dataclass; unknown keys and bad values are an InputError."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise InputError(source, f"unknown configuration key(s): {', '.join(unknown)}")
+    try:
+        return cls(**d)
+    except (TypeError, ValueError) as e:
+        raise InputError(source, f"bad configuration: {e}") from None

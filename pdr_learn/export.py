@@ -8,7 +8,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from pdr_core.adapter import INPUT_NAME, OUTPUT_NAME, contract_metadata

@@ -57,3 +57,12 @@ def test_toml_errors(tmp_path, text, fragment):
 def test_frozen():
     with pytest.raises(Exception):
         FilterConfig().rate_hz = 100.0  # type: ignore[misc]
+
+
+def test_toml_tables(tmp_path):
+    p = tmp_path / "t.toml"
+    p.write_text('[filter]\nacc_mode = "raw"\n[train]\nwindow = 100\n')
+    assert FilterConfig.from_toml(p).acc_mode == "raw"
+    p.write_text('acc_mode = "raw"\n[train]\nwindow = 100\n')
+    with pytest.raises(InputError, match="outside a table"):
+        FilterConfig.from_toml(p)
