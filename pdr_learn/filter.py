@@ -20,6 +20,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import torch
+import torch.utils.checkpoint
 
 from pdr_core.config import MEAS_DIM, NOISE_DIM, STATE_DIM, ErrorState, FilterConfig, ProcessNoise
 from pdr_core.filter_loop import RATE_RTOL
@@ -434,6 +435,35 @@ def _check_inputs(gyro: Tensor, acc: Tensor, t: Tensor, noise_diag: Tensor, stat
             raise ValueError(f"median sample interval {med:.6g} s does not match cfg.rate_hz = {cfg.rate_hz:g} Hz")
 
 
+def _record(keep: dict[str, list[Tensor]], state: State, P: Tensor, y: Tensor, train: bool) -> None:
+    """Append the per-sample outputs of one sample to ``keep`` (only those the loss needs when ``train``)."""
+    keep["v_w"].append(state.v_w)
+    keep["p_w"].append(state.p_w)
+    if train:
+        keep["v_body"].append(body_velocity(state.R_wi, state.R_bi, state.v_w))
+        return
+    keep["R_wi"].append(state.R_wi)
+    keep["R_bi"].append(state.R_bi)
+    keep["bg"].append(state.bg)
+    keep["ba"].append(state.ba)
+    keep["P_diag"].append(torch.diagonal(P, dim1=-2, dim2=-1).clone())  # a copy: the view would keep P alive
+    keep["y"].append(y)
+
+
+def _run_steps(state, P, memory, first, last, gyro, acc, dt, t, noise_diag, Q, cfg, model, g_w, train):
+    """Steps ``first .. last - 1``; returns the last state, P, memory and the stacked outputs of those samples."""
+    keep: dict[str, list[Tensor]] = {k: [] for k in _KEPT}
+    for n in range(first, last):
+        state, P, memory, y, _ = filter_step(
+            state, P, memory, gyro[:, n - 1], acc[:, n - 1], dt[:, n - 1], t[:, n], noise_diag[:, n], Q, cfg, model, g_w=g_w
+        )
+        _record(keep, state, P, y, train)
+    return state, P, memory, {k: torch.stack(v, dim=1) for k, v in keep.items() if v}
+
+
+_KEPT = ("R_wi", "v_w", "p_w", "bg", "ba", "R_bi", "P_diag", "y", "v_body")
+
+
 def run_filter(
     gyro_rad_s: Tensor,
     acc_m_s2: Tensor,
@@ -444,6 +474,7 @@ def run_filter(
     cfg: FilterConfig,
     model: Any = None,
     outputs: str = "all",
+    checkpoint_steps: int | None = None,
 ) -> FilterOutput:
     """Run the filter over whole recordings, as :func:`pdr_core.filter_loop.run_filter` (sample 0 is the initial
     state; step n propagates with the inputs of sample n-1, then updates with ``noise_diag[:, n]``).
@@ -455,6 +486,9 @@ def run_filter(
     noise_diag : (B, N, m) measurement variances, (m/s)^2 (may require grad).
     state0 : State (sample 0).  P0 : (B, 18, 18).  cfg : FilterConfig.  model : default :class:`BodyVelocityPseudo`.
     outputs : "all" (every field) or "train" (``p_w``, ``v_w``, ``v_body`` only: less to keep per step).
+    checkpoint_steps : when set, the steps run in chunks of this many under ``torch.utils.checkpoint``: the
+        backward pass recomputes each chunk instead of keeping every step's graph (same numbers, far less memory,
+        about one more forward pass of time).
 
     Returns
     -------
@@ -462,6 +496,8 @@ def run_filter(
     """
     if outputs not in OUTPUTS:
         raise ValueError(f"outputs must be one of {OUTPUTS}, not {outputs!r}")
+    if checkpoint_steps is not None and (not isinstance(checkpoint_steps, int) or checkpoint_steps < 1):
+        raise ValueError(f"checkpoint_steps must be a positive whole number or None, not {checkpoint_steps!r}")
     model = BodyVelocityPseudo(cfg) if model is None else model
     gyro, acc = gyro_rad_s, acc_m_s2
     like = gyro
@@ -476,36 +512,24 @@ def run_filter(
     g_w = _const(cfg.gravity_w, like)
     train = outputs == "train"
 
-    keep: dict[str, list[Tensor]] = {k: [] for k in ("R_wi", "v_w", "p_w", "bg", "ba", "R_bi", "P_diag", "y", "v_body")}
-    keep["y"].append(torch.full((B, model.dim), float("nan"), dtype=like.dtype, device=like.device))
+    keep0: dict[str, list[Tensor]] = {k: [] for k in _KEPT}
+    _record(keep0, state0, P0, torch.full((B, model.dim), float("nan"), dtype=like.dtype, device=like.device), train)
+    parts = [{k: torch.stack(v, dim=1) for k, v in keep0.items() if v}]
     state, P = state0, P0
     memory = model.init_memory(state0, t[:, 0])
-    n = 0
-    while True:
-        keep["v_w"].append(state.v_w)
-        keep["p_w"].append(state.p_w)
-        if train:
-            keep["v_body"].append(body_velocity(state.R_wi, state.R_bi, state.v_w))
+    chunk = N if checkpoint_steps is None or not torch.is_grad_enabled() else checkpoint_steps
+    for first in range(1, N, chunk):
+        args = (state, P, memory, first, min(first + chunk, N), gyro, acc, dt, t, noise_diag, Q, cfg, model, g_w, train)
+        if chunk < N:
+            state, P, memory, rec = torch.utils.checkpoint.checkpoint(_run_steps, *args, use_reentrant=False)
         else:
-            keep["R_wi"].append(state.R_wi)
-            keep["R_bi"].append(state.R_bi)
-            keep["bg"].append(state.bg)
-            keep["ba"].append(state.ba)
-            keep["P_diag"].append(torch.diagonal(P, dim1=-2, dim2=-1).clone())  # a copy: the view would keep P
-        n += 1
-        if n == N:
-            break
-        state, P, memory, y, _ = filter_step(
-            state, P, memory, gyro[:, n - 1], acc[:, n - 1], dt[:, n - 1], t[:, n], noise_diag[:, n], Q, cfg, model, g_w=g_w
-        )
-        if not train:
-            keep["y"].append(y)
-
-    stack = lambda k: torch.stack(keep[k], dim=1)  # noqa: E731
-    v_w, p_w = stack("v_w"), stack("p_w")
+            state, P, memory, rec = _run_steps(*args)
+        parts.append(rec)
+    cat = lambda k: torch.cat([r[k] for r in parts], dim=1)  # noqa: E731
+    v_w, p_w = cat("v_w"), cat("p_w")
     if train:
-        return FilterOutput(t, p_w, None, v_w, None, None, None, None, stack("v_body"), None, None, None, state, P)
-    R_wi, R_bi = stack("R_wi"), stack("R_bi")
+        return FilterOutput(t, p_w, None, v_w, None, None, None, None, cat("v_body"), None, None, None, state, P)
+    R_wi, R_bi = cat("R_wi"), cat("R_bi")
     increments = torch.cat([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt[..., None]], dim=1)
     return FilterOutput(
         t_s=t,
@@ -513,13 +537,13 @@ def run_filter(
         p_inter_w=torch.cumsum(increments, dim=1),
         v_w=v_w,
         q_wi_wxyz=rot_to_quat(R_wi),
-        bg=stack("bg"),
-        ba=stack("ba"),
+        bg=cat("bg"),
+        ba=cat("ba"),
         q_bi_wxyz=rot_to_quat(R_bi),
         v_body=body_velocity(R_wi, R_bi, v_w),
         noise_diag=noise_diag,
-        P_diag=stack("P_diag"),
-        y_meas=stack("y"),
+        P_diag=cat("P_diag"),
+        y_meas=cat("y"),
         state=state,
         P=P,
     )

@@ -169,3 +169,21 @@ def test_train_outputs_equal_all_outputs_and_refuse_bad_arguments(short_walk):
         tf.run_filter(w["gyro"], w["acc"], w["t"], noise[:, :10], state0, w["P0"], cfg)
     with pytest.raises(ValueError, match="rate_hz"):
         tf.run_filter(w["gyro"], w["acc"], 2 * w["t"], noise, state0, w["P0"], cfg)
+
+
+def test_checkpointed_run_gives_the_same_values_and_gradients(short_walk):
+    w = short_walk
+    cfg = w["cfg"].replace(speed_window_s=0.1)
+    base = smooth_noise(cfg, 2, 50, seed=6)
+    grads = []
+    for steps in (None, 7):
+        noise = base.clone().requires_grad_()
+        state0 = tf.make_state(w["R_wi"], w["v_w"], w["p_w"], R_bi=w["R_bi"])
+        out = tf.run_filter(w["gyro"], w["acc"], w["t"], noise, state0, w["P0"], cfg, outputs="train", checkpoint_steps=steps)
+        loss = ((out.v_body - w["target"]) ** 2).sum(-1).mean()
+        grads.append((out.v_body.detach(), torch.autograd.grad(loss, noise)[0]))
+    assert torch.equal(grads[0][0], grads[1][0])
+    assert float((grads[0][1] - grads[1][1]).abs().max()) <= 1e-15 * float(grads[0][1].abs().max())
+    assert float(grads[0][1].abs().max()) > 0
+    with pytest.raises(ValueError, match="checkpoint_steps"):
+        tf.run_filter(w["gyro"], w["acc"], w["t"], base, tf.make_state(w["R_wi"], w["v_w"], w["p_w"]), w["P0"], cfg, checkpoint_steps=0)
