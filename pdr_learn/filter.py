@@ -272,16 +272,18 @@ def update(state: State, P: Tensor, y: Tensor, h: Tensor, H: Tensor, N: Tensor) 
 
 # --- the body-velocity pseudo-measurement (pdr_core.measurements) -----------------------------------------------
 class SpeedMemory(NamedTuple):
-    """Ring buffer of the filter's past horizontal positions (as :class:`pdr_core.measurements.SpeedMemory`).
+    """The filter's past horizontal positions, holding the samples of :class:`pdr_core.measurements.SpeedMemory`.
 
-    p_h_m (B, K, 2) m and t_s (B, K) s (float64) tensors; head (int) the slot written next, which holds the
-    sample K steps back once ``count >= K``; count (int) samples written; v_fw0_m_s (B,) initial speed, m/s.
-    The slot indices are plain integers: the buffer's structure never depends on tensor values.
+    p_h_m and t_s: tuples of the last (at most) K horizontal positions (B, 2) m and times (B,) s (float64),
+    oldest first, so that ``p_h_m[0]`` is the sample K steps back once ``count >= K``; K (int) the window in
+    samples; count (int) samples written; v_fw0_m_s (B,) initial speed, m/s. Tuples of references keep the
+    memory pure and cheap: a tensor copy of the whole window at every step would keep K positions per step
+    alive for backward.
     """
 
-    p_h_m: Tensor
-    t_s: Tensor
-    head: int
+    p_h_m: tuple
+    t_s: tuple
+    K: int
     count: int
     v_fw0_m_s: Tensor
 
@@ -293,25 +295,24 @@ def init_speed_memory(state0: State, t0_s: Any, cfg: FilterConfig, v_fw0_m_s: An
     K = speed_window_samples(cfg)
     v_fw0 = _norm(state0.v_w[:, :2]) if v_fw0_m_s is None else _const(v_fw0_m_s, p0).expand(B)
     t0 = torch.as_tensor(t0_s, dtype=torch.float64, device=p0.device).expand(B)
-    memory = SpeedMemory(p0[:, None, :2].expand(B, K, 2), t0[:, None].expand(B, K), 0, 0, v_fw0)
+    memory = SpeedMemory((), (), K, 0, v_fw0)
     return push_speed_memory(memory, p0, t0)
 
 
 def push_speed_memory(memory: SpeedMemory, p_w: Tensor, t_s: Tensor) -> SpeedMemory:
-    """Store ``p_w`` (B, 3) at ``t_s`` (B,) in the slot ``head`` and advance it (a new memory, out of place)."""
-    K = memory.p_h_m.shape[1]
-    slot = torch.tensor([memory.head], device=p_w.device)
-    p_h = memory.p_h_m.index_copy(1, slot, p_w[:, None, :2])
-    t = memory.t_s.index_copy(1, slot, t_s.to(memory.t_s.dtype)[:, None])
-    return memory._replace(p_h_m=p_h, t_s=t, head=(memory.head + 1) % K, count=memory.count + 1)
+    """Store ``p_w`` (B, 3) at ``t_s`` (B,) (a new memory; the oldest sample beyond K drops out)."""
+    K = memory.K
+    return memory._replace(
+        p_h_m=(memory.p_h_m + (p_w[:, :2],))[-K:], t_s=(memory.t_s + (t_s.to(torch.float64),))[-K:], count=memory.count + 1
+    )
 
 
 def forward_speed(memory: SpeedMemory, p_w: Tensor, t_s: Tensor, cfg: FilterConfig) -> Tensor:
     """Measured forward speed (B,), m/s: horizontal distance to the position stored K samples back over the
     time between them, capped at ``cfg.speed_cap_m_s``; the initial speed while fewer than K are stored."""
-    if memory.count >= memory.p_h_m.shape[1]:
-        span_s = (t_s.to(memory.t_s.dtype) - memory.t_s[:, memory.head]).to(p_w.dtype)
-        v_fw = _norm(p_w[:, :2] - memory.p_h_m[:, memory.head]) / span_s
+    if memory.count >= memory.K:
+        span_s = (t_s.to(torch.float64) - memory.t_s[0]).to(p_w.dtype)
+        v_fw = _norm(p_w[:, :2] - memory.p_h_m[0]) / span_s
     else:
         v_fw = memory.v_fw0_m_s
     return torch.clamp(v_fw, max=cfg.speed_cap_m_s)

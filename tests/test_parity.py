@@ -165,9 +165,12 @@ def test_speed_memory_matches_numpy():
         assert_close(np_meas.forward_speed(mem_np, p, t, cfg), tf.forward_speed(mem_t, T(p), T(t), cfg), 1e-12, f"speed {n}")
         mem_np = np_meas.push_speed_memory(mem_np, p, t)
         mem_t = tf.push_speed_memory(mem_t, T(p), T(t))
-        assert (mem_t.head, mem_t.count) == (int(mem_np.head), int(mem_np.count))
-        assert_close(mem_np.p_h_m, mem_t.p_h_m, 0.0, "ring buffer")
-        assert_close(mem_np.t_s, mem_t.t_s, 0.0, "ring buffer times")
+        assert mem_t.count == int(mem_np.count)
+        # the same samples, oldest first (the NumPy ring buffer read from its head)
+        order = (int(mem_np.head) + np.arange(mem_np.p_h_m.shape[1])) % mem_np.p_h_m.shape[1]
+        if mem_t.count >= 10:
+            assert_close(mem_np.p_h_m[:, order], torch.stack(list(mem_t.p_h_m), 1), 0.0, "stored positions")
+            assert_close(mem_np.t_s[:, order], torch.stack(list(mem_t.t_s), 1), 0.0, "stored times")
 
 
 # --- whole runs -----------------------------------------------------------------------------------------------------
