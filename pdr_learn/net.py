@@ -19,16 +19,20 @@ N_CHANNELS = len(IMU_CHANNELS)
 
 
 class NoiseAdapterNet(nn.Module):
-    """The paper's adapter; ``head_init_std`` small so an untrained model equals the constant adapter."""
+    """The paper's adapter. The head starts at zero (``head_init_std = 0``), so an untrained model is the constant
+    adapter exactly; its gradient is not zero, so training moves it (and then the convolutions) at once."""
 
-    def __init__(self, hidden: int = 32, dropout: float = 0.5, head_init_std: float = 1e-3, mean=None, std=None):
+    def __init__(self, hidden: int = 32, dropout: float = 0.5, head_init_std: float = 0.0, mean=None, std=None):
         super().__init__()
         self.k1, self.d1, self.k2, self.d2 = 6, 2, 5, 3
         self.conv1 = nn.Conv1d(N_CHANNELS, hidden, kernel_size=self.k1, dilation=self.d1)
         self.conv2 = nn.Conv1d(hidden, hidden, kernel_size=self.k2, dilation=self.d2)
         self.drop = nn.Dropout(dropout)
         self.head = nn.Linear(hidden, 3)
-        nn.init.normal_(self.head.weight, std=head_init_std)
+        if head_init_std > 0:
+            nn.init.normal_(self.head.weight, std=head_init_std)
+        else:
+            nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
         self.register_buffer("mean", torch.zeros(N_CHANNELS, dtype=torch.float64) if mean is None else torch.as_tensor(np.asarray(mean), dtype=torch.float64))
         self.register_buffer("std", torch.ones(N_CHANNELS, dtype=torch.float64) if std is None else torch.as_tensor(np.asarray(std), dtype=torch.float64))
