@@ -1,0 +1,92 @@
+"""Filter cost per step: the dense yardstick, the per-step reference ``run_filter(fast=False)`` and the fast path.
+
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_filter [--quick]``. Prints medians of
+several repeats and the ratios to the yardstick measured in the same run (absolute speeds drift with the load
+of the machine). Inputs are simulated walks (``pdr_core.sim``) started from their reference state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from benchmarks.yardstick import check_parity, yardstick_filter
+from pdr_core.config import FilterConfig
+from pdr_core.fastfilter import run_filter_fast
+from pdr_core.filter_loop import run_filter
+from pdr_core.iekf import make_state
+from pdr_core.init import initial_state
+from pdr_core.sim import PLACEMENTS, SimConfig, simulate_walk
+
+
+def make_batch(B: int, n: int, cfg: FilterConfig, seed0: int = 0):
+    """B simulated walks of n samples (placements in turn, different seeds), their initial states and noise."""
+    duration = max(n / 200.0 + 0.5, 8.0)
+    gyro, acc, inits = [], [], []
+    for b in range(B):
+        seq, _ = simulate_walk(SimConfig(duration_s=duration, n_turns=0, n_stops=0, placement=PLACEMENTS[b % 5], seed=seed0 + b))
+        ini = initial_state(seq, "gt")
+        gyro.append(seq.gyro_rad_s[ini.index : ini.index + n])
+        acc.append(seq.acc_lin_m_s2[ini.index : ini.index + n])
+        inits.append(ini)
+    t = np.arange(n) / cfg.rate_hz
+    state0 = make_state(
+        R_wi=np.stack([i.R_wi for i in inits]), v_w=np.stack([i.v_w for i in inits]),
+        p_w=np.stack([i.p_w for i in inits]), R_bi=np.stack([i.R_bi for i in inits]),
+    )
+    noise = cfg.N0 * 10.0 ** np.random.default_rng(seed0).uniform(-1, 1, size=(B, n, 3))
+    return np.stack(gyro), np.stack(acc), t, noise, state0
+
+
+def timed(fn, repeats: int) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` runs, s."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer steps and repeats (a smoke run)")
+    args = ap.parse_args()
+    cfg = FilterConfig()
+    repeats = 3 if args.quick else 5
+    n_single = 2000 if args.quick else 8000
+
+    # one recording
+    gyro, acc, t, noise, state0 = make_batch(1, n_single, cfg)
+    worst = check_parity(gyro, acc, t, noise, state0, cfg)
+    P0 = cfg.P0[None]
+    s = [state0.R_wi[0], state0.v_w[0], state0.p_w[0], state0.R_bi[0]]
+    t_y = timed(lambda: yardstick_filter(gyro[0], acc[0], t, noise[0], *s, cfg), repeats)
+    t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, fast=False), repeats)
+    t_f = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg), repeats)
+    steps = n_single - 1
+    print(f"one recording, {steps} steps, median of {repeats} (yardstick = run_filter to {worst:.1e})")
+    print(f"  {'':22s} {'us/step':>9s} {'speed-up':>9s}")
+    for name, dt in (("yardstick (dense)", t_y), ("reference (fast=False)", t_r), ("fast path", t_f)):
+        print(f"  {name:22s} {dt / steps * 1e6:9.1f} {t_y / dt:8.1f}x")
+
+    # batches: cost per recording-step; the yardstick runs the recordings one after the other
+    print("batches, cost per recording-step (us), speed-up over the yardstick in brackets")
+    print(f"  {'B':>4s} {'steps':>6s} {'yardstick':>10s} {'reference':>16s} {'fast path':>16s}")
+    for B, n in ((16, 1500), (64, 1200), (256, 1100)) if not args.quick else ((16, 300), (64, 300), (256, 300)):
+        gyro, acc, t, noise, state0 = make_batch(B, n, cfg, seed0=100)
+        P0 = np.tile(cfg.P0, (B, 1, 1))
+        k = 2  # yardstick on two recordings of the batch, per recording-step
+        s = lambda b: [state0.R_wi[b], state0.v_w[b], state0.p_w[b], state0.R_bi[b]]
+        t_y = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg) for b in range(k)], repeats) / k
+        t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, fast=False), max(1, repeats - 2)) / B
+        t_f = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg), repeats) / B
+        per = 1e6 / (n - 1)
+        print(f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_f * per:9.2f} ({t_y / t_f:4.1f}x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""``pdr-run`` end to end on a one-hour 200 Hz simulated recording: wall time and peak memory.
+
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--stages]``.
+Writes the recording with :func:`pdr_core.sequence.write_sequence` into a temporary folder, then runs the
+``pdr-run`` console script in a subprocess with ``--no-model`` and with an (untrained) ONNX model, under
+``/usr/bin/time -v`` when present. ``--stages`` also runs the pipeline in this process (the calls of
+``pdr-run``) and prints the peak memory after each stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks._measure import console_script, run_measured
+from pdr_core.sequence import write_sequence
+from pdr_core.sim import SimConfig, simulate_walk
+
+
+def make_recording(folder: Path, hours: float) -> Path:
+    seq, _ = simulate_walk(SimConfig(duration_s=3600.0 * hours, n_turns=int(60 * hours), n_stops=int(10 * hours), seed=2))
+    path = folder / "walk.h5"
+    write_sequence(seq, path)
+    return path
+
+
+def stage_memory(rec: Path, out: Path) -> None:
+    """The pipeline of ``pdr-run --no-model`` in this process, stage by stage: the peak resident memory after each.
+
+    (tracemalloc would attribute allocations to lines, but it slows the filter loop, which allocates many
+    small arrays, by two orders of magnitude.)
+    """
+    import resource
+
+    from pdr_core.adapter import ConstantAdapter
+    from pdr_core.config import FilterConfig
+    from pdr_core.results import write_result
+    from pdr_core.run import run_sequences
+    from pdr_core.sequence import read_sequence
+
+    peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # noqa: E731
+    print(f"stages (peak resident memory so far): start {peak():.0f} MB")
+    seq = read_sequence(rec)
+    seq.attrs["_path"] = str(rec)
+    print(f"  read_sequence       {peak():6.0f} MB")
+    res = run_sequences([seq], ConstantAdapter(), FilterConfig())
+    res[0].input_path = rec
+    print(f"  run_sequences       {peak():6.0f} MB  (adapter, filter, metrics)")
+    write_result(res[0], out / "staged.h5")
+    print(f"  write_result        {peak():6.0f} MB")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hours", type=float, default=1.0)
+    ap.add_argument("--stages", action="store_true", help="also the peak memory after each stage, in a fresh process")
+    ap.add_argument("--stages-of", type=Path, default=None, help=argparse.SUPPRESS)  # the fresh process
+    args = ap.parse_args()
+    if args.stages_of is not None:
+        stage_memory(args.stages_of, args.stages_of.parent)
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rec = make_recording(tmp, args.hours)
+        print(f"pdr-run on {rec.stat().st_size / 2**20:.0f} MB of sequence file ({args.hours:g} h at 200 Hz)")
+        from benchmarks.bench_adapter import build_model
+
+        model = build_model(tmp / "adapter.onnx", 200.0)
+        for label, opts in (("--no-model", ["--no-model"]), ("with a model", ["--model", str(model)])):
+            cmd = console_script("pdr-run") + [str(rec), *opts, "--out-dir", str(tmp / "out"), "--force", "-q"]
+            wall, peak, _ = run_measured(cmd)
+            print(f"  {label:13s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB")
+        if args.stages:
+            import subprocess
+            import sys
+
+            subprocess.run([sys.executable, "-m", "benchmarks.bench_run", "--stages-of", str(rec)], check=True)
+
+
+if __name__ == "__main__":
+    main()
