@@ -6,6 +6,7 @@ line with a hint to report it, exit code 1 (``PDR_DEBUG=1`` shows the traceback)
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import sys
@@ -22,6 +23,26 @@ def _fail(prog: str, msg: str, code: int) -> None:
     sys.exit(code)
 
 
+class Command(click.Command):
+    """A click command whose usage errors are one line ``PROG: error: problem (see PROG --help)``, exit 2."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.NoArgsIsHelpError as e:
+            click.echo(e.ctx.get_help() if e.ctx is not None else str(e), err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        except click.UsageError as e:
+            _fail(self.name, f"{e.format_message()} (see {self.name} --help)", EXIT_BAD_INPUT)
+        except click.ClickException as e:
+            _fail(self.name, e.format_message(), e.exit_code)
+        except click.exceptions.Abort:
+            _fail(self.name, "interrupted", 130)
+        if not standalone_mode:
+            return rv
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 def guarded(prog: str):
     """Turn InputError into one line + exit 2, anything unexpected into one line + exit 1."""
 
@@ -36,6 +57,10 @@ def guarded(prog: str):
                 raise
             except KeyboardInterrupt:
                 _fail(prog, "interrupted", 130)
+            except BrokenPipeError:  # the reader of stdout went away (e.g. piped into head)
+                with contextlib.suppress(OSError):
+                    sys.stdout = open(os.devnull, "w")
+                sys.exit(EXIT_INTERNAL)
             except MemoryError:
                 _fail(prog, "out of memory (try fewer or shorter inputs at once)", EXIT_INTERNAL)
             except Exception as e:  # noqa: BLE001 - the last line of defence
@@ -59,7 +84,7 @@ def progress_bar(items, desc: str):
 # --- pdr-import ------------------------------------------------------------------------------------------
 
 
-@click.command(name="pdr-import", context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(name="pdr-import", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("fmt", metavar="FORMAT")
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
@@ -121,10 +146,18 @@ def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
     return files
 
 
+def read_config(reader, config: Path):
+    """``reader(config)`` (a ``from_toml``), with a file that is not UTF-8 text reported as bad input."""
+    try:
+        return reader(config)
+    except UnicodeDecodeError:
+        raise InputError(config, "not valid TOML (not UTF-8 text)") from None
+
+
 def load_config(config: Path | None, acc_mode: str | None):
     from pdr_core.config import FilterConfig
 
-    cfg = FilterConfig.from_toml(config) if config is not None else FilterConfig()
+    cfg = read_config(FilterConfig.from_toml, config) if config is not None else FilterConfig()
     if acc_mode is not None:
         cfg = cfg.replace(acc_mode=acc_mode)
     return cfg
@@ -146,20 +179,111 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool):
     return load_adapter(model)
 
 
-def read_inputs(files: list[Path], prog: str) -> tuple[list, list[str]]:
-    """Read sequence files; bad ones are reported and skipped."""
-    from pdr_core.sequence import read_sequence
+def read_inputs(files: list[Path], prog: str, quiet: bool = False) -> tuple[list, list[str]]:
+    """Read sequence files; bad ones are reported and skipped.
+
+    Runs of non-finite IMU samples up to :data:`pdr_core.sequence.REPAIR_MAX_S` are interpolated, with a
+    notice naming the file, the dataset and the samples (unless ``quiet``).
+    """
+    from pdr_core.sequence import REPAIR_MAX_S, read_sequence
 
     seqs, errors = [], []
     for f in files:
         try:
-            s = read_sequence(f)
+            s = read_sequence(f, repair_max_s=REPAIR_MAX_S)
             s.attrs["_path"] = str(f)
             seqs.append(s)
         except InputError as e:
             errors.append(str(e))
             click.echo(f"{prog}: error: {e}", err=True)
+            continue
+        if not quiet:
+            for rep in s.repairs:
+                click.echo(f"{prog}: notice: {f}: {rep.describe()}", err=True)
     return seqs, errors
+
+
+def _problem(e: InputError, seq) -> str:
+    """The problem of an error raised about ``seq`` by name, without the name repeated in front."""
+    msg = e.problem
+    for pre in (f"{seq.name}: ", f"{seq.attrs.get('_path', '')}: "):
+        if pre.strip(": ") and msg.startswith(pre):
+            msg = msg[len(pre) :]
+    return msg
+
+
+def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
+    """Everything ``run_sequences`` needs of one recording, checked on its own: the rate, the acceleration of
+    the mode, the initial state, and the adapter on the first samples. Raises :class:`InputError`: about the
+    model (its path) when the adapter refuses the recording, about the recording (no path) otherwise."""
+    from pdr_core.init import initial_state
+    from pdr_core.run import _check_rate, filter_acc
+
+    _check_rate(seq, cfg)
+    filter_acc(seq, cfg)
+    initial_state(seq, init_mode)
+    k = min(len(seq), 256)
+    acc = None if seq.acc_m_s2 is None else seq.acc_m_s2[None, :k]
+    try:
+        adapter.noise_diag(seq.gyro_rad_s[None, :k], seq.acc_lin_m_s2[None, :k], acc, cfg, rate_hz=seq.rate_hz)
+    except InputError:
+        raise
+    except Exception as e:  # noqa: BLE001 - onnxruntime's own error types: the model cannot run this input
+        if not type(e).__module__.startswith("onnxruntime"):
+            raise
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise InputError(getattr(adapter, "path", None), f"model fails on this recording's input ({first[:200]})") from None
+
+
+def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str) -> tuple[list, int]:
+    """The sequences that pass :func:`check_runnable`; the others are reported (one line each) and counted."""
+    ok, failed = [], 0
+    for s in seqs:
+        try:
+            check_runnable(s, adapter, cfg, init_mode)
+            ok.append(s)
+        except InputError as e:
+            model = getattr(adapter, "path", None)
+            if model is not None and e.path == str(model):
+                click.echo(f"{prog}: error: {e} (input {s.attrs['_path']})", err=True)
+            else:
+                click.echo(f"{prog}: error: {s.attrs['_path']}: {_problem(e, s)}", err=True)
+            failed += 1
+    return ok, failed
+
+
+def check_output_dir(out_dir: Path) -> None:
+    """Create ``out_dir`` if needed and make sure files can be written there (:class:`InputError` if not)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "exists and is not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out_dir, f"cannot create the output folder ({e.strerror or e})") from None
+    if not os.access(out_dir, os.W_OK):
+        raise InputError(out_dir, "output folder is not writable")
+    import tempfile
+
+    try:  # os.access says yes to root even on a read-only mount: try for real
+        with tempfile.TemporaryFile(dir=out_dir):
+            pass
+    except OSError as e:
+        raise InputError(out_dir, f"output folder is not writable ({e.strerror or e})") from None
+
+
+def check_output_file(path: Path, force: bool) -> None:
+    """An output file that may be written: not a folder, not existing unless ``force``, in a usable folder."""
+    if path.is_dir():
+        raise InputError(path, "is a folder; give a file name")
+    if path.exists() and not force:
+        raise InputError(path, "exists (use --force to overwrite)")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(path, f"cannot be created: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK):
+        raise InputError(path, f"cannot be created: {parent} is not writable")
 
 
 model_options = [
@@ -182,7 +306,7 @@ def with_options(options):
 # --- pdr-run --------------------------------------------------------------------------------------------
 
 
-@click.command(name="pdr-run", context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(name="pdr-run", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @with_options(model_options)
 @click.option("--out-dir", type=click.Path(path_type=Path), default=Path("out"), show_default=True, help="Folder for the outputs.")
@@ -203,40 +327,35 @@ def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_
     cfg = load_config(config, acc_mode)
     adapter = pick_adapter(model, no_model, quiet)
     files = expand_inputs(inputs)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(out_dir, "exists and is not a folder")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(out_dir, f"cannot create the output folder ({e.strerror})") from None
-    if not os.access(out_dir, os.W_OK):
-        raise InputError(out_dir, "output folder is not writable")
+    check_output_dir(out_dir)
     failures = 0
     todo = []
+    stems: dict[str, Path] = {}
     for f in files:
-        dest = out_dir / f"{f.stem}.h5"
-        if dest.exists() and not force:
-            click.echo(f"pdr-run: error: {dest}: exists (use --force to overwrite)", err=True)
-            failures += 1
+        outs = [out_dir / f"{f.stem}.h5"] + ([out_dir / f"{f.stem}.tum", out_dir / f"{f.stem}.inter.tum"] if tum else []) + ([out_dir / f"{f.stem}.png"] if plot else [])
+        problem = None
+        if f.stem in stems:
+            problem = f"{f}: has the same name as {stems[f.stem]}; their outputs would overwrite each other (skipped)"
+        elif any(o.resolve() == f.resolve() for o in outs if o.exists()):
+            problem = f"{outs[0]}: is the input itself; give another --out-dir"
         else:
-            todo.append(f)
+            clash = next((o for o in outs if o.exists()), None)
+            if clash is not None and not force:
+                problem = f"{clash}: exists (use --force to overwrite)"
+        if problem is not None:
+            click.echo(f"pdr-run: error: {problem}", err=True)
+            failures += 1
+            continue
+        stems[f.stem] = f
+        todo.append(f)
     rows = []
     groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
     bar = progress_bar(range(len(todo)), "tracking") if len(todo) > 1 else None
     for g in groups:
-        seqs, errs = read_inputs(g, "pdr-run")
+        seqs, errs = read_inputs(g, "pdr-run", quiet)
         failures += len(errs)
-        ok_seqs = []
-        for s in seqs:
-            try:
-                from pdr_core.run import _check_rate, filter_acc
-
-                _check_rate(s, cfg)
-                filter_acc(s, cfg)
-                ok_seqs.append(s)
-            except InputError as e:
-                click.echo(f"pdr-run: error: {s.attrs['_path']}: {e.problem}", err=True)
-                failures += 1
+        ok_seqs, bad = select_runnable(seqs, adapter, cfg, init_mode, "pdr-run")
+        failures += bad
         try:
             results = run_sequences(ok_seqs, adapter, cfg, init_mode=init_mode) if ok_seqs else []
         except InputError as e:
@@ -245,12 +364,17 @@ def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_
             src = Path(s.attrs["_path"])
             r.input_path = src
             stem = src.stem
-            write_result(r, out_dir / f"{stem}.h5")
-            if tum:
-                write_tum(out_dir / f"{stem}.tum", r.t_s, r.est["p_w"], r.est["q_wi"])
-                write_tum(out_dir / f"{stem}.inter.tum", r.t_s, r.est["p_inter_w"], r.est["q_wi"])
-            if plot:
-                write_plot(out_dir / f"{stem}.png", r, s)
+            try:
+                write_result(r, out_dir / f"{stem}.h5")
+                if tum:
+                    write_tum(out_dir / f"{stem}.tum", r.t_s, r.est["p_w"], r.est["q_wi"])
+                    write_tum(out_dir / f"{stem}.inter.tum", r.t_s, r.est["p_inter_w"], r.est["q_wi"])
+                if plot:
+                    write_plot(out_dir / f"{stem}.png", r, s)
+            except OSError as e:
+                click.echo(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})", err=True)
+                failures += 1
+                continue
             if r.status != "ok":
                 click.echo(f"pdr-run: error: {src}: {r.status}", err=True)
                 failures += 1
@@ -273,14 +397,15 @@ def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_
 # --- pdr-eval -------------------------------------------------------------------------------------------
 
 
-@click.command(name="pdr-eval", context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(name="pdr-eval", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @with_options(model_options)
 @click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True)
 @click.option("--output", "-o", type=click.Path(path_type=Path), default=None, help="Write the report to this file (default: stdout).")
+@click.option("--force", is_flag=True, help="Overwrite an existing report file.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors and the report.")
 @guarded("pdr-eval")
-def eval_cmd(inputs, model, no_model, config, acc_mode, fmt, output, quiet) -> None:
+def eval_cmd(inputs, model, no_model, config, acc_mode, fmt, output, force, quiet) -> None:
     """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
     with a reference; print a table per recording and the averages per dataset."""
     from pdr_core.evaluation import evaluate_sequences, format_report
@@ -289,30 +414,30 @@ def eval_cmd(inputs, model, no_model, config, acc_mode, fmt, output, quiet) -> N
     cfg = load_config(config, acc_mode)
     adapter = pick_adapter(model, no_model, quiet)
     files = expand_inputs(inputs)
-    seqs, errors = read_inputs(files, "pdr-eval")
-    usable = []
+    if output is not None:
+        check_output_file(output, force)
+        if any(output.resolve() == f.resolve() for f in files):
+            raise InputError(output, "is one of the inputs; give another report file")
+    seqs, errors = read_inputs(files, "pdr-eval", quiet)
+    with_ref = []
     for s in seqs:
         if s.gt is None or not np.any(s.gt.valid):
             click.echo(f"pdr-eval: error: {s.attrs['_path']}: no reference to evaluate against", err=True)
             errors.append(s.name)
-            continue
-        try:
-            from pdr_core.run import _check_rate, filter_acc
-
-            _check_rate(s, cfg)
-            filter_acc(s, cfg)
-            usable.append(s)
-        except InputError as e:
-            click.echo(f"pdr-eval: error: {s.attrs['_path']}: {e.problem}", err=True)
-            errors.append(s.name)
+        else:
+            with_ref.append(s)
+    usable, bad = select_runnable(with_ref, adapter, cfg, "gt", "pdr-eval")
     rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating")) if usable else []
     report = format_report(rows, fmt)
     if output is not None:
-        with atomic_output(output) as tmp:
-            tmp.write_text(report)
+        try:
+            with atomic_output(output) as tmp:
+                tmp.write_text(report)
+        except OSError as e:
+            raise InputError(output, f"cannot write the report ({e.strerror or e})") from None
         if not quiet:
             click.echo(f"report written to {output}", err=True)
     else:
         click.echo(report)
-    if errors:
+    if errors or bad:
         sys.exit(EXIT_BAD_INPUT)

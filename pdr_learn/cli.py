@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import tempfile
 from pathlib import Path
 
 import click
 
-from pdr_core.cli import guarded, load_config
+from pdr_core.cli import Command, check_output_file, guarded, load_config, read_config, read_inputs
 from pdr_core.errors import EXIT_BAD_INPUT, InputError
 
 
@@ -18,7 +19,7 @@ def _bar(items, desc):
     return tqdm(items, desc=desc, unit="batch", file=sys.stderr, leave=False, disable=None)
 
 
-@click.command(name="pdr-train", context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(name="pdr-train", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--data", "data", multiple=True, required=True, type=click.Path(path_type=Path), help="Sequence files or folders of them (repeatable).")
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path), help="The model to write (.onnx); OUT.ckpt and OUT.csv go beside it.")
 @click.option("--config", type=click.Path(path_type=Path), default=None, help="TOML with a [train] table (pdr_learn.train.TrainConfig) and a [filter] table (FilterConfig).")
@@ -36,21 +37,24 @@ def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resum
 
     if out.suffix.lower() != ".onnx":
         raise InputError(out, "the model file name must end in .onnx")
-    if out.exists() and not force and resume is None:
-        raise InputError(out, "exists (use --force to overwrite)")
-    if out.parent and not out.parent.exists():
-        try:
-            out.parent.mkdir(parents=True)
-        except OSError as e:
-            raise InputError(out.parent, f"cannot create the output folder ({e.strerror})") from None
-    tcfg = TrainConfig.from_toml(config) if config is not None else TrainConfig()
+    check_output_file(out, force or resume is not None)
+    tcfg = read_config(TrainConfig.from_toml, config) if config is not None else TrainConfig()
     over = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "seed": seed, "val_patterns": tuple(val) or None}.items() if v is not None}
     try:
         tcfg = dataclasses.replace(tcfg, **over)
     except ValueError as e:
         raise InputError(None, str(e)) from None
     cfg = load_config(config, acc_mode)
-    report = train(data, out, tcfg, cfg, resume=resume, progress=_bar, echo=lambda m: click.echo(m, err=True))
+    if resume is not None:
+        check_checkpoint(resume, tcfg, cfg)
+    if out.parent and not out.parent.exists():
+        try:
+            out.parent.mkdir(parents=True)
+        except OSError as e:
+            raise InputError(out.parent, f"cannot create the output folder ({e.strerror})") from None
+    with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
+        paths, refused = training_files(data, cfg, tcfg.acc_input, Path(tmp))
+        report = train(paths, out, tcfg, cfg, resume=resume, progress=_bar, echo=lambda m: click.echo(m, err=True))
     click.echo(f"\nValidation recordings, learned adapter against the constant adapter (N = N0), {cfg.acc_mode} mode:\n")
     click.echo("| recording | ATE learned (m) | ATE constant (m) | RTE learned (m) | RTE constant (m) | vel RMSE learned (m/s) | vel RMSE constant (m/s) |")
     click.echo("|---|---:|---:|---:|---:|---:|---:|")
@@ -63,5 +67,75 @@ def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resum
         ca = np.mean([r["constant_ate"] for r in report.table])
         click.echo(f"| mean ({len(report.table)}) | {la:.2f} | {ca:.2f} | | | | |")
     click.echo(f"\nmodel {report.model_path}, log {report.log_path}, best epoch {report.best_epoch}, {report.skipped_batches} batch(es) skipped, {report.minutes:.1f} min", err=True)
-    if report.skipped_batches and report.skipped_batches == report.epochs_run:
+    if refused:
+        click.echo(f"pdr-train: error: {refused} input recording(s) refused (see above); trained on the others", err=True)
+    if refused or (report.skipped_batches and report.skipped_batches == report.epochs_run):
         sys.exit(EXIT_BAD_INPUT)
+
+
+def training_files(data, cfg, acc_input: str, tmp: Path) -> tuple[list[Path], int]:
+    """The sequence files of ``data`` that training can use, and how many were refused (each reported).
+
+    Every file is read as the other commands read it: short runs of non-finite samples are repaired (with a
+    notice) and such a file is handed to training as a repaired copy under ``tmp``; a file that cannot be
+    read, has no reference, or does not fit the configuration is reported and left out.
+    """
+    from pdr_core.cli import expand_inputs
+    from pdr_core.sequence import write_sequence
+    from pdr_learn.data import prepare
+
+    files = expand_inputs(tuple(Path(d) for d in data))
+    seqs, errors = read_inputs(files, "pdr-train")
+    refused = len(errors)
+    paths: list[Path] = []
+    for i, s in enumerate(seqs):
+        src = Path(s.attrs["_path"])
+        try:
+            prepare(s, cfg, acc_input)
+        except InputError as e:
+            click.echo(f"pdr-train: error: {src}: {e.problem}", err=True)
+            refused += 1
+            continue
+        if s.repairs:
+            s.attrs.pop("_path", None)
+            dest = tmp / str(i) / src.name
+            write_sequence(s, dest)
+            paths.append(dest)
+        else:
+            paths.append(src)
+    if not paths:
+        raise InputError(None, f"no usable training recording ({refused} refused)")
+    return paths, refused
+
+
+CHECKPOINT_KEYS = ("net", "opt", "epoch", "rng", "torch_rng", "best", "best_epoch", "skipped", "history", "best_state")
+
+
+def check_checkpoint(path: Path, tcfg, cfg) -> None:
+    """A checkpoint that ``--resume`` can continue from: readable, complete, the same network, the same rate
+    and acceleration mode. Raises :class:`InputError` naming the checkpoint and the mismatch."""
+    import torch
+
+    from pdr_learn.net import NoiseAdapterNet
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "no such checkpoint file")
+    if path.is_dir():
+        raise InputError(path, "is a folder, not a checkpoint")
+    try:
+        ck = torch.load(path, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - torch.load raises pickle, zip and runtime errors alike
+        raise InputError(path, f"cannot be read as a checkpoint ({type(e).__name__})") from None
+    if not isinstance(ck, dict) or any(k not in ck for k in CHECKPOINT_KEYS):
+        missing = [k for k in CHECKPOINT_KEYS if not isinstance(ck, dict) or k not in ck]
+        raise InputError(path, f"is not a pdr-train checkpoint (lacks {', '.join(missing[:3])})")
+    try:
+        NoiseAdapterNet(dropout=tcfg.dropout).load_state_dict(ck["net"])
+    except Exception as e:  # noqa: BLE001 - a state dict of another shape or of something else
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise InputError(path, f"holds another network than this version trains ({first[:160]})") from None
+    fc = ck.get("filter_config") or {}
+    for key, want in (("rate_hz", cfg.rate_hz), ("acc_mode", cfg.acc_mode)):
+        if key in fc and fc[key] != want:
+            raise InputError(path, f"was trained with {key} = {fc[key]!r}, this run has {want!r}")

@@ -19,6 +19,7 @@ from pdr_core.lie import quat_slerp, quat_to_rot
 DEFAULT_RATE_HZ = 200.0
 GAP_S = 0.1  # a hole in a stream longer than this is reported
 GRAVITY_M_S2 = 9.81
+MAX_SPAN_S = 2 * 86400.0  # a longer recording means a time column that is not in seconds (ms, ns)
 
 
 @dataclass
@@ -73,11 +74,24 @@ def read_table(path: "str | os.PathLike[str]", ncols: int, *, delimiter: str | N
 
 
 def clean_stream(path, name: str, t: np.ndarray, x: np.ndarray, report: SyncReport | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Drop rows with repeated stamps (keep the first), refuse time that goes backwards or is not finite."""
-    t = np.asarray(t, dtype=float)
-    x = np.asarray(x, dtype=float)
+    """Drop rows with repeated stamps (keep the first), refuse time that goes backwards or is not finite.
+
+    ``t`` (N,) s and ``x`` (N, ...) are the stream's time column and values; returns them without the
+    repeated rows. Duplicates and gaps longer than :data:`GAP_S` go into ``report``. Raises
+    :class:`InputError` (naming ``path`` and the stream) for anything unusable.
+    """
+    try:
+        t = np.asarray(t, dtype=float)
+        x = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(path, f"{name}: time column or values are not numeric") from None
+    if t.ndim != 1 or x.ndim < 1 or len(x) != len(t):
+        raise InputError(path, f"{name}: time column ({t.shape}) and values ({x.shape}) do not have one row per stamp")
+    if len(t) < 2:
+        raise InputError(path, f"{name}: fewer than 2 time stamps")
     if not np.all(np.isfinite(t)):
-        raise InputError(path, f"{name}: time column has non-finite values")
+        i = int(np.argmax(~np.isfinite(t)))
+        raise InputError(path, f"{name}: time column has non-finite values (first at row {i})")
     dt = np.diff(t)
     if np.any(dt < 0):
         i = int(np.argmax(dt < 0)) + 1
@@ -100,11 +114,15 @@ def uniform_clock(path, spans: dict[str, tuple[float, float]], rate_hz: float) -
     stream to end of the earliest)."""
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise InputError(None, f"rate must be a positive number of Hz, not {rate_hz}")
+    if not spans or not all(np.isfinite(a) and np.isfinite(b) for a, b in spans.values()):
+        raise InputError(path, "the sensor streams have no finite time span")
     t0 = max(a for a, _ in spans.values())
     t1 = min(b for _, b in spans.values())
     if t1 - t0 < 2.0 / rate_hz:
         desc = ", ".join(f"{k} {a:.3f}-{b:.3f} s" for k, (a, b) in spans.items())
         raise InputError(path, f"the sensor streams do not overlap in time ({desc})")
+    if t1 - t0 > MAX_SPAN_S:
+        raise InputError(path, f"the recording would span {t1 - t0:.4g} s (over {MAX_SPAN_S / 86400:g} days): is the time column in seconds?")
     n = int(np.floor((t1 - t0) * rate_hz + 1e-9)) + 1
     return t0 + np.arange(n) / rate_hz
 
