@@ -85,8 +85,14 @@ def test_bad_inputs(walks, tmp_path):
     bad = tmp_path / "nan.h5"
     bad.write_bytes((walks / "walk0.h5").read_bytes())
     with h5py.File(bad, "a") as fh:
-        fh["imu/gyro"][100, 0] = np.nan
-    assert_clean_error(run_cli("pdr-run", bad, "--no-model", "--out-dir", out), "nan.h5: /imu/gyro has non-finite values")
+        fh["imu/gyro"][100:200, 0] = np.nan  # 0.5 s: too long to repair
+    assert_clean_error(run_cli("pdr-run", bad, "--no-model", "--out-dir", out), "nan.h5: /imu/gyro")
+    short = tmp_path / "blip.h5"
+    short.write_bytes((walks / "walk0.h5").read_bytes())
+    with h5py.File(short, "a") as fh:
+        fh["imu/gyro"][100, 0] = np.nan  # one sample: repaired and reported
+    rep = run_cli("pdr-run", short, "--no-model", "--out-dir", tmp_path / "rep")
+    assert rep.returncode == 0 and "notice" in rep.stderr and "blip.h5" in rep.stderr, rep.stderr
     assert_clean_error(run_cli("pdr-run", tmp_path / "missing.h5", "--out-dir", out), "missing.h5: no such file or folder")
     assert_clean_error(run_cli("pdr-run", walks / "walk0.h5", "--model", tmp_path / "text.h5", "--out-dir", out), "text.h5: not a loadable ONNX model")
     assert_clean_error(run_cli("pdr-run", walks / "walk0.h5", "--model", tmp_path / "text.h5", "--no-model", "--out-dir", out), "--model and --no-model exclude each other")
