@@ -132,18 +132,9 @@ def default_model() -> Path | None:
 
 def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
     """Files as given; folders -> the ``*.h5`` files inside, sorted. Missing paths are an InputError."""
-    files: list[Path] = []
-    for p in inputs:
-        if not p.exists():
-            raise InputError(p, "no such file or folder")
-        if p.is_dir():
-            found = sorted(x for x in p.glob("*.h5") if x.is_file())
-            if not found:
-                raise InputError(p, "folder holds no .h5 sequence file")
-            files.extend(found)
-        else:
-            files.append(p)
-    return files
+    from pdr_core.sequence import sequence_files
+
+    return sequence_files(inputs)
 
 
 def read_config(reader, config: Path):

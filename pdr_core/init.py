@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.lie import quat_to_rot
 from pdr_core.reference import reference_initial_state, rot_z

@@ -473,3 +473,20 @@ def write_sequence(seq: Sequence, path: "str | os.PathLike[str]") -> Path:
                 gt.create_dataset("q", data=seq.gt.q_wxyz, compression="gzip", compression_opts=4)
                 gt.create_dataset("valid", data=np.asarray(seq.gt.valid, dtype=bool))
     return Path(path)
+
+
+def sequence_files(paths) -> list[Path]:
+    """Files as given; folders -> the ``*.h5`` files inside, sorted. A missing path, or a folder without a
+    ``.h5`` file, is an :class:`InputError`."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise InputError(p, "no such file or folder")
+        if p.is_dir():
+            found = sorted(x for x in p.glob("*.h5") if x.is_file())
+            if not found:
+                raise InputError(p, "folder holds no .h5 sequence file")
+            files.extend(found)
+        else:
+            files.append(p)
+    return files

@@ -11,14 +11,13 @@ from __future__ import annotations
 import fnmatch
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.reference import ReferenceInit, body_velocity_target, gt_on_clock, reference_initial_state, velocity_w
-from pdr_core.sequence import Sequence, read_sequence
+from pdr_core.sequence import Sequence, read_sequence, sequence_files
 
 
 @dataclass(eq=False)
@@ -50,21 +49,6 @@ class Window:
     disp_mask: np.ndarray  # (L,) bool
 
 
-def expand_paths(paths) -> list[Path]:
-    out: list[Path] = []
-    for p in map(Path, paths):
-        if not p.exists():
-            raise InputError(p, "no such file or folder")
-        if p.is_dir():
-            found = sorted(x for x in p.glob("*.h5") if x.is_file())
-            if not found:
-                raise InputError(p, "folder holds no .h5 sequence file")
-            out.extend(found)
-        else:
-            out.append(p)
-    return out
-
-
 def prepare(seq: Sequence, cfg: FilterConfig, acc_input: str) -> TrainRecording:
     """Targets and filter inputs of one recording with a reference."""
     if seq.gt is None or not np.any(seq.gt.valid):
@@ -88,7 +72,7 @@ def prepare(seq: Sequence, cfg: FilterConfig, acc_input: str) -> TrainRecording:
 
 def load_recordings(paths, cfg: FilterConfig, acc_input: str) -> list[TrainRecording]:
     recs = []
-    for p in expand_paths(paths):
+    for p in sequence_files(paths):
         s = read_sequence(p)
         s.attrs["_path"] = str(p)
         recs.append(prepare(s, cfg, acc_input))

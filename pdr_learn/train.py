@@ -15,6 +15,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Callable
 
 import numpy as np
@@ -140,8 +141,8 @@ def _noise_np(net, imu_net: np.ndarray, cfg: FilterConfig, context: int) -> np.n
         return _net_noise(net, torch.as_tensor(imu_net, dtype=torch.float32), cfg, context).double().numpy()
 
 
-def validation_loss(net, windows: list[D.Window], cfg: FilterConfig, context: int, constant: bool = False) -> float:
-    """Body-velocity loss of the NumPy filter over fixed validation windows (the noise of ``net``, or N0)."""
+def validation_loss(net, windows: list[D.Window], cfg: FilterConfig, context: int, tcfg: TrainConfig, constant: bool = False) -> float:
+    """The training loss of the NumPy filter over fixed validation windows (the noise of ``net``, or N0)."""
     if not windows:
         return float("nan")
     b = D.batch_arrays(windows, 1.0 / cfg.rate_hz, cfg.acc_mode)
@@ -149,9 +150,10 @@ def validation_loss(net, windows: list[D.Window], cfg: FilterConfig, context: in
     state0 = make_state_np(b["R_wi"], b["v_w"], b["p_w"], R_bi=b["R_bi"])
     P0 = np.broadcast_to(cfg.P0, (len(windows), 18, 18)).copy()
     out = run_filter_np(b["gyro"], b["acc"], b["t_s"], noise, state0, P0, cfg, model=BodyVelocityPseudoNp(cfg, v_fw0_m_s=b["speed0"]))
-    err = (out.v_body - b["target"]) ** 2
-    m = b["mask"]
-    return float(err[m].sum() / max(1, m.sum()))
+    t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+    outs = SimpleNamespace(v_body=t(out.v_body), p_w=t(out.p_w))
+    bt = {"target": t(b["target"]), "mask": torch.as_tensor(b["mask"]), "disp_ref": t(b["disp_ref"]), "disp_mask": torch.as_tensor(b["disp_mask"])}
+    return float(window_loss(outs, bt, tcfg))
 
 
 def _lr_at(step: int, total: int, tcfg: TrainConfig) -> float:
@@ -224,9 +226,9 @@ def train(
         torch.set_rng_state(ck["torch_rng"])
         start_epoch, best, best_epoch, skipped, history, best_state = ck["epoch"] + 1, ck["best"], ck["best_epoch"], ck["skipped"], ck["history"], ck["best_state"]
         echo(f"resumed from {resume} at epoch {start_epoch}")
-    const_val = validation_loss(net, val_windows, cfg, context, constant=True)
+    const_val = validation_loss(net, val_windows, cfg, context, tcfg, constant=True)
     if not history:
-        v0 = validation_loss(net, val_windows, cfg, context)
+        v0 = validation_loss(net, val_windows, cfg, context, tcfg)
         history.append({"epoch": -1, "train_loss": float("nan"), "val_loss": v0, "val_loss_constant": const_val, "lr": tcfg.lr, "skipped": 0, "minutes": 0.0})
     total_steps = tcfg.epochs * tcfg.steps_per_epoch
     epoch = start_epoch - 1
@@ -246,7 +248,7 @@ def train(
                 losses.append(loss)
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix(loss=f"{loss:.4f}", skipped=skipped)
-        val = validation_loss(net, val_windows, cfg, context)
+        val = validation_loss(net, val_windows, cfg, context, tcfg)
         minutes = (time.monotonic() - t_start) / 60
         history.append({"epoch": epoch, "train_loss": float(np.mean(losses)) if losses else float("nan"), "val_loss": val, "val_loss_constant": const_val, "lr": opt.param_groups[0]["lr"], "skipped": skipped, "minutes": round(minutes, 2)})
         if np.isfinite(val) and val < best:
