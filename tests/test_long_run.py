@@ -1,0 +1,37 @@
+"""A simulated hour through the filter: P stays symmetric positive semi-definite, estimates stay finite."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pdr_core.config import FilterConfig
+from pdr_core.filter_loop import run_filter
+from pdr_core.iekf import make_state
+from pdr_core.measurements import BodyVelocityPseudo
+from pdr_core.reference import reference_initial_state
+from pdr_core.sim import SimConfig, simulate_walk
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("acc_mode", ["linear"])
+def test_one_simulated_hour(acc_mode):
+    seq, _ = simulate_walk(SimConfig(duration_s=3600.0, placement="pocket", n_turns=120, n_stops=30, seed=5))
+    cfg = FilterConfig(acc_mode=acc_mode)
+    init = reference_initial_state(seq)
+    k = init.index
+    acc = seq.acc_m_s2 if acc_mode == "raw" else seq.acc_lin_m_s2
+    state0 = make_state(init.R_wi[None], init.v_w[None], init.p_w[None], R_bi=init.R_bi[None])
+    n = len(seq) - k
+    out = run_filter(
+        seq.gyro_rad_s[None, k:], acc[None, k:], seq.t_s[k:], np.broadcast_to(cfg.N0, (1, n, 3)).copy(), state0,
+        cfg.P0[None].copy(), cfg, model=BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([np.hypot(*init.v_w[:2])])),
+    )
+    assert n >= 719_000
+    assert np.all(np.isfinite(out.p_w)) and np.all(np.isfinite(out.P_diag))
+    assert out.P_diag[:, 1:].min() > 0  # every variance stays positive after the first step
+    P = out.P[0]
+    assert np.abs(P - P.T).max() <= 1e-12 * np.abs(P).max()
+    assert np.linalg.eigvalsh(P).min() >= -1e-12 * np.abs(P).max()
+    # bounded: the velocity uncertainty does not run away (the pseudo-measurements bound it)
+    assert out.P_diag[0, -1, 3:6].max() < 10.0
