@@ -8,6 +8,7 @@ noise the filter is told, and an IMU whose noise and bias walks have exactly the
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.stats import chi2
 
 from pdr_core.config import ErrorState, FilterConfig
@@ -39,8 +40,9 @@ class PhoneVelocity(BodyVelocityPseudo):
         return memory + 1
 
 
-def test_nees_is_consistent_on_simulated_walks():
-    cfg = FilterConfig(p0_rbi_rad2=(0, 0, 0), q_rbi_walk=(0, 0, 0), p0_pos_m2=(1e-4,) * 3)
+@pytest.mark.parametrize("acc_mode", ["linear", "raw"])
+def test_nees_is_consistent_on_simulated_walks(acc_mode):
+    cfg = FilterConfig(p0_rbi_rad2=(0, 0, 0), q_rbi_walk=(0, 0, 0), p0_pos_m2=(1e-4,) * 3, acc_mode=acc_mode)
     dens = {k: float(np.sqrt(getattr(cfg, k)[0])) for k in ("q_gyro", "q_acc", "q_bg_walk", "q_ba_walk")}
     rng = np.random.default_rng(7)
     seqs, truths = [], []
@@ -71,7 +73,8 @@ def test_nees_is_consistent_on_simulated_walks():
     nees_at = {}
     checks = {int(round(c * cfg.rate_hz)) for c in CHECKS_S}
     for k in range(n):
-        f.push(seqs[0].t_s[k], np.stack([s.gyro_rad_s[k] for s in seqs]), np.stack([s.acc_lin_m_s2[k] for s in seqs]), N_MEAS)
+        acc = np.stack([(s.acc_m_s2 if acc_mode == "raw" else s.acc_lin_m_s2)[k] for s in seqs])
+        f.push(seqs[0].t_s[k], np.stack([s.gyro_rad_s[k] for s in seqs]), acc, N_MEAS)
         if k in checks:
             e = local_error(truth(k), f.state)[:, keep]
             P = f.P[:, keep][:, :, keep]

@@ -14,7 +14,7 @@ from pdr_core.sim import SimConfig, simulate_walk
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("acc_mode", ["linear"])
+@pytest.mark.parametrize("acc_mode", ["linear", "raw"])
 def test_one_simulated_hour(acc_mode):
     seq, _ = simulate_walk(SimConfig(duration_s=3600.0, placement="pocket", n_turns=120, n_stops=30, seed=5))
     cfg = FilterConfig(acc_mode=acc_mode)
