@@ -274,16 +274,10 @@ def run_filter_fast(
     -------
     FilterOutput, the same fields and definitions as :func:`~pdr_core.filter_loop.run_filter`.
     """
-    from pdr_core.filter_loop import FilterOutput, _check_inputs, body_velocity
+    from pdr_core.filter_loop import FilterOutput, body_velocity, prepare_inputs
 
-    gyro = np.asarray(gyro_rad_s, dtype=float)
-    acc = np.asarray(acc_m_s2, dtype=float)
-    noise_diag = np.asarray(noise_diag, dtype=float)
-    P0 = np.asarray(P0, dtype=float)
+    gyro, acc, t, noise_diag, P0 = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg)
     B = state0.p_w.shape[0]
-    t = np.asarray(t_s, dtype=float)
-    t = np.broadcast_to(t, (B, t.shape[0])) if t.ndim == 1 else t
-    _check_inputs(gyro, acc, t, noise_diag, state0, P0, cfg)
     if noise_diag.shape[2] != 3:
         raise ValueError(f"noise_diag must be (B, N, 3) for the body-velocity pseudo-measurement, not {noise_diag.shape}")
     N = gyro.shape[1]

@@ -137,6 +137,18 @@ def _check_inputs(gyro, acc, t, noise_diag, state0, P0, cfg) -> None:
         )
 
 
+def prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0: State, P0, cfg: FilterConfig):
+    """The inputs of a run as float64 arrays, times broadcast to (B, N), checked: ``(gyro, acc, t, noise_diag, P0)``."""
+    gyro = np.asarray(gyro_rad_s, dtype=float)
+    acc = np.asarray(acc_m_s2, dtype=float)
+    noise_diag = np.asarray(noise_diag, dtype=float)
+    P0 = np.asarray(P0, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    t = np.broadcast_to(t, (state0.p_w.shape[0], t.shape[0])) if t.ndim == 1 else t
+    _check_inputs(gyro, acc, t, noise_diag, state0, P0, cfg)
+    return gyro, acc, t, noise_diag, P0
+
+
 def run_filter(
     gyro_rad_s: np.ndarray,
     acc_m_s2: np.ndarray,
@@ -171,14 +183,8 @@ def run_filter(
         v_fw0 = None if model is None else model.v_fw0_m_s
         return run_filter_fast(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s=v_fw0)
     model = BodyVelocityPseudo(cfg) if model is None else model
-    gyro = np.asarray(gyro_rad_s, dtype=float)
-    acc = np.asarray(acc_m_s2, dtype=float)
-    noise_diag = np.asarray(noise_diag, dtype=float)
-    P0 = np.asarray(P0, dtype=float)
+    gyro, acc, t, noise_diag, P0 = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg)
     B = state0.p_w.shape[0]
-    t = np.asarray(t_s, dtype=float)
-    t = np.broadcast_to(t, (B, t.shape[0])) if t.ndim == 1 else t
-    _check_inputs(gyro, acc, t, noise_diag, state0, P0, cfg)
     N = gyro.shape[1]
     dt = np.diff(t, axis=1)
     Q = cfg.Q
