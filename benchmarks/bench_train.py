@@ -54,7 +54,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--batches", type=int, nargs="+", default=[8, 32])
     a = ap.parse_args()
-    print(f"| batch | window | forward (us / recording-step) | forward+backward (us / recording-step) | peak RSS (MB) |")
+    print("| batch | window | forward (us / recording-step) | forward+backward (us / recording-step) | peak RSS (MB) |")
     print("|---:|---:|---:|---:|---:|")
     for B in a.batches:
         out = subprocess.run([sys.executable, "-c", CHILD, str(a.steps), str(B)], capture_output=True, text=True, check=True)

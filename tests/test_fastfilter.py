@@ -11,7 +11,7 @@ from pdr_core.fastfilter import run_filter_fast
 from pdr_core.filter_loop import FilterOutput, run_filter
 from pdr_core.iekf import State, make_state
 from pdr_core.init import initial_state
-from pdr_core.lie import so3_exp, so3_exp_left_jacobian
+from pdr_core.lie import so3_exp_left_jacobian
 from pdr_core.measurements import BodyVelocityPseudo
 from pdr_core.sim import SimConfig, simulate_walk
 

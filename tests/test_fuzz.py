@@ -3,7 +3,6 @@ random text tables and streams, random filter inputs never raise anything but th
 
 from __future__ import annotations
 
-import io
 
 import h5py
 import numpy as np
