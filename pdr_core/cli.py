@@ -268,13 +268,9 @@ def check_output_file(path: Path, force: bool) -> None:
         raise InputError(path, "is a folder; give a file name")
     if path.exists() and not force:
         raise InputError(path, "exists (use --force to overwrite)")
-    parent = path.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(path, f"cannot be created: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK):
-        raise InputError(path, f"cannot be created: {parent} is not writable")
+    from pdr_core.sequence import check_creatable
+
+    check_creatable(path)
 
 
 model_options = [

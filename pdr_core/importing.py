@@ -12,7 +12,7 @@ import numpy as np
 from pdr_core.errors import InputError
 from pdr_core.importers import get_importer
 from pdr_core.importers._sync import DEFAULT_RATE_HZ
-from pdr_core.sequence import Sequence, write_sequence
+from pdr_core.sequence import Sequence, check_creatable, write_sequence
 
 
 @dataclass
@@ -129,30 +129,19 @@ def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike
             raise InputError(out, f"is a file name but {src} holds {len(found)} recordings: give a folder")
         if out.is_dir():
             raise InputError(out, "is a folder; a .h5 output names a file")
-        _check_creatable(out.parent)
+        check_creatable(out)
         f, r, n = found[0]
         if out.exists() and out.resolve() in _input_files(r):
             raise InputError(out, "is an input file of the recording; give another output name")
         return [(f, r, n, out)], notices
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a folder")
-    _check_creatable(out)
+    check_creatable(out)
     names = [n for _, _, n in found]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise InputError(src, f"two recordings would get the same name: {sorted(dup)[0]}")
     return [(f, r, n, out / f"{n}.h5") for f, r, n in found], notices
-
-
-def _check_creatable(folder: Path) -> None:
-    """:class:`InputError` when ``folder`` cannot be created or written (an ancestor is a file, or read-only)."""
-    anc = folder
-    while not anc.exists() and anc != anc.parent:
-        anc = anc.parent
-    if not anc.is_dir():
-        raise InputError(folder, f"cannot be created: {anc} is a file, not a folder")
-    if not os.access(anc, os.W_OK):
-        raise InputError(folder, f"cannot be created or written: {anc} is not writable")
 
 
 def _input_files(rec: Path) -> set[Path]:

@@ -434,6 +434,19 @@ def atomic_output(path: "str | os.PathLike[str]"):
     return _cm()
 
 
+def check_creatable(path: "str | os.PathLike[str]") -> None:
+    """:class:`InputError` when ``path`` (a file or folder to be written) cannot be created: its nearest existing
+    ancestor is a file, or is not writable."""
+    path = Path(path)
+    anc = path if path.is_dir() else path.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise InputError(path, f"cannot be created: {anc} is a file, not a folder")
+    if not os.access(anc, os.W_OK):
+        raise InputError(path, f"cannot be created: {anc} is not writable")
+
+
 def _attr_store(v: Any) -> Any:
     if v is None:
         return ""
