@@ -58,3 +58,14 @@ def dev_import(raw_data_dir):
         tmp.rename(out)
         log.write_text(res.stdout + "\n--- stderr ---\n" + res.stderr)
     return out, log.read_text()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a test module: 18 x 18 products gain nothing from intra-op threads, and on a busy
+    2-core machine they spin and stall."""
+    torch = pytest.importorskip("torch")
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -26,13 +26,7 @@ START = 400  # the runs start 2 s into the walk, at a walking speed
 STEPS = 2200
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """18 x 18 products gain nothing from intra-op threads, and on a busy 2-core machine they spin and stall."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def T(x) -> torch.Tensor:

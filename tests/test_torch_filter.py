@@ -16,13 +16,7 @@ F64 = torch.float64
 START = 400
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """18 x 18 products gain nothing from intra-op threads, and on a busy 2-core machine they spin and stall."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def walk_inputs(n: int, B: int, acc_mode: str = "linear", dtype=F64):
