@@ -29,6 +29,8 @@ from pdr_core.lie import rot_to_quat
 from pdr_core.measurements import speed_window_samples
 
 E = ErrorState
+_VP = slice(E.V.start, E.P.stop)  # velocity and position, contiguous in the layout
+_BIAS = slice(E.BG.start, E.BA.stop)  # gyro and accelerometer biases, contiguous in the layout
 W = ProcessNoise
 
 # so(3) generators: hat(w) = (w @ _HAT).reshape(..., 3, 3) (constant, never written)
@@ -189,10 +191,10 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     w.X = X
     # 3. F^T = I + A^T dt: A[0:9, BG:BA+3] = -G9 (gyro, acc columns), A[P, V] = I, A[V, R] = skew(g)
     dt3 = dt_s[:, :, None]
-    np.multiply(w.G9t, -dt3, out=w.F9t[:, 9:15])
-    w.F9t[:, 3:6, 6:9] = _I3 * dt3
+    np.multiply(w.G9t, -dt3, out=w.F9t[:, _BIAS])
+    w.F9t[:, E.V, E.P] = _I3 * dt3
     if w.g_w is not None:
-        w.F9t[:, 0:3, 3:6] = w.skew_g_T * dt3
+        w.F9t[:, E.R, E.V] = w.skew_g_T * dt3
     # 4. P = F P F^T + G Q G^T dt; F differs from I in rows 0:9 only, G Q G^T dt is G9 Q6 G9^T dt plus the walks
     P = w.P
     M = w.F9t.mT @ P  # rows 0:9 of F P (rows 9:18 are those of P)
@@ -237,7 +239,7 @@ def _retract(w: _Work, dx: np.ndarray) -> None:
     Exp, J = _so3_exp_jacobian(dx[:, _ROT_IDX].reshape(B, 2, 3))  # xi_R, xi_c
     # (R, v, p) <- exp(xi_R) (R, v, p) + (0, J xi_v, J xi_p); R_bi <- R_bi exp(xi_c); both re-orthonormalised
     X = Exp[:, 0] @ w.X
-    X[:, :, 3:] += J @ np.ascontiguousarray(dx[:, 3:9].reshape(B, 2, 3).mT)
+    X[:, :, 3:] += J @ np.ascontiguousarray(dx[:, _VP].reshape(B, 2, 3).mT)
     rot = w.rot
     rot[:, 0] = X[:, :, :3]
     np.matmul(w.R_bi, Exp[:, 1], out=rot[:, 1])
@@ -245,7 +247,7 @@ def _retract(w: _Work, dx: np.ndarray) -> None:
     X[:, :, :3] = rot[:, 0]
     w.X = X
     w.R_bi = rot[:, 1]
-    w.bias += dx[:, 9:15]
+    w.bias += dx[:, _BIAS]
 
 
 def run_filter_fast(
