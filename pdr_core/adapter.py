@@ -26,7 +26,9 @@ CONTRACT_VERSION = 1
 INPUT_NAME = "imu"
 OUTPUT_NAME = "z"
 Z_MAX = 3.0
-MODEL_MODES = ("paper",)
+MODEL_MODES = ("paper", "velocity")
+# velocity mode (pdr_core.velocity): the input is a local-frame window, the output one velocity per window
+VELOCITY_CHANNELS = ("gyro_x_L", "gyro_y_L", "gyro_z_L", "acc_x_L", "acc_y_L", "acc_z_L")
 # metadata keys every model carries, and how each is parsed
 REQUIRED_METADATA = {
     "pdr_contract_version": int,
@@ -39,6 +41,7 @@ REQUIRED_METADATA = {
     "normalisation": json.loads,
     "output": str,
 }
+VELOCITY_METADATA = {"window_samples": int, "update_every": int}
 DEFAULT_CHUNK = 200_000  # samples per onnxruntime call for long recordings
 
 
@@ -52,21 +55,31 @@ class ModelContract:
     receptive_field: int
     normalisation: dict[str, Any]
     metadata: dict[str, str]
+    window_samples: int = 0  # velocity mode: samples per window
+    update_every: int = 0  # velocity mode: samples between updates
 
 
 def contract_metadata(mode: str, rate_hz: float, acc_input: str, receptive_field: int, mean: np.ndarray, std: np.ndarray, extra: dict[str, Any] | None = None) -> dict[str, str]:
-    """The metadata dictionary a model must carry (used by export; values are strings)."""
+    """The metadata dictionary a model must carry (used by export; values are strings). A velocity model's
+    ``extra`` must hold ``window_samples`` and ``update_every``."""
     md = {
         "pdr_contract_version": str(CONTRACT_VERSION),
         "mode": mode,
         "rate_hz": repr(float(rate_hz)),
-        "channels": json.dumps(list(IMU_CHANNELS)),
+        "channels": json.dumps(list(VELOCITY_CHANNELS if mode == "velocity" else IMU_CHANNELS)),
         "units": json.dumps(list(IMU_UNITS)),
         "acc_input": acc_input,
         "receptive_field": str(int(receptive_field)),
         "normalisation": json.dumps({"mean": [float(x) for x in mean], "std": [float(x) for x in std], "inside_model": True}),
         "output": f"z in [-{Z_MAX:g}, {Z_MAX:g}] per pseudo-measurement axis (forward, lateral, up); N = N0 * 10**z",
     }
+    if mode == "velocity":
+        from pdr_core import velocity as V
+
+        md["output"] = (
+            f"{V.OUTPUT_NAME} (batch, 5) per window of {V.INPUT_NAME} (batch, 6, window_samples) in the local frame L: "
+            f"v_x, v_y (m/s), var_x, var_y ((m/s)^2, in [{V.VAR_MIN_M2_S2:g}, {V.VAR_MAX_M2_S2:g}]), z_up in [-{V.Z_UP_MAX:g}, {V.Z_UP_MAX:g}]"
+        )
     for k, v in (extra or {}).items():
         md[k] = v if isinstance(v, str) else json.dumps(v)
     return md
@@ -86,8 +99,21 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
         raise InputError(path, f"model contract version {vals['pdr_contract_version']} is not supported (this version reads {CONTRACT_VERSION})")
     if vals["mode"] not in MODEL_MODES:
         raise InputError(path, f"model mode {vals['mode']!r} is not supported (known: {', '.join(MODEL_MODES)})")
-    if list(vals["channels"]) != list(IMU_CHANNELS):
-        raise InputError(path, f"model expects channels {vals['channels']}, this version feeds {list(IMU_CHANNELS)}")
+    channels = VELOCITY_CHANNELS if vals["mode"] == "velocity" else IMU_CHANNELS
+    if list(vals["channels"]) != list(channels):
+        raise InputError(path, f"model expects channels {vals['channels']}, this version feeds {list(channels)}")
+    if vals["mode"] == "velocity":
+        for key, conv in VELOCITY_METADATA.items():
+            if key not in md:
+                raise InputError(path, f"velocity model metadata lacks '{key}'")
+            try:
+                vals[key] = conv(md[key])
+            except (ValueError, TypeError):
+                raise InputError(path, f"model metadata '{key}' is malformed: {md[key]!r}") from None
+            if not (1 <= vals[key] <= 100_000):
+                raise InputError(path, f"model metadata '{key}' = {vals[key]} is not plausible")
+        if vals["acc_input"] != "raw":
+            raise InputError(path, "a velocity model must take the accelerometer with gravity (acc_input 'raw')")
     if list(vals["units"]) != list(IMU_UNITS):
         raise InputError(path, f"model expects units {vals['units']}, this version feeds {list(IMU_UNITS)}")
     if vals["acc_input"] not in ("linear", "raw"):
@@ -96,13 +122,17 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
         raise InputError(path, f"model receptive field {vals['receptive_field']} is not plausible")
     if not (np.isfinite(vals["rate_hz"]) and vals["rate_hz"] > 0):
         raise InputError(path, f"model rate {vals['rate_hz']} Hz is not plausible")
-    return ModelContract(vals["mode"], vals["rate_hz"], vals["acc_input"], vals["receptive_field"], vals["normalisation"], dict(md))
+    return ModelContract(
+        vals["mode"], vals["rate_hz"], vals["acc_input"], vals["receptive_field"], vals["normalisation"], dict(md),
+        vals.get("window_samples", 0), vals.get("update_every", 0),
+    )
 
 
 class ConstantAdapter:
-    """N = N0 at every sample (``--no-model``)."""
+    """N = N0 at every sample (``--no-model``; paper mode)."""
 
     name = "constant"
+    mode = "paper"
     contract: ModelContract | None = None
 
     def noise_diag(self, gyro_rad_s: np.ndarray, acc_lin_m_s2: np.ndarray, acc_m_s2: np.ndarray | None, cfg: FilterConfig, rate_hz: float | None = None) -> np.ndarray:
@@ -136,15 +166,21 @@ class OnnxAdapter:
             raise InputError(self.path, f"not a loadable ONNX model ({first[:200]})") from None
         md = self.session.get_modelmeta().custom_metadata_map
         self.contract = parse_contract(md, self.path)
+        self.mode = self.contract.mode
+        if self.mode == "velocity":
+            from pdr_core.velocity import INPUT_NAME as in_name, OUTPUT_NAME as out_name
+        else:
+            in_name, out_name = INPUT_NAME, OUTPUT_NAME
+        self._in, self._out = in_name, out_name
         ins = self.session.get_inputs()
         outs = self.session.get_outputs()
-        if len(ins) != 1 or ins[0].name != INPUT_NAME:
-            raise InputError(self.path, f"model must have one input named '{INPUT_NAME}', found {[i.name for i in ins]}")
+        if len(ins) != 1 or ins[0].name != in_name:
+            raise InputError(self.path, f"model must have one input named '{in_name}', found {[i.name for i in ins]}")
         shape = ins[0].shape
         if len(shape) != 3 or (isinstance(shape[1], int) and shape[1] != len(IMU_CHANNELS)):
             raise InputError(self.path, f"model input must have shape (batch, {len(IMU_CHANNELS)}, time), found {shape}")
-        if OUTPUT_NAME not in [o.name for o in outs]:
-            raise InputError(self.path, f"model has no output named '{OUTPUT_NAME}' (found {[o.name for o in outs]})")
+        if out_name not in [o.name for o in outs]:
+            raise InputError(self.path, f"model has no output named '{out_name}' (found {[o.name for o in outs]})")
         self.chunk = int(chunk)
         self.name = self.path.name
 
@@ -152,8 +188,37 @@ class OnnxAdapter:
         return {"adapter": "onnx", "model_path": str(self.path), **{f"model_{k}": v for k, v in self.contract.metadata.items()}}
 
     def _run(self, x: np.ndarray) -> np.ndarray:
-        z = self.session.run([OUTPUT_NAME], {INPUT_NAME: x.astype(np.float32, copy=False)})[0]
+        z = self.session.run([self._out], {self._in: x.astype(np.float32, copy=False)})[0]
         return np.asarray(z, dtype=np.float64)
+
+    def _check_rate(self, rate_hz: float | None) -> None:
+        if rate_hz is not None and abs(rate_hz - self.contract.rate_hz) > 1e-6 * self.contract.rate_hz:
+            raise InputError(self.path, f"model was trained at {self.contract.rate_hz:g} Hz but the recording is at {rate_hz:g} Hz (re-import it with --rate {self.contract.rate_hz:g})")
+
+    def velocity_measurements(self, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, gravity_i: np.ndarray, cfg: FilterConfig, rate_hz: float | None = None):
+        """Velocity mode: the measurements of one recording, ``(ends (E,), y_l (E, 3), noise (E, 3), R_il (E, 3, 3))``.
+
+        gyro_rad_s, acc_m_s2 (accelerometer with gravity), gravity_i (the phone's gravity estimate in IMU
+        axes): (N, 3). ``y_l = [v_x, v_y, 0]`` in the local frame; noise = the model's variances and
+        ``N0_up 10**z_up``.
+        """
+        from pdr_core import velocity as V
+
+        if self.mode != "velocity":
+            raise InputError(self.path, f"is a {self.mode!r} model, not a velocity model")
+        self._check_rate(rate_hz)
+        c = self.contract
+        ends, imu, R_il = V.recording_windows(gyro_rad_s, acc_m_s2, c.rate_hz, c.window_samples, c.update_every, gravity_i=gravity_i)
+        out = np.concatenate([self._run(imu[k : k + V.ONNX_BATCH]) for k in range(0, len(imu), V.ONNX_BATCH)]) if len(imu) else np.zeros((0, 5))
+        if out.shape != (len(ends), 5):
+            raise InputError(self.path, f"model output has shape {out.shape}, expected {(len(ends), 5)}")
+        if not np.all(np.isfinite(out)):
+            raise InputError(self.path, "model produced non-finite outputs")
+        y = np.zeros((len(ends), 3))
+        y[:, :2] = out[:, :2]
+        var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * cfg.velocity_noise_scale
+        noise = V.velocity_noise(var, np.clip(out[:, 4], -V.Z_UP_MAX, V.Z_UP_MAX), float(cfg.N0[2]))
+        return ends, y, noise, R_il
 
     def z(self, imu_b6t: np.ndarray) -> np.ndarray:
         """Raw model output (B, T, 3) for IMU (B, 6, T), in chunks with receptive-field context."""
@@ -175,9 +240,10 @@ class OnnxAdapter:
         return z
 
     def noise_diag(self, gyro_rad_s: np.ndarray, acc_lin_m_s2: np.ndarray, acc_m_s2: np.ndarray | None, cfg: FilterConfig, rate_hz: float | None = None) -> np.ndarray:
-        """(B, N, 3) variances ``N0 * 10**z`` for IMU arrays (B, N, 3)."""
-        if rate_hz is not None and abs(rate_hz - self.contract.rate_hz) > 1e-6 * self.contract.rate_hz:
-            raise InputError(self.path, f"model was trained at {self.contract.rate_hz:g} Hz but the recording is at {rate_hz:g} Hz (re-import it with --rate {self.contract.rate_hz:g})")
+        """(B, N, 3) variances ``N0 * 10**z`` for IMU arrays (B, N, 3) (paper mode)."""
+        if self.mode != "paper":
+            raise InputError(self.path, f"is a {self.mode!r} model: it gives measurements, not noise scalings")
+        self._check_rate(rate_hz)
         if self.contract.acc_input == "raw":
             if acc_m_s2 is None:
                 raise InputError(self.path, "model needs the accelerometer with gravity (/imu/acc), which the recording lacks")

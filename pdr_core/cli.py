@@ -118,13 +118,16 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
 # --- shared options -------------------------------------------------------------------------------------
 
 REPO_MODELS = Path(__file__).resolve().parents[1] / "models"
-DEFAULT_MODEL_NAMES = ("paper.onnx",)
+# the shipped models, the default first; per filter mode
+DEFAULT_MODEL_NAMES = ("velocity.onnx", "paper.onnx")
+MODE_MODEL_NAMES = {"velocity": "velocity.onnx", "paper": "paper.onnx"}
 
 
-def default_model() -> Path | None:
-    """The shipped default model (``models/`` beside the package, or ``$PDR_MODEL_DIR``), if present."""
+def default_model(mode: str | None = None) -> Path | None:
+    """The shipped model (``models/`` beside the package, or ``$PDR_MODEL_DIR``) of a filter mode, or the
+    default one for ``mode`` None, if present."""
     root = Path(os.environ.get("PDR_MODEL_DIR", REPO_MODELS))
-    for n in DEFAULT_MODEL_NAMES:
+    for n in (MODE_MODEL_NAMES[mode],) if mode else DEFAULT_MODEL_NAMES:
         if (root / n).is_file():
             return root / n
     return None
@@ -145,29 +148,43 @@ def read_config(reader, config: Path):
         raise InputError(config, "not valid TOML (not UTF-8 text)") from None
 
 
-def load_config(config: Path | None, acc_mode: str | None):
-    from pdr_core.config import FilterConfig
+def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper"):
+    """The filter configuration: the defaults of the filter ``mode`` (:func:`pdr_core.config.mode_defaults`),
+    then the keys of the ``config`` file, then ``acc_mode``."""
+    from pdr_core.config import FilterConfig, dataclass_from_dict, mode_defaults, toml_section
 
-    cfg = read_config(FilterConfig.from_toml, config) if config is not None else FilterConfig()
+    base = mode_defaults(mode).to_dict()
+    if config is not None:
+        cfg = read_config(lambda p: dataclass_from_dict(FilterConfig, {**base, **toml_section(p, "filter")}, p), config)
+    else:
+        cfg = FilterConfig.from_dict(base)
     if acc_mode is not None:
         cfg = cfg.replace(acc_mode=acc_mode)
     return cfg
 
 
-def pick_adapter(model: Path | None, no_model: bool, quiet: bool):
+def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | None = None):
+    """The adapter of ``--model`` / ``--no-model`` / the shipped default, checked against ``--mode``."""
     from pdr_core.adapter import load_adapter
 
     if model is not None and no_model:
         raise InputError(None, "--model and --no-model exclude each other")
     if no_model:
+        if mode == "velocity":
+            raise InputError(None, "--mode velocity needs a velocity model; --no-model runs the paper mode")
         return load_adapter(None)
     if model is None:
-        model = default_model()
+        model = default_model(mode)
         if model is None:
+            if mode == "velocity":
+                raise InputError(None, "--mode velocity: no shipped velocity model found (give --model)")
             if not quiet:
                 click.echo("notice: no shipped model found; running with the constant adapter (N = N0)", err=True)
             return load_adapter(None)
-    return load_adapter(model)
+    adapter = load_adapter(model)
+    if mode is not None and adapter.mode != mode:
+        raise InputError(model, f"is a {adapter.mode} model but --mode {mode} was asked for")
+    return adapter
 
 
 def read_inputs(files: list[Path], prog: str, quiet: bool = False) -> tuple[list, list[str]]:
@@ -216,7 +233,13 @@ def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
     k = min(len(seq), 256)
     acc = None if seq.acc_m_s2 is None else seq.acc_m_s2[None, :k]
     try:
-        adapter.noise_diag(seq.gyro_rad_s[None, :k], seq.acc_lin_m_s2[None, :k], acc, cfg, rate_hz=seq.rate_hz)
+        if adapter.mode == "velocity":
+            if seq.acc_m_s2 is None:
+                raise InputError(None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
+            k = min(len(seq), 1024)
+            adapter.velocity_measurements(seq.gyro_rad_s[:k], seq.acc_m_s2[:k], (seq.acc_m_s2 - seq.acc_lin_m_s2)[:k], cfg, rate_hz=seq.rate_hz)
+        else:
+            adapter.noise_diag(seq.gyro_rad_s[None, :k], seq.acc_lin_m_s2[None, :k], acc, cfg, rate_hz=seq.rate_hz)
     except InputError:
         raise
     except Exception as e:  # noqa: BLE001 - onnxruntime's own error types: the model cannot run this input
@@ -275,7 +298,8 @@ def check_output_file(path: Path, force: bool) -> None:
 
 model_options = [
     click.option("--model", type=click.Path(path_type=Path), default=None, help="Noise-adapter ONNX model (default: the shipped model)."),
-    click.option("--no-model", is_flag=True, help="Constant noise N = N0 (no model)."),
+    click.option("--no-model", is_flag=True, help="Constant noise N = N0 (no model; paper mode)."),
+    click.option("--mode", type=click.Choice(["paper", "velocity"]), default=None, help="Filter mode: the paper's pseudo-measurements (paper) or the learned velocity measurement (velocity). Default: the model's; picks the shipped model of that mode when --model is not given."),
     click.option("--config", type=click.Path(path_type=Path), default=None, help="Filter configuration (TOML; keys of FilterConfig)."),
     click.option("--acc-mode", type=click.Choice(["linear", "raw"]), default=None, help="Acceleration input: gravity-free (linear, the paper) or with gravity (raw). Overrides the configuration."),
 ]
@@ -303,7 +327,7 @@ def with_options(options):
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
 @guarded("pdr-run")
-def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_mode, force, quiet) -> None:
+def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, force, quiet) -> None:
     """Track the walker in each INPUT (sequence files, or folders of them).
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
@@ -311,8 +335,8 @@ def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_
     from pdr_core.results import write_plot, write_result, write_tum
     from pdr_core.run import DEFAULT_BATCH, run_sequences
 
-    cfg = load_config(config, acc_mode)
-    adapter = pick_adapter(model, no_model, quiet)
+    adapter = pick_adapter(model, no_model, quiet, mode)
+    cfg = load_config(config, acc_mode, adapter.mode)
     files = expand_inputs(inputs)
     check_output_dir(out_dir)
     failures = 0
@@ -392,14 +416,14 @@ def run_cmd(inputs, model, no_model, config, acc_mode, out_dir, tum, plot, init_
 @click.option("--force", is_flag=True, help="Overwrite an existing report file.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors and the report.")
 @guarded("pdr-eval")
-def eval_cmd(inputs, model, no_model, config, acc_mode, fmt, output, force, quiet) -> None:
+def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, quiet) -> None:
     """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
     with a reference; print a table per recording and the averages per dataset."""
     from pdr_core.evaluation import evaluate_sequences, format_report
     from pdr_core.sequence import atomic_output
 
-    cfg = load_config(config, acc_mode)
-    adapter = pick_adapter(model, no_model, quiet)
+    adapter = pick_adapter(model, no_model, quiet, mode)
+    cfg = load_config(config, acc_mode, adapter.mode)
     files = expand_inputs(inputs)
     if output is not None:
         check_output_file(output, force)

@@ -88,6 +88,8 @@ class FilterConfig:
     # acceleration input: "linear" (gravity-free, g = 0) or "raw" (with gravity, g in the propagation)
     acc_mode: str = "linear"
     gravity_m_s2: float = 9.81
+    # velocity mode: factor on the network's velocity variances (overlapping windows give correlated errors)
+    velocity_noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -95,7 +97,7 @@ class FilterConfig:
                 object.__setattr__(self, f.name, _triple(getattr(self, f.name), f.name))
         if self.acc_mode not in ACC_MODES:
             raise ValueError(f"acc_mode must be one of {ACC_MODES}, not {self.acc_mode!r}")
-        for name in ("speed_window_s", "speed_cap_m_s", "rate_hz", "gravity_m_s2"):
+        for name in ("speed_window_s", "speed_cap_m_s", "rate_hz", "gravity_m_s2", "velocity_noise_scale"):
             v = float(getattr(self, name))
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive number")
@@ -145,6 +147,21 @@ class FilterConfig:
         """Load from a TOML file: its ``[filter]`` table, or its top level when there is no such table
         (keys = field names; missing keys keep the defaults)."""
         return dataclass_from_dict(cls, toml_section(path, "filter"), path)
+
+
+# the defaults of the velocity mode where they differ from the paper's (docs/velocity.md): the raw acceleration
+# mode, so that the filter estimates its tilt from gravity, and an initial gyro-bias uncertainty that covers
+# uncalibrated phone gyros (several degrees per second), which the paper's 1e-6 (0.06 deg/s) does not
+VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "p0_bg_rad2_s2": (1e-3, 1e-3, 1e-3)}
+
+
+def mode_defaults(mode: str) -> FilterConfig:
+    """The default configuration of a filter mode: ``paper`` (the paper's constants) or ``velocity``."""
+    if mode == "velocity":
+        return FilterConfig(**VELOCITY_MODE_DEFAULTS)
+    if mode == "paper":
+        return FilterConfig()
+    raise ValueError(f"unknown filter mode {mode!r} (paper, velocity)")
 
 
 def toml_section(path: "str | os.PathLike[str]", section: str) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""The filter loop of :func:`pdr_core.filter_loop.run_filter` for the body-velocity pseudo-measurement, fast.
+"""The filter loop of :func:`pdr_core.filter_loop.run_filter` for the body-velocity pseudo-measurement and the
+learned velocity measurement, fast.
 
 Same recursions, same outputs (to rounding error) as the per-step reference (``run_filter(..., fast=False)``,
 built from :mod:`pdr_core.iekf` and :mod:`pdr_core.measurements`), computed with the structure of the
@@ -11,7 +12,7 @@ matrices instead of dense products (equations of ``docs/method.md``):
   minus those of G in its gyro and accelerometer columns: ``G9 = [[R, 0], [skew(v) R, R], [skew(p) R, 0]]``
   (9 x 6). So ``F P F^T`` is two products with the 9 x 18 top rows of F, and ``G Q G^T dt`` is
   ``G9 Q6 G9^T dt`` on the top-left 9 x 9 block plus the random-walk variances on the diagonal;
-- H has only the V and RBI blocks (3 x 6), so ``P H^T`` and ``S`` are products of column slices; S (3 x 3)
+- H has only the V and RBI blocks (3 x 6; RBI zero for the velocity measurement), so ``P H^T`` and ``S`` are products of column slices; S (3 x 3)
   is inverted by its adjugate; the Joseph form reduces to ``P - K (P H^T)^T`` for the optimal gain;
 - the forward-speed measurement reads the recorded positions a window back (no ring buffer);
 - all B recordings advance in lockstep; work arrays are allocated once and updated in place.
@@ -207,25 +208,25 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     w.walk_diag += w.q_walk * dt_s
 
 
-def _update(w: _Work, y0: np.ndarray, noise_diag: np.ndarray) -> None:
-    """Update with ``y = [y0, 0, 0]`` (y0 (B,) forward speed) and variances ``noise_diag`` (B, 3), in place.
+def _update(w: _Work, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | None = None) -> None:
+    """Update with the measured ``y`` (B, 3) and variances ``noise_diag`` (B, 3), in place.
 
-    method.md, "Pseudo-measurements": ``h = (R R_bi)^T v``, ``H[V] = (R R_bi)^T``, ``H[RBI] = skew(h)``.
+    Paper (``R_il`` None; method.md, "Pseudo-measurements"): ``h = (R R_bi)^T v``, ``H[V] = (R R_bi)^T``,
+    ``H[RBI] = skew(h)``. Velocity mode (:mod:`pdr_core.velocity`): ``h = (R R_il)^T v`` with the known
+    ``R_il`` (B, 3, 3), ``H[V] = (R R_il)^T``, ``H[RBI] = 0``.
     """
-    B = y0.shape[0]
+    B = y.shape[0]
     P = w.P
     # 1. prediction and Jacobian
-    R_wb = w.X[:, :, :3] @ w.R_bi
+    R_wb = w.X[:, :, :3] @ (w.R_bi if R_il is None else R_il)
     h = (R_wb.mT @ w.X[:, :, 3:4])[:, :, 0]
     w.H6[:, :, :3] = R_wb.mT
-    w.H6[:, :, 3:] = (h @ _HAT).reshape(B, 3, 3)
+    w.H6[:, :, 3:] = 0.0 if R_il is not None else (h @ _HAT).reshape(B, 3, 3)
     # 2. S = H P H^T + N = L L^T; with HP = H P = (P H^T)^T and Wt = L^-1 HP: K = Wt^T L^-1, K S K^T = Wt^T Wt
     HP = w.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
     L_inv = _cholesky_inverse(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
     Wt = L_inv @ HP
-    innovation = -h
-    innovation[:, 0] += y0
-    z = L_inv @ innovation[:, :, None]
+    z = L_inv @ (y - h)[:, :, None]
     dx = (z.mT @ Wt)[:, 0]  # K (y - h)
     # 3. covariance: Joseph form with the optimal gain, (I-KH) P (I-KH)^T + K N K^T = P - K S K^T = P - Wt^T Wt
     # (a product of two buffers: NumPy's special case for A^T A with one buffer is slow for small matrices)
@@ -259,8 +260,10 @@ def run_filter_fast(
     P0: np.ndarray,
     cfg: FilterConfig,
     v_fw0_m_s: np.ndarray | None = None,
+    velocity=None,
 ):
-    """:func:`pdr_core.filter_loop.run_filter` with the body-velocity pseudo-measurement, fast.
+    """:func:`pdr_core.filter_loop.run_filter` with the body-velocity pseudo-measurement, or with the learned
+    velocity measurement (``velocity``), fast.
 
     Parameters
     ----------
@@ -271,6 +274,8 @@ def run_filter_fast(
     state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.
     cfg : FilterConfig.
     v_fw0_m_s : (B,) forward speed used during the first window, m/s; default the horizontal speed of ``state0``.
+    velocity : a :class:`pdr_core.velocity.LearnedVelocity`: update only at its samples ``ends``, with its
+        measured values and rotations and the variances ``noise_diag`` there (velocity mode).
 
     Returns
     -------
@@ -307,17 +312,38 @@ def run_filter_fast(
         R_bi_out[n], bias_out[n], P_diag[n] = w.R_bi, w.bias, w.P_diag
 
     record(0)
-    for n in range(1, N):
-        _propagate(w, gyro_T[n - 1], acc_T[n - 1], dt_T[n - 1])
-        # measured forward speed: horizontal distance to the recorded position a window back, over the window
-        if n >= K_win:
-            d = w.X[:, :2, 4] - p_out[n - K_win, :, :2]
-            y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[n - K_win], cfg.speed_cap_m_s)
-        else:
-            y0 = y0_initial
-        _update(w, y0, noise_T[n])
-        y0_out[n] = y0
-        record(n)
+    if velocity is not None:
+        y_meas = np.full((N, B, 3), np.nan)
+        y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
+        R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
+        ends = velocity.ends.tolist()
+        e, next_end = 0, (ends[0] if ends else N)
+        for n in range(1, N):
+            _propagate(w, gyro_T[n - 1], acc_T[n - 1], dt_T[n - 1])
+            if n == next_end:
+                _update(w, y_T[e], noise_T[n], R_il_T[e])
+                y_meas[n] = y_T[e]
+                e += 1
+                next_end = ends[e] if e < len(ends) else N
+            record(n)
+        y_meas = np.ascontiguousarray(np.moveaxis(y_meas, 0, 1))
+    else:
+        y = np.zeros((B, 3))
+        for n in range(1, N):
+            _propagate(w, gyro_T[n - 1], acc_T[n - 1], dt_T[n - 1])
+            # measured forward speed: horizontal distance to the recorded position a window back, over the window
+            if n >= K_win:
+                d = w.X[:, :2, 4] - p_out[n - K_win, :, :2]
+                y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[n - K_win], cfg.speed_cap_m_s)
+            else:
+                y0 = y0_initial
+            y[:, 0] = y0
+            _update(w, y, noise_T[n])
+            y0_out[n] = y0
+            record(n)
+        y_meas = np.full((B, N, 3), np.nan)
+        y_meas[:, 1:, 0] = y0_out[1:].T
+        y_meas[:, 1:, 1:] = 0.0
 
     # 4. outputs in the layout of run_filter, (B, N, ...); derived quantities in chunks of samples
     def batch_major(x: np.ndarray) -> np.ndarray:
@@ -332,9 +358,6 @@ def run_filter_fast(
         q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
         v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
     del R_out, R_bi_out
-    y_meas = np.full((B, N, 3), np.nan)
-    y_meas[:, 1:, 0] = y0_out[1:].T
-    y_meas[:, 1:, 1:] = 0.0
     increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * np.diff(t, axis=1)[..., None]], axis=1)
     bias = batch_major(bias_out)
     state = State(

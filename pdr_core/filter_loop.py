@@ -19,6 +19,7 @@ from pdr_core.config import FilterConfig
 from pdr_core.iekf import State, UpdateInfo, propagate, propagate_cov, update
 from pdr_core.lie import rot_to_quat
 from pdr_core.measurements import BodyVelocityPseudo, MeasurementModel, speed_window_samples
+from pdr_core.velocity import LearnedVelocity
 
 # allowed relative difference between the recording's median sample interval and 1 / cfg.rate_hz
 RATE_RTOL = 0.01
@@ -88,8 +89,9 @@ def filter_step(
     Q: np.ndarray,
     cfg: FilterConfig,
     model: MeasurementModel,
-) -> tuple[State, np.ndarray, Any, np.ndarray, UpdateInfo]:
-    """One step: propagate with the previous sample's inputs over ``dt_s``, then update at time ``t_s``.
+) -> tuple[State, np.ndarray, Any, np.ndarray, UpdateInfo | None]:
+    """One step: propagate with the previous sample's inputs over ``dt_s``, then update at time ``t_s``
+    (unless the model's ``measure`` returns None: no update at this step).
 
     gyro_rad_s, acc_m_s2 (B, 3) of sample n-1; dt_s, t_s (B,); noise_diag (B, m) variances of sample n;
     Q (15, 15) = ``cfg.Q``. Returns the updated state, P, model memory, the measured value y and the
@@ -98,8 +100,12 @@ def filter_step(
     state, F, G = propagate(state, gyro_rad_s, acc_m_s2, dt_s, cfg)  # 1. state propagation
     P = propagate_cov(P, F, G, Q, dt_s)  # 2. covariance propagation
     y = model.measure(state, memory, t_s)  # 3. measured value (from the propagated state)
-    h, H = model.predict(state)  # 4. prediction and Jacobian
-    state, P, info = update(state, P, y, h, H, noise_diag)  # 5. update
+    info = None
+    if y is None:  # this model does not update at this step: y and the returned info are NaN / None
+        y = np.full((state.p_w.shape[0], model.dim), np.nan)
+    else:
+        h, H = model.predict(state, memory)  # 4. prediction and Jacobian
+        state, P, info = update(state, P, y, h, H, noise_diag)  # 5. update
     memory = model.remember(state, memory, t_s)  # 6. model memory after the update
     return state, P, memory, y, info
 
@@ -169,17 +175,20 @@ def run_filter(
     t_s : (N,) or (B, N) sample times, s, strictly increasing, at about ``cfg.rate_hz``.
     noise_diag : (B, N, m) measurement variances per sample (``cfg.N0`` everywhere for the constant adapter).
     state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.
-    cfg : FilterConfig.  model : measurement model, default :class:`BodyVelocityPseudo`.
-    fast : with the default model, run :func:`pdr_core.fastfilter.run_filter_fast` (the same numbers to
+    cfg : FilterConfig.  model : measurement model, default :class:`BodyVelocityPseudo` (the paper);
+        :class:`pdr_core.velocity.LearnedVelocity` for the velocity mode.
+    fast : with either of those models, run :func:`pdr_core.fastfilter.run_filter_fast` (the same numbers to
         rounding error); False runs the per-step reference implementation below.
 
     Returns
     -------
     FilterOutput, per sample n = 0..N-1 the state after the update of step n.
     """
-    if fast and (model is None or type(model) is BodyVelocityPseudo):
+    if fast and (model is None or type(model) in (BodyVelocityPseudo, LearnedVelocity)):
         from pdr_core.fastfilter import run_filter_fast
 
+        if type(model) is LearnedVelocity:
+            return run_filter_fast(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, velocity=model)
         v_fw0 = None if model is None else model.v_fw0_m_s
         return run_filter_fast(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s=v_fw0)
     model = BodyVelocityPseudo(cfg) if model is None else model

@@ -25,17 +25,17 @@ class MeasurementModel(Protocol):
     """Interface of a measurement model used by :func:`pdr_core.filter_loop.filter_step`.
 
     At each step the loop calls ``measure`` (the measured value, from the propagated state and the
-    memory), ``predict`` (``h`` and ``H`` at the propagated state), the update, then ``remember``
-    with the updated state. ``init_memory`` gives the memory for the initial state (sample 0).
+    memory; None: no update at this step), ``predict`` (``h`` and ``H`` at the propagated state), the
+    update, then ``remember`` with the updated state. ``init_memory`` gives the memory for the initial state (sample 0).
     """
 
     dim: int
 
     def init_memory(self, state0: State, t0_s: np.ndarray) -> Any: ...
 
-    def measure(self, state: State, memory: Any, t_s: np.ndarray) -> np.ndarray: ...
+    def measure(self, state: State, memory: Any, t_s: np.ndarray) -> np.ndarray | None: ...
 
-    def predict(self, state: State) -> tuple[np.ndarray, np.ndarray]: ...
+    def predict(self, state: State, memory: Any = None) -> tuple[np.ndarray, np.ndarray]: ...
 
     def remember(self, state: State, memory: Any, t_s: np.ndarray) -> Any: ...
 
@@ -125,8 +125,8 @@ class BodyVelocityPseudo:
         """H (B, 3, 18)."""
         return self.predict(state)[1]
 
-    def predict(self, state: State) -> tuple[np.ndarray, np.ndarray]:
-        """``h`` (B, 3) and ``H`` (B, 3, 18) from one evaluation of ``(R_wi R_bi)^T``."""
+    def predict(self, state: State, memory: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """``h`` (B, 3) and ``H`` (B, 3, 18) from one evaluation of ``(R_wi R_bi)^T`` (no memory needed)."""
         R_bw = (state.R_wi @ state.R_bi).mT
         h = (R_bw @ state.v_w[:, :, None])[:, :, 0]
         H = np.zeros(h.shape[:1] + (self.dim, STATE_DIM))

@@ -1,7 +1,7 @@
 """Library entry point of ``pdr-run``: sequences in, trajectories (and metrics) out.
 
-``run_sequences`` computes the adapter's noise for each whole recording in one call, then runs the filter over
-recordings of equal rate in lockstep (a leading batch axis; shorter ones are padded with still samples whose
+``run_sequences`` computes the adapter's noise for each whole recording in one call (paper mode) or the velocity
+model's measurements (velocity mode), then runs the filter over recordings of equal rate in lockstep (a leading batch axis; shorter ones are padded with still samples whose
 outputs are dropped).
 """
 
@@ -20,6 +20,7 @@ from pdr_core.iekf import make_state
 from pdr_core.init import InitialState, initial_state
 from pdr_core.measurements import BodyVelocityPseudo
 from pdr_core.sequence import Sequence
+from pdr_core.velocity import LearnedVelocity, dense_noise
 
 DEFAULT_BATCH = 64
 
@@ -63,8 +64,12 @@ def _pad(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
     return np.concatenate([a, pad], axis=0)
 
 
-def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.ndarray], cfg: FilterConfig) -> list[dict[str, np.ndarray]]:
-    """Run the filter over several recordings in lockstep; per-recording estimate dictionaries."""
+def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.ndarray] | None, cfg: FilterConfig, adapter=None) -> list[dict[str, np.ndarray]]:
+    """Run the filter over several recordings in lockstep; per-recording estimate dictionaries.
+
+    Paper mode: ``noises`` (per recording (N, 3)) are the measurement variances. Velocity mode (``adapter`` a
+    velocity model, ``noises`` None): the adapter's velocity measurements on the padded recordings.
+    """
     lens = [len(s) - i.index for s, i in zip(seqs, inits)]
     n = max(lens)
     dt = 1.0 / cfg.rate_hz
@@ -77,7 +82,11 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     acc = np.stack(accs)
     # the recording's own clock, extended uniformly over the padding
     t = np.stack([np.concatenate([s.t_s[i.index :], s.t_s[-1] + dt * np.arange(1, n - L + 1)]) for s, i, L in zip(seqs, inits, lens)])
-    noise = np.stack([_pad(nz[i.index :], n, cfg.N0) for nz, i in zip(noises, inits)])
+    velocity = getattr(adapter, "mode", "paper") == "velocity"
+    if velocity:
+        model, noise = _velocity_model(seqs, inits, gyro, n, cfg, adapter)
+    else:
+        noise = np.stack([_pad(nz[i.index :], n, cfg.N0) for nz, i in zip(noises, inits)])
     state0 = make_state(
         R_wi=np.stack([i.R_wi for i in inits]),
         v_w=np.stack([i.v_w for i in inits]),
@@ -85,8 +94,9 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
         R_bi=np.stack([i.R_bi for i in inits]),
     )
     P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
-    speed0 = np.array([i.speed0_m_s for i in inits])
-    out = run_filter(gyro, acc, t, noise, state0, P0, cfg, model=BodyVelocityPseudo(cfg, v_fw0_m_s=speed0))
+    if not velocity:
+        model = BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([i.speed0_m_s for i in inits]))
+    out = run_filter(gyro, acc, t, noise, state0, P0, cfg, model=model)
     res = []
     for b, L in enumerate(lens):
         res.append(
@@ -106,6 +116,22 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     return res
 
 
+def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, adapter) -> tuple[LearnedVelocity, np.ndarray]:
+    """The velocity measurements of padded recordings (B, n): the model and the per-sample variances."""
+    ys, noises, rots, ends = [], [], [], None
+    for b, (s, i) in enumerate(zip(seqs, inits)):
+        if s.acc_m_s2 is None:
+            raise InputError(s.name or None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
+        acc = s.acc_m_s2[i.index :]
+        grav = acc - s.acc_lin_m_s2[i.index :]
+        ends, y, nz, R_il = adapter.velocity_measurements(gyro[b], _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, rate_hz=s.rate_hz)
+        ys.append(y)
+        noises.append(nz)
+        rots.append(R_il)
+    noise_e = np.stack(noises)
+    return LearnedVelocity(ends, np.stack(ys), np.stack(rots)), dense_noise(n, ends, noise_e, cfg.N0)
+
+
 def run_sequences(
     seqs: list[Sequence],
     adapter,
@@ -123,13 +149,13 @@ def run_sequences(
         _check_rate(s, cfg)
         filter_acc(s, cfg)
         inits.append(initial_state(s, init_mode))
-        nz = adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0]
-        noises.append(nz)
+        if getattr(adapter, "mode", "paper") == "paper":
+            noises.append(adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0])
     order = np.argsort([len(s) for s in seqs])  # similar lengths share a batch: little padding
     groups = [order[k : k + batch_size] for k in range(0, len(seqs), max(1, batch_size))]
     results: list[RunResult | None] = [None] * len(seqs)
     for g in progress(groups) if progress is not None else groups:
-        ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], [noises[i] for i in g], cfg)
+        ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], [noises[i] for i in g] if noises else None, cfg, adapter)
         for i, est in zip(g, ests):
             s, ini = seqs[i], inits[i]
             t = s.t_s[ini.index :]

@@ -41,3 +41,31 @@ def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_inpu
         onnx.checker.check_model(model)
         onnx.save(model, str(tmp))
     return Path(path)
+
+
+def export_velocity_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, update_every: int, extra: dict[str, Any] | None = None) -> Path:
+    """Write a :class:`pdr_learn.velocity_net.VelocityNet` with input ``imu_local`` (batch, 6, window) and output
+    ``vel`` (batch, 5), and the velocity-mode contract metadata. Written atomically."""
+    import onnx
+
+    from pdr_core import velocity as V
+
+    m = copy.deepcopy(net).float().eval()
+    x = torch.zeros(2, 6, m.window, dtype=torch.float32)
+    md = contract_metadata(
+        "velocity", rate_hz, "raw", m.window, m.mean.numpy(), m.std.numpy(),
+        {"window_samples": str(m.window), "update_every": str(int(update_every)), **(extra or {})},
+    )
+    with atomic_output(path) as tmp:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                m, (x,), str(tmp), input_names=[V.INPUT_NAME], output_names=[V.OUTPUT_NAME],
+                dynamic_axes={V.INPUT_NAME: {0: "batch"}, V.OUTPUT_NAME: {0: "batch"}}, opset_version=17, dynamo=False,
+            )
+        model = onnx.load(str(tmp))
+        for k, v in md.items():
+            model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+        onnx.checker.check_model(model)
+        onnx.save(model, str(tmp))
+    return Path(path)

@@ -1,0 +1,229 @@
+"""The learned velocity measurement ("velocity" mode): its input frame, its windows, its measurement model.
+
+Every ``update_every`` samples, a network looks at the last ``window`` samples of raw IMU (gyro, and the
+accelerometer with gravity) and predicts the walker's horizontal velocity with its variance. Its input is
+expressed in a **local frame L** built from the window alone:
+
+- each sample of the window is rotated into the IMU frame of the window's last sample by integrating the gyro
+  backwards (``Q_k = R_end^T R_k``, ``Q_k = Q_{k+1} exp(-w_k dt)``);
+- ``z_L`` is the direction of the window's mean specific force there (gravity, up);
+- ``x_L`` is the horizontal projection of the IMU's x axis (its y axis when x points nearly up or down), so L
+  is gravity-aligned and its yaw follows the phone, whatever way the phone is held;
+- the acceleration's window mean is removed (no window-mean horizontal acceleration reaches the network, so a
+  tilt error cannot leak gravity into it).
+
+``R_il`` (IMU-from-L at the window's end) is known from the data, so the measurement is the paper's form with
+``R_bi`` replaced by a known rotation: ``h(x) = (R_wi R_il)^T v_w``, measured ``y = [v_x^L, v_y^L, 0]`` (the
+third row is the zero-vertical-velocity pseudo-measurement), and with the right-invariant error
+``H[V] = (R_wi R_il)^T`` exactly, zero elsewhere. The heading therefore comes from the filter's own gyro
+integration (with its bias estimate), the speed and direction relative to the phone from the network.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from pdr_core.config import MEAS_DIM, STATE_DIM, ErrorState
+from pdr_core.iekf import State
+from pdr_core.lie import so3_exp
+
+E = ErrorState
+# an IMU axis whose horizontal part is shorter than this (|cos| of its angle to the vertical above ~0.94)
+# gives way to the other one as the local frame's x axis
+_MIN_HORIZONTAL = 0.35
+_CHUNK_WINDOWS = 2048
+# a still start (for the gyro bias): at least this long, ending this long before the motion onset, gyro std below
+STILL_MIN_S = 0.5
+STILL_MARGIN_S = 0.25
+STILL_GYRO_STD_RAD_S = 0.05
+
+# the network's model contract (velocity mode): input and output names, output bounds, default window
+INPUT_NAME = "imu_local"  # (batch, 6, W) float32: gyro x y z, acceleration x y z in L
+OUTPUT_NAME = "vel"  # (batch, 5): v_x, v_y (m/s, L), var_x, var_y ((m/s)^2), z_up
+VAR_MIN_M2_S2 = 0.03**2
+VAR_MAX_M2_S2 = 3.0**2
+Z_UP_MAX = 3.0
+DEFAULT_WINDOW = 400  # 2 s at 200 Hz
+DEFAULT_UPDATE_EVERY = 20  # 10 Hz
+ONNX_BATCH = 4096  # windows per onnxruntime call  # windows rotated at once (bounds the temporaries: 2048 x W x 3 x 3)
+
+
+def window_ends(n_samples: int, update_every: int) -> np.ndarray:
+    """Samples at which the velocity measurement updates the filter: ``update_every, 2 update_every, ... < N``."""
+    if update_every < 1:
+        raise ValueError(f"update_every must be at least 1, not {update_every}")
+    return np.arange(update_every, n_samples, update_every, dtype=np.int64)
+
+
+def gather_windows(x: np.ndarray, ends: np.ndarray, window: int) -> np.ndarray:
+    """Windows ``x[..., end - window + 1 : end + 1, :]`` for each end: (..., N, C) -> (..., E, window, C).
+
+    Before the first sample the window repeats sample 0 (a phone that was as it is at the start).
+    """
+    idx = np.clip(ends[:, None] - (window - 1) + np.arange(window)[None, :], 0, None)
+    return x[..., idx, :]
+
+
+def local_frame_windows(gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: float, up_i: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The network input and the local frame of windows of raw IMU.
+
+    Parameters
+    ----------
+    gyro_rad_s : (E, W, 3) angular velocity, IMU frame, rad/s (the last sample is the window's end).
+    acc_m_s2 : (E, W, 3) specific force with gravity, IMU frame, m/s^2.
+    dt_s : sample interval, s.
+    up_i : (E, 3) the up direction at each window's end in IMU axes (for example the phone's own gravity
+        estimate); default the direction of the window's mean specific force.
+
+    Returns
+    -------
+    imu_local : (E, 6, W) float32, channels gyro x y z then acceleration x y z in L (acceleration minus its
+        window mean), rad/s and m/s^2.
+    R_il : (E, 3, 3) the rotation from L to the IMU frame at the window's end (columns: L's axes in IMU axes).
+    """
+    gyro = np.asarray(gyro_rad_s, dtype=float)
+    acc = np.asarray(acc_m_s2, dtype=float)
+    if gyro.ndim != 3 or gyro.shape[-1] != 3 or acc.shape != gyro.shape:
+        raise ValueError(f"gyro and acc windows must both be (E, W, 3), not {gyro.shape} and {acc.shape}")
+    n_win, W = gyro.shape[:2]
+    imu = np.empty((n_win, 6, W), dtype=np.float32)
+    R_il = np.empty((n_win, 3, 3))
+    for s in range(0, n_win, _CHUNK_WINDOWS):
+        sl = slice(s, s + _CHUNK_WINDOWS)
+        imu[sl], R_il[sl] = _local_frame_chunk(gyro[sl], acc[sl], float(dt_s), None if up_i is None else np.asarray(up_i, float)[sl])
+    return imu, R_il
+
+
+def _local_frame_chunk(gyro: np.ndarray, acc: np.ndarray, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    n_win, W = gyro.shape[:2]
+    # 1. rotations from each sample's IMU frame to the end's: Q_k = Q_{k+1} exp(-w_k dt), Q_{W-1} = I
+    steps = so3_exp(-gyro[:, :-1] * dt_s)  # (E, W-1, 3, 3)
+    Q = np.empty((n_win, W, 3, 3))
+    Q[:, -1] = np.eye(3)
+    for k in range(W - 2, -1, -1):
+        np.matmul(Q[:, k + 1], steps[:, k], out=Q[:, k])
+    g_end = (Q @ gyro[..., None])[..., 0]
+    a_end = (Q @ acc[..., None])[..., 0]
+    # 2. the local frame: up from the mean specific force, x from the IMU's x (or y) axis made horizontal
+    mean_a = a_end.mean(axis=1)
+    up = mean_a if up_i is None else up_i
+    up = up / np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
+    hx = np.array([1.0, 0.0, 0.0]) - up[:, :1] * up
+    hy = np.array([0.0, 1.0, 0.0]) - up[:, 1:2] * up
+    nx = np.linalg.norm(hx, axis=-1, keepdims=True)
+    ny = np.linalg.norm(hy, axis=-1, keepdims=True)
+    x_l = np.where(nx >= _MIN_HORIZONTAL, hx / np.maximum(nx, 1e-12), hy / np.maximum(ny, 1e-12))
+    y_l = np.cross(up, x_l)
+    R_il = np.stack([x_l, y_l, up], axis=-1)
+    # 3. the window in L; acceleration without its window mean
+    g_l = g_end @ R_il
+    a_l = (a_end - mean_a[:, None]) @ R_il
+    imu = np.concatenate([g_l, a_l], axis=-1).transpose(0, 2, 1).astype(np.float32)
+    return imu, R_il
+
+
+def recording_windows(
+    gyro_rad_s: np.ndarray,
+    acc_m_s2: np.ndarray,
+    rate_hz: float,
+    window: int,
+    update_every: int,
+    gravity_i: np.ndarray | None = None,
+    gyro_bias_rad_s: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The network inputs of a whole recording: ``(ends (E,), imu_local (E, 6, W), R_il (E, 3, 3))``.
+
+    gyro_rad_s, acc_m_s2 : (N, 3) raw IMU (accelerometer with gravity).
+    gravity_i : (N, 3) the phone's own gravity estimate in IMU axes (``acc - acc_lin``): its direction at each
+        window's end is L's up axis; default the window's mean specific force.
+    gyro_bias_rad_s : (3,) subtracted from the gyro before it is used (for example :func:`still_gyro_bias`).
+    """
+    gyro = np.asarray(gyro_rad_s, dtype=float)
+    if gyro_bias_rad_s is not None:
+        gyro = gyro - np.asarray(gyro_bias_rad_s, dtype=float)
+    ends = window_ends(len(gyro), update_every)
+    imu = np.empty((len(ends), 6, window), dtype=np.float32)
+    R_il = np.empty((len(ends), 3, 3))
+    for s in range(0, len(ends), _CHUNK_WINDOWS):
+        e = ends[s : s + _CHUNK_WINDOWS]
+        imu[s : s + len(e)], R_il[s : s + len(e)] = local_frame_windows(
+            gather_windows(gyro, e, window), gather_windows(acc_m_s2, e, window), 1.0 / rate_hz,
+            None if gravity_i is None else np.asarray(gravity_i)[e],
+        )
+    return ends, imu, R_il
+
+
+def still_gyro_bias(gyro_rad_s: np.ndarray, acc_lin_m_s2: np.ndarray, rate_hz: float, min_still_s: float = STILL_MIN_S) -> np.ndarray | None:
+    """The gyro bias (3,) rad/s from a still start: the mean gyro before the walker first moves
+    (:func:`pdr_core.init.motion_onset`, less a margin), or None when the recording does not start with at
+    least ``min_still_s`` of rest or the gyro is not quiet there."""
+    from pdr_core.init import motion_onset
+
+    onset = motion_onset(acc_lin_m_s2, rate_hz) - int(round(STILL_MARGIN_S * rate_hz))
+    if onset < min_still_s * rate_hz:
+        return None
+    g = np.asarray(gyro_rad_s[:onset], dtype=float)
+    if np.max(np.std(g, axis=0)) > STILL_GYRO_STD_RAD_S:
+        return None
+    return g.mean(axis=0)
+
+
+class LearnedVelocity:
+    """The learned velocity measurement (interface of :class:`pdr_core.measurements.MeasurementModel`).
+
+    Parameters
+    ----------
+    ends : (E,) the samples where it updates (the same for the B recordings run together).
+    y_l : (B, E, 3) measured ``[v_x^L, v_y^L, 0]``, m/s.
+    R_il : (B, E, 3, 3) IMU-from-L rotations at those samples.
+
+    The memory is the index of the current step; at other steps ``measure`` returns None (no update). The
+    variances come from the loop's ``noise_diag`` at the update samples.
+    """
+
+    dim = MEAS_DIM
+
+    def __init__(self, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray) -> None:
+        self.ends = np.asarray(ends, dtype=np.int64)
+        self.y_l = np.asarray(y_l, dtype=float)
+        self.R_il = np.asarray(R_il, dtype=float)
+        E_ = len(self.ends)
+        if self.y_l.ndim != 3 or self.y_l.shape[1:] != (E_, self.dim) or self.R_il.shape != self.y_l.shape[:2] + (3, 3):
+            raise ValueError(f"y_l must be (B, E={E_}, 3) and R_il (B, E, 3, 3), not {self.y_l.shape} and {self.R_il.shape}")
+        if E_ and (np.any(np.diff(self.ends) <= 0) or self.ends[0] < 1):
+            raise ValueError("ends must be strictly increasing sample indices >= 1")
+        self._epoch = {int(n): e for e, n in enumerate(self.ends)}
+
+    def init_memory(self, state0: State, t0_s: np.ndarray) -> int:
+        return 0
+
+    def measure(self, state: State, memory: int, t_s: np.ndarray) -> np.ndarray | None:
+        """The measured value at step ``memory + 1``, or None when that step has no velocity update."""
+        e = self._epoch.get(memory + 1)
+        return None if e is None else self.y_l[:, e]
+
+    def predict(self, state: State, memory: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``h = (R_wi R_il)^T v_w`` (B, 3) and ``H`` (B, 3, 18) at the step after ``memory``."""
+        R_lw = (state.R_wi @ self.R_il[:, self._epoch[memory + 1]]).mT
+        h = (R_lw @ state.v_w[:, :, None])[:, :, 0]
+        H = np.zeros(h.shape[:1] + (self.dim, STATE_DIM))
+        H[:, :, E.V] = R_lw
+        return h, H
+
+    def remember(self, state: State, memory: int, t_s: np.ndarray) -> int:
+        return memory + 1
+
+
+def velocity_noise(var_l: np.ndarray, z_up: np.ndarray, n0_up_m2_s2: float) -> np.ndarray:
+    """Variances (..., 3) of the measurement: the network's horizontal ones and ``N0_up 10**z_up``."""
+    return np.concatenate([var_l, (n0_up_m2_s2 * 10.0 ** np.asarray(z_up))[..., None]], axis=-1)
+
+
+def dense_noise(n_samples: int, ends: np.ndarray, noise_e: np.ndarray, fill: np.ndarray) -> np.ndarray:
+    """Per-sample variances (B, N, 3) for the loop: ``noise_e`` (B, E, 3) at ``ends``, ``fill`` (3,) elsewhere (unused)."""
+    out = np.empty(noise_e.shape[:1] + (n_samples, 3))
+    out[...] = fill
+    out[:, ends] = noise_e
+    return out

@@ -1,0 +1,63 @@
+"""The velocity-measurement network (velocity mode, :mod:`pdr_core.velocity`).
+
+Input ``imu_local`` (batch, 6, W): a window of gyro and acceleration (minus its mean) in the local frame L,
+SI units; the normalisation is part of the model. Output ``vel`` (batch, 5): the horizontal velocity in L
+(m/s, 2), its variances ((m/s)^2, 2, bounded to [VAR_MIN, VAR_MAX]) and ``z_up`` in [-3, 3], the paper's
+noise scaling of the zero-vertical-velocity pseudo-measurement (``N_up = N0_up 10**z_up``).
+
+Layers: four strided 1-D convolutions (6 -> 32 -> 64 -> 64 -> 64, ReLU), average over time, dropout, a linear
+head. The head starts at zero for ``z_up`` (the paper's constant) and small for the rest.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from pdr_core.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, Z_UP_MAX
+
+N_IN = 6
+N_OUT = 5
+
+
+class VelocityNet(nn.Module):
+    """Window of local-frame IMU -> [v_x, v_y, var_x, var_y, z_up]."""
+
+    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None) -> None:
+        super().__init__()
+        self.window = int(window)
+        w1 = width // 2
+        self.features = nn.Sequential(
+            nn.Conv1d(N_IN, w1, kernel_size=8, stride=4), nn.ReLU(),
+            nn.Conv1d(w1, width, kernel_size=5, stride=2), nn.ReLU(),
+            nn.Conv1d(width, width, kernel_size=5, stride=2), nn.ReLU(),
+            nn.Conv1d(width, width, kernel_size=3, stride=1), nn.ReLU(),
+        )
+        self.drop = nn.Dropout(dropout)
+        self.head = nn.Linear(2 * width, N_OUT)
+        nn.init.normal_(self.head.weight, std=1e-3)
+        nn.init.zeros_(self.head.bias)
+        with torch.no_grad():
+            self.head.weight[4].zero_()
+        self.register_buffer("mean", torch.zeros(N_IN, dtype=torch.float64) if mean is None else torch.as_tensor(np.asarray(mean), dtype=torch.float64))
+        self.register_buffer("std", torch.ones(N_IN, dtype=torch.float64) if std is None else torch.as_tensor(np.asarray(std), dtype=torch.float64))
+
+    def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.mean.copy_(torch.as_tensor(np.asarray(mean), dtype=self.mean.dtype))
+        self.std.copy_(torch.as_tensor(np.maximum(np.asarray(std), 1e-6), dtype=self.std.dtype))
+
+    def forward(self, imu_local: torch.Tensor) -> torch.Tensor:
+        """(B, 6, W) -> (B, 5): v_x, v_y (m/s), var_x, var_y ((m/s)^2), z_up."""
+        dt = imu_local.dtype
+        x = (imu_local - self.mean.to(dt)[None, :, None]) / self.std.to(dt)[None, :, None]
+        f = self.features(x)
+        f = torch.cat([f.mean(dim=-1), f[:, :, -1]], dim=-1)  # the whole window, and its end
+        o = self.head(self.drop(f))
+        lo, hi = math.log(VAR_MIN_M2_S2), math.log(VAR_MAX_M2_S2)
+        # log variance: a sigmoid between the bounds, centred at their geometric middle for a zero head
+        var = torch.exp(lo + (hi - lo) * torch.sigmoid(o[:, 2:4]))
+        z_up = Z_UP_MAX * torch.tanh(o[:, 4:5])
+        return torch.cat([o[:, :2], var, z_up], dim=-1)

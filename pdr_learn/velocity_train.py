@@ -1,0 +1,281 @@
+"""Training the velocity-measurement network (``pdr-train --mode velocity``).
+
+Supervised on reference velocities: for each recording with a reference, windows every ``train_every``
+samples are cut exactly as the runtime cuts them (:func:`pdr_core.velocity.recording_windows`), and the target is
+the reference's horizontal velocity in the window's local frame L, ``(R_wi_ref R_il)^T v_ref``. Augmentation:
+gait tempo (the recording resampled in time by a factor s: gyro x s, gravity-free acceleration x s^2,
+velocity x s), a random yaw of each window and its target (the network must not depend on how the phone is
+held), a random constant gyro bias and acceleration noise. Loss: the Gaussian negative log-likelihood of the
+target under the predicted mean and variances, so the variances the filter uses are learned. Validation is by
+recording (patterns, for example one person left out), never by window.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import fnmatch
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
+from pdr_core.errors import InputError
+from pdr_core.lie import quat_to_rot
+from pdr_core.reference import gt_on_clock, velocity_w
+from pdr_core.sequence import Sequence, read_sequence
+from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
+from pdr_learn.velocity_net import VelocityNet
+
+
+@dataclass(frozen=True)
+class VelocityTrainConfig:
+    """Settings of velocity-mode training (the ``[velocity]`` table of ``pdr-train --config``)."""
+
+    window: int = DEFAULT_WINDOW  # samples per network window
+    update_every: int = DEFAULT_UPDATE_EVERY  # samples between the filter's velocity updates (runtime)
+    train_every: int = 40  # samples between training windows
+    tempos: tuple[float, ...] = (0.85, 1.0, 1.15)  # gait-tempo factors of the augmentation
+    batch_size: int = 256
+    epochs: int = 10
+    max_minutes: float = 8.0
+    lr: float = 1e-3
+    lr_min: float = 1e-5
+    weight_decay: float = 1e-4
+    dropout: float = 0.2
+    width: int = 64
+    gyro_bias_std_rad_s: float = 0.02
+    acc_noise_std_m_s2: float = 0.05
+    grad_clip: float = 5.0
+    seed: int = 0
+    val_patterns: tuple[str, ...] = ()
+    # keep the epoch with the best validation likelihood (False: the last epoch; the validation recordings
+    # then only report, as in a leave-one-person-out evaluation)
+    early_stopping: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
+        object.__setattr__(self, "val_patterns", tuple(self.val_patterns))
+        for name in ("window", "update_every", "train_every", "batch_size", "epochs", "width"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be a positive whole number")
+        if not self.tempos or min(self.tempos) <= 0:
+            raise ValueError("tempos must be positive factors")
+        if not (0 <= self.dropout < 1):
+            raise ValueError("dropout must be in [0, 1)")
+        if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0:
+            raise ValueError("max_minutes, lr and lr_min must be positive")
+
+    @classmethod
+    def from_toml(cls, path) -> "VelocityTrainConfig":
+        return dataclass_from_dict(cls, toml_section(path, "velocity"), path)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass
+class Examples:
+    """Training windows of some recordings: inputs (M, 6, W) float32, targets (M, 2) float32, recording index (M,)."""
+
+    imu: np.ndarray
+    target: np.ndarray
+    rec: np.ndarray
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+
+def _resampled(seq: Sequence, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """The recording played ``s`` times faster: gyro, acc (with gravity), gravity in IMU axes on the new clock,
+    and the original times of the new samples; ``(gyro, acc, gravity_i, t_orig, s)``."""
+    t = seq.t_s
+    grav = seq.acc_m_s2 - seq.acc_lin_m_s2
+    if s == 1.0:
+        return seq.gyro_rad_s, seq.acc_m_s2, grav, t, 1.0
+    dt = 1.0 / seq.rate_hz
+    tq = t[0] + s * dt * np.arange(int((t[-1] - t[0]) / (s * dt)) + 1)
+    col = lambda a: np.stack([np.interp(tq, t, a[:, j]) for j in range(3)], axis=1)  # noqa: E731
+    gyro = col(seq.gyro_rad_s) * s
+    lin = col(seq.acc_lin_m_s2)
+    g = col(grav)
+    return gyro, g + s * s * lin, g, tq, s
+
+
+def recording_examples(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Windows and targets of one recording (valid reference only), at one gait tempo."""
+    if seq.gt is None or not np.any(seq.gt.valid):
+        raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
+    if seq.acc_m_s2 is None:
+        raise InputError(seq.attrs.get("_path", seq.name), "has no /imu/acc, which the velocity mode needs")
+    gyro, acc, grav, t_orig, s = _resampled(seq, tempo)
+    ends, imu, R_il = recording_windows(gyro, acc, seq.rate_hz, vcfg.window, vcfg.train_every, gravity_i=grav)
+    if len(ends) == 0:
+        return imu, np.zeros((0, 2), np.float32)
+    te = t_orig[ends]
+    _, q, ok = gt_on_clock(seq.gt, te)
+    v, okv = velocity_w(seq.gt, te)
+    good = ok & okv & (ends >= vcfg.window - 1)
+    R_wl = quat_to_rot(q[good]) @ R_il[good]
+    v_l = (R_wl.mT @ (v[good] * s)[:, :, None])[:, :, 0]
+    return imu[good], v_l[:, :2].astype(np.float32)
+
+
+def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tuple[float, ...]) -> Examples:
+    imus, targets, recs = [], [], []
+    for i, s in enumerate(seqs):
+        for tempo in tempos:
+            x, y = recording_examples(s, vcfg, tempo)
+            imus.append(x)
+            targets.append(y)
+            recs.append(np.full(len(y), i))
+    return Examples(np.concatenate(imus), np.concatenate(targets), np.concatenate(recs), [s.name for s in seqs])
+
+
+def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Random yaw of window and target, a constant gyro bias, acceleration noise (copies)."""
+    B = len(y)
+    th = rng.uniform(0, 2 * np.pi, B).astype(np.float32)
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    x = x.copy()
+    for a, b in ((0, 1), (3, 4)):
+        xa, xb = x[:, a].copy(), x[:, b]
+        x[:, a] = c * xa - s * xb
+        x[:, b] = s * xa + c * xb
+    y = np.stack([c[:, 0] * y[:, 0] - s[:, 0] * y[:, 1], s[:, 0] * y[:, 0] + c[:, 0] * y[:, 1]], axis=1)
+    x[:, :3] += rng.normal(0, vcfg.gyro_bias_std_rad_s, (B, 3, 1)).astype(np.float32)
+    x[:, 3:] += rng.normal(0, vcfg.acc_noise_std_m_s2, x[:, 3:].shape).astype(np.float32)
+    return x, y
+
+
+def nll_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean Gaussian negative log-likelihood of the horizontal target under ``out`` = [v, var, z_up]."""
+    var = out[:, 2:4]
+    return (0.5 * ((out[:, :2] - target) ** 2 / var + torch.log(var))).sum(-1).mean()
+
+
+def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std of inputs (M, 6, W); the horizontal channels share one std (yaw symmetry)."""
+    mean = x.mean(axis=(0, 2)).astype(float)
+    std = x.std(axis=(0, 2)).astype(float)
+    mean[[0, 1, 3, 4]] = 0.0
+    for a, b in ((0, 1), (3, 4)):
+        std[a] = std[b] = math.sqrt(0.5 * (std[a] ** 2 + std[b] ** 2))
+    return mean, std
+
+
+@dataclass
+class VelocityTrainReport:
+    model_path: Path
+    log_path: Path
+    epochs_run: int
+    best_epoch: int
+    minutes: float
+    val_rmse_m_s: float | None
+    n_train_windows: int
+    train_names: list[str]
+    val_names: list[str]
+
+
+def _predict(net: VelocityNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
+    net.eval()
+    with torch.no_grad():
+        return np.concatenate([net(torch.from_numpy(x[k : k + batch])).numpy() for k in range(0, len(x), batch)]) if len(x) else np.zeros((0, 5))
+
+
+def train_velocity(
+    paths: list[Path],
+    out: Path,
+    vcfg: VelocityTrainConfig,
+    cfg: FilterConfig,
+    progress: Callable | None = None,
+    echo: Callable[[str], None] = print,
+) -> VelocityTrainReport:
+    """Train on the recordings ``paths`` (validation: names matching ``vcfg.val_patterns``), export ``out``."""
+    from pdr_learn.export import export_velocity_onnx
+
+    t0 = time.time()
+    rng = np.random.default_rng(vcfg.seed)
+    torch.manual_seed(vcfg.seed)
+    seqs = [read_sequence(p, repair_max_s=0.05) for p in paths]
+    for s in seqs:
+        if abs(s.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
+            raise InputError(s.name, f"is at {s.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
+    is_val = [any(fnmatch.fnmatch(s.name, p) for p in vcfg.val_patterns) for s in seqs]
+    train_seqs = [s for s, v in zip(seqs, is_val) if not v]
+    val_seqs = [s for s, v in zip(seqs, is_val) if v]
+    if not train_seqs:
+        raise InputError(None, "every recording matches the validation patterns: nothing left to train on")
+    echo(f"velocity training: {len(train_seqs)} training, {len(val_seqs)} validation recordings; cutting windows")
+    tr = build_examples(train_seqs, vcfg, vcfg.tempos)
+    va = build_examples(val_seqs, vcfg, (1.0,)) if val_seqs else None
+    mean, std = normalisation(tr.imu[:: max(1, len(tr) // 5000)])
+    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std)
+    opt = torch.optim.AdamW(net.parameters(), lr=vcfg.lr, weight_decay=vcfg.weight_decay)
+    steps_per_epoch = max(1, len(tr) // vcfg.batch_size)
+    total = steps_per_epoch * vcfg.epochs
+    log_path = out.with_suffix(".csv")
+    rows = []
+    best, best_state, best_epoch, step, epoch = math.inf, None, 0, 0, 0
+    echo(f"{len(tr)} training windows ({len(tr.names)} recordings x {len(vcfg.tempos)} tempos), {0 if va is None else len(va)} validation windows")
+    for epoch in range(1, vcfg.epochs + 1):
+        net.train()
+        order = rng.permutation(len(tr))
+        losses = []
+        batches = range(steps_per_epoch)
+        for b in progress(batches, f"epoch {epoch}") if progress is not None else batches:
+            idx = np.sort(order[b * vcfg.batch_size : (b + 1) * vcfg.batch_size])
+            x, y = _augment(tr.imu[idx], tr.target[idx], vcfg, rng)
+            lr = vcfg.lr_min + 0.5 * (vcfg.lr - vcfg.lr_min) * (1 + math.cos(math.pi * min(step, total) / total))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y))
+            if not torch.isfinite(loss):
+                continue
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), vcfg.grad_clip)
+            opt.step()
+            losses.append(float(loss.detach()))
+            step += 1
+        train_loss = float(np.mean(losses)) if losses else math.nan
+        row = {"epoch": epoch, "train_nll": train_loss, "minutes": (time.time() - t0) / 60}
+        score = train_loss
+        if va is not None and len(va):
+            p = _predict(net, va.imu)
+            row["val_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((p[:, :2] - va.target) ** 2, axis=1))))
+            row["val_nll"] = float(nll_loss(torch.from_numpy(p), torch.from_numpy(va.target)))
+            if vcfg.early_stopping:
+                score = row["val_nll"]
+        if not vcfg.early_stopping:
+            score = -epoch  # the last epoch
+        rows.append(row)
+        echo("  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+        if score < best:
+            best, best_epoch = score, epoch
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        if (time.time() - t0) / 60 > vcfg.max_minutes:
+            echo(f"time limit of {vcfg.max_minutes:g} min reached after epoch {epoch}")
+            break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    with open(log_path, "w", newline="") as fh:
+        keys = sorted({k for r in rows for k in r}, key=lambda k: list(rows[0]).index(k) if k in rows[0] else 99)
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    summary = {
+        "training_recordings": tr.names,
+        "validation_recordings": [s.name for s in val_seqs],
+        "train_config": vcfg.to_dict(),
+        "best_epoch": best_epoch,
+    }
+    export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary})
+    val_rmse = rows[best_epoch - 1].get("val_rmse_m_s") if rows and best_epoch else None
+    return VelocityTrainReport(out, log_path, epoch, best_epoch, (time.time() - t0) / 60, val_rmse, len(tr), tr.names, [s.name for s in val_seqs])
