@@ -30,13 +30,17 @@ def _bar(items, desc):
 @click.option("--acc-mode", type=click.Choice(["linear", "raw"]), default=None, help="Filter acceleration mode (overrides [filter]).")
 @click.option("--resume", type=click.Path(path_type=Path), default=None, help="Continue from a checkpoint (OUT.ckpt of an earlier run).")
 @click.option("--force", is_flag=True, help="Overwrite an existing model file.")
+@click.option("--mode", type=click.Choice(["paper", "velocity"]), default="paper", show_default=True, help="paper: the noise adapter through the differentiable filter; velocity: the velocity-measurement network ([velocity] table of --config).")
 @guarded("pdr-train")
-def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force) -> None:
-    """Train the noise adapter on recordings with a reference and write an ONNX model."""
+def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, mode) -> None:
+    """Train the noise adapter (or, with --mode velocity, the velocity network) on recordings with a reference
+    and write an ONNX model."""
     from pdr_learn.train import TrainConfig, train
 
     if out.suffix.lower() != ".onnx":
         raise InputError(out, "the model file name must end in .onnx")
+    if mode == "velocity":
+        return _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force)
     check_output_file(out, force or resume is not None)
     tcfg = read_config(TrainConfig.from_toml, config) if config is not None else TrainConfig()
     over = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "seed": seed, "val_patterns": tuple(val) or None}.items() if v is not None}
@@ -70,6 +74,54 @@ def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resum
     if refused:
         click.echo(f"pdr-train: error: {refused} input recording(s) refused (see above); trained on the others", err=True)
     if refused or (report.skipped_batches and report.skipped_batches == report.epochs_run):
+        sys.exit(EXIT_BAD_INPUT)
+
+
+def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force) -> None:
+    """``pdr-train --mode velocity``: supervised training of the velocity network, then a validation table."""
+    import numpy as np
+
+    from pdr_learn.velocity_train import VelocityTrainConfig, train_velocity
+
+    if resume is not None:
+        raise InputError(resume, "--resume is not available with --mode velocity (training takes minutes: run it again)")
+    check_output_file(out, force)
+    vcfg = read_config(VelocityTrainConfig.from_toml, config) if config is not None else VelocityTrainConfig()
+    over = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "seed": seed, "val_patterns": tuple(val) or None}.items() if v is not None}
+    try:
+        vcfg = dataclasses.replace(vcfg, **over)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    cfg = load_config(config, acc_mode, "velocity")
+    if out.parent and not out.parent.exists():
+        try:
+            out.parent.mkdir(parents=True)
+        except OSError as e:
+            raise InputError(out.parent, f"cannot create the output folder ({e.strerror})") from None
+    with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
+        paths, refused = training_files(data, cfg, "raw", Path(tmp))
+        report = train_velocity(paths, out, vcfg, cfg, progress=_bar, echo=lambda m: click.echo(m, err=True))
+        if report.val_names:
+            from pdr_core.adapter import load_adapter
+            from pdr_core.evaluation import evaluate_sequences
+            from pdr_core.sequence import read_sequence
+
+            seqs = [read_sequence(p, repair_max_s=0.05) for p in paths]
+            seqs = [s for s in seqs if s.name in set(report.val_names)]
+            rows = evaluate_sequences(seqs, load_adapter(out), cfg, methods=("iekf", "still", "pdr"))
+            click.echo("\nValidation recordings, velocity mode against standing still and PDR (ATE m / horizontal velocity RMSE m/s):\n")
+            click.echo("| recording | velocity mode | standing still | PDR |")
+            click.echo("|---|---:|---:|---:|")
+            by: dict[str, dict] = {}
+            for r in rows:
+                by.setdefault(r["recording"], {})[r["method"]] = r
+            for name, d in by.items():
+                click.echo(f"| {name} | " + " | ".join(f"{d[m]['ate']:.2f} / {d[m]['vel_rmse']:.2f}" for m in ("iekf", "still", "pdr")) + " |")
+            means = {m: np.mean([[r["ate"], r["vel_rmse"]] for r in rows if r["method"] == m], axis=0) for m in ("iekf", "still", "pdr")}
+            click.echo(f"| mean ({len(by)}) | " + " | ".join(f"{means[m][0]:.2f} / {means[m][1]:.2f}" for m in ("iekf", "still", "pdr")) + " |")
+    click.echo(f"\nmodel {report.model_path}, log {report.log_path}, {report.epochs_run} epochs (kept {report.best_epoch}), {report.n_train_windows} windows, {report.minutes:.1f} min", err=True)
+    if refused:
+        click.echo(f"pdr-train: error: {refused} input recording(s) refused (see above); trained on the others", err=True)
         sys.exit(EXIT_BAD_INPUT)
 
 

@@ -1,0 +1,246 @@
+"""Velocity mode (pdr_core.velocity): the local frame, the measurement's Jacobian, the fast loop against the
+reference loop, the filter fed exact velocities, the ONNX contract, and the commands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pdr_core.config import FilterConfig, mode_defaults
+from pdr_core.filter_loop import run_filter
+from pdr_core.iekf import make_state, retract
+from pdr_core.init import initial_state
+from pdr_core.lie import so3_exp
+from pdr_core.metrics import evaluate
+from pdr_core.sim import SimConfig, simulate_walk
+from pdr_core.velocity import (
+    LearnedVelocity,
+    dense_noise,
+    gather_windows,
+    local_frame_windows,
+    recording_windows,
+    window_ends,
+)
+from tests.test_fastfilter import assert_same, walks
+
+RATE = 200.0
+
+
+@pytest.fixture(scope="module")
+def walk():
+    return simulate_walk(SimConfig(duration_s=40.0, n_turns=2, placement="swinging", seed=3))
+
+
+def test_window_ends_and_gather():
+    ends = window_ends(95, 20)
+    assert ends.tolist() == [20, 40, 60, 80]
+    x = np.arange(100.0)[:, None] * np.ones(3)
+    w = gather_windows(x, np.array([2, 50]), 5)
+    assert w.shape == (2, 5, 3)
+    assert w[0, :, 0].tolist() == [0, 0, 0, 1, 2]  # before sample 0: sample 0 repeated
+    assert w[1, :, 0].tolist() == [46, 47, 48, 49, 50]
+
+
+def test_local_frame_is_gravity_aligned_and_follows_the_phone(walk):
+    seq, truth = walk
+    ends = window_ends(len(seq), 100)
+    g = gather_windows(seq.gyro_rad_s, ends, 400)
+    a = gather_windows(seq.acc_m_s2, ends, 400)
+    up_true = truth.R_wi[ends, 2, :]  # world z in phone axes
+    imu, R_il = local_frame_windows(g, a, 1 / RATE, up_i=up_true)
+    assert imu.shape == (len(ends), 6, 400) and imu.dtype == np.float32
+    # L is a rotation, its z axis is up, its x axis is horizontal
+    np.testing.assert_allclose(R_il.mT @ R_il, np.broadcast_to(np.eye(3), R_il.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R_il), 1.0, atol=1e-12)
+    R_wl = truth.R_wi[ends] @ R_il
+    np.testing.assert_allclose(R_wl[:, :, 2], np.broadcast_to([0, 0, 1.0], (len(ends), 3)), atol=1e-12)
+    assert np.max(np.abs(R_wl[:, 2, 0])) < 1e-12
+    # the acceleration channels have zero window mean
+    assert np.max(np.abs(imu[:, 3:].mean(axis=-1))) < 1e-4
+    # without a given up, the mean specific force gives it: within a few degrees on this simulated swinging gait
+    # (the simulated gyro bias bends the window's rotations; an axis or sign error would be tens of degrees off)
+    _, R_il_mean = local_frame_windows(g, a, 1 / RATE)
+    tilt = np.degrees(np.arccos(np.clip(np.sum(R_il_mean[:, :, 2] * up_true, axis=1), -1, 1)))
+    assert np.median(tilt) < 6.0
+
+
+def test_local_frame_does_not_depend_on_how_the_phone_is_held(walk):
+    """Holding the phone rotated by a fixed C changes the input only by a yaw rotation about L's z."""
+    seq, truth = walk
+    ends = window_ends(len(seq), 200)
+    C = so3_exp(np.array([0.3, -1.1, 0.7]))  # new phone axes = C^T old ones
+    g, a = gather_windows(seq.gyro_rad_s, ends, 400), gather_windows(seq.acc_m_s2, ends, 400)
+    up = truth.R_wi[ends, 2, :]
+    imu1, R1 = local_frame_windows(g, a, 1 / RATE, up_i=up)
+    imu2, R2 = local_frame_windows(g @ C, a @ C, 1 / RATE, up_i=up @ C)
+    x1, x2 = imu1.astype(float), imu2.astype(float)
+    for c in (0, 3):  # gyro, acceleration
+        np.testing.assert_allclose(x2[:, c + 2], x1[:, c + 2], atol=1e-4)  # vertical channels equal
+        np.testing.assert_allclose(np.hypot(x2[:, c], x2[:, c + 1]), np.hypot(x1[:, c], x1[:, c + 1]), atol=1e-4)
+    # and the two local frames are the same world frame up to a yaw: (C^T R1)^T R2 is a rotation about z
+    D = (C.T @ R1).mT @ R2
+    np.testing.assert_allclose(D[:, 2, 2], 1.0, atol=1e-9)
+
+
+def _random_state(B, rng):
+    return make_state(
+        R_wi=so3_exp(rng.normal(size=(B, 3))), v_w=rng.normal(size=(B, 3)), p_w=rng.normal(size=(B, 3)),
+        bg=0.01 * rng.normal(size=(B, 3)), ba=0.1 * rng.normal(size=(B, 3)), R_bi=so3_exp(rng.normal(size=(B, 3))),
+    )
+
+
+def test_jacobian_by_finite_differences():
+    rng = np.random.default_rng(0)
+    B = 4
+    state = _random_state(B, rng)
+    R_il = so3_exp(rng.normal(size=(B, 1, 3)))
+    m = LearnedVelocity(np.array([1]), np.zeros((B, 1, 3)), R_il)
+    h, H = m.predict(state, 0)
+    np.testing.assert_allclose(h, ((state.R_wi @ R_il[:, 0]).mT @ state.v_w[:, :, None])[:, :, 0], atol=1e-12)
+    eps = 1e-6
+    for i in range(18):
+        dx = np.zeros((B, 18))
+        dx[:, i] = eps
+        hp = m.predict(retract(state, dx), 0)[0]
+        hm = m.predict(retract(state, -dx), 0)[0]
+        np.testing.assert_allclose((hp - hm) / (2 * eps), H[:, :, i], atol=1e-7, err_msg=f"column {i}")
+    # the orientation columns are zero exactly (right-invariant error): a wrong block would fail above
+    assert np.all(H[:, :, 0:3] == 0) and np.all(H[:, :, 15:18] == 0)
+
+
+def _velocity_inputs(gyro, acc_raw, B, seed):
+    rw = [recording_windows(gyro[b], acc_raw[b], RATE, 400, 20) for b in range(B)]
+    ends = rw[0][0]
+    rng = np.random.default_rng(seed)
+    y = np.concatenate([rng.normal(0, 1, (B, len(ends), 2)), np.zeros((B, len(ends), 1))], -1)
+    noise_e = 10 ** rng.uniform(-2, 0, (B, len(ends), 3))
+    return LearnedVelocity(ends, y, np.stack([r[2] for r in rw])), noise_e
+
+
+@pytest.mark.parametrize("mode", ["linear", "raw"])
+def test_fast_loop_matches_reference(mode):
+    cfg = FilterConfig(acc_mode=mode)
+    gyro, acc, t, s0 = walks(["hand", "pocket"], mode)
+    _, acc_raw, _, _ = walks(["hand", "pocket"], "raw")
+    B, N = gyro.shape[:2]
+    model, noise_e = _velocity_inputs(gyro, acc_raw, B, 1)
+    nd = dense_noise(N, model.ends, noise_e, cfg.N0)
+    P0 = np.broadcast_to(cfg.P0, (B, 18, 18)).copy()
+    fast = run_filter(gyro, acc, t, nd, s0, P0, cfg, model=model, fast=True)
+    ref = run_filter(gyro, acc, t, nd, s0, P0, cfg, model=model, fast=False)
+    assert_same(fast, ref)
+    # updates happen exactly at the model's samples
+    upd = ~np.isnan(ref.y_meas[0, :, 0])
+    assert np.flatnonzero(upd).tolist() == model.ends.tolist()
+
+
+@pytest.mark.parametrize("mode", ["linear", "raw"])
+def test_exact_velocities_track_the_walk(mode):
+    """Fed the true velocity in L, the filter follows the simulated walk: far closer than standing still and with
+    the right distance (a frame or sign error in L, in h or in H would send it off). The heading still drifts
+    with the gyro bias (the measurement does not observe yaw), so the bound is relative."""
+    from pdr_core.baselines import standing_still
+
+    seq, truth = simulate_walk(SimConfig(duration_s=60.0, n_turns=3, placement="pocket", seed=5))
+    cfg = mode_defaults("velocity").replace(acc_mode=mode)
+    ini = initial_state(seq, "gt")
+    i0 = ini.index
+    gyro, acc_raw, t = seq.gyro_rad_s[i0:], seq.acc_m_s2[i0:], seq.t_s[i0:]
+    acc = acc_raw if mode == "raw" else seq.acc_lin_m_s2[i0:]
+    ends, _, R_il = recording_windows(gyro, acc_raw, RATE, 400, 20, gravity_i=(seq.acc_m_s2 - seq.acc_lin_m_s2)[i0:])
+    R_wl = truth.R_wi[i0:][ends] @ R_il
+    v_l = (R_wl.mT @ truth.v_w[i0:][ends][:, :, None])[:, :, 0]
+    y = np.zeros((1, len(ends), 3))
+    y[0, :, :2] = v_l[:, :2]
+    noise_e = np.zeros((1, len(ends), 3))
+    noise_e[..., :2] = 0.05**2
+    noise_e[..., 2] = cfg.N0[2]
+    # the position state relative to the start (method.md: heading corrections swing p about the origin)
+    state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=np.zeros((1, 3)), R_bi=ini.R_bi[None])
+    out = run_filter(gyro[None], acc[None], t, dense_noise(len(t), ends, noise_e, cfg.N0), state0, cfg.P0[None], cfg, model=LearnedVelocity(ends, y, R_il[None]))
+    m = evaluate(t, out.p_inter_w[0] + ini.p_w, seq.gt)  # "Inter", the integral of v
+    still = evaluate(t, standing_still(seq, ini), seq.gt)
+    assert m["vel_rmse"] < 0.25 * still["vel_rmse"], (m, still["vel_rmse"])
+    if mode == "raw":  # the expected mode: tilt from gravity; in linear mode the heading drifts further
+        assert m["rte_10s"] < 1.0, m
+    assert abs(m["dist_err"]) < 0.03, m
+
+
+# --- the model: ONNX against torch, the contract, the commands -------------------------------------------------------
+torch = pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def velocity_model(tmp_path_factory):
+    """An untrained velocity network with a non-zero head, exported (its numbers are arbitrary but deterministic)."""
+    from pdr_learn.export import export_velocity_onnx
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(0)
+    net = VelocityNet(mean=np.zeros(6), std=np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0]))
+    with torch.no_grad():
+        net.head.weight.normal_(std=0.1)
+    path = tmp_path_factory.mktemp("vmodel") / "velocity.onnx"
+    export_velocity_onnx(net, path, rate_hz=RATE, update_every=20)
+    return net.eval(), path
+
+
+def test_onnx_matches_torch_and_selects_the_mode(velocity_model, walk):
+    from pdr_core.adapter import load_adapter
+
+    net, path = velocity_model
+    ad = load_adapter(path)
+    assert ad.mode == "velocity" and ad.contract.window_samples == 400 and ad.contract.update_every == 20
+    seq, _ = walk
+    cfg = mode_defaults("velocity")
+    grav = seq.acc_m_s2 - seq.acc_lin_m_s2
+    ends, y, noise, R_il = ad.velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, grav, cfg, rate_hz=RATE)
+    _, imu, R_il2 = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(imu)).double().numpy()
+    np.testing.assert_allclose(y[:, :2], ref[:, :2], atol=1e-5)
+    np.testing.assert_allclose(noise[:, :2], ref[:, 2:4], rtol=1e-5)
+    np.testing.assert_allclose(noise[:, 2], cfg.N0[2] * 10.0 ** ref[:, 4], rtol=1e-5)
+    assert np.all(y[:, 2] == 0) and np.array_equal(R_il, R_il2)
+    # a velocity model gives measurements, not noise scalings
+    from pdr_core.errors import InputError
+
+    with pytest.raises(InputError, match="not noise scalings"):
+        ad.noise_diag(seq.gyro_rad_s[None], seq.acc_lin_m_s2[None], seq.acc_m_s2[None], cfg, rate_hz=RATE)
+
+
+def test_contract_refuses_a_velocity_model_without_its_window(velocity_model, tmp_path):
+    import onnx
+
+    from pdr_core.adapter import load_adapter
+    from pdr_core.errors import InputError
+
+    _, path = velocity_model
+    m = onnx.load(str(path))
+    keep = [p for p in m.metadata_props if p.key != "window_samples"]
+    del m.metadata_props[:]
+    m.metadata_props.extend(keep)
+    bad = tmp_path / "bad.onnx"
+    onnx.save(m, str(bad))
+    with pytest.raises(InputError, match="lacks 'window_samples'"):
+        load_adapter(bad)
+
+
+def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):
+    from pdr_core.sequence import write_sequence
+    from tests.cli_helpers import assert_clean_error, run_cli
+
+    _, path = velocity_model
+    seq, _ = walk
+    src = tmp_path / "walk.h5"
+    write_sequence(seq, src)
+    res = run_cli("pdr-run", src, "--model", path, "--out-dir", tmp_path / "out", "--quiet")
+    assert res.returncode == 0, res.stderr
+    import h5py
+
+    with h5py.File(tmp_path / "out" / "walk.h5") as f:
+        assert np.all(np.isfinite(f["est/p_w"][()]))
+    # --mode must agree with the model; the velocity mode needs a model
+    assert_clean_error(run_cli("pdr-run", src, "--model", path, "--mode", "paper", "--out-dir", tmp_path / "o2"), "is a velocity model but --mode paper")
+    assert_clean_error(run_cli("pdr-run", src, "--no-model", "--mode", "velocity", "--out-dir", tmp_path / "o3"), "needs a velocity model")
+    assert not (tmp_path / "o2").exists() or not any((tmp_path / "o2").iterdir())
