@@ -195,12 +195,13 @@ class OnnxAdapter:
         if rate_hz is not None and abs(rate_hz - self.contract.rate_hz) > 1e-6 * self.contract.rate_hz:
             raise InputError(self.path, f"model was trained at {self.contract.rate_hz:g} Hz but the recording is at {rate_hz:g} Hz (re-import it with --rate {self.contract.rate_hz:g})")
 
-    def velocity_measurements(self, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, gravity_i: np.ndarray, cfg: FilterConfig, rate_hz: float | None = None):
+    def velocity_measurements(self, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, gravity_i: np.ndarray, cfg: FilterConfig, rate_hz: float | None = None, ends: np.ndarray | None = None):
         """Velocity mode: the measurements of one recording, ``(ends (E,), y_l (E, 3), noise (E, 3), R_il (E, 3, 3))``.
 
         gyro_rad_s, acc_m_s2 (accelerometer with gravity), gravity_i (the phone's gravity estimate in IMU
         axes): (N, 3). ``y_l = [v_x, v_y, 0]`` in the local frame; noise = the model's variances and
-        ``N0_up 10**z_up``.
+        ``N0_up 10**z_up``. ``ends``: window ends (indices into the arrays), default every ``update_every``
+        samples (see :func:`pdr_core.velocity.recording_windows` for processing a recording in pieces).
         """
         from pdr_core import velocity as V
 
@@ -208,7 +209,7 @@ class OnnxAdapter:
             raise InputError(self.path, f"is a {self.mode!r} model, not a velocity model")
         self._check_rate(rate_hz)
         c = self.contract
-        ends, imu, R_il = V.recording_windows(gyro_rad_s, acc_m_s2, c.rate_hz, c.window_samples, c.update_every, gravity_i=gravity_i)
+        ends, imu, R_il = V.recording_windows(gyro_rad_s, acc_m_s2, c.rate_hz, c.window_samples, c.update_every, gravity_i=gravity_i, ends=ends)
         out = np.concatenate([self._run(imu[k : k + V.ONNX_BATCH]) for k in range(0, len(imu), V.ONNX_BATCH)]) if len(imu) else np.zeros((0, 5))
         if out.shape != (len(ends), 5):
             raise InputError(self.path, f"model output has shape {out.shape}, expected {(len(ends), 5)}")

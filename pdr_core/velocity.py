@@ -132,6 +132,7 @@ def recording_windows(
     update_every: int,
     gravity_i: np.ndarray | None = None,
     gyro_bias_rad_s: np.ndarray | None = None,
+    ends: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The network inputs of a whole recording: ``(ends (E,), imu_local (E, 6, W), R_il (E, 3, 3))``.
 
@@ -139,11 +140,15 @@ def recording_windows(
     gravity_i : (N, 3) the phone's own gravity estimate in IMU axes (``acc - acc_lin``): its direction at each
         window's end is L's up axis; default the window's mean specific force.
     gyro_bias_rad_s : (3,) subtracted from the gyro before it is used (for example :func:`still_gyro_bias`).
+    ends : (E,) the window ends, indices into these arrays; default :func:`window_ends` (every
+        ``update_every`` samples from the first). A recording processed in pieces passes the ends of each piece
+        relative to the piece, with ``window - 1`` samples of the previous piece in front: the numbers are those
+        of one call on the whole recording.
     """
     gyro = np.asarray(gyro_rad_s, dtype=float)
     if gyro_bias_rad_s is not None:
         gyro = gyro - np.asarray(gyro_bias_rad_s, dtype=float)
-    ends = window_ends(len(gyro), update_every)
+    ends = window_ends(len(gyro), update_every) if ends is None else np.asarray(ends, dtype=np.int64)
     imu = np.empty((len(ends), 6, window), dtype=np.float32)
     R_il = np.empty((len(ends), 3, 3))
     for s in range(0, len(ends), _CHUNK_WINDOWS):
