@@ -337,7 +337,7 @@ class BodyVelocityPseudo:
         """H (B, 3, 18)."""
         return self.predict(state)[1]
 
-    def predict(self, state: State) -> tuple[Tensor, Tensor]:
+    def predict(self, state: State, memory: Any = None) -> tuple[Tensor, Tensor]:
         """``h`` (B, 3) and ``H`` (B, 3, 18) from one evaluation of ``(R_wi R_bi)^T``."""
         R_bw = (state.R_wi @ state.R_bi).mT
         h = _mv(R_bw, state.v_w)
@@ -356,6 +356,40 @@ class BodyVelocityPseudo:
     def remember(self, state: State, memory: SpeedMemory, t_s: Tensor) -> SpeedMemory:
         """Store the updated position."""
         return push_speed_memory(memory, state.p_w, t_s)
+
+
+# --- the learned velocity measurement (pdr_core.velocity) ------------------------------------------------------
+class LearnedVelocity:
+    """The velocity mode's measurement, as :class:`pdr_core.velocity.LearnedVelocity` on tensors:
+    ``h = (R_wi R_il)^T v_w``, ``H[V] = (R_wi R_il)^T``, updates only at the samples ``ends``.
+
+    ends : (E,) sample indices (ints).  y_l : (B, E, 3) measured values (may require grad).
+    R_il : (B, E, 3, 3) IMU-from-L rotations (data, no gradient needed).
+    """
+
+    dim = MEAS_DIM
+
+    def __init__(self, ends: Any, y_l: Tensor, R_il: Tensor) -> None:
+        self.ends = [int(n) for n in ends]
+        self.y_l = y_l
+        self.R_il = R_il
+        self._epoch = {n: e for e, n in enumerate(self.ends)}
+
+    def init_memory(self, state0: State, t0_s: Any) -> int:
+        return 0
+
+    def measure(self, state: State, memory: int, t_s: Tensor) -> Tensor | None:
+        e = self._epoch.get(memory + 1)
+        return None if e is None else self.y_l[:, e]
+
+    def predict(self, state: State, memory: int | None = None) -> tuple[Tensor, Tensor]:
+        R_lw = (state.R_wi @ self.R_il[:, self._epoch[memory + 1]].to(state.R_wi.dtype)).mT
+        h = _mv(R_lw, state.v_w)
+        H = _block_matrix({(0, E.V.start): R_lw}, (slice(0, self.dim),), _STATE_BLOCKS, h)
+        return h, H
+
+    def remember(self, state: State, memory: int, t_s: Tensor) -> int:
+        return memory + 1
 
 
 # --- the loop (pdr_core.filter_loop) ----------------------------------------------------------------------------
@@ -394,14 +428,18 @@ def filter_step(
     model: Any,
     *,
     g_w: Tensor | None = None,
-) -> tuple[State, Tensor, Any, Tensor, UpdateInfo]:
+) -> tuple[State, Tensor, Any, Tensor, UpdateInfo | None]:
     """One step, as :func:`pdr_core.filter_loop.filter_step`: propagate with sample n-1's inputs over ``dt_s``
     (B,), then update at ``t_s`` (B,) with the variances ``noise_diag`` (B, m) of sample n; Q (15, 15) tensor."""
     state, F, G = propagate(state, gyro_rad_s, acc_m_s2, dt_s, cfg, g_w=g_w)  # 1. state propagation
     P = propagate_cov(P, F, G, Q, dt_s)  # 2. covariance propagation
     y = model.measure(state, memory, t_s)  # 3. measured value (from the propagated state)
-    h, H = model.predict(state)  # 4. prediction and Jacobian
-    state, P, info = update(state, P, y, h, H, noise_diag)  # 5. update
+    info = None
+    if y is None:  # no update at this step (a branch on the step index, not on tensor values)
+        y = torch.full((state.p_w.shape[0], model.dim), float("nan"), dtype=P.dtype, device=P.device)
+    else:
+        h, H = model.predict(state, memory)  # 4. prediction and Jacobian
+        state, P, info = update(state, P, y, h, H, noise_diag)  # 5. update
     memory = model.remember(state, memory, t_s)  # 6. model memory after the update
     return state, P, memory, y, info
 

@@ -57,6 +57,12 @@ class VelocityTrainConfig:
     # keep the epoch with the best validation likelihood (False: the last epoch; the validation recordings
     # then only report, as in a leave-one-person-out evaluation)
     early_stopping: bool = True
+    # end-to-end fine-tuning through the differentiable filter (0 minutes: none): windows of ft_window_s seconds
+    # started from the reference state, loss = mean squared horizontal displacement error
+    ft_minutes: float = 0.0
+    ft_window_s: float = 10.0
+    ft_batch_size: int = 8
+    ft_lr: float = 1e-4
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -68,8 +74,10 @@ class VelocityTrainConfig:
             raise ValueError("tempos must be positive factors")
         if not (0 <= self.dropout < 1):
             raise ValueError("dropout must be in [0, 1)")
-        if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0:
-            raise ValueError("max_minutes, lr and lr_min must be positive")
+        if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0 or self.ft_lr <= 0:
+            raise ValueError("max_minutes, lr, lr_min and ft_lr must be positive")
+        if self.ft_minutes < 0 or self.ft_window_s <= 0 or self.ft_batch_size < 1:
+            raise ValueError("ft_minutes must be >= 0, ft_window_s and ft_batch_size positive")
 
     @classmethod
     def from_toml(cls, path) -> "VelocityTrainConfig":
@@ -170,6 +178,101 @@ def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
+def dense_noise_t(n: int, ends: np.ndarray, noise_e: torch.Tensor, fill: np.ndarray) -> torch.Tensor:
+    """Per-sample variances (B, n, 3): ``noise_e`` (B, E, 3) at ``ends``, ``fill`` elsewhere (differentiable)."""
+    B = noise_e.shape[0]
+    idx = torch.as_tensor(np.asarray(ends), dtype=torch.long)
+    at = torch.zeros(n, dtype=noise_e.dtype).index_fill(0, idx, 1.0)[None, :, None]
+    base = torch.as_tensor(fill, dtype=noise_e.dtype).expand(B, n, 3)
+    return base * (1 - at) + noise_e.new_zeros((B, n, 3)).index_copy(1, idx, noise_e)
+
+
+def measurements_t(net: VelocityNet, imu: np.ndarray, n_win: int, n0_up: float, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The network on windows (B * E, 6, W) -> measured values (B, E, 3) and variances (B, E, 3), as the runtime."""
+    o = net(torch.from_numpy(imu)).reshape(-1, n_win, 5)
+    y = torch.cat([o[..., :2], torch.zeros_like(o[..., :1])], dim=-1)
+    var_up = n0_up * torch.pow(torch.tensor(10.0, dtype=o.dtype), o[..., 4:5])
+    return y, torch.cat([o[..., 2:4] * scale, var_up], dim=-1)
+
+
+def _ft_batch(recs, length: int, vcfg: VelocityTrainConfig, cfg: FilterConfig, rng: np.random.Generator) -> dict | None:
+    """A batch of windows for fine-tuning: filter inputs, the network's windows and the reference displacement."""
+    from pdr_learn.data import random_window
+
+    ctx = vcfg.window - 1
+    local_ends = np.arange(vcfg.update_every, length, vcfg.update_every)
+    parts = []
+    for rec in rng.choice(recs, size=vcfg.ft_batch_size):
+        w = random_window(rec, length, ctx, rng)
+        if len(w.t_s) < length:
+            continue
+        k = w.init.index
+        idx = np.clip(np.arange(k - ctx, k + length), 0, None)
+        seq = rec.seq
+        _, imu, R_il = recording_windows(seq.gyro_rad_s[idx], seq.acc_m_s2[idx], seq.rate_hz, vcfg.window, vcfg.update_every, gravity_i=(seq.acc_m_s2 - seq.acc_lin_m_s2)[idx], ends=local_ends + ctx)
+        parts.append((w, imu, R_il))
+    if not parts:
+        return None
+    st = lambda f: np.stack([f(p) for p in parts])  # noqa: E731
+    return {
+        "ends": local_ends,
+        "imu": np.concatenate([p[1] for p in parts]),
+        "R_il": st(lambda p: p[2]),
+        "gyro": st(lambda p: p[0].gyro),
+        "acc": st(lambda p: p[0].acc),
+        "t_s": st(lambda p: p[0].t_s - p[0].t_s[0]),
+        "R_wi": st(lambda p: p[0].init.R_wi),
+        "v_w": st(lambda p: p[0].init.v_w),
+        "R_bi": st(lambda p: p[0].init.R_bi),
+        "disp": st(lambda p: p[0].disp_ref),
+        "mask": st(lambda p: p[0].disp_mask),
+    }
+
+
+def fine_tune(net: VelocityNet, seqs: list[Sequence], vcfg: VelocityTrainConfig, cfg: FilterConfig, echo: Callable[[str], None] = print) -> list[float]:
+    """End-to-end fine-tuning of ``net`` through the differentiable filter (velocity mode) for ``vcfg.ft_minutes``.
+
+    Each step: a batch of ``ft_window_s`` windows started from the reference state (position at the origin), the
+    network's measurements on their windows, the torch filter over them, and the mean squared horizontal error of
+    the position against the reference displacement. Returns the losses.
+    """
+    from pdr_learn import filter as tf
+    from pdr_learn.data import prepare
+
+    recs = [prepare(s, cfg, "raw") for s in seqs]
+    rng = np.random.default_rng(vcfg.seed + 1)
+    opt = torch.optim.Adam(net.parameters(), lr=vcfg.ft_lr)
+    length = int(round(vcfg.ft_window_s * cfg.rate_hz))
+    t0, losses = time.time(), []
+    dt = torch.float32
+    T = lambda a: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
+    while (time.time() - t0) / 60 < vcfg.ft_minutes:
+        b = _ft_batch(recs, length, vcfg, cfg, rng)
+        if b is None:
+            break
+        net.train()
+        B, E = b["R_il"].shape[:2]
+        y, noise_e = measurements_t(net, b["imu"], E, float(cfg.N0[2]), cfg.velocity_noise_scale)
+        noise = dense_noise_t(length, b["ends"], noise_e, cfg.N0)
+        state0 = tf.make_state(T(b["R_wi"]), T(b["v_w"]), torch.zeros(B, 3, dtype=dt), R_bi=T(b["R_bi"]))
+        P0 = T(np.broadcast_to(cfg.P0, (B, 18, 18)).copy())
+        out = tf.run_filter(T(b["gyro"]), T(b["acc"]), torch.as_tensor(b["t_s"], dtype=torch.float64), noise, state0, P0, cfg,
+                            model=tf.LearnedVelocity(b["ends"], y, T(b["R_il"])), outputs="train")
+        err = out.p_w[..., :2] - T(b["disp"])[..., :2]
+        mask = torch.as_tensor(b["mask"])
+        loss = (torch.where(mask[..., None], err, torch.zeros_like(err)) ** 2).sum() / torch.clamp(mask.sum(), min=1)
+        if not torch.isfinite(loss):
+            continue
+        opt.zero_grad()
+        loss.backward()
+        if all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None):
+            torch.nn.utils.clip_grad_norm_(net.parameters(), vcfg.grad_clip)
+            opt.step()
+            losses.append(float(loss.detach()))
+            echo(f"fine-tuning step {len(losses)}: displacement loss {losses[-1]:.4g} m^2 ({(time.time() - t0) / 60:.1f} min)")
+    return losses
+
+
 @dataclass
 class VelocityTrainReport:
     model_path: Path
@@ -265,8 +368,16 @@ def train_velocity(
             break
     if best_state is not None:
         net.load_state_dict(best_state)
+    if vcfg.ft_minutes > 0:
+        ft = fine_tune(net, train_seqs, vcfg, cfg, echo)
+        rows.append({"epoch": "fine-tuning", "train_nll": float("nan"), "minutes": (time.time() - t0) / 60,
+                     "ft_steps": len(ft), "ft_loss_first": ft[0] if ft else float("nan"), "ft_loss_last": ft[-1] if ft else float("nan")})
+        if va is not None and len(va):
+            p = _predict(net, va.imu)
+            rows[-1]["val_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((p[:, :2] - va.target) ** 2, axis=1))))
+        echo(f"fine-tuned: {len(ft)} steps")
     with open(log_path, "w", newline="") as fh:
-        keys = sorted({k for r in rows for k in r}, key=lambda k: list(rows[0]).index(k) if k in rows[0] else 99)
+        keys = list(dict.fromkeys(k for r in rows for k in r))
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
@@ -277,5 +388,6 @@ def train_velocity(
         "best_epoch": best_epoch,
     }
     export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary})
-    val_rmse = rows[best_epoch - 1].get("val_rmse_m_s") if rows and best_epoch else None
+    last = rows[-1] if vcfg.ft_minutes > 0 else (rows[best_epoch - 1] if best_epoch else {})
+    val_rmse = last.get("val_rmse_m_s") if rows else None
     return VelocityTrainReport(out, log_path, epoch, best_epoch, (time.time() - t0) / 60, val_rmse, len(tr), tr.names, [s.name for s in val_seqs])

@@ -1,0 +1,122 @@
+"""The velocity mode in torch: the replica's measurement against the NumPy filter (float64, both acceleration
+modes), gradients of a position loss with respect to the network's measurements by finite differences, and the
+network's yaw equivariance after training is not assumed: only its output bounds and the training loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from pdr_core.config import FilterConfig, mode_defaults  # noqa: E402
+from pdr_core.filter_loop import run_filter as np_run  # noqa: E402
+from pdr_core.velocity import LearnedVelocity as NpLV  # noqa: E402
+from pdr_core.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, dense_noise, recording_windows  # noqa: E402
+from pdr_learn import filter as tf  # noqa: E402
+from tests.test_fastfilter import walks  # noqa: E402
+
+F64 = torch.float64
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _inputs(mode, n=2200, seed=0):
+    gyro, acc, t, s0 = walks(["hand", "swinging"], mode)
+    _, acc_raw, _, _ = walks(["hand", "swinging"], "raw")
+    gyro, acc, acc_raw, t = gyro[:, :n], acc[:, :n], acc_raw[:, :n], t[:n]
+    B = gyro.shape[0]
+    rw = [recording_windows(gyro[b], acc_raw[b], 200.0, 400, 20) for b in range(B)]
+    ends = rw[0][0]
+    rng = np.random.default_rng(seed)
+    y = np.concatenate([rng.normal(0, 1, (B, len(ends), 2)), np.zeros((B, len(ends), 1))], -1)
+    noise_e = 10 ** rng.uniform(-2, 0, (B, len(ends), 3))
+    return gyro, acc, t, s0, ends, y, np.stack([r[2] for r in rw]), noise_e
+
+
+@pytest.mark.parametrize("mode", ["linear", "raw"])
+def test_replica_matches_numpy(mode):
+    cfg = FilterConfig(acc_mode=mode)
+    gyro, acc, t, s0, ends, y, R_il, noise_e = _inputs(mode)
+    B, N = gyro.shape[:2]
+    nd = dense_noise(N, ends, noise_e, cfg.N0)
+    P0 = np.broadcast_to(cfg.P0, (B, 18, 18)).copy()
+    ref = np_run(gyro, acc, t, nd, s0, P0, cfg, model=NpLV(ends, y, R_il))
+    T = lambda x: torch.as_tensor(np.asarray(x), dtype=F64)  # noqa: E731
+    out = tf.run_filter(T(gyro), T(acc), t, T(nd), tf.State(*(T(x) for x in s0)), T(P0), cfg, model=tf.LearnedVelocity(ends, T(y), T(R_il)))
+    for name in ("p_w", "v_w", "q_wi_wxyz", "bg", "ba", "P_diag"):
+        a, b = getattr(ref, name), getattr(out, name).numpy()
+        err = np.max(np.abs(a - b) / np.maximum(1.0, np.abs(a)))
+        assert err < 1e-9, (name, err)
+    assert np.array_equal(np.isnan(ref.y_meas), np.isnan(out.y_meas.numpy()))
+
+
+def test_gradient_of_the_measurements_by_finite_differences():
+    cfg = mode_defaults("velocity")
+    gyro, acc, t, s0, ends, y, R_il, noise_e = _inputs("raw", n=500, seed=1)
+    B, N = gyro.shape[:2]
+    T = lambda x: torch.as_tensor(np.asarray(x), dtype=F64)  # noqa: E731
+    P0 = T(np.broadcast_to(cfg.P0, (B, 18, 18)))
+    state0 = tf.State(*(T(x) for x in s0))
+    ends_t = torch.as_tensor(ends)
+
+    def loss(y_l, var):
+        noise = T(np.broadcast_to(cfg.N0, (B, N, 3))).clone()
+        noise = noise.index_put((slice(None), ends_t), torch.cat([var, noise[:, ends_t, 2:]], dim=-1)) if False else torch.cat(
+            [noise[:, : ends[0]], *[torch.cat([torch.cat([var[:, e : e + 1], noise[:, n : n + 1, 2:]], -1), noise[:, n + 1 : (ends[e + 1] if e + 1 < len(ends) else N)]], 1) for e, n in enumerate(ends)]], 1
+        )
+        out = tf.run_filter(T(gyro), T(acc), t, noise, state0, P0, cfg, model=tf.LearnedVelocity(ends, y_l, T(R_il)), outputs="train")
+        return (out.p_w[:, -1, :2] ** 2).sum()
+
+    y_l = T(y).requires_grad_(True)
+    var = T(noise_e[..., :2]).requires_grad_(True)
+    L = loss(y_l, var)
+    gy, gv = torch.autograd.grad(L, (y_l, var))
+    rng = np.random.default_rng(2)
+    for _ in range(4):
+        b, e, c = int(rng.integers(B)), int(rng.integers(len(ends))), int(rng.integers(2))
+        for g, x, which in ((gy, y_l, "y"), (gv, var, "var")):
+            h = 1e-6 * max(1.0, abs(float(x[b, e, c])))
+            xp, xm = x.detach().clone(), x.detach().clone()
+            xp[b, e, c] += h
+            xm[b, e, c] -= h
+            args_p = (xp, var.detach()) if which == "y" else (y_l.detach(), xp)
+            args_m = (xm, var.detach()) if which == "y" else (y_l.detach(), xm)
+            fd = (float(loss(*args_p)) - float(loss(*args_m))) / (2 * h)
+            assert abs(fd - float(g[b, e, c])) <= 1e-5 * max(1.0, abs(fd)), (which, b, e, c, fd, float(g[b, e, c]))
+
+
+def test_network_output_bounds_and_yaw_of_the_untrained_head():
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(0)
+    net = VelocityNet().eval()
+    with torch.no_grad():
+        net.head.weight.normal_(std=10.0)
+        out = net(torch.randn(64, 6, 400) * 5)
+    assert out.shape == (64, 5)
+    assert float(out[:, 2:4].min()) >= VAR_MIN_M2_S2 * (1 - 1e-6) and float(out[:, 2:4].max()) <= VAR_MAX_M2_S2 * (1 + 1e-6)
+    assert float(out[:, 4].abs().max()) <= 3.0
+
+
+def test_pdr_train_velocity_mode(tmp_path):
+    """pdr-train --mode velocity on simulated walks: a velocity model the runtime loads, a fine-tuning pass
+    through the filter, the validation table, and the CSV log."""
+    from pdr_core.adapter import load_adapter
+    from pdr_core.sequence import write_sequence
+    from pdr_core.sim import SimConfig, simulate_walk
+    from tests.cli_helpers import run_cli
+
+    data = tmp_path / "data"
+    for k, placement in enumerate(("hand", "pocket", "swinging")):
+        seq, _ = simulate_walk(SimConfig(duration_s=30.0, n_turns=1, n_stops=0, placement=placement, seed=10 + k))
+        seq.name = f"sim_{placement}"
+        write_sequence(seq, data / f"sim_{placement}.h5")
+    cfg = tmp_path / "train.toml"
+    cfg.write_text("[velocity]\nepochs = 2\nft_minutes = 0.05\nft_window_s = 3.0\nft_batch_size = 2\n")
+    out = tmp_path / "v.onnx"
+    res = run_cli("pdr-train", "--mode", "velocity", "--data", data, "--out", out, "--config", cfg, "--val", "sim_swinging")
+    assert res.returncode == 0, res.stderr
+    assert load_adapter(out).mode == "velocity"
+    assert "| sim_swinging |" in res.stdout
+    log = (tmp_path / "v.csv").read_text().splitlines()
+    assert log[0].startswith("epoch,") and len(log) == 4 and log[-1].startswith("fine-tuning")
