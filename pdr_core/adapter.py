@@ -57,6 +57,7 @@ class ModelContract:
     metadata: dict[str, str]
     window_samples: int = 0  # velocity mode: samples per window
     update_every: int = 0  # velocity mode: samples between updates
+    noise_scale: float = 1.0  # velocity mode: factor on the model's variances (correlation of successive windows)
 
 
 def contract_metadata(mode: str, rate_hz: float, acc_input: str, receptive_field: int, mean: np.ndarray, std: np.ndarray, extra: dict[str, Any] | None = None) -> dict[str, str]:
@@ -114,6 +115,12 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
                 raise InputError(path, f"model metadata '{key}' = {vals[key]} is not plausible")
         if vals["acc_input"] != "raw":
             raise InputError(path, "a velocity model must take the accelerometer with gravity (acc_input 'raw')")
+        try:
+            vals["noise_scale"] = float(md.get("noise_scale", "1.0"))
+        except ValueError:
+            raise InputError(path, f"model metadata 'noise_scale' is malformed: {md['noise_scale']!r}") from None
+        if not (np.isfinite(vals["noise_scale"]) and 0 < vals["noise_scale"] <= 1000):
+            raise InputError(path, f"model metadata 'noise_scale' = {vals['noise_scale']} is not plausible")
     if list(vals["units"]) != list(IMU_UNITS):
         raise InputError(path, f"model expects units {vals['units']}, this version feeds {list(IMU_UNITS)}")
     if vals["acc_input"] not in ("linear", "raw"):
@@ -124,7 +131,7 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
         raise InputError(path, f"model rate {vals['rate_hz']} Hz is not plausible")
     return ModelContract(
         vals["mode"], vals["rate_hz"], vals["acc_input"], vals["receptive_field"], vals["normalisation"], dict(md),
-        vals.get("window_samples", 0), vals.get("update_every", 0),
+        vals.get("window_samples", 0), vals.get("update_every", 0), vals.get("noise_scale", 1.0),
     )
 
 
@@ -217,7 +224,7 @@ class OnnxAdapter:
             raise InputError(self.path, "model produced non-finite outputs")
         y = np.zeros((len(ends), 3))
         y[:, :2] = out[:, :2]
-        var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * cfg.velocity_noise_scale
+        var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * (c.noise_scale * cfg.velocity_noise_scale)
         noise = V.velocity_noise(var, np.clip(out[:, 4], -V.Z_UP_MAX, V.Z_UP_MAX), float(cfg.N0[2]))
         return ends, y, noise, R_il
 

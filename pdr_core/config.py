@@ -90,6 +90,11 @@ class FilterConfig:
     gravity_m_s2: float = 9.81
     # velocity mode: factor on the network's velocity variances (overlapping windows give correlated errors)
     velocity_noise_scale: float = 1.0
+    # numerical safety (docs/errors.md, "Divergence"): diagonal entries of P below p_floor (in each block's own
+    # units: rad^2, (m/s)^2, m^2, ...) are raised to it after every step; an update whose Mahalanobis distance
+    # squared (y - h)^T S^-1 (y - h) exceeds gate_chi2 is skipped (inf: no gating, the paper's filter)
+    p_floor: float = 1e-12
+    gate_chi2: float = float("inf")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -105,6 +110,13 @@ class FilterConfig:
         for f in dataclasses.fields(self):
             if f.name.startswith(("p0_", "q_", "n0_")) and min(getattr(self, f.name)) < 0:
                 raise ValueError(f"{f.name} must not be negative")
+        p_floor, gate = float(self.p_floor), float(self.gate_chi2)
+        if not (np.isfinite(p_floor) and p_floor >= 0):
+            raise ValueError("p_floor must be a finite number >= 0 (0: no floor)")
+        if not (gate > 0):  # inf allowed (no gating); NaN refused
+            raise ValueError("gate_chi2 must be a positive number or inf (no gating)")
+        object.__setattr__(self, "p_floor", p_floor)
+        object.__setattr__(self, "gate_chi2", gate)
 
     # --- derived matrices --------------------------------------------------------------------------
     @property
@@ -150,9 +162,8 @@ class FilterConfig:
 
 
 # the defaults of the velocity mode where they differ from the paper's (docs/velocity.md): the raw acceleration
-# mode, so that the filter estimates its tilt from gravity, and an initial gyro-bias uncertainty that covers
-# uncalibrated phone gyros (several degrees per second), which the paper's 1e-6 (0.06 deg/s) does not
-VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "p0_bg_rad2_s2": (1e-3, 1e-3, 1e-3)}
+# mode, so that the filter estimates its tilt from gravity
+VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw"}
 
 
 def mode_defaults(mode: str) -> FilterConfig:

@@ -178,6 +178,33 @@ def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
+def error_correlation_scale(net: VelocityNet, seqs: list[Sequence], vcfg: VelocityTrainConfig) -> float:
+    """How much the filter must widen the network's variances because successive windows overlap.
+
+    The network's errors, normalised by its predicted standard deviations, at the run-time spacing
+    (``update_every``) over the training recordings: the integrated autocorrelation time
+    ``1 + 2 sum_k rho_k`` (lags up to one window, summed until the first non-positive value). Measurements
+    that are this correlated carry the information of one measurement per that many updates.
+    """
+    acfs = []
+    lags = max(1, vcfg.window // vcfg.update_every)
+    cfg_rt = dataclasses.replace(vcfg, train_every=vcfg.update_every)
+    for seq in seqs:
+        x, y = recording_examples(seq, cfg_rt, 1.0)
+        if len(y) <= 2 * lags:
+            continue
+        p = _predict(net, x)
+        z = (p[:, :2] - y) / np.sqrt(p[:, 2:4])
+        z = z - z.mean(axis=0)
+        var = (z * z).mean(axis=0)
+        acfs.append([float(np.mean((z[k:] * z[:-k]).mean(axis=0) / var)) for k in range(1, lags + 1)])
+    if not acfs:
+        return 1.0
+    rho = np.mean(acfs, axis=0)
+    pos = rho if np.all(rho > 0) else rho[: int(np.argmax(rho <= 0))]
+    return float(1.0 + 2.0 * np.sum(pos))
+
+
 def dense_noise_t(n: int, ends: np.ndarray, noise_e: torch.Tensor, fill: np.ndarray) -> torch.Tensor:
     """Per-sample variances (B, n, 3): ``noise_e`` (B, E, 3) at ``ends``, ``fill`` elsewhere (differentiable)."""
     B = noise_e.shape[0]
@@ -229,12 +256,13 @@ def _ft_batch(recs, length: int, vcfg: VelocityTrainConfig, cfg: FilterConfig, r
     }
 
 
-def fine_tune(net: VelocityNet, seqs: list[Sequence], vcfg: VelocityTrainConfig, cfg: FilterConfig, echo: Callable[[str], None] = print) -> list[float]:
+def fine_tune(net: VelocityNet, seqs: list[Sequence], vcfg: VelocityTrainConfig, cfg: FilterConfig, echo: Callable[[str], None] = print, noise_scale: float = 1.0) -> list[float]:
     """End-to-end fine-tuning of ``net`` through the differentiable filter (velocity mode) for ``vcfg.ft_minutes``.
 
     Each step: a batch of ``ft_window_s`` windows started from the reference state (position at the origin), the
-    network's measurements on their windows, the torch filter over them, and the mean squared horizontal error of
-    the position against the reference displacement. Returns the losses.
+    network's measurements on their windows (variances times ``noise_scale``, as the runtime), the torch filter
+    over them, and the mean squared horizontal error of the position against the reference displacement.
+    Returns the losses.
     """
     from pdr_learn import filter as tf
     from pdr_learn.data import prepare
@@ -252,7 +280,7 @@ def fine_tune(net: VelocityNet, seqs: list[Sequence], vcfg: VelocityTrainConfig,
             break
         net.train()
         B, E = b["R_il"].shape[:2]
-        y, noise_e = measurements_t(net, b["imu"], E, float(cfg.N0[2]), cfg.velocity_noise_scale)
+        y, noise_e = measurements_t(net, b["imu"], E, float(cfg.N0[2]), noise_scale * cfg.velocity_noise_scale)
         noise = dense_noise_t(length, b["ends"], noise_e, cfg.N0)
         state0 = tf.make_state(T(b["R_wi"]), T(b["v_w"]), torch.zeros(B, 3, dtype=dt), R_bi=T(b["R_bi"]))
         P0 = T(np.broadcast_to(cfg.P0, (B, 18, 18)).copy())
@@ -368,8 +396,10 @@ def train_velocity(
             break
     if best_state is not None:
         net.load_state_dict(best_state)
+    noise_scale = error_correlation_scale(net, train_seqs, vcfg)
+    echo(f"error correlation over successive windows: variances widened {noise_scale:.2f}x in the filter")
     if vcfg.ft_minutes > 0:
-        ft = fine_tune(net, train_seqs, vcfg, cfg, echo)
+        ft = fine_tune(net, train_seqs, vcfg, cfg, echo, noise_scale=noise_scale)
         rows.append({"epoch": "fine-tuning", "train_nll": float("nan"), "minutes": (time.time() - t0) / 60,
                      "ft_steps": len(ft), "ft_loss_first": ft[0] if ft else float("nan"), "ft_loss_last": ft[-1] if ft else float("nan")})
         if va is not None and len(va):
@@ -387,7 +417,7 @@ def train_velocity(
         "train_config": vcfg.to_dict(),
         "best_epoch": best_epoch,
     }
-    export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary})
+    export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary, "noise_scale": repr(noise_scale)})
     last = rows[-1] if vcfg.ft_minutes > 0 else (rows[best_epoch - 1] if best_epoch else {})
     val_rmse = last.get("val_rmse_m_s") if rows else None
     return VelocityTrainReport(out, log_path, epoch, best_epoch, (time.time() - t0) / 60, val_rmse, len(tr), tr.names, [s.name for s in val_seqs])

@@ -35,6 +35,7 @@ def main() -> None:
     ap.add_argument("out", type=Path)
     ap.add_argument("--epochs", type=int, default=25)
     ap.add_argument("--folds", nargs="*", default=list(FOLDS))
+    ap.add_argument("--reuse", action="store_true", help="evaluate the models already in OUT/models (no training)")
     a = ap.parse_args()
     import torch
 
@@ -48,7 +49,8 @@ def main() -> None:
         t0 = time.time()
         vcfg = VelocityTrainConfig(val_patterns=(pat,), epochs=a.epochs, max_minutes=60.0, early_stopping=False)
         model = a.out / "models" / f"{fold}.onnx"
-        rep = train_velocity(paths, model, vcfg, cfg, echo=lambda m: print(f"[{fold}] {m}", file=sys.stderr, flush=True))
+        if not (a.reuse and model.exists()):
+            train_velocity(paths, model, vcfg, cfg, echo=lambda m, f=fold: print(f"[{f}] {m}", file=sys.stderr, flush=True))
         seqs = [read_sequence(p) for p in paths if fnmatch.fnmatch(p.stem, pat)]
         for r in evaluate_sequences(seqs, load_adapter(model), cfg, methods=METHODS):
             r["fold"] = fold

@@ -142,7 +142,8 @@ def test_exact_velocities_track_the_walk(mode):
     from pdr_core.baselines import standing_still
 
     seq, truth = simulate_walk(SimConfig(duration_s=60.0, n_turns=3, placement="pocket", seed=5))
-    cfg = mode_defaults("velocity").replace(acc_mode=mode)
+    # exact velocities let the filter learn the simulated gyro bias: give it the room (a wider initial bias prior)
+    cfg = mode_defaults("velocity").replace(acc_mode=mode, p0_bg_rad2_s2=(1e-3, 1e-3, 1e-3))
     ini = initial_state(seq, "gt")
     i0 = ini.index
     gyro, acc_raw, t = seq.gyro_rad_s[i0:], seq.acc_m_s2[i0:], seq.t_s[i0:]
