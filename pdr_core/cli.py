@@ -332,6 +332,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
     """
+    from pdr_core import stream
     from pdr_core.results import write_plot, write_result, write_tum
     from pdr_core.run import DEFAULT_BATCH, run_sequences
 
@@ -360,8 +361,18 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         stems[f.stem] = f
         todo.append(f)
     rows = []
+    position = {f: i for i, f in enumerate(todo)}  # the table lists the recordings in the order given
+    long = [f for f in todo if (d := stream.recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
+    todo = [f for f in todo if f not in set(long)]
     groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
-    bar = progress_bar(range(len(todo)), "tracking") if len(todo) > 1 else None
+    bar = progress_bar(range(len(todo) + len(long)), "tracking") if len(todo) + len(long) > 1 else None
+    for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.stream)
+        r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet)
+        failures += failed
+        if r is not None:
+            rows.append(r)
+        if bar is not None:
+            bar.update(1)
     for g in groups:
         seqs, errs = read_inputs(g, "pdr-run", quiet)
         failures += len(errs)
@@ -394,6 +405,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             bar.update(len(g))
     if bar is not None:
         bar.close()
+    rows.sort(key=lambda r: position[Path(r.input_path)])
     if not quiet and rows:
         click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | output |")
         click.echo("|---|---:|---|---:|---:|---:|---|")
@@ -403,6 +415,52 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {out_dir / (Path(r.input_path).stem + '.h5')} |")
     if failures:
         sys.exit(EXIT_BAD_INPUT)
+
+
+def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool):
+    """``pdr-run`` on one long recording by :func:`pdr_core.stream.stream_run`: its outputs, its error and notice
+    lines as for the others. Returns the RunResult (None when it could not run) and the number of failures (0, 1)."""
+    from types import SimpleNamespace
+
+    from pdr_core.results import write_plot, write_tum
+    from pdr_core.stream import SequenceReader, read_est, stream_run
+
+    out = out_dir / f"{f.stem}.h5"
+    notices: list = []
+    try:
+        r = stream_run(f, adapter, cfg, out, init_mode=init_mode, notices=notices)
+    except InputError as e:
+        model = getattr(adapter, "path", None)
+        if model is not None and e.path == str(model):
+            click.echo(f"pdr-run: error: {e} (input {f})", err=True)
+        elif e.path is None or e.path == f.stem or not os.path.exists(e.path):
+            click.echo(f"pdr-run: error: {f}: {e.problem}", err=True)
+        else:
+            click.echo(f"pdr-run: error: {e}", err=True)
+        return None, 1
+    except OSError as e:
+        click.echo(f"pdr-run: error: {out_dir / f.stem}.*: cannot write ({e.strerror or e})", err=True)
+        return None, 1
+    if not quiet:
+        for rep in notices:
+            click.echo(f"pdr-run: notice: {f}: {rep.describe()}", err=True)
+    try:
+        if tum or plot:
+            t, est = read_est(out)
+            if tum:
+                write_tum(out_dir / f"{f.stem}.tum", t, est["p_w"], est["q_wi"])
+                write_tum(out_dir / f"{f.stem}.inter.tum", t, est["p_inter_w"], est["q_wi"])
+            if plot:
+                with SequenceReader(f) as rd:
+                    gt = rd.reference()
+                write_plot(out_dir / f"{f.stem}.png", SimpleNamespace(t_s=t, est=est, name=r.name, metrics=r.metrics), SimpleNamespace(gt=gt))
+    except OSError as e:
+        click.echo(f"pdr-run: error: {out_dir / f.stem}.*: cannot write ({e.strerror or e})", err=True)
+        return None, 1
+    if r.status != "ok":
+        click.echo(f"pdr-run: error: {f}: {r.status}", err=True)
+        return r, 1
+    return r, 0
 
 
 # --- pdr-eval -------------------------------------------------------------------------------------------

@@ -21,11 +21,12 @@ matrices instead of dense products (equations of ``docs/method.md``):
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
 from pdr_core.config import STATE_DIM, ErrorState, FilterConfig, ProcessNoise
-from pdr_core.iekf import State
+from pdr_core.iekf import BAD_INNOVATION, NONFINITE, NOT_PD, OK, FilterHealth, HealthLog, State
 from pdr_core.lie import rot_to_quat
 from pdr_core.measurements import speed_window_samples
 
@@ -57,6 +58,9 @@ _ROT_IDX = np.r_[np.arange(STATE_DIM)[E.R], np.arange(STATE_DIM)[E.RBI]]
 _SCALAR_MAX_B = 2
 # samples converted at once at the end (bounds the temporaries of rot_to_quat)
 _CHUNK = 65536
+_INF = math.inf
+_TINY = 1e-300  # floor of a pivot under the square root (failed recordings only: a real pivot is far larger)
+_ZERO33 = [[0.0] * 3] * 3
 
 
 # --- 3 x 3 algebra, batched (NumPy) or per recording (Python floats) ------------------------------------------------
@@ -89,6 +93,8 @@ def _so3_exp_jacobian_scalar(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     firsts = []
     for i, (x, y, z) in enumerate(phi.reshape(-1, 3).tolist()):
         th = math.sqrt(max(x * x + y * y + z * z, 1e-300))
+        if not th < _INF:  # an overflowed correction (a diverging run): NaN, for the checks to find
+            th = math.nan
         half_sinc = math.sin(0.5 * th) / th
         a = math.sin(th) / th
         b = 2.0 * half_sinc * half_sinc
@@ -106,36 +112,71 @@ def _so3_exp_jacobian_scalar(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _cholesky_inverse(HPHt: np.ndarray, noise_diag: np.ndarray) -> np.ndarray:
     """``L^-1`` (B, 3, 3) where ``S = HPHt + diag(noise_diag) = L L^T`` (B, 3, 3), by the closed-form factor."""
-    if HPHt.shape[0] <= _SCALAR_MAX_B:
-        return np.array([
-            _cholesky_inverse_scalar(s[0] + n[0], s[3], s[4] + n[1], s[6], s[7], s[8] + n[2])
-            for s, n in zip(HPHt.reshape(-1, 9).tolist(), noise_diag.tolist())
-        ])
+    return _cholesky_inverse_checked(HPHt, noise_diag)[0]
+
+
+def _cholesky_inverse_checked(HPHt: np.ndarray, noise_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``L^-1`` (B, 3, 3) where ``S = HPHt + diag(noise_diag) = L L^T`` (B, 3, 3), by the closed-form factor, and
+    the failure codes (B,) of :data:`pdr_core.iekf.STOP_REASONS` where a pivot is not a positive finite number
+    (None when every pivot is; the factor of a failed recording is garbage, finite or not)."""
+    B = HPHt.shape[0]
+    if B <= _SCALAR_MAX_B:
+        rows, codes = [], None
+        for b, (s, n) in enumerate(zip(HPHt.reshape(-1, 9).tolist(), noise_diag.tolist())):
+            r = _cholesky_inverse_scalar(s[0] + n[0], s[3], s[4] + n[1], s[6], s[7], s[8] + n[2])
+            if type(r) is int:
+                codes = np.zeros(B, dtype=np.int64) if codes is None else codes
+                codes[b] = r
+                r = _ZERO33
+            rows.append(r)
+        return np.array(rows), codes
     s = HPHt.reshape(-1, 9).T  # rows: s00 s01 s02 s10 s11 s12 s20 s21 s22, each (B,)
     n = noise_diag.T
-    l00 = np.sqrt(s[0] + n[0])
-    l10, l20 = s[3] / l00, s[6] / l00
-    l11 = np.sqrt(s[4] + n[1] - l10 * l10)
-    l21 = (s[7] - l20 * l10) / l11
-    l22 = np.sqrt(s[8] + n[2] - l20 * l20 - l21 * l21)
-    M = np.zeros((HPHt.shape[0], 3, 3))
-    M[:, 0, 0], M[:, 1, 1], M[:, 2, 2] = 1.0 / l00, 1.0 / l11, 1.0 / l22
-    M[:, 1, 0] = -l10 * M[:, 0, 0] * M[:, 1, 1]
-    M[:, 2, 1] = -l21 * M[:, 1, 1] * M[:, 2, 2]
-    M[:, 2, 0] = -(l20 * M[:, 0, 0] + l21 * M[:, 1, 0]) * M[:, 2, 2]
-    return M
+    with np.errstate(all="ignore"):  # the factors of failed recordings may overflow; they are not used
+        p0 = s[0] + n[0]
+        l00 = np.sqrt(np.maximum(p0, _TINY))
+        l10, l20 = s[3] / l00, s[6] / l00
+        p1 = s[4] + n[1] - l10 * l10
+        l11 = np.sqrt(np.maximum(p1, _TINY))
+        l21 = (s[7] - l20 * l10) / l11
+        p2 = s[8] + n[2] - l20 * l20 - l21 * l21
+        l22 = np.sqrt(np.maximum(p2, _TINY))
+        M = np.zeros((B, 3, 3))
+        M[:, 0, 0], M[:, 1, 1], M[:, 2, 2] = 1.0 / l00, 1.0 / l11, 1.0 / l22
+        M[:, 1, 0] = -l10 * M[:, 0, 0] * M[:, 1, 1]
+        M[:, 2, 1] = -l21 * M[:, 1, 1] * M[:, 2, 2]
+        M[:, 2, 0] = -(l20 * M[:, 0, 0] + l21 * M[:, 1, 0]) * M[:, 2, 2]
+    pivots = np.stack([p0, p1, p2])
+    if np.all((pivots > 0) & (pivots < np.inf)):
+        return M, None
+    finite = np.all(np.isfinite(pivots), axis=0)
+    codes = np.where(finite, np.where(np.all(pivots > 0, axis=0), OK, NOT_PD), NONFINITE)
+    return M, codes
 
 
-def _cholesky_inverse_scalar(s00: float, s10: float, s11: float, s20: float, s21: float, s22: float) -> list:
-    """:func:`_cholesky_inverse` of one matrix given by its lower triangle, in Python floats."""
+def _cholesky_inverse_scalar(s00: float, s10: float, s11: float, s20: float, s21: float, s22: float) -> list | int:
+    """:func:`_cholesky_inverse` of one matrix given by its lower triangle, in Python floats; a failure code
+    instead when a pivot is not a positive finite number."""
+    if not 0.0 < s00 < _INF:
+        return _pivot_failure(s00)
     l00 = math.sqrt(s00)
     l10, l20 = s10 / l00, s20 / l00
-    l11 = math.sqrt(s11 - l10 * l10)
+    p1 = s11 - l10 * l10
+    if not 0.0 < p1 < _INF:
+        return _pivot_failure(p1)
+    l11 = math.sqrt(p1)
     l21 = (s21 - l20 * l10) / l11
-    l22 = math.sqrt(s22 - l20 * l20 - l21 * l21)
+    p2 = s22 - l20 * l20 - l21 * l21
+    if not 0.0 < p2 < _INF:
+        return _pivot_failure(p2)
+    l22 = math.sqrt(p2)
     m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
     m10 = -l10 * m00 * m11
     return [[m00, 0.0, 0.0], [m10, m11, 0.0], [-(l20 * m00 + l21 * m10) * m22, -l21 * m11 * m22, m22]]
+
+
+def _pivot_failure(p: float) -> int:
+    return NOT_PD if -_INF < p <= 0.0 else NONFINITE
 
 
 # --- the filter step ---------------------------------------------------------------------------------------------
@@ -208,12 +249,18 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     w.walk_diag += w.q_walk * dt_s
 
 
-def _update(w: _Work, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | None = None) -> None:
+def _update(
+    w: _Work, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | None = None, gate_chi2: float = _INF
+) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Update with the measured ``y`` (B, 3) and variances ``noise_diag`` (B, 3), in place.
 
     Paper (``R_il`` None; method.md, "Pseudo-measurements"): ``h = (R R_bi)^T v``, ``H[V] = (R R_bi)^T``,
     ``H[RBI] = skew(h)``. Velocity mode (:mod:`pdr_core.velocity`): ``h = (R R_il)^T v`` with the known
     ``R_il`` (B, 3, 3), ``H[V] = (R R_il)^T``, ``H[RBI] = 0``.
+
+    Returns the failure codes (B,) where a pivot of S is not a positive finite number (or, with a gate, the
+    innovation is not finite), and the gated recordings (B,) bool (with a finite ``gate_chi2``: ``z^T z`` above
+    it); None for each when there is none. Those recordings keep their propagated state and P.
     """
     B = y.shape[0]
     P = w.P
@@ -224,14 +271,38 @@ def _update(w: _Work, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | 
     w.H6[:, :, 3:] = 0.0 if R_il is not None else (h @ _HAT).reshape(B, 3, 3)
     # 2. S = H P H^T + N = L L^T; with HP = H P = (P H^T)^T and Wt = L^-1 HP: K = Wt^T L^-1, K S K^T = Wt^T Wt
     HP = w.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
-    L_inv = _cholesky_inverse(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
-    Wt = L_inv @ HP
+    L_inv, codes = _cholesky_inverse_checked(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
     z = L_inv @ (y - h)[:, :, None]
+    gated = None
+    if gate_chi2 < _INF:  # 3. the gate on the Mahalanobis distance squared z^T z
+        if B <= _SCALAR_MAX_B:
+            d2 = np.array([a * a + b * b + c * c for a, b, c in z.reshape(B, 3).tolist()])
+        else:
+            d2 = (z * z).sum(axis=(1, 2))
+        ok = np.zeros(B, dtype=bool) if codes is None else codes != OK
+        ok = ~ok
+        if not np.all(np.isfinite(d2[ok])):
+            codes = np.zeros(B, dtype=np.int64) if codes is None else codes
+            codes[ok & ~np.isfinite(d2)] = BAD_INNOVATION
+            ok &= np.isfinite(d2)
+        g = ok & (d2 > gate_chi2)
+        gated = g if np.any(g) else None
+    if codes is not None or gated is not None:
+        reject = np.zeros(B, dtype=bool) if codes is None else codes != OK
+        if gated is not None:
+            reject |= gated
+        if np.all(reject):
+            return codes, gated
+        z[reject] = 0.0
+    Wt = L_inv @ HP
+    if codes is not None or gated is not None:
+        Wt[reject] = 0.0
     dx = (z.mT @ Wt)[:, 0]  # K (y - h)
-    # 3. covariance: Joseph form with the optimal gain, (I-KH) P (I-KH)^T + K N K^T = P - K S K^T = P - Wt^T Wt
+    # 4. covariance: Joseph form with the optimal gain, (I-KH) P (I-KH)^T + K N K^T = P - K S K^T = P - Wt^T Wt
     # (a product of two buffers: NumPy's special case for A^T A with one buffer is slow for small matrices)
     P -= Wt.mT @ Wt.copy()
     _retract(w, dx)
+    return codes, gated
 
 
 def _retract(w: _Work, dx: np.ndarray) -> None:
@@ -249,6 +320,261 @@ def _retract(w: _Work, dx: np.ndarray) -> None:
     w.X = X
     w.R_bi = rot[:, 1]
     w.bias += dx[:, _BIAS]
+
+
+class FastFilter:
+    """The fast loop over consecutive pieces of the same B recordings (:meth:`advance` piece after piece, the
+    first holding sample 0): the outputs of the pieces, put end to end, are those of one call on the whole
+    recordings (:func:`run_filter_fast`). What crosses a boundary: the state and P, the last sample's inputs,
+    the last ``K`` positions and times of the speed window (paper mode), the last velocity and Inter position.
+
+    Parameters
+    ----------
+    state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.  cfg : FilterConfig.
+    v_fw0_m_s : (B,) forward speed used during the first window, m/s; default the horizontal speed of ``state0``.
+    velocity : True for the learned velocity measurement (each piece then gets its :class:`LearnedVelocity`).
+    """
+
+    def __init__(self, state0: State, P0: np.ndarray, cfg: FilterConfig, v_fw0_m_s: np.ndarray | None = None, velocity: bool = False) -> None:
+        B = state0.p_w.shape[0]
+        self.cfg, self.state0, self.P0, self.velocity = cfg, state0, np.asarray(P0, dtype=float), velocity
+        self.B = B
+        self.n = 0  # samples processed so far
+        self.K = speed_window_samples(cfg)
+        self.log = HealthLog(B)
+        self._w: _Work | None = None
+        self._all_stopped = False
+        if v_fw0_m_s is None:
+            v_fw0_m_s = np.linalg.norm(state0.v_w[:, :2], axis=-1)
+        self._y0_initial = np.minimum(np.broadcast_to(np.asarray(v_fw0_m_s, dtype=float), (B,)), cfg.speed_cap_m_s)
+        self._p_hist = np.zeros((self.K, B, 3))  # the last K recorded positions (time-major)
+        self._t_hist = np.zeros((self.K, B))  # and their times
+        self._last = None  # t (B,), gyro (B, 3), acc (B, 3), v_w (B, 3), p_inter_w (B, 3) of the last sample
+
+    @property
+    def health(self) -> FilterHealth:
+        """Where and why recordings stopped so far, and the counts of the safety measures."""
+        return self.log.freeze()
+
+    # --- failures and the covariance check ----------------------------------------------------------------------
+    def _fail(self, b: int, n: int, t_s: float, code: int) -> None:
+        """Stop recording b at sample n; it goes on from its initial state, unseen (its outputs are NaN)."""
+        self.log.fail(b, n, t_s, code)
+        self._all_stopped = not np.any(self.log.active())
+        w, s0 = self._w, self.state0
+        X = w.X.copy()
+        X[b] = np.concatenate([s0.R_wi[b], s0.v_w[b][:, None], s0.p_w[b][:, None]], axis=-1)
+        w.X = X
+        w.bias[b] = np.concatenate([s0.bg[b], s0.ba[b]])
+        R_bi = w.R_bi.copy()
+        R_bi[b] = s0.R_bi[b]
+        w.R_bi = R_bi
+        w.P[b] = self.P0[b]
+
+    def _diag_event(self, b: int, n: int, t_s: float) -> None:
+        """The diagonal of P of recording b failed the quick check: floor it, or stop the recording."""
+        row = self._w.P_diag[b]
+        floor = self.cfg.p_floor
+        if not float(np.sum(row)) < _INF:
+            self._fail(b, n, t_s, NONFINITE)
+        elif floor > 0:
+            np.maximum(row, floor, out=row)
+            if self.log.stop[b] < 0:
+                self.log.n_floored[b] += 1
+        else:
+            self._fail(b, n, t_s, NOT_PD)
+
+    def _after_update(self, codes, gated, n: int, t_n: np.ndarray) -> None:
+        if gated is not None:
+            self.log.n_gated += gated & self.log.active()
+        if codes is not None:
+            for b in np.flatnonzero(codes):
+                self._fail(int(b), n, float(t_n[b]), int(codes[b]))
+
+    # --- one piece ----------------------------------------------------------------------------------------------
+    def advance(self, gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity=None):
+        """Run the next piece of the recordings.
+
+        Parameters
+        ----------
+        gyro_rad_s, acc_m_s2 : (B, L, 3) the inputs of the piece's samples (see :func:`run_filter_fast`).
+        t_s : (L,) or (B, L) their times, s, after those of the previous piece.
+        noise_diag : (B, L, 3) measurement variances.
+        velocity : velocity mode, a :class:`pdr_core.velocity.LearnedVelocity` whose ``ends`` are the samples of
+            the run (counted from its sample 0) inside this piece where it updates.
+
+        Returns
+        -------
+        FilterOutput of the piece's L samples; ``state`` and ``P`` after its last sample.
+        """
+        from pdr_core.filter_loop import FilterOutput, body_velocity, mask_stopped, prepare_inputs
+
+        cfg = self.cfg
+        gyro, acc, t, noise_diag, _ = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, self.state0, self.P0, cfg)
+        B, L = gyro.shape[:2]
+        if noise_diag.shape[2] != 3:
+            raise ValueError(f"noise_diag must be (B, N, 3) for the body-velocity pseudo-measurement, not {noise_diag.shape}")
+        if (velocity is not None) != self.velocity:
+            raise ValueError("a LearnedVelocity must be given with every piece in the velocity mode, and only there")
+        first = self.n == 0
+        if first:
+            self._w = _Work(self.state0, self.P0, cfg)
+            prev_t, prev_g, prev_a = t[:, 0], gyro[:, 0], acc[:, 0]
+        else:
+            prev_t, prev_g, prev_a = self._last[:3]
+            if not np.all(t[:, 0] > prev_t):
+                raise ValueError("t_s must be strictly increasing (across pieces too)")
+        w, n0, K = self._w, self.n, self.K
+        # 1. time-major inputs of each step: the previous sample's gyro and acc, dt to the previous sample
+        gyro_T = np.concatenate([prev_g[None], np.moveaxis(gyro[:, :-1], 1, 0)])
+        acc_T = np.concatenate([prev_a[None], np.moveaxis(acc[:, :-1], 1, 0)])
+        t_T = np.ascontiguousarray(t.T)  # (L, B)
+        dt_T = (t_T - np.concatenate([prev_t[None], t_T[:-1]]))[:, :, None]
+        noise_T = np.ascontiguousarray(np.moveaxis(noise_diag, 1, 0))
+        # 2. the loop, recording time-major outputs; positions and times with the previous K in front (speed window)
+        R_out, R_bi_out = np.empty((L, B, 3, 3)), np.empty((L, B, 3, 3))
+        v_out = np.empty((L, B, 3))
+        p_ext = np.empty((K + L, B, 3))
+        p_ext[:K] = self._p_hist
+        t_ext = np.concatenate([self._t_hist, t_T])
+        bias_out = np.empty((L, B, 6))
+        P_diag = np.empty((L, B, STATE_DIM))
+        y_meas = np.full((L, B, 3), np.nan)
+        log = self.log
+        floor = cfg.p_floor
+        gate = cfg.gate_chi2
+        scalar = B <= _SCALAR_MAX_B
+
+        def record(i: int) -> None:
+            X = w.X
+            R_out[i], v_out[i], p_ext[K + i] = X[:, :, :3], X[:, :, 3], X[:, :, 4]
+            R_bi_out[i], bias_out[i], P_diag[i] = w.R_bi, w.bias, w.P_diag
+
+        def check(i: int) -> None:  # the covariance after step n0 + i: one conversion, then Python floats
+            if scalar:
+                for b, row in enumerate(w.P_diag.tolist()):
+                    if not (min(row) >= floor and sum(row) < _INF):
+                        self._diag_event(b, n0 + i, float(t_T[i, b]))
+            elif not (w.P_diag.min() >= floor and w.P_diag.sum() < _INF):
+                for b, row in enumerate(w.P_diag.tolist()):
+                    if not (min(row) >= floor and sum(row) < _INF):
+                        self._diag_event(b, n0 + i, float(t_T[i, b]))
+
+        i0 = 1 if first else 0
+        if first:
+            record(0)
+        # a diverging recording's arithmetic overflows: no warnings (np.errstate would cost ~2 us a step; these
+        # filters cost nothing until a warning is raised)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            if not np.any(log.active()):
+                pass  # every recording has stopped: all NaN
+            elif velocity is not None:
+                ends = velocity.ends - n0
+                if np.any(ends < i0) or np.any(ends >= L):
+                    raise ValueError(f"the velocity updates of this piece must be at samples {n0 + i0}..{n0 + L - 1} of the run")
+                y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
+                R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
+                y_bad = [np.flatnonzero(~np.all(np.isfinite(y), axis=-1)) for y in y_T]  # measured values not finite
+                ends = ends.tolist()
+                e, next_end = 0, (ends[0] if ends else L)
+                for i in range(i0, L):
+                    _propagate(w, gyro_T[i], acc_T[i], dt_T[i])
+                    if i == next_end:
+                        if len(y_bad[e]):
+                            for b in y_bad[e]:
+                                self._fail(int(b), n0 + i, float(t_T[i, b]), BAD_INNOVATION)
+                            y_e = np.where(np.isfinite(y_T[e]), y_T[e], 0.0)
+                        else:
+                            y_e = y_T[e]
+                        codes, gated = _update(w, y_e, noise_T[i], R_il_T[e], gate)
+                        if codes is not None or gated is not None:
+                            self._after_update(codes, gated, n0 + i, t_T[i])
+                        y_meas[i] = y_T[e]
+                        e += 1
+                        next_end = ends[e] if e < len(ends) else L
+                    check(i)
+                    record(i)
+                    if self._all_stopped:
+                        break
+            else:
+                span_T = t_ext[K:] - t_ext[:L]  # t[n] - t[n - K], read for n >= K only
+                y = np.zeros((B, 3))
+                y0_initial = self._y0_initial
+                for i in range(i0, L):
+                    _propagate(w, gyro_T[i], acc_T[i], dt_T[i])
+                    # measured forward speed: horizontal distance to the recorded position a window back, over the window
+                    if n0 + i >= K:
+                        d = w.X[:, :2, 4] - p_ext[i, :, :2]
+                        y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[i], cfg.speed_cap_m_s)
+                    else:
+                        y0 = y0_initial
+                    y[:, 0] = y0
+                    codes, gated = _update(w, y, noise_T[i], None, gate)
+                    if codes is not None or gated is not None:
+                        self._after_update(codes, gated, n0 + i, t_T[i])
+                    check(i)
+                    y_meas[i, :, 0] = y0
+                    record(i)
+                    if self._all_stopped:
+                        break
+                y_meas[i0:, :, 1:] = 0.0
+        self.n = n0 + L
+        self._p_hist = p_ext[L:].copy()
+        self._t_hist = t_ext[L:].copy()
+
+        # 3. outputs in the layout of run_filter, (B, L, ...); derived quantities in chunks of samples
+        stop_local = np.where(log.stop >= 0, np.maximum(log.stop - n0, 0), -1)
+        for b in np.flatnonzero(stop_local >= 0):  # never read what a stopped recording left (or never wrote)
+            for x in (R_out, R_bi_out, v_out, bias_out, P_diag, y_meas):
+                x[stop_local[b]:, b] = np.nan
+            p_ext[K + stop_local[b]:, b] = np.nan
+
+        def batch_major(x: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.moveaxis(x, 0, 1))
+
+        v_w, p_w = batch_major(v_out), batch_major(p_ext[K:])
+        del v_out, p_ext
+        q_wi, q_bi, v_body = np.empty((B, L, 4)), np.empty((B, L, 4)), np.empty((B, L, 3))
+        with np.errstate(invalid="ignore"):
+            for k in range(0, L, _CHUNK):
+                sl = slice(k, k + _CHUNK)
+                R_wi, R_bi = np.moveaxis(R_out[sl], 0, 1), np.moveaxis(R_bi_out[sl], 0, 1)
+                q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
+                v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
+        del R_out, R_bi_out
+        # Inter: trapezoid increments from the previous sample (the first: the initial position), summed on
+        dt_b = dt_T[:, :, 0].T
+        if first:
+            increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt_b[:, 1:, None]], axis=1)
+            p_inter = np.cumsum(increments, axis=1)
+        else:
+            v_prev = np.concatenate([self._last[3][:, None], v_w[:, :-1]], axis=1)
+            increments = np.concatenate([self._last[4][:, None], 0.5 * (v_prev + v_w) * dt_b[..., None]], axis=1)
+            p_inter = np.cumsum(increments, axis=1)[:, 1:]
+        self._last = (t[:, -1].copy(), gyro[:, -1].copy(), acc[:, -1].copy(), v_w[:, -1].copy(), p_inter[:, -1].copy())
+        bias = batch_major(bias_out)
+        state = State(
+            R_wi=w.X[:, :, :3].copy(), v_w=w.X[:, :, 3].copy(), p_w=w.X[:, :, 4].copy(),
+            bg=w.bias[:, :3].copy(), ba=w.bias[:, 3:].copy(), R_bi=w.R_bi.copy(),
+        )
+        out = FilterOutput(
+            t_s=np.array(t),
+            p_w=p_w,
+            p_inter_w=p_inter,
+            v_w=v_w,
+            q_wi_wxyz=q_wi,
+            bg=bias[:, :, :3],
+            ba=bias[:, :, 3:],
+            q_bi_wxyz=q_bi,
+            v_body=v_body,
+            noise_diag=noise_diag.copy(),
+            P_diag=batch_major(P_diag),
+            y_meas=batch_major(y_meas),
+            state=state,
+            P=w.P.copy(),
+        )
+        return mask_stopped(out, stop_local)
 
 
 def run_filter_fast(
@@ -281,102 +607,11 @@ def run_filter_fast(
     -------
     FilterOutput, the same fields and definitions as :func:`~pdr_core.filter_loop.run_filter`.
     """
-    from pdr_core.filter_loop import FilterOutput, body_velocity, prepare_inputs
+    return run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s, velocity)[0]
 
-    gyro, acc, t, noise_diag, P0 = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg)
-    B = state0.p_w.shape[0]
-    if noise_diag.shape[2] != 3:
-        raise ValueError(f"noise_diag must be (B, N, 3) for the body-velocity pseudo-measurement, not {noise_diag.shape}")
-    N = gyro.shape[1]
-    K_win = speed_window_samples(cfg)
-    # 1. time-major inputs (each step reads one contiguous (B, ...) block; no copy for B = 1)
-    gyro_T, acc_T, noise_T = (np.ascontiguousarray(np.moveaxis(x, 1, 0)) for x in (gyro, acc, noise_diag))
-    dt_T = np.ascontiguousarray(np.diff(t, axis=1).T)[:, :, None]  # (N-1, B, 1)
-    # 2. what does not depend on the state: the speed window's span t[n] - t[n-K], the capped initial speed
-    span_T = np.ascontiguousarray((t[:, K_win:] - t[:, :-K_win]).T)  # (N-K, B)
-    if v_fw0_m_s is None:
-        v_fw0_m_s = np.linalg.norm(state0.v_w[:, :2], axis=-1)
-    y0_initial = np.minimum(np.broadcast_to(np.asarray(v_fw0_m_s, dtype=float), (B,)), cfg.speed_cap_m_s)
 
-    # 3. the loop, recording time-major outputs
-    R_out, R_bi_out = np.empty((N, B, 3, 3)), np.empty((N, B, 3, 3))
-    v_out, p_out = np.empty((N, B, 3)), np.empty((N, B, 3))
-    bias_out = np.empty((N, B, 6))
-    P_diag = np.empty((N, B, STATE_DIM))
-    y0_out = np.full((N, B), np.nan)
-    w = _Work(state0, P0, cfg)
-
-    def record(n: int) -> None:
-        X = w.X
-        R_out[n], v_out[n], p_out[n] = X[:, :, :3], X[:, :, 3], X[:, :, 4]
-        R_bi_out[n], bias_out[n], P_diag[n] = w.R_bi, w.bias, w.P_diag
-
-    record(0)
-    if velocity is not None:
-        y_meas = np.full((N, B, 3), np.nan)
-        y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
-        R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
-        ends = velocity.ends.tolist()
-        e, next_end = 0, (ends[0] if ends else N)
-        for n in range(1, N):
-            _propagate(w, gyro_T[n - 1], acc_T[n - 1], dt_T[n - 1])
-            if n == next_end:
-                _update(w, y_T[e], noise_T[n], R_il_T[e])
-                y_meas[n] = y_T[e]
-                e += 1
-                next_end = ends[e] if e < len(ends) else N
-            record(n)
-        y_meas = np.ascontiguousarray(np.moveaxis(y_meas, 0, 1))
-    else:
-        y = np.zeros((B, 3))
-        for n in range(1, N):
-            _propagate(w, gyro_T[n - 1], acc_T[n - 1], dt_T[n - 1])
-            # measured forward speed: horizontal distance to the recorded position a window back, over the window
-            if n >= K_win:
-                d = w.X[:, :2, 4] - p_out[n - K_win, :, :2]
-                y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[n - K_win], cfg.speed_cap_m_s)
-            else:
-                y0 = y0_initial
-            y[:, 0] = y0
-            _update(w, y, noise_T[n])
-            y0_out[n] = y0
-            record(n)
-        y_meas = np.full((B, N, 3), np.nan)
-        y_meas[:, 1:, 0] = y0_out[1:].T
-        y_meas[:, 1:, 1:] = 0.0
-
-    # 4. outputs in the layout of run_filter, (B, N, ...); derived quantities in chunks of samples
-    def batch_major(x: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(np.moveaxis(x, 0, 1))
-
-    v_w, p_w = batch_major(v_out), batch_major(p_out)
-    del v_out, p_out
-    q_wi, q_bi, v_body = np.empty((B, N, 4)), np.empty((B, N, 4)), np.empty((B, N, 3))
-    for k in range(0, N, _CHUNK):
-        sl = slice(k, k + _CHUNK)
-        R_wi, R_bi = np.moveaxis(R_out[sl], 0, 1), np.moveaxis(R_bi_out[sl], 0, 1)
-        q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
-        v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
-    del R_out, R_bi_out
-    increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * np.diff(t, axis=1)[..., None]], axis=1)
-    bias = batch_major(bias_out)
-    state = State(
-        R_wi=w.X[:, :, :3].copy(), v_w=w.X[:, :, 3].copy(), p_w=w.X[:, :, 4].copy(),
-        bg=w.bias[:, :3].copy(), ba=w.bias[:, 3:].copy(), R_bi=w.R_bi.copy(),
-    )
-    return FilterOutput(
-        t_s=np.array(t),
-        p_w=p_w,
-        p_inter_w=np.cumsum(increments, axis=1),
-        v_w=v_w,
-        q_wi_wxyz=q_wi,
-        bg=bias[:, :, :3],
-        ba=bias[:, :, 3:],
-        q_bi_wxyz=q_bi,
-        v_body=v_body,
-        noise_diag=noise_diag.copy(),
-        P_diag=batch_major(P_diag),
-        y_meas=y_meas,
-        state=state,
-        P=w.P.copy(),
-    )
+def run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0: State, P0, cfg: FilterConfig, v_fw0_m_s=None, velocity=None):
+    """:func:`run_filter_fast` and the :class:`~pdr_core.iekf.FilterHealth` of the run (one piece of :class:`FastFilter`)."""
+    ff = FastFilter(state0, P0, cfg, v_fw0_m_s=v_fw0_m_s, velocity=velocity is not None)
+    out = ff.advance(gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity=velocity)
+    return out, ff.health

@@ -11,12 +11,15 @@ Two position estimates (method.md, "Outputs and metrics"): ``p_w`` is the filter
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core.iekf import State, UpdateInfo, propagate, propagate_cov, update
+from pdr_core.iekf import (
+    FilterHealth, HealthLog, State, StepCheck, UpdateInfo, floor_covariance, innovation_test, propagate, propagate_cov, update,
+)
 from pdr_core.lie import rot_to_quat
 from pdr_core.measurements import BodyVelocityPseudo, MeasurementModel, speed_window_samples
 from pdr_core.velocity import LearnedVelocity
@@ -89,25 +92,41 @@ def filter_step(
     Q: np.ndarray,
     cfg: FilterConfig,
     model: MeasurementModel,
-) -> tuple[State, np.ndarray, Any, np.ndarray, UpdateInfo | None]:
+) -> tuple[State, np.ndarray, Any, np.ndarray, UpdateInfo | None, StepCheck]:
     """One step: propagate with the previous sample's inputs over ``dt_s``, then update at time ``t_s``
-    (unless the model's ``measure`` returns None: no update at this step).
+    (unless the model's ``measure`` returns None: no update at this step), then the covariance checks.
 
     gyro_rad_s, acc_m_s2 (B, 3) of sample n-1; dt_s, t_s (B,); noise_diag (B, m) variances of sample n;
-    Q (15, 15) = ``cfg.Q``. Returns the updated state, P, model memory, the measured value y and the
-    update's info.
+    Q (15, 15) = ``cfg.Q``. Returns the updated state, P, model memory, the measured value y, the
+    update's info and the :class:`~pdr_core.iekf.StepCheck` of the step. An update is skipped (state and P as
+    propagated) for a recording whose S is not positive definite or not finite, or whose innovation is not
+    finite (``failure``), or whose Mahalanobis distance squared exceeds ``cfg.gate_chi2`` (``gated``); then
+    the diagonal of P is floored at ``cfg.p_floor`` (``floored``) and checked (``failure``).
     """
     state, F, G = propagate(state, gyro_rad_s, acc_m_s2, dt_s, cfg)  # 1. state propagation
     P = propagate_cov(P, F, G, Q, dt_s)  # 2. covariance propagation
     y = model.measure(state, memory, t_s)  # 3. measured value (from the propagated state)
+    B = state.p_w.shape[0]
     info = None
+    gated = np.zeros(B, dtype=bool)
+    failure = np.zeros(B, dtype=np.int64)
     if y is None:  # this model does not update at this step: y and the returned info are NaN / None
-        y = np.full((state.p_w.shape[0], model.dim), np.nan)
+        y = np.full((B, model.dim), np.nan)
     else:
         h, H = model.predict(state, memory)  # 4. prediction and Jacobian
-        state, P, info = update(state, P, y, h, H, noise_diag)  # 5. update
-    memory = model.remember(state, memory, t_s)  # 6. model memory after the update
-    return state, P, memory, y, info
+        new, P_new, info = update(state, P, y, h, H, noise_diag)  # 5. update
+        failure, d2 = innovation_test(info.S, info.innovation, cfg.gate_chi2 < np.inf)  # 6. S positive definite, the gate
+        gated = (failure == 0) & (d2 > cfg.gate_chi2)
+        accept = (failure == 0) & ~gated
+        if np.all(accept):
+            state, P = new, P_new
+        elif np.any(accept):
+            state = State(*(np.where(accept.reshape((B,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(new, state)))
+            P = np.where(accept[:, None, None], P_new, P)
+    P, floored, diag_failure = floor_covariance(P, cfg.p_floor)  # 7. the floor and the covariance check
+    failure = np.where(failure == 0, diag_failure, failure)
+    memory = model.remember(state, memory, t_s)  # 8. model memory after the update
+    return state, P, memory, y, info, StepCheck(gated, floored, failure)
 
 
 def body_velocity(R_wi: np.ndarray, R_bi: np.ndarray, v_w: np.ndarray) -> np.ndarray:
@@ -182,15 +201,62 @@ def run_filter(
 
     Returns
     -------
-    FilterOutput, per sample n = 0..N-1 the state after the update of step n.
+    FilterOutput, per sample n = 0..N-1 the state after the update of step n; NaN from the sample where a
+    recording stopped (:func:`run_filter_checked` also says where and why).
+    """
+    return run_filter_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, model, fast)[0]
+
+
+def mask_stopped(out: FilterOutput, stop: np.ndarray) -> FilterOutput:
+    """``out`` with every per-sample estimate (all fields but ``t_s``) NaN from sample ``stop[b]`` on for each
+    recording b with ``stop[b] >= 0`` (in place where the arrays are writable); the final state and P of those NaN."""
+    stopped = np.flatnonzero(stop >= 0)
+    if not len(stopped):
+        return out
+    fields = {}
+    for name in FilterOutput._fields:
+        x = getattr(out, name)
+        if name == "t_s":
+            continue
+        if name == "state":
+            x = State(*(np.array(a, dtype=float) for a in x))
+            for a in x:
+                a[stopped] = np.nan
+        else:
+            x = np.array(x, dtype=float, copy=not x.flags.writeable)
+            if name == "P":
+                x[stopped] = np.nan
+            else:
+                for b in stopped:
+                    x[b, stop[b]:] = np.nan
+        fields[name] = x
+    return out._replace(**fields)
+
+
+def run_filter_checked(
+    gyro_rad_s: np.ndarray,
+    acc_m_s2: np.ndarray,
+    t_s: np.ndarray,
+    noise_diag: np.ndarray,
+    state0: State,
+    P0: np.ndarray,
+    cfg: FilterConfig,
+    model: MeasurementModel | None = None,
+    fast: bool = True,
+) -> tuple[FilterOutput, FilterHealth]:
+    """:func:`run_filter`, and the :class:`~pdr_core.iekf.FilterHealth` of the run.
+
+    A recording whose step fails (:class:`~pdr_core.iekf.StepCheck`) stops there: its outputs are NaN from that
+    sample on (in the batch it goes on from its initial state, unseen, so that the arrays stay finite), the
+    other recordings go on.
     """
     if fast and (model is None or type(model) in (BodyVelocityPseudo, LearnedVelocity)):
-        from pdr_core.fastfilter import run_filter_fast
+        from pdr_core.fastfilter import run_filter_fast_checked
 
         if type(model) is LearnedVelocity:
-            return run_filter_fast(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, velocity=model)
+            return run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, velocity=model)
         v_fw0 = None if model is None else model.v_fw0_m_s
-        return run_filter_fast(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s=v_fw0)
+        return run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s=v_fw0)
     model = BodyVelocityPseudo(cfg) if model is None else model
     gyro, acc, t, noise_diag, P0 = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg)
     B = state0.p_w.shape[0]
@@ -203,30 +269,49 @@ def run_filter(
     v_w, p_w, bg, ba = (np.empty((B, N, 3)) for _ in range(4))
     P_diag = np.empty((B, N, P0.shape[-1]))
     y_meas = np.full((B, N, model.dim), np.nan)
+    log = HealthLog(B)
 
     state, P = state0, P0
     memory = model.init_memory(state0, t[:, 0])
     n = 0
-    while True:
-        R_wi[:, n], v_w[:, n], p_w[:, n], bg[:, n], ba[:, n], R_bi[:, n] = state
-        P_diag[:, n] = np.diagonal(P, axis1=-2, axis2=-1)
-        n += 1
-        if n == N:
-            break
-        state, P, memory, y_meas[:, n], _ = filter_step(
-            state, P, memory, gyro[:, n - 1], acc[:, n - 1], dt[:, n - 1], t[:, n], noise_diag[:, n], Q, cfg, model
-        )
+    with warnings.catch_warnings():  # a diverging recording's arithmetic overflows: no warnings
+        warnings.simplefilter("ignore", RuntimeWarning)
+        while True:
+            R_wi[:, n], v_w[:, n], p_w[:, n], bg[:, n], ba[:, n], R_bi[:, n] = state
+            P_diag[:, n] = np.diagonal(P, axis1=-2, axis2=-1)
+            n += 1
+            if n == N:
+                break
+            state, P, memory, y_meas[:, n], _, chk = filter_step(
+                state, P, memory, gyro[:, n - 1], acc[:, n - 1], dt[:, n - 1], t[:, n], noise_diag[:, n], Q, cfg, model
+            )
+            active = log.active()
+            log.n_gated += chk.gated & active
+            log.n_floored += chk.floored & active
+            failed = chk.failure != 0
+            if np.any(failed):  # stop those recordings; they go on from their initial state, unseen
+                for b in np.flatnonzero(failed):
+                    log.fail(int(b), n, float(t[b, n]), int(chk.failure[b]))
+                state = State(*(np.where(failed.reshape((B,) + (1,) * (a.ndim - 1)), a0, a) for a, a0 in zip(state, state0)))
+                P = np.where(failed[:, None, None], P0, P)
+                if not np.any(log.active()):
+                    break
 
+    for b in np.flatnonzero(log.stop >= 0):  # rows never recorded (all stopped) must not be read: NaN first
+        for x in (R_wi, R_bi, v_w, p_w, bg, ba, P_diag):
+            x[b, log.stop[b]:] = np.nan
     increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt[..., None]], axis=1)
-    return FilterOutput(
+    with np.errstate(invalid="ignore"):  # NaN rows of stopped recordings
+        q_wi, q_bi = rot_to_quat(R_wi), rot_to_quat(R_bi)
+    out = FilterOutput(
         t_s=np.array(t),
         p_w=p_w,
         p_inter_w=np.cumsum(increments, axis=1),
         v_w=v_w,
-        q_wi_wxyz=rot_to_quat(R_wi),
+        q_wi_wxyz=q_wi,
         bg=bg,
         ba=ba,
-        q_bi_wxyz=rot_to_quat(R_bi),
+        q_bi_wxyz=q_bi,
         v_body=body_velocity(R_wi, R_bi, v_w),
         noise_diag=noise_diag.copy(),
         P_diag=P_diag,
@@ -234,6 +319,7 @@ def run_filter(
         state=state,
         P=P,
     )
+    return mask_stopped(out, log.stop), log.freeze()
 
 
 class StreamingFilter:
@@ -284,7 +370,7 @@ class StreamingFilter:
             if not np.all(dt > 0):
                 raise ValueError("sample times must be strictly increasing")
             v_prev = self._state.v_w
-            self._state, self._P, self._memory, y, _ = filter_step(
+            self._state, self._P, self._memory, y, _, _ = filter_step(
                 self._state, self._P, self._memory, gyro_prev, acc_prev, dt, t, noise, self._Q, self.cfg, self.model
             )
             self._p_inter = self._p_inter + 0.5 * (v_prev + self._state.v_w) * dt[:, None]

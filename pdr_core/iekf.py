@@ -55,6 +55,129 @@ class UpdateInfo(NamedTuple):
     S: np.ndarray
 
 
+# --- numerical safety (docs/errors.md, "Divergence") ------------------------------------------------------------------
+# why a recording stops, by code: 0 it does not
+STOP_REASONS = ("", "non-finite state or covariance", "covariance not positive definite", "non-finite innovation")
+OK, NONFINITE, NOT_PD, BAD_INNOVATION = range(4)
+
+
+class StepCheck(NamedTuple):
+    """What the checks of one step found, per recording (B,): ``gated`` (the update was skipped, its Mahalanobis
+    distance squared above ``cfg.gate_chi2``), ``floored`` (diagonal entries of P raised to ``cfg.p_floor``) and
+    ``failure`` (a code of :data:`STOP_REASONS`, 0 when the step is sound)."""
+
+    gated: np.ndarray
+    floored: np.ndarray
+    failure: np.ndarray
+
+
+class FilterHealth(NamedTuple):
+    """Where and why each recording of a run stopped, and how often the safety measures acted.
+
+    Attributes
+    ----------
+    stop_sample : (B,) int, the first sample whose outputs are NaN (the step that failed), -1 when none.
+    stop_time_s : (B,) float, its time, s (NaN when none).
+    reason : (B,) tuple of str, one of :data:`STOP_REASONS` ("" when none).
+    n_gated : (B,) int, updates skipped by the gate.
+    n_floored : (B,) int, steps after which a diagonal entry of P was raised to the floor.
+    """
+
+    stop_sample: np.ndarray
+    stop_time_s: np.ndarray
+    reason: tuple
+    n_gated: np.ndarray
+    n_floored: np.ndarray
+
+    def status(self, b: int = 0) -> str:
+        """``ok``, or ``diverged at sample N (t = T s): REASON`` for recording ``b``."""
+        n = int(self.stop_sample[b])
+        if n < 0:
+            return "ok"
+        return f"diverged at sample {n} (t = {float(self.stop_time_s[b]):.2f} s): {self.reason[b]}"
+
+
+class HealthLog:
+    """Accumulates :class:`StepCheck` results over a run (mutable, owned by one loop)."""
+
+    def __init__(self, B: int) -> None:
+        self.stop = np.full(B, -1, dtype=np.int64)
+        self.stop_t = np.full(B, np.nan)
+        self.reason = [""] * B
+        self.n_gated = np.zeros(B, dtype=np.int64)
+        self.n_floored = np.zeros(B, dtype=np.int64)
+
+    def active(self) -> np.ndarray:
+        """(B,) bool: the recordings still running."""
+        return self.stop < 0
+
+    def fail(self, b: int, n: int, t_s: float, code: int) -> bool:
+        """Record that recording ``b`` fails at sample ``n``; True when it was still running."""
+        if self.stop[b] >= 0:
+            return False
+        self.stop[b], self.stop_t[b], self.reason[b] = n, t_s, STOP_REASONS[code]
+        return True
+
+    def freeze(self) -> FilterHealth:
+        return FilterHealth(self.stop.copy(), self.stop_t.copy(), tuple(self.reason), self.n_gated.copy(), self.n_floored.copy())
+
+
+def innovation_test(S: np.ndarray, innovation: np.ndarray, distance: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Per recording: a failure code (B,) (:data:`STOP_REASONS`: S non-finite, S not positive definite, the
+    innovation non-finite; 0 when sound) and the Mahalanobis distance squared ``z^T z``, ``z = L^-1 (y - h)``,
+    ``S = L L^T`` (B,) (NaN where the code is not 0, or everywhere when not ``distance``).
+    S (B, m, m), innovation (B, m)."""
+    B = S.shape[0]
+    code = np.zeros(B, dtype=np.int64)
+    d2 = np.full(B, np.nan)
+    try:
+        L = np.linalg.cholesky(S)
+        rows = range(0)
+        good = np.ones(B, dtype=bool)
+    except np.linalg.LinAlgError:
+        L = np.zeros_like(S)
+        rows = range(B)
+        good = np.zeros(B, dtype=bool)
+    for b in rows:  # only when some S is not positive definite (or not finite): one at a time
+        if not np.all(np.isfinite(S[b])):
+            code[b] = NONFINITE
+            continue
+        try:
+            L[b] = np.linalg.cholesky(S[b])
+            good[b] = True
+        except np.linalg.LinAlgError:
+            code[b] = NOT_PD
+    if distance:
+        if np.any(good):
+            z = np.linalg.solve(L[good], innovation[good][:, :, None])[:, :, 0]
+            d2[good] = (z * z).sum(-1)
+        code[good & ~np.isfinite(d2)] = BAD_INNOVATION
+    else:
+        code[good & ~np.all(np.isfinite(innovation), axis=-1)] = BAD_INNOVATION
+    return code, d2
+
+
+def floor_covariance(P: np.ndarray, p_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raise the diagonal entries of P (B, 18, 18) below ``p_floor`` to it (``p_floor`` 0: no floor).
+
+    Returns P (a new array where anything was raised), ``floored`` (B,) bool and a failure code (B,): non-finite
+    entries on the diagonal, or (no floor) a negative one.
+    """
+    d = np.diagonal(P, axis1=-2, axis2=-1)
+    lo, total = d.min(-1), d.sum(-1)
+    code = np.where(total < np.inf, OK, NONFINITE)  # NaN or inf anywhere on the diagonal
+    low = lo < p_floor if p_floor > 0 else np.zeros_like(lo, dtype=bool)
+    if p_floor <= 0:
+        code[(code == OK) & (lo < 0)] = NOT_PD
+    low &= code == OK
+    if np.any(low):
+        P = P.copy()
+        idx = np.arange(P.shape[-1])
+        for b in np.flatnonzero(low):
+            P[b, idx, idx] = np.maximum(d[b], p_floor)
+    return P, low, code
+
+
 def make_state(
     R_wi: np.ndarray,
     v_w: np.ndarray,

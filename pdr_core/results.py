@@ -28,27 +28,82 @@ EST_FIELDS = {
 }
 
 
+def _write_header(fh, res) -> None:
+    """The root attributes of a result file that are known before the run (all but metrics and health)."""
+    fh.attrs["format"] = RESULT_FORMAT
+    fh.attrs["format_version"] = RESULT_VERSION
+    fh.attrs["name"] = res.name
+    fh.attrs["input"] = str(res.input_path or "")
+    fh.attrs["config"] = json.dumps(res.config.to_dict())
+    fh.attrs["adapter"] = json.dumps(res.adapter)
+    fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note})
+
+
 def write_result(res, path: "str | os.PathLike[str]") -> Path:
     """Write a :class:`pdr_core.run.RunResult` to ``path`` atomically."""
     import h5py
 
     with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as fh:
-            fh.attrs["format"] = RESULT_FORMAT
-            fh.attrs["format_version"] = RESULT_VERSION
-            fh.attrs["name"] = res.name
-            fh.attrs["input"] = str(res.input_path or "")
-            fh.attrs["config"] = json.dumps(res.config.to_dict())
-            fh.attrs["adapter"] = json.dumps(res.adapter)
-            fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note})
+            _write_header(fh, res)
             fh.attrs["metrics"] = json.dumps(res.metrics or {})
-            fh.attrs["status"] = res.status
+            write_health_attrs(fh, res)
             g = fh.create_group("est")
             g.create_dataset("t", data=res.t_s)
             for k, desc in EST_FIELDS.items():
                 d = g.create_dataset(k, data=np.asarray(res.est[k]), compression="gzip", compression_opts=4)
                 d.attrs["description"] = desc
     return Path(path)
+
+
+class ResultAppender:
+    """A result file written piece by piece into an open ``h5py.File`` (resizable datasets, the layout of
+    :func:`write_result`); the caller owns the file and its atomic rename.
+
+    Parameters
+    ----------
+    fh : h5py.File open for writing.  res : the run's RunResult (name, input, config, adapter, init).
+    widths : per field of :data:`EST_FIELDS`, the number of columns.
+    """
+
+    ROWS_PER_CHUNK = 16384  # HDF5 chunk length (rows); gzip level as write_result
+
+    def __init__(self, fh, res, widths: dict[str, int]) -> None:
+        _write_header(fh, res)
+        self.fh = fh
+        self.n = 0
+        g = fh.create_group("est")
+        c = self.ROWS_PER_CHUNK
+        self.t = g.create_dataset("t", shape=(0,), maxshape=(None,), dtype="f8", chunks=(c,))
+        self.d = {}
+        for k, desc in EST_FIELDS.items():
+            w = widths[k]
+            self.d[k] = g.create_dataset(k, shape=(0, w), maxshape=(None, w), dtype="f8", chunks=(c, w), compression="gzip", compression_opts=4)
+            self.d[k].attrs["description"] = desc
+
+    def append(self, t_s: np.ndarray, est: dict[str, np.ndarray]) -> None:
+        """Append L rows: times ``t_s`` (L,) and each field of ``est`` (L, width)."""
+        L = len(t_s)
+        a, b = self.n, self.n + L
+        self.t.resize((b,))
+        self.t[a:b] = t_s
+        for k, d in self.d.items():
+            d.resize((b, d.shape[1]))
+            d[a:b] = est[k]
+        self.n = b
+
+    def finish(self, res) -> None:
+        """The attributes known at the end: metrics and health."""
+        self.fh.attrs["metrics"] = json.dumps(res.metrics or {})
+        write_health_attrs(self.fh, res)
+
+
+def write_health_attrs(fh, res) -> None:
+    """Root attributes ``status``, ``stop_sample``, ``gated_updates`` and ``floor_events`` of a result file."""
+    fh.attrs["status"] = res.status
+    fh.attrs["stop_sample"] = int(getattr(res, "stop_sample", -1))
+    fh.attrs["gated_updates"] = int(getattr(res, "n_gated", 0))
+    fh.attrs["floor_events"] = int(getattr(res, "n_floored", 0))
 
 
 def write_tum(path: "str | os.PathLike[str]", t_s: np.ndarray, p_w: np.ndarray, q_wxyz: np.ndarray) -> Path:

@@ -15,7 +15,7 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.filter_loop import run_filter
+from pdr_core.filter_loop import run_filter_checked
 from pdr_core.iekf import make_state
 from pdr_core.init import InitialState, initial_state
 from pdr_core.measurements import BodyVelocityPseudo
@@ -37,9 +37,12 @@ class RunResult:
     adapter: dict[str, str]
     metrics: dict[str, float] | None = None
     metrics_inter: dict[str, float] | None = None
-    status: str = "ok"
+    status: str = "ok"  # "ok", or "diverged at sample N (t = T s): REASON" (N a row of est)
     input_path: "str | os.PathLike[str] | None" = None
     extra: dict = field(default_factory=dict)
+    n_gated: int = 0  # updates skipped by the gate (cfg.gate_chi2)
+    n_floored: int = 0  # steps after which a diagonal entry of P was raised to cfg.p_floor
+    stop_sample: int = -1  # the first NaN row of est when the run stopped, else -1
 
 
 def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
@@ -68,7 +71,8 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     """Run the filter over several recordings in lockstep; per-recording estimate dictionaries.
 
     Paper mode: ``noises`` (per recording (N, 3)) are the measurement variances. Velocity mode (``adapter`` a
-    velocity model, ``noises`` None): the adapter's velocity measurements on the padded recordings.
+    velocity model, ``noises`` None): the adapter's velocity measurements on the padded recordings. Each
+    dictionary also holds ``_health`` (the recording's status, gate and floor counts, stop sample).
     """
     lens = [len(s) - i.index for s, i in zip(seqs, inits)]
     n = max(lens)
@@ -96,11 +100,18 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
     if not velocity:
         model = BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([i.speed0_m_s for i in inits]))
-    out = run_filter(gyro, acc, t, noise, state0, P0, cfg, model=model)
+    out, health = run_filter_checked(gyro, acc, t, noise, state0, P0, cfg, model=model)
     res = []
     for b, L in enumerate(lens):
+        stop = int(health.stop_sample[b])
         res.append(
             {
+                "_health": {
+                    "status": health.status(b) if 0 <= stop < L else "ok",
+                    "n_gated": int(health.n_gated[b]),
+                    "n_floored": int(health.n_floored[b]),
+                    "stop_sample": stop if 0 <= stop < L else -1,
+                },
                 "p_w": out.p_w[b, :L],
                 "p_inter_w": out.p_inter_w[b, :L],
                 "v_w": out.v_w[b, :L],
@@ -159,8 +170,11 @@ def run_sequences(
         for i, est in zip(g, ests):
             s, ini = seqs[i], inits[i]
             t = s.t_s[ini.index :]
-            status = "ok" if all(np.all(np.isfinite(v)) for v in est.values()) else "diverged (non-finite estimate)"
-            r = RunResult(s.name, t, est, ini, cfg, adapter.describe(), status=status)
+            h = est.pop("_health")
+            status = h["status"]
+            if status == "ok" and not all(np.all(np.isfinite(v)) for v in est.values()):
+                status = "diverged (non-finite estimate)"
+            r = RunResult(s.name, t, est, ini, cfg, adapter.describe(), status=status, n_gated=h["n_gated"], n_floored=h["n_floored"], stop_sample=h["stop_sample"])
             if evaluate and s.gt is not None and status == "ok":
                 r.metrics = eval_metrics(t, est["p_w"], s.gt)
                 r.metrics_inter = eval_metrics(t, est["p_inter_w"], s.gt)

@@ -1,0 +1,204 @@
+"""Streaming: the fast filter resumed across pieces, and whole recordings run from their file in pieces, give the
+numbers of one run on the whole recording (paper and velocity mode, pieces that cut the speed window and the
+velocity windows anywhere); errors in a later piece leave no output; pdr-run streams long recordings."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from pdr_core.adapter import ConstantAdapter, load_adapter
+from pdr_core.config import FilterConfig, mode_defaults
+from pdr_core.errors import InputError
+from pdr_core.fastfilter import FastFilter, run_filter_fast_checked
+from pdr_core.filter_loop import FilterOutput
+from pdr_core.iekf import State
+from pdr_core.results import EST_FIELDS
+from pdr_core.run import run_sequences
+from pdr_core.sequence import read_sequence, write_sequence
+from pdr_core.sim import SimConfig, simulate_walk
+from pdr_core.stream import stream_run
+from pdr_core.velocity import LearnedVelocity
+from tests.test_fastfilter import TOL, assert_same, varying_noise, walks
+from tests.test_velocity import _velocity_inputs
+
+MODEL = "models/paper.onnx"
+
+
+def concat(outs: list[FilterOutput]) -> FilterOutput:
+    """Pieces' outputs end to end (state and P of the last)."""
+    fields = {name: np.concatenate([getattr(o, name) for o in outs], axis=1) for name in FilterOutput._fields[:-2]}
+    return FilterOutput(**fields, state=outs[-1].state, P=outs[-1].P)
+
+
+def cut_points(n: int, sizes) -> list[int]:
+    pts, a = [0], 0
+    for s in sizes:
+        a += s
+        if a >= n:
+            break
+        pts.append(a)
+    return pts + [n]
+
+
+@pytest.mark.parametrize("velocity", [False, True])
+def test_fast_filter_in_pieces_equals_one_run(velocity):
+    """Pieces of 1, 2, 999, 1000, 1001 samples and more (the 1000-sample speed window cut before, at and after
+    its length; velocity updates every 20 samples cut anywhere): every output equals the one-piece run."""
+    mode = "raw" if velocity else "linear"
+    cfg = FilterConfig(acc_mode=mode)
+    gyro, acc, t, s0 = walks(("hand", "pocket"), mode, seed0=90)
+    B, n = gyro.shape[:2]
+    noise = varying_noise(cfg, B, n, seed=9)
+    P0 = np.tile(cfg.P0, (B, 1, 1))
+    model = None
+    if velocity:
+        _, acc_raw, _, _ = walks(("hand", "pocket"), "raw", seed0=90)
+        model, noise_e = _velocity_inputs(gyro, acc_raw, B, 2)
+        noise[:, model.ends] = noise_e
+    whole, h_whole = run_filter_fast_checked(gyro, acc, t, noise, s0, P0, cfg, velocity=model)
+    ff = FastFilter(s0, P0, cfg, velocity=velocity)
+    pts = cut_points(n, [1, 2, 999, 1000, 1001, 17, 333])
+    outs = []
+    for a, b in zip(pts[:-1], pts[1:]):
+        piece_model = None
+        if velocity:
+            sel = (model.ends >= a) & (model.ends < b)
+            piece_model = LearnedVelocity(model.ends[sel], model.y_l[:, sel], model.R_il[:, sel])
+        outs.append(ff.advance(gyro[:, a:b], acc[:, a:b], t[a:b], noise[:, a:b], velocity=piece_model))
+    assert_same(concat(outs), whole, tol=0.0)
+    assert ff.health.stop_sample.tolist() == h_whole.stop_sample.tolist() == [-1, -1]
+    # a piece that does not follow on in time is refused
+    with pytest.raises(ValueError, match="strictly increasing"):
+        ff.advance(gyro[:, :5], acc[:, :5], t[:5], noise[:, :5], velocity=LearnedVelocity(np.zeros(0, int), np.zeros((B, 0, 3)), np.zeros((B, 0, 3, 3))) if velocity else None)
+
+
+def test_fast_filter_stops_in_a_later_piece():
+    cfg = FilterConfig()
+    gyro, acc, t, s0 = walks(("hand",), "linear", seed0=91)
+    gyro, acc, t = gyro[:, :3000], acc[:, :3000], t[:3000]
+    noise = varying_noise(cfg, 1, 3000, seed=1)
+    noise[0, 2100] = -100.0  # S not positive definite there
+    whole, h = run_filter_fast_checked(gyro, acc, t, noise, s0, cfg.P0[None], cfg)
+    ff = FastFilter(s0, cfg.P0[None], cfg)
+    outs = [ff.advance(gyro[:, a:b], acc[:, a:b], t[a:b], noise[:, a:b]) for a, b in ((0, 1500), (1500, 2500), (2500, 3000))]
+    assert h.stop_sample[0] == ff.health.stop_sample[0] == 2100
+    assert_same(concat(outs), whole, tol=0.0)
+    assert np.all(np.isnan(outs[2].p_w)) and np.all(np.isnan(outs[1].p_w[0, 600:])) and np.all(np.isfinite(outs[1].p_w[0, :600]))
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    seq, _ = simulate_walk(SimConfig(duration_s=45.0, n_turns=2, placement="swinging", seed=11))
+    path = tmp_path_factory.mktemp("stream") / "walk.h5"
+    write_sequence(seq, path)
+    return path
+
+
+def assert_file_equals_run(out_path, ref, tol=TOL):
+    with h5py.File(out_path) as f:
+        np.testing.assert_array_equal(f["est/t"][()], ref.t_s)
+        for k in EST_FIELDS:
+            x, y = f[f"est/{k}"][()], ref.est[k]
+            assert x.shape == y.shape, k
+            assert np.array_equal(np.isnan(x), np.isnan(y)), k
+            ok = ~np.isnan(y)
+            err = float(np.max(np.abs(x - y)[ok] / np.maximum(1.0, np.abs(y[ok])), initial=0.0))
+            assert err <= tol, f"{k}: {err:.3g}"
+        assert f.attrs["status"] == ref.status and f.attrs["format"] == "pdr-result"
+        return dict(f.attrs)
+
+
+@pytest.mark.parametrize("adapter_kind, init_mode, piece_s", [
+    ("constant", "gt", 4.995),  # pieces shorter than the speed window, boundaries off the sample grid of 1 s
+    ("onnx", "gt", 7.3),
+    ("onnx", "device", 12.0),
+])
+def test_stream_equals_run_sequences_paper(recording, tmp_path, adapter_kind, init_mode, piece_s):
+    adapter = ConstantAdapter() if adapter_kind == "constant" else load_adapter(MODEL)
+    cfg = FilterConfig()
+    ref = run_sequences([read_sequence(recording)], adapter, cfg, init_mode=init_mode)[0]
+    res = stream_run(recording, adapter, cfg, tmp_path / "out.h5", init_mode=init_mode, piece_s=piece_s)
+    attrs = assert_file_equals_run(tmp_path / "out.h5", ref)
+    assert res.status == "ok" and res.extra["n_samples"] == len(ref.t_s)
+    assert res.init.index == ref.init.index and (init_mode == "device" or ref.init.index > 0)
+    if ref.metrics is not None:
+        assert res.metrics == pytest.approx(ref.metrics, rel=1e-9, nan_ok=True)
+    assert attrs["gated_updates"] == 0 and attrs["floor_events"] == 0 and attrs["stop_sample"] == -1
+    assert not [p for p in tmp_path.iterdir() if p.name != "out.h5"]  # no temporary left
+
+
+def test_stream_equals_run_sequences_velocity(recording, tmp_path):
+    pytest.importorskip("torch", reason="the velocity model is built with torch")
+    from tests.test_velocity import velocity_model as _vm  # noqa: F401 - same construction below
+
+    import torch
+
+    from pdr_learn.export import export_velocity_onnx
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(0)
+    net = VelocityNet(mean=np.zeros(6), std=np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0]))
+    with torch.no_grad():
+        net.head.weight.normal_(std=0.1)
+    path = tmp_path / "velocity.onnx"
+    export_velocity_onnx(net, path, rate_hz=200.0, update_every=20)
+    adapter = load_adapter(path)
+    cfg = mode_defaults("velocity")
+    ref = run_sequences([read_sequence(recording)], adapter, cfg, init_mode="gt")[0]
+    # 3.333 s = 666.6 samples: pieces cut the 400-sample windows and the 20-sample update grid anywhere
+    res = stream_run(recording, adapter, cfg, tmp_path / "out.h5", init_mode="gt", piece_s=3.333)
+    assert_file_equals_run(tmp_path / "out.h5", ref)
+    assert res.status == "ok" and ref.init.index > 0
+    with h5py.File(tmp_path / "out.h5") as f:  # the learned velocities moved the estimate: not a vacuous comparison
+        assert np.ptp(f["est/noise_diag"][:, 0]) > 0
+
+
+def test_stream_stops_cleanly_and_errors_leave_no_file(recording, tmp_path):
+    seq = read_sequence(recording)
+    bad = tmp_path / "bad.h5"
+    seq.acc_lin_m_s2 = seq.acc_lin_m_s2.copy()
+    seq.acc_lin_m_s2[5000] = 1e200  # passes the reader (finite); the filter diverges
+    write_sequence(seq, bad)
+    cfg = FilterConfig()
+    ref = run_sequences([read_sequence(bad)], ConstantAdapter(), cfg)[0]
+    res = stream_run(bad, ConstantAdapter(), cfg, tmp_path / "out.h5", piece_s=6.0)
+    assert res.status == ref.status and res.status.startswith(f"diverged at sample {5001 - ref.init.index} ")
+    attrs = assert_file_equals_run(tmp_path / "out.h5", ref)
+    assert attrs["stop_sample"] == 5001 - ref.init.index
+    # a gap in a later piece: an InputError naming the rows, and no output file
+    gap = tmp_path / "gap.h5"
+    with h5py.File(recording) as f, h5py.File(gap, "w") as g:
+        for k, v in f.attrs.items():
+            g.attrs[k] = v
+        for name in ("t", "gyro", "acc_lin", "acc"):
+            x = f[f"imu/{name}"][()]
+            if name == "t":
+                x[7000:] += 0.5
+            g.create_dataset(f"imu/{name}", data=x)
+    with pytest.raises(InputError, match="gap"):
+        stream_run(gap, ConstantAdapter(), cfg, tmp_path / "gap_out.h5", init_mode="device", piece_s=10.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.h5", "gap.h5", "out.h5"]
+
+
+def test_pdr_run_streams_long_recordings(recording, tmp_path, monkeypatch):
+    """pdr-run takes the streaming path above the threshold: the same file, the same table; TUM from the file."""
+    from tests.cli_helpers import run_cli
+
+    out_a, out_b = tmp_path / "a", tmp_path / "b"
+    res_a = run_cli("pdr-run", recording, "--no-model", "--tum", "--out-dir", out_a)
+    env_code = "import pdr_core.stream as s; s.STREAM_MIN_S = 10.0; from pdr_core.cli import run_cmd; run_cmd()"
+    import subprocess
+    import sys
+
+    from tests.cli_helpers import REPO
+
+    res_b = subprocess.run([sys.executable, "-c", env_code, str(recording), "--no-model", "--tum", "--out-dir", str(out_b)], capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert res_a.returncode == 0 and res_b.returncode == 0, (res_a.stderr, res_b.stderr)
+    assert res_a.stdout.replace(str(out_a), "OUT") == res_b.stdout.replace(str(out_b), "OUT")
+    with h5py.File(out_a / "walk.h5") as fa, h5py.File(out_b / "walk.h5") as fb:
+        for k in ("t", *EST_FIELDS):
+            np.testing.assert_allclose(fb[f"est/{k}"][()], fa[f"est/{k}"][()], rtol=0, atol=1e-9, err_msg=k)
+        assert fa.attrs["metrics"] == fb.attrs["metrics"]
+    assert (out_a / "walk.tum").read_text() == (out_b / "walk.tum").read_text()
