@@ -21,8 +21,6 @@ integration (with its bias estimate), the speed and direction relative to the ph
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 
 from pdr_core.config import MEAS_DIM, STATE_DIM, ErrorState

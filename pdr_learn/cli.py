@@ -42,20 +42,11 @@ def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resum
     if mode == "velocity":
         return _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force)
     check_output_file(out, force or resume is not None)
-    tcfg = read_config(TrainConfig.from_toml, config) if config is not None else TrainConfig()
-    over = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "seed": seed, "val_patterns": tuple(val) or None}.items() if v is not None}
-    try:
-        tcfg = dataclasses.replace(tcfg, **over)
-    except ValueError as e:
-        raise InputError(None, str(e)) from None
+    tcfg = _settings(TrainConfig, config, epochs, max_minutes, seed, val)
     cfg = load_config(config, acc_mode)
     if resume is not None:
         check_checkpoint(resume, tcfg, cfg)
-    if out.parent and not out.parent.exists():
-        try:
-            out.parent.mkdir(parents=True)
-        except OSError as e:
-            raise InputError(out.parent, f"cannot create the output folder ({e.strerror})") from None
+    _make_parent(out)
     with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
         paths, refused = training_files(data, cfg, tcfg.acc_input, Path(tmp))
         report = train(paths, out, tcfg, cfg, resume=resume, progress=_bar, echo=lambda m: click.echo(m, err=True))
@@ -77,6 +68,25 @@ def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resum
         sys.exit(EXIT_BAD_INPUT)
 
 
+def _make_parent(out: Path) -> None:
+    """Create the model's folder when it does not exist (an InputError naming it when that fails)."""
+    if out.parent and not out.parent.exists():
+        try:
+            out.parent.mkdir(parents=True)
+        except OSError as e:
+            raise InputError(out.parent, f"cannot create the output folder ({e.strerror})") from None
+
+
+def _settings(cls, config, epochs, max_minutes, seed, val):
+    """The training settings ``cls`` from the ``--config`` file (or defaults) with the command-line overrides."""
+    base = read_config(cls.from_toml, config) if config is not None else cls()
+    over = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "seed": seed, "val_patterns": tuple(val) or None}.items() if v is not None}
+    try:
+        return dataclasses.replace(base, **over)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+
+
 def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force) -> None:
     """``pdr-train --mode velocity``: supervised training of the velocity network, then a validation table."""
     import numpy as np
@@ -86,18 +96,9 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
     if resume is not None:
         raise InputError(resume, "--resume is not available with --mode velocity (training takes minutes: run it again)")
     check_output_file(out, force)
-    vcfg = read_config(VelocityTrainConfig.from_toml, config) if config is not None else VelocityTrainConfig()
-    over = {k: v for k, v in {"epochs": epochs, "max_minutes": max_minutes, "seed": seed, "val_patterns": tuple(val) or None}.items() if v is not None}
-    try:
-        vcfg = dataclasses.replace(vcfg, **over)
-    except ValueError as e:
-        raise InputError(None, str(e)) from None
+    vcfg = _settings(VelocityTrainConfig, config, epochs, max_minutes, seed, val)
     cfg = load_config(config, acc_mode, "velocity")
-    if out.parent and not out.parent.exists():
-        try:
-            out.parent.mkdir(parents=True)
-        except OSError as e:
-            raise InputError(out.parent, f"cannot create the output folder ({e.strerror})") from None
+    _make_parent(out)
     with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
         paths, refused = training_files(data, cfg, "raw", Path(tmp))
         report = train_velocity(paths, out, vcfg, cfg, progress=_bar, echo=lambda m: click.echo(m, err=True))

@@ -17,8 +17,6 @@ from pdr_core.sequence import atomic_output
 def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_input: str, mode: str = "paper", extra: dict[str, Any] | None = None) -> Path:
     """Write ``net`` (in eval mode, float32) to ``path`` with named input ``imu`` (batch, 6, time) and output
     ``z`` (batch, time, 3), and the contract metadata. Written atomically."""
-    import onnx
-
     m = copy.deepcopy(net).float().eval()
     x = torch.zeros(1, 6, 64, dtype=torch.float32)
     md = contract_metadata(mode, rate_hz, acc_input, m.receptive_field, m.mean.numpy(), m.std.numpy(), extra)
@@ -35,19 +33,13 @@ def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_inpu
                 opset_version=17,
                 dynamo=False,
             )
-        model = onnx.load(str(tmp))
-        for k, v in md.items():
-            model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-        onnx.checker.check_model(model)
-        onnx.save(model, str(tmp))
+        _add_metadata(tmp, md)
     return Path(path)
 
 
 def export_velocity_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, update_every: int, extra: dict[str, Any] | None = None) -> Path:
     """Write a :class:`pdr_learn.velocity_net.VelocityNet` with input ``imu_local`` (batch, 6, window) and output
     ``vel`` (batch, 5), and the velocity-mode contract metadata. Written atomically."""
-    import onnx
-
     from pdr_core import velocity as V
 
     m = copy.deepcopy(net).float().eval()
@@ -63,9 +55,16 @@ def export_velocity_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float,
                 m, (x,), str(tmp), input_names=[V.INPUT_NAME], output_names=[V.OUTPUT_NAME],
                 dynamic_axes={V.INPUT_NAME: {0: "batch"}, V.OUTPUT_NAME: {0: "batch"}}, opset_version=17, dynamo=False,
             )
-        model = onnx.load(str(tmp))
-        for k, v in md.items():
-            model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-        onnx.checker.check_model(model)
-        onnx.save(model, str(tmp))
+        _add_metadata(tmp, md)
     return Path(path)
+
+
+def _add_metadata(path: Path, md: dict[str, str]) -> None:
+    """Add the contract metadata to the exported ONNX file at ``path``, check the model and save it in place."""
+    import onnx
+
+    model = onnx.load(str(path))
+    for k, v in md.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
