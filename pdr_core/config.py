@@ -162,8 +162,10 @@ class FilterConfig:
 
 
 # the defaults of the velocity mode where they differ from the paper's (docs/velocity.md): the raw acceleration
-# mode, so that the filter estimates its tilt from gravity
-VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw"}
+# mode, so that the filter estimates its tilt from gravity, and an accelerometer noise density that admits what
+# integrating a phone's accelerometer really costs (tilt errors of a degree or two, clipping at 2 g when
+# running), so that the learned velocity, not the integration, holds the velocity
+VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "q_acc": (1e-1, 1e-1, 1e-1)}
 
 
 def mode_defaults(mode: str) -> FilterConfig:

@@ -144,6 +144,8 @@ def test_exact_velocities_track_the_walk(mode):
     seq, truth = simulate_walk(SimConfig(duration_s=60.0, n_turns=3, placement="pocket", seed=5))
     # exact velocities let the filter learn the simulated gyro bias: give it the room (a wider initial bias prior)
     cfg = mode_defaults("velocity").replace(acc_mode=mode, p0_bg_rad2_s2=(1e-3, 1e-3, 1e-3))
+    if mode == "linear":  # not the mode's setting (raw): with gravity-free input keep the paper's accelerometer noise
+        cfg = cfg.replace(q_acc=FilterConfig().q_acc)
     ini = initial_state(seq, "gt")
     i0 = ini.index
     gyro, acc_raw, t = seq.gyro_rad_s[i0:], seq.acc_m_s2[i0:], seq.t_s[i0:]
