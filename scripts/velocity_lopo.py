@@ -11,6 +11,7 @@ Writes OUT/rows.csv (one row per recording and method) and OUT/models/FOLD.onnx;
 from __future__ import annotations
 
 import argparse
+import os
 import csv
 import fnmatch
 import sys
@@ -20,13 +21,18 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.adapter import load_adapter
-from pdr_core.config import mode_defaults
+from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.evaluation import evaluate_sequences
 from pdr_core.sequence import read_sequence, sequence_files
 from pdr_learn.velocity_train import VelocityTrainConfig, train_velocity
 
 FOLDS = {"Guillaume": "Guillaume_*", "Thibaud": "Thibaud_*", "oxiod_user1": "oxiod_handheld_*", "oxiod_user2": "oxiod_multi_users_user2_*"}
 METHODS = ("iekf", "inter", "still", "pdr", "ndi")
+ALL_METHODS = METHODS + ("paper_constant", "paper_learned")
+LABELS = {"iekf": "velocity mode (IEKF p)", "inter": "velocity mode (Inter)", "still": "standing still", "pdr": "PDR",
+          "ndi": "double integration", "paper_constant": "paper mode, N = N0", "paper_learned": "paper mode, models/paper.onnx"}
+PAPER_MODEL = Path(__file__).resolve().parents[1] / "models" / "paper.onnx"
+KEYS = ("ate", "rte", "rte_10s", "vel_rmse", "dist_err")
 
 
 def main() -> None:
@@ -39,7 +45,7 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("PDR_TORCH_THREADS", "1")))
     paths = sequence_files((a.seqs,))
     (a.out / "models").mkdir(parents=True, exist_ok=True)
     cfg = mode_defaults("velocity")
@@ -54,21 +60,44 @@ def main() -> None:
         seqs = [read_sequence(p) for p in paths if fnmatch.fnmatch(p.stem, pat)]
         for r in evaluate_sequences(seqs, load_adapter(model), cfg, methods=METHODS):
             r["fold"] = fold
-            r["person"] = fold
             rows.append(r)
+        # the paper mode on the same recordings: constant noise, and the shipped paper model
+        for label, adapter in (("paper_constant", load_adapter(None)), ("paper_learned", load_adapter(PAPER_MODEL))):
+            for r in evaluate_sequences(seqs, adapter, FilterConfig(), methods=("iekf",)):
+                r["fold"], r["method"] = fold, label
+                rows.append(r)
         print(f"[{fold}] trained and evaluated in {(time.time() - t0) / 60:.1f} min", file=sys.stderr, flush=True)
     keys = ["fold", "recording", "dataset", "placement", "method", "ate", "rte", "rte_10s", "vel_rmse", "dist_err"]
     with open(a.out / "rows.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
-    for fold in a.folds:
-        print(f"\n{fold}")
-        for m in METHODS:
+    print(summary(rows, a.folds))
+
+
+def _means(sel: list[dict]) -> list[float]:
+    v = np.array([[r[k] if k != "dist_err" else abs(r[k]) for k in KEYS] for r in sel])
+    return list(v.mean(axis=0))
+
+
+def summary(rows: list[dict], folds: list[str]) -> str:
+    """Markdown tables: per held-out person, every method; per placement, velocity mode against the baselines."""
+    out = ["| held-out person (recordings) | method | ATE (m) | RTE (m) | RTE 10 s (m) | vel RMSE (m/s) | abs dist err |", "|---|---|---:|---:|---:|---:|---:|"]
+    for fold in folds:
+        for m in ALL_METHODS:
             sel = [r for r in rows if r["fold"] == fold and r["method"] == m]
             if sel:
-                v = np.array([[r["ate"], r["rte"], r["rte_10s"], r["vel_rmse"], abs(r["dist_err"])] for r in sel])
-                print(f"  {m:6s} ATE {v[:, 0].mean():6.2f}  RTE {v[:, 1].mean():6.2f}  RTE10 {v[:, 2].mean():6.2f}  vel {v[:, 3].mean():5.2f}  |dist| {v[:, 4].mean():5.2f}  (n={len(sel)})")
+                out.append(f"| {fold} ({len(sel)}) | {LABELS[m]} | " + " | ".join(f"{x:.2f}" for x in _means(sel)) + " |")
+    out += ["", "| placement (recordings) | velocity mode ATE / vel RMSE / abs dist err | standing still | PDR |", "|---|---|---|---|"]
+    for pl in sorted({r["placement"] for r in rows}):
+        cells = []
+        for m in ("iekf", "still", "pdr"):
+            sel = [r for r in rows if r["placement"] == pl and r["method"] == m]
+            v = _means(sel)
+            cells.append(f"{v[0]:.2f} / {v[3]:.2f} / {v[4]:.2f}")
+        n = len([r for r in rows if r["placement"] == pl and r["method"] == "iekf"])
+        out.append(f"| {pl} ({n}) | " + " | ".join(cells) + " |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

@@ -247,3 +247,23 @@ def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):
     assert_clean_error(run_cli("pdr-run", src, "--model", path, "--mode", "paper", "--out-dir", tmp_path / "o2"), "is a velocity model but --mode paper")
     assert_clean_error(run_cli("pdr-run", src, "--no-model", "--mode", "velocity", "--out-dir", tmp_path / "o3"), "needs a velocity model")
     assert not (tmp_path / "o2").exists() or not any((tmp_path / "o2").iterdir())
+
+
+def test_shipped_velocity_model_tracks_the_demo_walk():
+    """The shipped default model on the bundled real walk (one of its training recordings): it loads as a velocity
+    model and tracks far better than standing still (measured: ATE 0.52 m against 2.84 m)."""
+    from pathlib import Path
+
+    from pdr_core.adapter import load_adapter
+    from pdr_core.baselines import standing_still
+    from pdr_core.run import run_sequences
+    from pdr_core.sequence import read_sequence
+
+    root = Path(__file__).resolve().parents[1]
+    ad = load_adapter(root / "models" / "velocity.onnx")
+    assert ad.mode == "velocity" and ad.contract.noise_scale > 1.0
+    seq = read_sequence(root / "examples" / "inria_Thibaud_Nexus5_NoDist_FrontPocket.h5")
+    [res] = run_sequences([seq], ad, mode_defaults("velocity"), init_mode="gt")
+    still = evaluate(res.t_s, standing_still(seq, res.init), seq.gt)
+    assert res.metrics["ate"] < 1.0 and res.metrics["ate"] < 0.5 * still["ate"], (res.metrics, still["ate"])
+    assert abs(res.metrics["dist_err"]) < 0.15, res.metrics
