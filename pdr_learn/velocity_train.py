@@ -5,7 +5,7 @@ samples are cut exactly as the runtime cuts them (:func:`pdr_core.velocity.recor
 the reference's horizontal velocity in the window's local frame L, ``(R_wi_ref R_il)^T v_ref``. Augmentation:
 gait tempo (the recording resampled in time by a factor s: gyro x s, gravity-free acceleration x s^2,
 velocity x s), a random yaw of each window and its target (the network must not depend on how the phone is
-held), a random constant gyro bias and acceleration noise. Loss: the Gaussian negative log-likelihood of the
+held), a small random tilt of the window, a random constant gyro bias and acceleration noise. Loss: the Gaussian negative log-likelihood of the
 target under the predicted mean and variances, so the variances the filter uses are learned. Validation is by
 recording (patterns, for example one person left out), never by window.
 """
@@ -26,7 +26,7 @@ import torch
 
 from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
-from pdr_core.lie import quat_to_rot
+from pdr_core.lie import quat_to_rot, so3_exp
 from pdr_core.reference import gt_on_clock, velocity_w
 from pdr_core.sequence import Sequence, read_sequence
 from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
@@ -51,6 +51,7 @@ class VelocityTrainConfig:
     width: int = 64
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
+    tilt_std_rad: float = 0.026  # small random tilt of each window (1.5 deg): L's up axis is an estimate
     grad_clip: float = 5.0
     seed: int = 0
     val_patterns: tuple[str, ...] = ()
@@ -147,8 +148,14 @@ def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tupl
 
 
 def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Random yaw of window and target, a constant gyro bias, acceleration noise (copies)."""
+    """Random yaw of window and target, a small random tilt of the window (the target stays: L's up axis is only
+    an estimate), a constant gyro bias, acceleration noise (copies)."""
     B = len(y)
+    if vcfg.tilt_std_rad > 0:
+        phi = np.zeros((B, 3))
+        phi[:, :2] = rng.normal(0, vcfg.tilt_std_rad, (B, 2))
+        R_t = so3_exp(phi).astype(np.float32)  # (B, 3, 3) about horizontal axes
+        x = np.concatenate([R_t @ x[:, :3], R_t @ x[:, 3:]], axis=1)
     th = rng.uniform(0, 2 * np.pi, B).astype(np.float32)
     c, s = np.cos(th)[:, None], np.sin(th)[:, None]
     x = x.copy()
