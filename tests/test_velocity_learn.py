@@ -120,3 +120,26 @@ def test_pdr_train_velocity_mode(tmp_path):
     assert "| sim_swinging |" in res.stdout
     log = (tmp_path / "v.csv").read_text().splitlines()
     assert log[0].startswith("epoch,") and len(log) == 4 and log[-1].startswith("fine-tuning")
+
+
+def test_augmentation_turns_window_and_target_together():
+    """Yaw augmentation rotates the horizontal channels and the target by one angle per window; tilt rotates the
+    window only, about a horizontal axis by a small angle; bias and noise are as configured."""
+    from pdr_learn.velocity_train import VelocityTrainConfig, _augment
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(32, 6, 400)).astype(np.float32)
+    y = rng.normal(size=(32, 2)).astype(np.float32)
+    quiet = VelocityTrainConfig(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0, tilt_std_rad=0.0)
+    xa, ya = _augment(x, y, quiet, np.random.default_rng(1))
+    th_y = np.arctan2(ya[:, 1], ya[:, 0]) - np.arctan2(y[:, 1], y[:, 0])
+    for c in (0, 3):
+        th_x = np.arctan2(xa[:, c + 1, 0], xa[:, c, 0]) - np.arctan2(x[:, c + 1, 0], x[:, c, 0])
+        np.testing.assert_allclose(np.cos(th_x - th_y), 1.0, atol=1e-5)
+        np.testing.assert_allclose(xa[:, c + 2], x[:, c + 2], atol=1e-6)  # vertical untouched by yaw
+    np.testing.assert_allclose(np.hypot(ya[:, 0], ya[:, 1]), np.hypot(y[:, 0], y[:, 1]), rtol=1e-5)
+    tilted = VelocityTrainConfig(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0, tilt_std_rad=0.03)
+    xt, _ = _augment(x, y, tilted, np.random.default_rng(1))
+    norm = lambda a: np.linalg.norm(a.reshape(32, 2, 3, 400), axis=2)  # noqa: E731
+    np.testing.assert_allclose(norm(xt), norm(x), rtol=1e-4)  # rotations keep each vector's length
+    assert 0 < np.max(np.abs(xt[:, 2] - xa[:, 2])) < 0.5  # and move the vertical a little
