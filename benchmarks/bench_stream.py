@@ -88,10 +88,14 @@ def run_only(rec: Path, out: Path, piece_s: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=24.0)
-    ap.add_argument("--piece-s", type=float, default=600.0)
+    ap.add_argument("--piece-s", type=float, default=None, help="piece length, s (default pdr_core.stream.DEFAULT_PIECE_S)")
     ap.add_argument("--keep", type=Path, default=None, help="write the recording and the result here (default: a temporary folder)")
     ap.add_argument("--run-only", nargs=2, type=Path, default=None, help=argparse.SUPPRESS)  # the fresh process
     args = ap.parse_args()
+    if args.piece_s is None:
+        from pdr_core.stream import DEFAULT_PIECE_S
+
+        args.piece_s = DEFAULT_PIECE_S
     if args.run_only is not None:
         run_only(*args.run_only, args.piece_s)
         return

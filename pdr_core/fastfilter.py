@@ -15,7 +15,15 @@ matrices instead of dense products (equations of ``docs/method.md``):
 - H has only the V and RBI blocks (3 x 6; RBI zero for the velocity measurement), so ``P H^T`` and ``S`` are products of column slices; S (3 x 3)
   is inverted by its adjugate; the Joseph form reduces to ``P - K (P H^T)^T`` for the optimal gain;
 - the forward-speed measurement reads the recorded positions a window back (no ring buffer);
-- all B recordings advance in lockstep; work arrays are allocated once and updated in place.
+- all B recordings advance in lockstep; work arrays are allocated once and updated in place;
+- :class:`FastFilter` runs the recordings piece after piece (the last K positions of the speed window, the last
+  sample's inputs, the velocity and Inter position cross the boundary), with the same numbers as one piece.
+
+Numerical safety (``docs/errors.md``, "Divergence"), the checks of :func:`pdr_core.filter_loop.filter_step`
+without extra products: a pivot of the closed-form Cholesky factor of S that is not a positive finite number
+refuses the update; with a finite ``cfg.gate_chi2`` the Mahalanobis distance squared is ``z^T z`` of the
+``z = L^-1 (y - h)`` the update computes anyway; the diagonal of P is checked after each step by one conversion
+to Python floats (its minimum against ``cfg.p_floor``, its sum finite).
 """
 
 from __future__ import annotations
@@ -279,8 +287,7 @@ def _update(
             d2 = np.array([a * a + b * b + c * c for a, b, c in z.reshape(B, 3).tolist()])
         else:
             d2 = (z * z).sum(axis=(1, 2))
-        ok = np.zeros(B, dtype=bool) if codes is None else codes != OK
-        ok = ~ok
+        ok = np.ones(B, dtype=bool) if codes is None else codes == OK  # S factored
         if not np.all(np.isfinite(d2[ok])):
             codes = np.zeros(B, dtype=np.int64) if codes is None else codes
             codes[ok & ~np.isfinite(d2)] = BAD_INNOVATION

@@ -5,6 +5,11 @@ initial state (no propagation, no update). Step n >= 1 propagates with the input
 ``dt = t[n] - t[n-1]``, then updates with the measurement variances ``noise_diag[:, n]``; the state
 recorded at sample n is the state after that update. ``noise_diag[:, 0]`` is recorded but not used.
 
+Each step is checked (:func:`filter_step`, ``docs/errors.md`` "Divergence"): an update with S not positive definite
+or a non-finite innovation is refused and stops the recording, one beyond ``cfg.gate_chi2`` is skipped, the
+diagonal of P is floored at ``cfg.p_floor`` and must stay finite. :func:`run_filter_checked` reports where each
+recording stopped (its outputs are NaN from there) and the counts.
+
 Two position estimates (method.md, "Outputs and metrics"): ``p_w`` is the filter state ("IEKF");
 ``p_inter_w`` integrates the recorded ``v_w`` by the trapezoid rule from ``p_w[:, 0]`` ("Inter").
 """

@@ -2,7 +2,9 @@
 
 ``run_sequences`` computes the adapter's noise for each whole recording in one call (paper mode) or the velocity
 model's measurements (velocity mode), then runs the filter over recordings of equal rate in lockstep (a leading batch axis; shorter ones are padded with still samples whose
-outputs are dropped).
+outputs are dropped). A recording whose filter diverges gets ``status`` ``diverged at sample N (t = T s): REASON``
+and NaN estimates from there; the others of its batch go on. Long recordings are streamed instead by
+:func:`pdr_core.stream.stream_run` (``pdr-run`` does it above :data:`pdr_core.stream.STREAM_MIN_S`).
 """
 
 from __future__ import annotations

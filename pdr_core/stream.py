@@ -6,8 +6,8 @@ the pieces and appends the per-sample outputs to the result file (``docs/outputs
 :func:`pdr_core.results.write_result`), written to a temporary name and renamed when complete. The numbers are
 those of :func:`pdr_core.run.run_sequences` on the whole recording (to rounding error), with these limits:
 
-- the initial state is found in the first piece (:func:`read_head`): a reference that becomes valid, or a walker
-  who starts moving, only after it gives another initial state than a whole-recording run;
+- the initial state is found in the first :data:`INIT_HEAD_S` seconds: a reference that becomes valid, or a walker
+  who starts moving, only after that gives another initial state than a whole-recording run;
 - short runs of non-finite samples are repaired within their piece (held, not interpolated, at a piece's edge);
   the unit checks look at the first piece;
 - the metrics (when the file has a reference) read the written positions and the reference back, so they need
@@ -32,7 +32,8 @@ from pdr_core.iekf import make_state
 from pdr_core.sequence import REPAIR_MAX_S, Reference, Sequence, _repair_imu, atomic_output, validate
 
 STREAM_MIN_S = 600.0  # pdr-run streams recordings longer than this (s)
-DEFAULT_PIECE_S = 600.0  # samples per piece, in seconds of recording
+INIT_HEAD_S = 600.0  # the initial state is found in this first part of the recording (s)
+DEFAULT_PIECE_S = 60.0  # samples per piece, in seconds of recording (memory: ~1 MB per second of piece)
 _IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"))
 
 
@@ -134,7 +135,7 @@ def stream_run(
     ----------
     path : the sequence file.  adapter : ConstantAdapter or OnnxAdapter (paper or velocity mode).
     cfg : FilterConfig.  out_path : the result file (written atomically).
-    init_mode : "auto", "gt" or "device" (:func:`pdr_core.init.initial_state`, on the first piece).
+    init_mode : "auto", "gt" or "device" (:func:`pdr_core.init.initial_state`, on the first ``INIT_HEAD_S``).
     piece_s : length of a piece, s.  evaluate : compute the metrics when the file has a reference.
     repair_max_s : non-finite runs up to this long are repaired (per piece); each repair is appended to
         ``notices`` (a list of :class:`pdr_core.sequence.Repair`) when given.
@@ -148,7 +149,7 @@ def stream_run(
 
     from pdr_core.fastfilter import FastFilter
     from pdr_core.init import initial_state
-    from pdr_core.results import EST_FIELDS, ResultAppender
+    from pdr_core.results import ResultAppender
     from pdr_core.run import RunResult, _check_rate, filter_acc
 
     velocity = getattr(adapter, "mode", "paper") == "velocity"
@@ -156,13 +157,14 @@ def stream_run(
         if not (np.isfinite(rd.rate_hz) and rd.rate_hz > 0):
             raise InputError(rd.path, f"attribute 'rate_hz' must be a positive number of Hz, found {rd.attrs.get('rate_hz')!r}")
         n_piece = max(2, int(round(piece_s * rd.rate_hz)))
-        head = rd.piece(0, min(rd.n, n_piece), repair_max_s, units=True, gt=True)
+        head = rd.piece(0, min(rd.n, max(n_piece, int(round(INIT_HEAD_S * rd.rate_hz)))), repair_max_s, units=True, gt=True)
         _check_rate(head, cfg)
         filter_acc(head, cfg)
         if velocity and head.acc_m_s2 is None:
             raise InputError(rd.name, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
         ini = initial_state(head, init_mode)
         i0 = ini.index
+        del head  # (memory: the pieces are read on their own)
         ctx = (adapter.contract.window_samples if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], R_bi=ini.R_bi[None])
         ff = FastFilter(state0, cfg.P0[None], cfg, v_fw0_m_s=None if velocity else np.array([ini.speed0_m_s]), velocity=velocity)
@@ -170,7 +172,6 @@ def stream_run(
         with atomic_output(out_path) as tmp:
             with h5py.File(tmp, "w") as fh:
                 widths = {"p_w": 3, "p_inter_w": 3, "v_w": 3, "q_wi": 4, "bg": 3, "ba": 3, "q_bi": 4, "v_body": 3, "noise_diag": 3, "P_diag": 18}
-                assert set(widths) == set(EST_FIELDS)
                 app = ResultAppender(fh, res, widths)
                 # the rows before the piece kept as context (a Sequence): before the first, the file's rows before
                 # the run's first sample (the paper adapter sees the whole recording)
@@ -178,8 +179,8 @@ def stream_run(
                 a = i0  # first row of the file in this piece
                 while a < rd.n:
                     b = min(rd.n, a + n_piece)
-                    cur = head if (a == 0 and head is not None and len(head) == b) else rd.piece(a, b, repair_max_s)
-                    head = None
+                    b = rd.n if rd.n - b == 1 else b  # no one-sample piece (a piece is validated as a recording)
+                    cur = rd.piece(a, b, repair_max_s)
                     if notices is not None:
                         notices.extend(replace(r, first_row=r.first_row + a) for r in cur.repairs)
                     if prev is not None and not (0.5 / rd.rate_hz < cur.t_s[0] - prev.t_s[-1] < 1.5 / rd.rate_hz):
@@ -200,11 +201,12 @@ def stream_run(
                     prev = _keep_context(ctx_seq, ctx)
                     a = b
                 h = ff.health
+                del ff, out, cur, ctx_seq, prev, gyro, acc, t  # before the metrics read the whole trajectory back
                 stop = int(h.stop_sample[0])
                 res.status, res.n_gated, res.n_floored, res.stop_sample = h.status(0), int(h.n_gated[0]), int(h.n_floored[0]), stop
                 res.extra["n_samples"] = app.n
-                gt = rd.reference()
-                if evaluate and gt is not None and res.status == "ok":
+                gt = rd.reference() if evaluate and res.status == "ok" else None
+                if gt is not None:
                     from pdr_core.metrics import evaluate as eval_metrics
 
                     t_all = fh["est/t"][()]

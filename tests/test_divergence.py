@@ -201,9 +201,10 @@ def test_gate_rejects_an_outlier(truth_walk2):
     n30 = int(model.ends[30])
     assert np.linalg.norm(ungated.v_w[0, n30] - without.v_w[0, n30]) > 2.0  # the outlier pulls the velocity by metres a second
     np.testing.assert_array_equal(ungated.p_w[1], out.p_w[1])  # recording 1 had no outlier: the gate did not act
-    # paper mode with the same gate and measurement variances 1000 times too small: both loops skip the same updates
-    _, hp = both(gyro, acc, t, varying_noise(cfg, 2, len(t), seed=5) * 1e-3, s0, cfg.replace(acc_mode="raw"))
-    assert np.all(hp.n_gated > 0)
+    # paper mode with a tight gate: both loops skip the same updates (some, not all, in each recording)
+    paper = FilterConfig(acc_mode="raw", gate_chi2=0.5)
+    _, hp = both(gyro, acc, t, varying_noise(paper, 2, len(t), seed=5), s0, paper)
+    assert np.all(hp.n_gated > 0) and np.all(hp.n_gated < len(t) - 1), hp.n_gated
 
 
 def test_floor_keeps_P_positive_definite(walk2):

@@ -129,6 +129,15 @@ def test_stream_equals_run_sequences_paper(recording, tmp_path, adapter_kind, in
     assert not [p for p in tmp_path.iterdir() if p.name != "out.h5"]  # no temporary left
 
 
+def test_stream_last_piece_of_one_sample_is_merged(recording, tmp_path):
+    """Pieces of N - 1 samples would leave one sample (not a valid piece): it joins the piece before."""
+    cfg = FilterConfig()
+    ref = run_sequences([read_sequence(recording)], ConstantAdapter(), cfg)[0]
+    n_run = len(ref.t_s)
+    stream_run(recording, ConstantAdapter(), cfg, tmp_path / "out.h5", piece_s=(n_run - 1) / 200.0)
+    assert_file_equals_run(tmp_path / "out.h5", ref)
+
+
 def test_stream_equals_run_sequences_velocity(recording, tmp_path):
     pytest.importorskip("torch", reason="the velocity model is built with torch")
     from tests.test_velocity import velocity_model as _vm  # noqa: F401 - same construction below
