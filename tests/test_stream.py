@@ -13,17 +13,24 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
 from pdr_core.fastfilter import FastFilter, run_filter_fast_checked
 from pdr_core.filter_loop import FilterOutput
-from pdr_core.iekf import State
 from pdr_core.results import EST_FIELDS
 from pdr_core.run import run_sequences
 from pdr_core.sequence import read_sequence, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 from pdr_core.stream import stream_run
-from pdr_core.velocity import LearnedVelocity
+from pdr_core.velocity import LearnedVelocity, recording_windows
 from tests.test_fastfilter import TOL, assert_same, varying_noise, walks
-from tests.test_velocity import _velocity_inputs
 
 MODEL = "models/paper.onnx"
+
+
+def _velocity_inputs(gyro, acc_raw, B, seed):
+    """Velocity measurements every 20 samples (random values, the windows' own local frames) and their variances."""
+    rw = [recording_windows(gyro[b], acc_raw[b], 200.0, 400, 20) for b in range(B)]
+    ends = rw[0][0]
+    rng = np.random.default_rng(seed)
+    y = np.concatenate([rng.normal(0, 1, (B, len(ends), 2)), np.zeros((B, len(ends), 1))], -1)
+    return LearnedVelocity(ends, y, np.stack([r[2] for r in rw])), 10 ** rng.uniform(-2, 0, (B, len(ends), 3))
 
 
 def concat(outs: list[FilterOutput]) -> FilterOutput:
@@ -140,9 +147,7 @@ def test_stream_last_piece_of_one_sample_is_merged(recording, tmp_path):
 
 def test_stream_equals_run_sequences_velocity(recording, tmp_path):
     pytest.importorskip("torch", reason="the velocity model is built with torch")
-    from tests.test_velocity import velocity_model as _vm  # noqa: F401 - same construction below
-
-    import torch
+    import torch  # the model is built as tests/test_velocity.py::velocity_model builds it
 
     from pdr_learn.export import export_velocity_onnx
     from pdr_learn.velocity_net import VelocityNet
