@@ -51,7 +51,9 @@ class VelocityTrainConfig:
     width: int = 64
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
-    tilt_std_rad: float = 0.026  # small random tilt of each window (1.5 deg): L's up axis is an estimate
+    # small random tilt of each window (L's up axis is an estimate); off: 1.5 deg (0.026) made the held-out
+    # validation RMSE worse in the Guillaume fold (0.85 against 0.69 m/s after 15 epochs)
+    tilt_std_rad: float = 0.0
     grad_clip: float = 5.0
     seed: int = 0
     val_patterns: tuple[str, ...] = ()
