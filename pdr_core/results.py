@@ -148,7 +148,8 @@ def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None 
     ax1.set_title(title, fontsize=10)
     v = res.est["v_w"]
     ax2.plot(t - t[0], np.hypot(v[:, 0], v[:, 1]), "C0-", lw=1, label="IEKF horizontal speed")
-    ax2.plot(t - t[0], res.est["v_body"][:, 0], "C0:", lw=0.8, label="body forward velocity")
+    if res.adapter.get("model_mode", "paper") == "paper":  # the body frame is the paper mode's (unused in velocity mode)
+        ax2.plot(t - t[0], res.est["v_body"][:, 0], "C0:", lw=0.8, label="body forward velocity")
     ax2.set_xlabel("time since start (s)")
     ax2.set_ylabel("speed (m/s)")
     ax2.legend(loc="best", fontsize=8)
