@@ -56,6 +56,7 @@ class VelocityTrainConfig:
     tilt_std_rad: float = 0.0
     grad_clip: float = 5.0
     seed: int = 0
+    threads: int = 0  # torch threads (0: torch's default; 1 is far faster on a 2-core machine busy with other jobs)
     val_patterns: tuple[str, ...] = ()
     # keep the epoch with the best validation likelihood (False: the last epoch; the validation recordings
     # then only report, as in a leave-one-person-out evaluation)
@@ -73,6 +74,8 @@ class VelocityTrainConfig:
         for name in ("window", "update_every", "train_every", "batch_size", "epochs", "width"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive whole number")
+        if int(self.threads) < 0:
+            raise ValueError("threads must be 0 (torch's default) or a positive whole number")
         if not self.tempos or min(self.tempos) <= 0:
             raise ValueError("tempos must be positive factors")
         if not (0 <= self.dropout < 1):
@@ -341,6 +344,8 @@ def train_velocity(
     from pdr_learn.export import export_velocity_onnx
 
     t0 = time.time()
+    if vcfg.threads > 0:
+        torch.set_num_threads(vcfg.threads)
     rng = np.random.default_rng(vcfg.seed)
     torch.manual_seed(vcfg.seed)
     seqs = [read_sequence(p, repair_max_s=0.05) for p in paths]
