@@ -196,7 +196,7 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     p_est = np.asarray(p_est, dtype=float)
     if p_est.shape[0] != len(t_s):
         raise ValueError(f"p_est has {p_est.shape[0]} rows for {len(t_s)} times")
-    p_ref, _, valid = gt_on_clock(gt, t_s)
+    p_ref, _, valid = gt_on_clock(gt, t_s, orientations=False)
     valid = valid & np.all(np.isfinite(p_est), axis=1)
     R2, t2 = align_2d(p_est, p_ref, valid)
     p_al = apply_2d(R2, t2, p_est)

@@ -42,22 +42,25 @@ def _valid_on(t_query: np.ndarray, t: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return inside & ok[i] & ok[i + 1]
 
 
-def gt_on_clock(gt, t_s: np.ndarray, max_bridge_s: float = MAX_BRIDGE_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gt_on_clock(gt, t_s: np.ndarray, max_bridge_s: float = MAX_BRIDGE_S, orientations: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Reference positions (N,3) m, orientations (N,4) w x y z and validity (N,) at the times ``t_s``.
 
     Positions interpolate linearly and orientations by slerp over valid samples; holes up to
     ``max_bridge_s`` are bridged, longer ones and times outside the reference are invalid (NaN there).
+    ``orientations=False`` skips the slerp (None in their place: the metrics need positions only).
     """
     t_s = np.asarray(t_s, dtype=float)
     v = np.asarray(gt.valid, dtype=bool)
     if v.sum() < 2:
         n = len(t_s)
-        return np.full((n, 3), np.nan), np.full((n, 4), np.nan), np.zeros(n, bool)
+        return np.full((n, 3), np.nan), np.full((n, 4), np.nan) if orientations else None, np.zeros(n, bool)
     tv = gt.t_s[v]
     p = np.stack([np.interp(t_s, tv, gt.p_m[v, j]) for j in range(3)], axis=1)
-    q = quat_slerp(t_s, tv, gt.q_wxyz[v])
     ok = _valid_on(t_s, gt.t_s, _bridged_valid(gt.t_s, v, max_bridge_s))
     p[~ok] = np.nan
+    if not orientations:
+        return p, None, ok
+    q = quat_slerp(t_s, tv, gt.q_wxyz[v])
     q[~ok] = np.nan
     return p, q, ok
 

@@ -129,7 +129,7 @@ def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None 
     t = res.t_s
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))
     if seq.gt is not None:
-        p_ref, _, ok = gt_on_clock(seq.gt, t)
+        p_ref, _, ok = gt_on_clock(seq.gt, t, orientations=False)
         ax1.plot(p_ref[:, 0], p_ref[:, 1], "k-", lw=1.5, label="reference")
         v_ref, okv = velocity_w(seq.gt, t)
         ax2.plot(t - t[0], np.where(okv, np.hypot(v_ref[:, 0], v_ref[:, 1]), np.nan), "k-", lw=1, label="reference")

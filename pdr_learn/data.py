@@ -101,7 +101,7 @@ def cut_window(rec: TrainRecording, start: int, length: int, context: int) -> Wi
     imu = np.concatenate([rec.seq.gyro_rad_s[a : k + n], rec.acc_net[a : k + n]], axis=1).T
     if k - a < context:  # repeat the first sample where the recording has no earlier context
         imu = np.concatenate([np.repeat(imu[:, :1], context - (k - a), axis=1), imu], axis=1)
-    p_ref, _, ok_p = gt_on_clock(rec.seq.gt, rec.seq.t_s[k : k + n])
+    p_ref, _, ok_p = gt_on_clock(rec.seq.gt, rec.seq.t_s[k : k + n], orientations=False)
     disp = np.nan_to_num(p_ref - init.p_w)
     init = ReferenceInit(init.index, init.t_s, init.R_wi, init.v_w, np.zeros(3), init.R_wb, init.R_bi)
     return Window(
