@@ -228,14 +228,14 @@ def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
     from pdr_core.run import _check_rate, filter_acc
 
     _check_rate(seq, cfg)
+    if adapter.mode == "velocity" and seq.acc_m_s2 is None:
+        raise InputError(None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
     filter_acc(seq, cfg)
     initial_state(seq, init_mode)
     k = min(len(seq), 256)
     acc = None if seq.acc_m_s2 is None else seq.acc_m_s2[None, :k]
     try:
         if adapter.mode == "velocity":
-            if seq.acc_m_s2 is None:
-                raise InputError(None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
             k = min(len(seq), 1024)
             adapter.velocity_measurements(seq.gyro_rad_s[:k], seq.acc_m_s2[:k], (seq.acc_m_s2 - seq.acc_lin_m_s2)[:k], cfg, rate_hz=seq.rate_hz)
         else:

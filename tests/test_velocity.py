@@ -267,3 +267,19 @@ def test_shipped_velocity_model_tracks_the_demo_walk():
     still = evaluate(res.t_s, standing_still(seq, res.init), seq.gt)
     assert res.metrics["ate"] < 1.0 and res.metrics["ate"] < 0.5 * still["ate"], (res.metrics, still["ate"])
     assert abs(res.metrics["dist_err"]) < 0.15, res.metrics
+
+
+def test_velocity_mode_refuses_a_recording_without_the_accelerometer(velocity_model, walk, tmp_path):
+    """The velocity mode (the default) needs /imu/acc: one line naming the file and the way out, exit 2, no output."""
+    import dataclasses
+
+    from pdr_core.sequence import write_sequence
+    from tests.cli_helpers import assert_clean_error, run_cli
+
+    _, path = velocity_model
+    seq, _ = walk
+    src = tmp_path / "noacc.h5"
+    write_sequence(dataclasses.replace(seq, acc_m_s2=None), src)
+    line = assert_clean_error(run_cli("pdr-run", src, "--model", path, "--out-dir", tmp_path / "o"), "needs /imu/acc")
+    assert "noacc.h5" in line and "--mode paper" in line
+    assert not (tmp_path / "o" / "noacc.h5").exists()
