@@ -86,16 +86,23 @@ def contract_metadata(mode: str, rate_hz: float, acc_input: str, receptive_field
     return md
 
 
-def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") -> ModelContract:
-    """Check and parse a model's metadata; :class:`InputError` on anything missing or unsupported."""
+def _parse_keys(md: dict[str, str], spec: dict[str, Any], path, lacks: str) -> dict[str, Any]:
+    """The values of the metadata keys of ``spec`` (key -> parser); InputError ``lacks`` (a format string) when
+    one is missing, "malformed" when its parser refuses it."""
     vals: dict[str, Any] = {}
-    for key, conv in REQUIRED_METADATA.items():
+    for key, conv in spec.items():
         if key not in md:
-            raise InputError(path, f"model metadata lacks '{key}' (not a pdr adapter model?)")
+            raise InputError(path, lacks.format(key))
         try:
             vals[key] = conv(md[key])
         except (ValueError, TypeError):
             raise InputError(path, f"model metadata '{key}' is malformed: {md[key]!r}") from None
+    return vals
+
+
+def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") -> ModelContract:
+    """Check and parse a model's metadata; :class:`InputError` on anything missing or unsupported."""
+    vals = _parse_keys(md, REQUIRED_METADATA, path, "model metadata lacks '{}' (not a pdr adapter model?)")
     if vals["pdr_contract_version"] != CONTRACT_VERSION:
         raise InputError(path, f"model contract version {vals['pdr_contract_version']} is not supported (this version reads {CONTRACT_VERSION})")
     if vals["mode"] not in MODEL_MODES:
@@ -104,13 +111,8 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
     if list(vals["channels"]) != list(channels):
         raise InputError(path, f"model expects channels {vals['channels']}, this version feeds {list(channels)}")
     if vals["mode"] == "velocity":
-        for key, conv in VELOCITY_METADATA.items():
-            if key not in md:
-                raise InputError(path, f"velocity model metadata lacks '{key}'")
-            try:
-                vals[key] = conv(md[key])
-            except (ValueError, TypeError):
-                raise InputError(path, f"model metadata '{key}' is malformed: {md[key]!r}") from None
+        vals.update(_parse_keys(md, VELOCITY_METADATA, path, "velocity model metadata lacks '{}'"))
+        for key in VELOCITY_METADATA:
             if not (1 <= vals[key] <= 100_000):
                 raise InputError(path, f"model metadata '{key}' = {vals[key]} is not plausible")
         if vals["acc_input"] != "raw":

@@ -225,11 +225,11 @@ def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
     the mode, the initial state, and the adapter on the first samples. Raises :class:`InputError`: about the
     model (its path) when the adapter refuses the recording, about the recording (no path) otherwise."""
     from pdr_core.init import initial_state
-    from pdr_core.run import _check_rate, filter_acc
+    from pdr_core.run import _check_rate, filter_acc, velocity_acc
 
     _check_rate(seq, cfg)
-    if adapter.mode == "velocity" and seq.acc_m_s2 is None:
-        raise InputError(None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
+    if adapter.mode == "velocity":
+        velocity_acc(seq)
     filter_acc(seq, cfg)
     initial_state(seq, init_mode)
     k = min(len(seq), 256)

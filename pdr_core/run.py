@@ -56,6 +56,13 @@ def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
     return seq.acc_lin_m_s2
 
 
+def velocity_acc(seq: Sequence) -> np.ndarray:
+    """The accelerometer with gravity, which the velocity mode needs (its network's input and its gravity)."""
+    if seq.acc_m_s2 is None:
+        raise InputError(seq.name or None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
+    return seq.acc_m_s2
+
+
 def _check_rate(seq: Sequence, cfg: FilterConfig) -> None:
     if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
         raise InputError(seq.name or None, f"recording is at {seq.rate_hz:g} Hz but the filter is configured for {cfg.rate_hz:g} Hz (re-import with --rate {cfg.rate_hz:g} or set rate_hz)")
@@ -133,9 +140,7 @@ def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, ad
     """The velocity measurements of padded recordings (B, n): the model and the per-sample variances."""
     ys, noises, rots, ends = [], [], [], None
     for b, (s, i) in enumerate(zip(seqs, inits)):
-        if s.acc_m_s2 is None:
-            raise InputError(s.name or None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
-        acc = s.acc_m_s2[i.index :]
+        acc = velocity_acc(s)[i.index :]
         grav = acc - s.acc_lin_m_s2[i.index :]
         ends, y, nz, R_il = adapter.velocity_measurements(gyro[b], _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, rate_hz=s.rate_hz)
         ys.append(y)

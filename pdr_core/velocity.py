@@ -32,10 +32,6 @@ E = ErrorState
 # gives way to the other one as the local frame's x axis
 _MIN_HORIZONTAL = 0.35
 _CHUNK_WINDOWS = 2048
-# a still start (for the gyro bias): at least this long, ending this long before the motion onset, gyro std below
-STILL_MIN_S = 0.5
-STILL_MARGIN_S = 0.25
-STILL_GYRO_STD_RAD_S = 0.05
 
 # the network's model contract (velocity mode): input and output names, output bounds, default window
 INPUT_NAME = "imu_local"  # (batch, 6, W) float32: gyro x y z, acceleration x y z in L
@@ -129,7 +125,6 @@ def recording_windows(
     window: int,
     update_every: int,
     gravity_i: np.ndarray | None = None,
-    gyro_bias_rad_s: np.ndarray | None = None,
     ends: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The network inputs of a whole recording: ``(ends (E,), imu_local (E, 6, W), R_il (E, 3, 3))``.
@@ -137,15 +132,12 @@ def recording_windows(
     gyro_rad_s, acc_m_s2 : (N, 3) raw IMU (accelerometer with gravity).
     gravity_i : (N, 3) the phone's own gravity estimate in IMU axes (``acc - acc_lin``): its direction at each
         window's end is L's up axis; default the window's mean specific force.
-    gyro_bias_rad_s : (3,) subtracted from the gyro before it is used (for example :func:`still_gyro_bias`).
     ends : (E,) the window ends, indices into these arrays; default :func:`window_ends` (every
         ``update_every`` samples from the first). A recording processed in pieces passes the ends of each piece
         relative to the piece, with ``window - 1`` samples of the previous piece in front: the numbers are those
         of one call on the whole recording.
     """
     gyro = np.asarray(gyro_rad_s, dtype=float)
-    if gyro_bias_rad_s is not None:
-        gyro = gyro - np.asarray(gyro_bias_rad_s, dtype=float)
     ends = window_ends(len(gyro), update_every) if ends is None else np.asarray(ends, dtype=np.int64)
     imu = np.empty((len(ends), 6, window), dtype=np.float32)
     R_il = np.empty((len(ends), 3, 3))
@@ -156,21 +148,6 @@ def recording_windows(
             None if gravity_i is None else np.asarray(gravity_i)[e],
         )
     return ends, imu, R_il
-
-
-def still_gyro_bias(gyro_rad_s: np.ndarray, acc_lin_m_s2: np.ndarray, rate_hz: float, min_still_s: float = STILL_MIN_S) -> np.ndarray | None:
-    """The gyro bias (3,) rad/s from a still start: the mean gyro before the walker first moves
-    (:func:`pdr_core.init.motion_onset`, less a margin), or None when the recording does not start with at
-    least ``min_still_s`` of rest or the gyro is not quiet there."""
-    from pdr_core.init import motion_onset
-
-    onset = motion_onset(acc_lin_m_s2, rate_hz) - int(round(STILL_MARGIN_S * rate_hz))
-    if onset < min_still_s * rate_hz:
-        return None
-    g = np.asarray(gyro_rad_s[:onset], dtype=float)
-    if np.max(np.std(g, axis=0)) > STILL_GYRO_STD_RAD_S:
-        return None
-    return g.mean(axis=0)
 
 
 class LearnedVelocity:

@@ -105,10 +105,9 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
         if report.val_names:
             from pdr_core.adapter import load_adapter
             from pdr_core.evaluation import evaluate_sequences
-            from pdr_core.sequence import read_sequence
+            from pdr_core.sequence import REPAIR_MAX_S, read_sequence
 
-            seqs = [read_sequence(p, repair_max_s=0.05) for p in paths]
-            seqs = [s for s in seqs if s.name in set(report.val_names)]
+            seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in report.val_paths]
             rows = evaluate_sequences(seqs, load_adapter(out), cfg, methods=("iekf", "still", "pdr"))
             click.echo("\nValidation recordings, velocity mode against standing still and PDR (ATE m / horizontal velocity RMSE m/s):\n")
             click.echo("| recording | velocity mode | standing still | PDR |")

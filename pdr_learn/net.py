@@ -18,7 +18,25 @@ from pdr_core.config import IMU_CHANNELS
 N_CHANNELS = len(IMU_CHANNELS)
 
 
-class NoiseAdapterNet(nn.Module):
+class NormalisedInput:
+    """Input normalisation inside a model (buffers ``mean`` and ``std``, float64, per channel), so that the
+    exported model takes raw SI units. Mixed into an ``nn.Module``."""
+
+    def _register_normalisation(self, n_channels: int, mean=None, std=None) -> None:
+        as64 = lambda x, fill: torch.full((n_channels,), fill, dtype=torch.float64) if x is None else torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
+        self.register_buffer("mean", as64(mean, 0.0))
+        self.register_buffer("std", as64(std, 1.0))
+
+    def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
+        self.mean.copy_(torch.as_tensor(np.asarray(mean), dtype=self.mean.dtype))
+        self.std.copy_(torch.as_tensor(np.maximum(np.asarray(std), 1e-6), dtype=self.std.dtype))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        """``(x - mean) / std`` for ``x`` (B, channels, time), in ``x``'s dtype."""
+        return (x - self.mean.to(x.dtype)[None, :, None]) / self.std.to(x.dtype)[None, :, None]
+
+
+class NoiseAdapterNet(NormalisedInput, nn.Module):
     """The paper's adapter. The head starts at zero (``head_init_std = 0``), so an untrained model is the constant
     adapter exactly; its gradient is not zero, so training moves it (and then the convolutions) at once."""
 
@@ -34,21 +52,15 @@ class NoiseAdapterNet(nn.Module):
         else:
             nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
-        self.register_buffer("mean", torch.zeros(N_CHANNELS, dtype=torch.float64) if mean is None else torch.as_tensor(np.asarray(mean), dtype=torch.float64))
-        self.register_buffer("std", torch.ones(N_CHANNELS, dtype=torch.float64) if std is None else torch.as_tensor(np.asarray(std), dtype=torch.float64))
+        self._register_normalisation(N_CHANNELS, mean, std)
 
     @property
     def receptive_field(self) -> int:
         return 1 + (self.k1 - 1) * self.d1 + (self.k2 - 1) * self.d2
 
-    def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
-        self.mean.copy_(torch.as_tensor(np.asarray(mean), dtype=self.mean.dtype))
-        self.std.copy_(torch.as_tensor(np.maximum(np.asarray(std), 1e-6), dtype=self.std.dtype))
-
     def forward(self, imu: torch.Tensor) -> torch.Tensor:
         """``imu`` (B, 6, T) raw SI units -> ``z`` (B, T, 3) in [-3, 3]."""
-        dt = imu.dtype
-        x = (imu - self.mean.to(dt)[None, :, None]) / self.std.to(dt)[None, :, None]
+        x = self.normalise(imu)
         x = nn.functional.pad(x, ((self.k1 - 1) * self.d1, 0))
         x = self.drop(torch.relu(self.conv1(x)))
         x = nn.functional.pad(x, ((self.k2 - 1) * self.d2, 0))

@@ -13,17 +13,17 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 from torch import nn
 
 from pdr_core.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, Z_UP_MAX
+from pdr_learn.net import NormalisedInput
 
 N_IN = 6
 N_OUT = 5
 
 
-class VelocityNet(nn.Module):
+class VelocityNet(NormalisedInput, nn.Module):
     """Window of local-frame IMU -> [v_x, v_y, var_x, var_y, z_up]."""
 
     def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None) -> None:
@@ -42,18 +42,11 @@ class VelocityNet(nn.Module):
         nn.init.zeros_(self.head.bias)
         with torch.no_grad():
             self.head.weight[4].zero_()
-        self.register_buffer("mean", torch.zeros(N_IN, dtype=torch.float64) if mean is None else torch.as_tensor(np.asarray(mean), dtype=torch.float64))
-        self.register_buffer("std", torch.ones(N_IN, dtype=torch.float64) if std is None else torch.as_tensor(np.asarray(std), dtype=torch.float64))
-
-    def set_normalisation(self, mean: np.ndarray, std: np.ndarray) -> None:
-        self.mean.copy_(torch.as_tensor(np.asarray(mean), dtype=self.mean.dtype))
-        self.std.copy_(torch.as_tensor(np.maximum(np.asarray(std), 1e-6), dtype=self.std.dtype))
+        self._register_normalisation(N_IN, mean, std)
 
     def forward(self, imu_local: torch.Tensor) -> torch.Tensor:
         """(B, 6, W) -> (B, 5): v_x, v_y (m/s), var_x, var_y ((m/s)^2), z_up."""
-        dt = imu_local.dtype
-        x = (imu_local - self.mean.to(dt)[None, :, None]) / self.std.to(dt)[None, :, None]
-        f = self.features(x)
+        f = self.features(self.normalise(imu_local))
         f = torch.cat([f.mean(dim=-1), f[:, :, -1]], dim=-1)  # the whole window, and its end
         o = self.head(self.drop(f))
         lo, hi = math.log(VAR_MIN_M2_S2), math.log(VAR_MAX_M2_S2)

@@ -28,7 +28,7 @@ from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
 from pdr_core.lie import quat_to_rot, so3_exp
 from pdr_core.reference import gt_on_clock, velocity_w
-from pdr_core.sequence import Sequence, read_sequence
+from pdr_core.sequence import REPAIR_MAX_S, Sequence, read_sequence
 from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
 from pdr_learn.velocity_net import VelocityNet
 
@@ -324,6 +324,7 @@ class VelocityTrainReport:
     n_train_windows: int
     train_names: list[str]
     val_names: list[str]
+    val_paths: list[Path]
 
 
 def _predict(net: VelocityNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
@@ -348,7 +349,7 @@ def train_velocity(
         torch.set_num_threads(vcfg.threads)
     rng = np.random.default_rng(vcfg.seed)
     torch.manual_seed(vcfg.seed)
-    seqs = [read_sequence(p, repair_max_s=0.05) for p in paths]
+    seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in paths]
     for s in seqs:
         if abs(s.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
             raise InputError(s.name, f"is at {s.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
@@ -434,4 +435,4 @@ def train_velocity(
     export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary, "noise_scale": repr(noise_scale)})
     last = rows[-1] if vcfg.ft_minutes > 0 else (rows[best_epoch - 1] if best_epoch else {})
     val_rmse = last.get("val_rmse_m_s") if rows else None
-    return VelocityTrainReport(out, log_path, epoch, best_epoch, (time.time() - t0) / 60, val_rmse, len(tr), tr.names, [s.name for s in val_seqs])
+    return VelocityTrainReport(out, log_path, epoch, best_epoch, (time.time() - t0) / 60, val_rmse, len(tr), tr.names, [s.name for s in val_seqs], [p for p, v in zip(paths, is_val) if v])
