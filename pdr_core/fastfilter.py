@@ -67,6 +67,8 @@ _SCALAR_MAX_B = 2
 # samples converted at once at the end (bounds the temporaries of rot_to_quat)
 _CHUNK = 65536
 _INF = math.inf
+# velocity mode: runs of at least this many steps between updates are propagated as a block
+_BLOCK_MIN = 4
 _TINY = 1e-300  # floor of a pivot under the square root (failed recordings only: a real pivot is far larger)
 _ZERO33 = [[0.0] * 3] * 3
 
@@ -255,6 +257,63 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     P[:, :9, 9:] = M[:, :, 9:]
     P[:, 9:, :9] = M[:, :, 9:].mT
     w.walk_diag += w.q_walk * dt_s
+
+
+def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out) -> None:
+    """:func:`_propagate` over n steps without a measurement between them, in place, recording the state and the
+    diagonal of P after each step into the (n, B, ...) outputs.
+
+    gyro_rad_s, acc_m_s2 (n, B, 3), dt_s (n, B, 1). The biases do not change within the block, so the
+    exponentials, the noise Jacobians and ``G Q G^T dt`` of all n steps are computed at once; only the state
+    product and the covariance recursion go step by step.
+    """
+    n, B = gyro_rad_s.shape[:2]
+    # 1. the states: X_{s+1} = X_s Y_s (+ g dt on v), from the block's exponentials
+    Y = np.zeros((n, B, 5, 5))
+    Y[:, :, :3, :3] = _so3_exp_jacobian(((gyro_rad_s - w.bias[:, :3]) * dt_s).reshape(n * B, 1, 3))[0].reshape(n, B, 3, 3)
+    Y[:, :, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
+    Y[:, :, 3, 3] = Y[:, :, 4, 4] = 1.0
+    Y[:, :, 3, 4] = dt_s[..., 0]
+    Xs = np.empty((n + 1, B, 3, 5))  # Xs[s]: the state before step s
+    Xs[0] = w.X
+    gdt = None if w.g_w is None else w.g_w * dt_s  # (n, B, 3)
+    for k in range(n):
+        np.matmul(Xs[k], Y[k], out=Xs[k + 1])
+        if gdt is not None:
+            Xs[k + 1, :, :, 3] += gdt[k]
+    w.X = Xs[n].copy()
+    R_out[:], v_out[:], p_out[:] = Xs[1:, :, :, :3], Xs[1:, :, :, 3], Xs[1:, :, :, 4]
+    # 2. noise Jacobians at the prior states and F^T, all steps at once (as _propagate)
+    Xp = Xs[:n].reshape(n * B, 3, 5)
+    XsT = np.zeros((n * B, 3, 9))
+    XsT[:, :, :3] = _I3
+    XsT[:, :, 3:] = (Xp[:, :, 3:].reshape(n * B, 6) @ _HAT_PAIR_T).reshape(n * B, 3, 6)
+    G9t = np.zeros((n * B, 6, 9))
+    G9t[:, :3] = Xp[:, :, :3].mT @ XsT
+    G9t[:, 3:, 3:6] = Xp[:, :, :3].mT
+    dt3 = dt_s.reshape(n * B, 1, 1)
+    F9t = np.zeros((n * B, STATE_DIM, 9))
+    F9t[:, :9] = np.eye(9)
+    F9t[:, _BIAS] = G9t * -dt3
+    F9t[:, E.V, E.P] = _I3 * dt3
+    if w.g_w is not None:
+        F9t[:, E.R, E.V] = w.skew_g_T * dt3
+    GQG = ((G9t * (w.q6 * dt3)).mT @ G9t).reshape(n, B, 9, 9)
+    F9 = np.ascontiguousarray(F9t.mT).reshape(n, B, 9, STATE_DIM)
+    F9t = F9t.reshape(n, B, STATE_DIM, 9)
+    walk = w.q_walk * dt_s  # (n, B, 9)
+    # 3. P = F P F^T + G Q G^T dt, step by step
+    P = w.P
+    for k in range(n):
+        M = F9[k] @ P
+        P9 = M @ F9t[k]
+        P9 += GQG[k]
+        np.add(P9, P9.mT, out=P[:, :9, :9])
+        P[:, :9, :9] *= 0.5
+        P[:, :9, 9:] = M[:, :, 9:]
+        P[:, 9:, :9] = M[:, :, 9:].mT
+        w.walk_diag += walk[k]
+        P_diag_out[k] = w.P_diag
 
 
 def _update(
@@ -485,8 +544,9 @@ class FastFilter:
                 y_bad = [np.flatnonzero(~np.all(np.isfinite(y), axis=-1)) for y in y_T]  # measured values not finite
                 ends = ends.tolist()
                 e, next_end = 0, (ends[0] if ends else L)
-                for i in range(i0, L):
-                    _propagate(w, gyro_T[i], acc_T[i], dt_T[i])
+
+                def finish(i: int) -> None:  # after step i's propagation: its update (at a window end), check, record
+                    nonlocal e, next_end
                     if i == next_end:
                         if len(y_bad[e]):
                             for b in y_bad[e]:
@@ -502,8 +562,30 @@ class FastFilter:
                         next_end = ends[e] if e < len(ends) else L
                     check(i)
                     record(i)
-                    if self._all_stopped:
-                        break
+
+                i = i0
+                while i < L and not self._all_stopped:
+                    # the steps up to the next update (or the piece's end) at once; step by step where a check
+                    # fails inside the block (a floor or a stop changes P there) or the block is short
+                    j = min(next_end, L - 1)
+                    if j - i >= _BLOCK_MIN:
+                        X0, P0 = w.X.copy(), w.P.copy()
+                        sl = slice(i, j + 1)
+                        _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl])
+                        R_bi_out[sl], bias_out[sl] = w.R_bi, w.bias
+                        inner = P_diag[i:j]  # the steps before j: checked right after their propagation
+                        if inner.min() >= floor and inner.sum() < _INF:
+                            finish(j)
+                            i = j + 1
+                            continue
+                        w.X = X0
+                        w.P[:] = P0
+                    for k in range(i, j + 1):
+                        _propagate(w, gyro_T[k], acc_T[k], dt_T[k])
+                        finish(k)
+                        if self._all_stopped:
+                            break
+                    i = j + 1
             else:
                 span_T = t_ext[K:] - t_ext[:L]  # t[n] - t[n - K], read for n >= K only
                 y = np.zeros((B, 3))

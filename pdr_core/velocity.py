@@ -92,17 +92,30 @@ def local_frame_windows(gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: floa
 
 def _local_frame_chunk(gyro: np.ndarray, acc: np.ndarray, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     n_win, W = gyro.shape[:2]
-    # 1. rotations from each sample's IMU frame to the end's: Q_k = Q_{k+1} exp(-w_k dt), Q_{W-1} = I
+    # rotations from each sample's IMU frame to the end's: Q_k = Q_{k+1} exp(-w_k dt), Q_{W-1} = I
     steps = so3_exp(-gyro[:, :-1] * dt_s)  # (E, W-1, 3, 3)
     Q = np.empty((n_win, W, 3, 3))
     Q[:, -1] = np.eye(3)
     for k in range(W - 2, -1, -1):
         np.matmul(Q[:, k + 1], steps[:, k], out=Q[:, k])
-    g_end = (Q @ gyro[..., None])[..., 0]
-    a_end = (Q @ acc[..., None])[..., 0]
-    # 2. the local frame: up from the mean specific force, x from the IMU's x (or y) axis made horizontal
+    return _in_local_frame((Q @ gyro[..., None])[..., 0], (Q @ acc[..., None])[..., 0], up_i)
+
+
+def _in_local_frame(g_end: np.ndarray, a_end: np.ndarray, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Windows already rotated into the IMU frame of their end (E, W, 3) -> the network input and R_il."""
     mean_a = a_end.mean(axis=1)
-    up = mean_a if up_i is None else up_i
+    R_il = _local_axes(mean_a if up_i is None else up_i)
+    # the window in L (channel by channel, written in place); acceleration without its window mean
+    imu = np.empty((len(R_il), 6, g_end.shape[1]), dtype=np.float32)
+    for c, (x, m0) in enumerate(((g_end, None), (a_end, mean_a))):
+        parts = [x[:, :, i] if m0 is None else x[:, :, i] - m0[:, i, None] for i in range(3)]
+        for j in range(3):
+            imu[:, 3 * c + j] = parts[0] * R_il[:, 0, j, None] + parts[1] * R_il[:, 1, j, None] + parts[2] * R_il[:, 2, j, None]
+    return imu, R_il
+
+
+def _local_axes(up: np.ndarray) -> np.ndarray:
+    """R_il (E, 3, 3) from the up direction (E, 3) in IMU axes: z up, x the IMU's x (or y) axis made horizontal."""
     up = up / np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-12)
     hx = np.array([1.0, 0.0, 0.0]) - up[:, :1] * up
     hy = np.array([0.0, 1.0, 0.0]) - up[:, 1:2] * up
@@ -110,12 +123,33 @@ def _local_frame_chunk(gyro: np.ndarray, acc: np.ndarray, dt_s: float, up_i: np.
     ny = np.linalg.norm(hy, axis=-1, keepdims=True)
     x_l = np.where(nx >= _MIN_HORIZONTAL, hx / np.maximum(nx, 1e-12), hy / np.maximum(ny, 1e-12))
     y_l = np.cross(up, x_l)
-    R_il = np.stack([x_l, y_l, up], axis=-1)
-    # 3. the window in L; acceleration without its window mean
-    g_l = g_end @ R_il
-    a_l = (a_end - mean_a[:, None]) @ R_il
-    imu = np.concatenate([g_l, a_l], axis=-1).transpose(0, 2, 1).astype(np.float32)
-    return imu, R_il
+    return np.stack([x_l, y_l, up], axis=-1)
+
+
+def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window: int, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`local_frame_windows` of the windows ending at ``ends`` of a recording (N, 3), number for number, with
+    the step rotations ``exp(-w_k dt)`` that overlapping windows share computed once per sample."""
+    lo, hi = int(ends.min()) - (window - 1), int(ends.max()) + 1
+    if hi - lo > 4 * len(ends) * window:  # sparse windows share few samples: rotate each on its own
+        return local_frame_windows(gather_windows(gyro, ends, window), gather_windows(acc, ends, window), dt_s, up_i)
+    idx = np.clip(np.arange(lo, hi), 0, None)  # before sample 0: copies of sample 0, as gather_windows
+    g, a = gyro[idx], acc[idx]
+    steps = so3_exp(-g * dt_s)  # (span, 3, 3)
+    first = ends - lo - (window - 1)  # each window's first sample in the span
+    n_win = len(ends)
+    d = np.diff(first)
+    if n_win > 1 and np.all(d == d[0]) and d[0] > 0:  # evenly spaced: sample k of every window is a strided view
+        at = lambda x, k: x[first[0] + k :: d[0]][:n_win]  # noqa: E731
+    else:
+        at = lambda x, k: x[first + k]  # noqa: E731
+    g_end, a_end = np.empty((n_win, window, 3)), np.empty((n_win, window, 3))
+    g_end[:, -1], a_end[:, -1] = at(g, window - 1), at(a, window - 1)
+    Q = np.broadcast_to(np.eye(3), (n_win, 3, 3)).copy()
+    for k in range(window - 2, -1, -1):  # Q_k = Q_{k+1} exp(-w_k dt), as _local_frame_chunk
+        Q = Q @ at(steps, k)
+        for x, out in ((at(g, k), g_end), (at(a, k), a_end)):
+            out[:, k] = Q[:, :, 0] * x[:, 0, None] + Q[:, :, 1] * x[:, 1, None] + Q[:, :, 2] * x[:, 2, None]
+    return _in_local_frame(g_end, a_end, up_i)
 
 
 def recording_windows(
@@ -141,11 +175,13 @@ def recording_windows(
     ends = window_ends(len(gyro), update_every) if ends is None else np.asarray(ends, dtype=np.int64)
     imu = np.empty((len(ends), 6, window), dtype=np.float32)
     R_il = np.empty((len(ends), 3, 3))
+    acc = np.asarray(acc_m_s2, dtype=float)
+    if len(ends) and (ends.min() < 0 or ends.max() >= len(gyro)):
+        raise ValueError(f"window ends must lie in [0, {len(gyro)}), not {ends.min()}..{ends.max()}")
     for s in range(0, len(ends), _CHUNK_WINDOWS):
         e = ends[s : s + _CHUNK_WINDOWS]
-        imu[s : s + len(e)], R_il[s : s + len(e)] = local_frame_windows(
-            gather_windows(gyro, e, window), gather_windows(acc_m_s2, e, window), 1.0 / rate_hz,
-            None if gravity_i is None else np.asarray(gravity_i)[e],
+        imu[s : s + len(e)], R_il[s : s + len(e)] = _recording_chunk(
+            gyro, acc, e, window, 1.0 / rate_hz, None if gravity_i is None else np.asarray(gravity_i, dtype=float)[e]
         )
     return ends, imu, R_il
 

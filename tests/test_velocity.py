@@ -41,6 +41,18 @@ def test_window_ends_and_gather():
     assert w[1, :, 0].tolist() == [46, 47, 48, 49, 50]
 
 
+@pytest.mark.parametrize("ends", [None, [3, 399, 400, 1000, 7999], list(range(1, 3000, 7))])
+def test_recording_windows_equal_the_per_window_frames(walk, ends):
+    """A whole recording's windows share their step rotations (evenly spaced, irregular and sparse ends): the
+    numbers of local_frame_windows on each window cut on its own."""
+    seq, _ = walk
+    grav = seq.acc_m_s2 - seq.acc_lin_m_s2
+    e, imu, R_il = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav, ends=None if ends is None else np.array(ends))
+    imu1, R1 = local_frame_windows(gather_windows(seq.gyro_rad_s, e, 400), gather_windows(seq.acc_m_s2, e, 400), 1 / RATE, grav[e])
+    np.testing.assert_allclose(imu, imu1, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(R_il, R1, rtol=0, atol=1e-12)
+
+
 def test_local_frame_is_gravity_aligned_and_follows_the_phone(walk):
     seq, truth = walk
     ends = window_ends(len(seq), 100)
@@ -132,6 +144,34 @@ def test_fast_loop_matches_reference(mode):
     # updates happen exactly at the model's samples
     upd = ~np.isnan(ref.y_meas[0, :, 0])
     assert np.flatnonzero(upd).tolist() == model.ends.tolist()
+
+
+@pytest.mark.parametrize("p_floor", [1e-12, 1e-5])
+def test_block_propagation_equals_step_by_step(p_floor, monkeypatch):
+    """The fast loop propagates the steps between two velocity updates as one block; it must give the numbers of
+    the step-by-step loop. With p_floor = 1e-5 the bias variances (1e-6) are floored inside the first block, so
+    the block is refused and redone step by step there (the fallback), and blocks resume after."""
+    from dataclasses import replace
+
+    from pdr_core import fastfilter
+    from pdr_core.filter_loop import run_filter_checked
+
+    cfg = replace(mode_defaults("velocity"), p_floor=p_floor)
+    gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], "raw")
+    B, N = gyro.shape[:2]
+    model, noise_e = _velocity_inputs(gyro, acc, B, 2)
+    nd = dense_noise(N, model.ends, noise_e, cfg.N0)
+    P0 = np.broadcast_to(cfg.P0, (B, 18, 18)).copy()
+    calls = []
+    block = fastfilter._propagate_block
+    monkeypatch.setattr(fastfilter, "_propagate_block", lambda *a: calls.append(1) or block(*a))
+    out_block, h_block = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
+    assert len(calls) >= len(model.ends) - 1  # the block path did run
+    monkeypatch.setattr(fastfilter, "_BLOCK_MIN", 10**9)
+    out_step, h_step = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
+    assert_same(out_block, out_step, tol=1e-12)
+    assert h_block.n_floored.tolist() == h_step.n_floored.tolist()
+    assert (max(h_step.n_floored) > 0) == (p_floor > 1e-6)
 
 
 @pytest.mark.parametrize("mode", ["linear", "raw"])
