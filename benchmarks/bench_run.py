@@ -2,7 +2,8 @@
 
 Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--stages]``.
 Writes the recording with :func:`pdr_core.sequence.write_sequence` into a temporary folder, then runs the
-``pdr-run`` console script in a subprocess with ``--no-model`` and with an (untrained) ONNX model, under
+``pdr-run`` console script in a subprocess with ``--no-model``, with an (untrained) paper-mode ONNX model and with
+the shipped default ``models/velocity.onnx`` (velocity mode), under
 ``/usr/bin/time -v`` when present. ``--stages`` also runs the pipeline in this process (the calls of
 ``pdr-run``) and prints the peak memory after each stage.
 """
@@ -67,7 +68,11 @@ def main() -> None:
         from benchmarks.bench_adapter import build_model
 
         model = build_model(tmp / "adapter.onnx", 200.0)
-        for label, opts in (("--no-model", ["--no-model"]), ("with a model", ["--model", str(model)])):
+        shipped = Path(__file__).resolve().parents[1] / "models" / "velocity.onnx"
+        runs = [("--no-model", ["--no-model"]), ("paper model", ["--model", str(model)])]
+        if shipped.exists():  # the shipped default, velocity mode
+            runs.append(("velocity.onnx", ["--model", str(shipped)]))
+        for label, opts in runs:
             cmd = console_script("pdr-run") + [str(rec), *opts, "--out-dir", str(tmp / "out"), "--force", "-q"]
             wall, peak, _ = run_measured(cmd)
             print(f"  {label:13s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB")

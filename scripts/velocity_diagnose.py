@@ -1,0 +1,97 @@
+"""Where the velocity mode loses, per recording: the network's own speed and direction, the filter's heading and tilt.
+
+    python scripts/velocity_diagnose.py MODEL.onnx SEQ_DIR [--pattern GLOB]
+
+For each recording with a reference (filter in ``mode_defaults("velocity")``, reference initial state):
+- the network alone, at its window ends where the reference moves faster than 0.4 m/s, in the local frame L:
+  ratio of mean predicted to mean reference speed, mean component of the prediction along the reference
+  direction over the mean reference speed, median angle between them (deg), RMSE (m/s);
+- the filter: RMS yaw and tilt error of its orientation against the reference (deg), and the ratio of its mean
+  horizontal speed to the reference's while moving.
+A speed ratio well below 1 with a small angle says the network under-reads the speed; a good network with a
+large yaw error says the heading (the gyro bias about the vertical, which nothing here observes) is what fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+from pathlib import Path
+
+import numpy as np
+
+from pdr_core.adapter import load_adapter
+from pdr_core.config import mode_defaults
+from pdr_core.lie import quat_to_rot
+from pdr_core.reference import gt_on_clock, velocity_w
+from pdr_core.run import run_sequences
+from pdr_core.sequence import read_sequence, sequence_files
+
+MOVING_M_S = 0.4
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _yaw(dR: np.ndarray) -> np.ndarray:
+    """Rotation angle about world z of (N, 3, 3) rotations close to a yaw."""
+    return np.arctan2(dR[:, 1, 0] - dR[:, 0, 1], dR[:, 0, 0] + dR[:, 1, 1])
+
+
+def network_figures(adapter, seq, cfg) -> tuple[float, float, float, float]:
+    ends, y, _, R_il = adapter.velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, seq.acc_m_s2 - seq.acc_lin_m_s2, cfg, rate_hz=seq.rate_hz)
+    t = seq.t_s[ends]
+    v, okv = velocity_w(seq.gt, t)
+    _, q, ok = gt_on_clock(seq.gt, t)
+    R = quat_to_rot(np.where(ok[:, None], q, np.array([1.0, 0, 0, 0])))
+    v_l = np.einsum("nji,nj->ni", R @ R_il, np.nan_to_num(v))[:, :2]
+    m = ok & okv & (np.linalg.norm(v_l, axis=1) > MOVING_M_S)
+    if not np.any(m):
+        return (np.nan,) * 4
+    yp, vr = y[m, :2], v_l[m]
+    speed = np.linalg.norm(vr, axis=1)
+    angle = np.degrees(np.abs(_wrap(np.arctan2(yp[:, 1], yp[:, 0]) - np.arctan2(vr[:, 1], vr[:, 0]))))
+    along = np.mean(np.sum(yp * vr, axis=1) / speed) / speed.mean()
+    rmse = np.sqrt(np.mean(np.sum((yp - vr) ** 2, axis=1)))
+    return np.linalg.norm(yp, axis=1).mean() / speed.mean(), along, float(np.median(angle)), rmse
+
+
+def filter_figures(seq, res) -> tuple[float, float, float]:
+    t = res.t_s
+    _, q, ok = gt_on_clock(seq.gt, t)
+    R_ref = quat_to_rot(np.where(ok[:, None], q, np.array([1.0, 0, 0, 0])))
+    R_est = quat_to_rot(res.est["q_wi"])
+    yaw = _yaw(np.einsum("nij,nkj->nik", R_ref, R_est))[ok]
+    tilt = np.arccos(np.clip(np.sum(R_ref[:, 2, :] * R_est[:, 2, :], axis=1), -1, 1))[ok]
+    v_ref, okv = velocity_w(seq.gt, t)
+    moving = ok & okv & (np.linalg.norm(np.nan_to_num(v_ref[:, :2]), axis=1) > MOVING_M_S)
+    ratio = np.linalg.norm(res.est["v_w"][moving, :2], axis=1).mean() / np.linalg.norm(v_ref[moving, :2], axis=1).mean()
+    rms = lambda a: float(np.degrees(np.sqrt(np.mean(a**2))))  # noqa: E731
+    return rms(_wrap(yaw)), rms(tilt), ratio
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model", type=Path)
+    ap.add_argument("seqs", type=Path)
+    ap.add_argument("--pattern", default="*")
+    a = ap.parse_args()
+    adapter = load_adapter(a.model)
+    cfg = mode_defaults("velocity")
+    seqs = [read_sequence(p) for p in sequence_files((a.seqs,)) if fnmatch.fnmatch(p.stem, a.pattern)]
+    seqs = [s for s in seqs if s.gt is not None and s.acc_m_s2 is not None]
+    results = run_sequences(seqs, adapter, cfg)
+    print("| recording | net speed ratio | net along ratio | net angle (deg, median) | net RMSE (m/s) | filter yaw (deg RMS) | filter tilt (deg RMS) | filter speed ratio |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    rows = []
+    for s, r in zip(seqs, results):
+        row = network_figures(adapter, s, cfg) + filter_figures(s, r)
+        rows.append(row)
+        print(f"| {s.name} | " + " | ".join(f"{x:.2f}" if i in (0, 1, 3, 6) else f"{x:.0f}" for i, x in enumerate(row)) + " |")
+    m = np.nanmean(np.array(rows), axis=0)
+    print(f"| mean ({len(rows)}) | " + " | ".join(f"{x:.2f}" if i in (0, 1, 3, 6) else f"{x:.0f}" for i, x in enumerate(m)) + " |")
+
+
+if __name__ == "__main__":
+    main()
