@@ -135,6 +135,7 @@ def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window
     idx = np.clip(np.arange(lo, hi), 0, None)  # before sample 0: copies of sample 0, as gather_windows
     g, a = gyro[idx], acc[idx]
     steps = so3_exp(-g * dt_s)  # (span, 3, 3)
+    ga = np.stack([g, a], axis=-1)  # (span, 3, 2): gyro and acceleration as the columns of one product
     first = ends - lo - (window - 1)  # each window's first sample in the span
     n_win = len(ends)
     d = np.diff(first)
@@ -142,13 +143,14 @@ def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window
         at = lambda x, k: x[first[0] + k :: d[0]][:n_win]  # noqa: E731
     else:
         at = lambda x, k: x[first + k]  # noqa: E731
-    g_end, a_end = np.empty((n_win, window, 3)), np.empty((n_win, window, 3))
-    g_end[:, -1], a_end[:, -1] = at(g, window - 1), at(a, window - 1)
+    rotated = np.empty((window, n_win, 3, 2))
+    rotated[-1] = at(ga, window - 1)
     Q = np.broadcast_to(np.eye(3), (n_win, 3, 3)).copy()
     for k in range(window - 2, -1, -1):  # Q_k = Q_{k+1} exp(-w_k dt), as _local_frame_chunk
         Q = Q @ at(steps, k)
-        for x, out in ((at(g, k), g_end), (at(a, k), a_end)):
-            out[:, k] = Q[:, :, 0] * x[:, 0, None] + Q[:, :, 1] * x[:, 1, None] + Q[:, :, 2] * x[:, 2, None]
+        np.matmul(Q, at(ga, k), out=rotated[k])
+    g_end = rotated[..., 0].transpose(1, 0, 2)
+    a_end = rotated[..., 1].transpose(1, 0, 2)
     return _in_local_frame(g_end, a_end, up_i)
 
 
