@@ -51,6 +51,9 @@ class VelocityTrainConfig:
     width: int = 64
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
+    # the window's acceleration scaled by a random factor, log-uniform in this range, the target kept (people and
+    # placements differ in how hard the phone is shaken at one speed); (1, 1): off
+    acc_scale_range: tuple[float, float] = (1.0, 1.0)
     # small random tilt of each window (L's up axis is an estimate); off: 1.5 deg (0.026) made the held-out
     # validation RMSE worse in the Guillaume fold (0.85 against 0.69 m/s after 15 epochs)
     tilt_std_rad: float = 0.0
@@ -71,6 +74,9 @@ class VelocityTrainConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
         object.__setattr__(self, "val_patterns", tuple(self.val_patterns))
+        object.__setattr__(self, "acc_scale_range", tuple(float(x) for x in self.acc_scale_range))
+        if len(self.acc_scale_range) != 2 or not (0 < self.acc_scale_range[0] <= self.acc_scale_range[1]):
+            raise ValueError("acc_scale_range must be two positive factors, the smaller first")
         for name in ("window", "update_every", "train_every", "batch_size", "epochs", "width"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive whole number")
@@ -170,6 +176,9 @@ def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.ra
         x[:, b] = s * xa + c * xb
     y = np.stack([c[:, 0] * y[:, 0] - s[:, 0] * y[:, 1], s[:, 0] * y[:, 0] + c[:, 0] * y[:, 1]], axis=1)
     x[:, :3] += rng.normal(0, vcfg.gyro_bias_std_rad_s, (B, 3, 1)).astype(np.float32)
+    lo, hi = vcfg.acc_scale_range
+    if hi > lo:
+        x[:, 3:] *= np.exp(rng.uniform(math.log(lo), math.log(hi), (B, 1, 1))).astype(np.float32)
     x[:, 3:] += rng.normal(0, vcfg.acc_noise_std_m_s2, x[:, 3:].shape).astype(np.float32)
     return x, y
 

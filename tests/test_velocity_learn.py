@@ -143,3 +143,23 @@ def test_augmentation_turns_window_and_target_together():
     norm = lambda a: np.linalg.norm(a.reshape(32, 2, 3, 400), axis=2)  # noqa: E731
     np.testing.assert_allclose(norm(xt), norm(x), rtol=1e-4)  # rotations keep each vector's length
     assert 0 < np.max(np.abs(xt[:, 2] - xa[:, 2])) < 0.5  # and move the vertical a little
+
+
+def test_acceleration_scale_augmentation():
+    """acc_scale_range scales each window's acceleration channels by one factor in the range (gyro and target
+    untouched); the default (1, 1) is off; a reversed range is refused."""
+    from pdr_learn.velocity_train import VelocityTrainConfig, _augment
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(64, 6, 400)).astype(np.float32)
+    y = rng.normal(size=(64, 2)).astype(np.float32)
+    base = dict(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0)
+    x0, y0 = _augment(x, y, VelocityTrainConfig(**base), np.random.default_rng(1))
+    x1, y1 = _augment(x, y, VelocityTrainConfig(acc_scale_range=(0.7, 1.4), **base), np.random.default_rng(1))
+    np.testing.assert_allclose(y1, y0)
+    np.testing.assert_allclose(x1[:, :3], x0[:, :3])
+    ratio = np.linalg.norm(x1[:, 3:], axis=(1, 2)) / np.linalg.norm(x0[:, 3:], axis=(1, 2))
+    assert 0.7 - 1e-5 <= ratio.min() and ratio.max() <= 1.4 + 1e-5 and ratio.max() - ratio.min() > 0.3
+    np.testing.assert_allclose(x1[:, 3:], x0[:, 3:] * ratio[:, None, None], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="acc_scale_range"):
+        VelocityTrainConfig(acc_scale_range=(1.4, 0.7))
