@@ -67,8 +67,9 @@ _SCALAR_MAX_B = 2
 # samples converted at once at the end (bounds the temporaries of rot_to_quat)
 _CHUNK = 65536
 _INF = math.inf
-# velocity mode: runs of at least this many steps between updates are propagated as a block
-_BLOCK_MIN = 4
+# velocity mode: runs of at least this many steps between updates are propagated as a block (1: all of them, so
+# that a piece boundary inside a run changes no number)
+_BLOCK_MIN = 1
 _TINY = 1e-300  # floor of a pivot under the square root (failed recordings only: a real pivot is far larger)
 _ZERO33 = [[0.0] * 3] * 3
 
@@ -259,13 +260,15 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     w.walk_diag += w.q_walk * dt_s
 
 
-def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out) -> None:
+def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out, symmetrise: bool) -> None:
     """:func:`_propagate` over n steps without a measurement between them, in place, recording the state and the
     diagonal of P after each step into the (n, B, ...) outputs.
 
     gyro_rad_s, acc_m_s2 (n, B, 3), dt_s (n, B, 1). The biases do not change within the block, so the
     exponentials, the noise Jacobians and ``G Q G^T dt`` of all n steps are computed at once; only the state
-    product and the covariance recursion go step by step.
+    product and the covariance recursion go step by step. ``symmetrise``: P is made symmetric after the last step
+    (before an update); a block cut by the end of a piece is not, so that the next piece continues it with the
+    numbers of one piece.
     """
     n, B = gyro_rad_s.shape[:2]
     # 1. the states: X_{s+1} = X_s Y_s (+ g dt on v), from the block's exponentials
@@ -298,22 +301,26 @@ def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_
     F9t[:, E.V, E.P] = _I3 * dt3
     if w.g_w is not None:
         F9t[:, E.R, E.V] = w.skew_g_T * dt3
-    GQG = ((G9t * (w.q6 * dt3)).mT @ G9t).reshape(n, B, 9, 9)
-    F9 = np.ascontiguousarray(F9t.mT).reshape(n, B, 9, STATE_DIM)
-    F9t = F9t.reshape(n, B, STATE_DIM, 9)
-    walk = w.q_walk * dt_s  # (n, B, 9)
-    # 3. P = F P F^T + G Q G^T dt, step by step
+    # 3. P = F P F^T + Q_d with the whole F and Q_d of each step (three calls a step; F's identity rows and
+    # zero blocks are exact in the products), symmetrised once before the update
+    F = np.zeros((n * B, STATE_DIM, STATE_DIM))
+    F[:, :9] = F9t.mT
+    F[:, 9:, 9:] = np.eye(STATE_DIM - 9)
+    Ft = np.ascontiguousarray(F.mT).reshape(n, B, STATE_DIM, STATE_DIM)
+    F = F.reshape(n, B, STATE_DIM, STATE_DIM)
+    Qd = np.zeros((n * B, STATE_DIM, STATE_DIM))
+    Qd[:, :9, :9] = (G9t * (w.q6 * dt3)).mT @ G9t
+    Qd.reshape(n * B, STATE_DIM * STATE_DIM)[:, 9 * (STATE_DIM + 1) :: STATE_DIM + 1] = (w.q_walk * dt_s).reshape(n * B, 9)
+    Qd = Qd.reshape(n, B, STATE_DIM, STATE_DIM)
     P = w.P
     for k in range(n):
-        M = F9[k] @ P
-        P9 = M @ F9t[k]
-        P9 += GQG[k]
-        np.add(P9, P9.mT, out=P[:, :9, :9])
-        P[:, :9, :9] *= 0.5
-        P[:, :9, 9:] = M[:, :, 9:]
-        P[:, 9:, :9] = M[:, :, 9:].mT
-        w.walk_diag += walk[k]
+        FP = F[k] @ P
+        np.matmul(FP, Ft[k], out=P)
+        P += Qd[k]
         P_diag_out[k] = w.P_diag
+    if symmetrise:
+        np.add(P, P.mT.copy(), out=P)
+        P *= 0.5
 
 
 def _update(
@@ -566,15 +573,15 @@ class FastFilter:
                 i = i0
                 while i < L and not self._all_stopped:
                     # the steps up to the next update (or the piece's end) at once; step by step where a check
-                    # fails inside the block (a floor or a stop changes P there) or the block is short
+                    # fails inside the block (a floor or a stop changes P there)
                     j = min(next_end, L - 1)
-                    if j - i >= _BLOCK_MIN:
+                    if j - i + 1 >= _BLOCK_MIN:
                         X0, P0 = w.X.copy(), w.P.copy()
                         sl = slice(i, j + 1)
-                        _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl])
+                        _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
                         R_bi_out[sl], bias_out[sl] = w.R_bi, w.bias
                         inner = P_diag[i:j]  # the steps before j: checked right after their propagation
-                        if inner.min() >= floor and inner.sum() < _INF:
+                        if j == i or (inner.min() >= floor and inner.sum() < _INF):
                             finish(j)
                             i = j + 1
                             continue
