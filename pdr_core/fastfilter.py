@@ -271,23 +271,21 @@ def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_
     numbers of one piece.
     """
     n, B = gyro_rad_s.shape[:2]
-    # 1. the states: X_{s+1} = X_s Y_s (+ g dt on v), from the block's exponentials
-    Y = np.zeros((n, B, 5, 5))
+    # 1. the states: X_{s+1} = [X_s | g] [[Y_s], [0 0 0 dt 0]] (X Y plus g dt on v, one product a step)
+    Y = np.zeros((n, B, 6, 5))
     Y[:, :, :3, :3] = _so3_exp_jacobian(((gyro_rad_s - w.bias[:, :3]) * dt_s).reshape(n * B, 1, 3))[0].reshape(n, B, 3, 3)
     Y[:, :, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
     Y[:, :, 3, 3] = Y[:, :, 4, 4] = 1.0
-    Y[:, :, 3, 4] = dt_s[..., 0]
-    Xs = np.empty((n + 1, B, 3, 5))  # Xs[s]: the state before step s
-    Xs[0] = w.X
-    gdt = None if w.g_w is None else w.g_w * dt_s  # (n, B, 3)
+    Y[:, :, 3, 4] = Y[:, :, 5, 3] = dt_s[..., 0]
+    Xs = np.empty((n + 1, B, 3, 6))  # Xs[s, :, :, :5]: the state before step s; column 5: gravity
+    Xs[0, :, :, :5] = w.X
+    Xs[:, :, :, 5] = 0.0 if w.g_w is None else w.g_w
     for k in range(n):
-        np.matmul(Xs[k], Y[k], out=Xs[k + 1])
-        if gdt is not None:
-            Xs[k + 1, :, :, 3] += gdt[k]
-    w.X = Xs[n].copy()
+        np.matmul(Xs[k], Y[k], out=Xs[k + 1, :, :, :5])
+    w.X = Xs[n, :, :, :5].copy()
     R_out[:], v_out[:], p_out[:] = Xs[1:, :, :, :3], Xs[1:, :, :, 3], Xs[1:, :, :, 4]
     # 2. noise Jacobians at the prior states and F^T, all steps at once (as _propagate)
-    Xp = Xs[:n].reshape(n * B, 3, 5)
+    Xp = Xs[:n, :, :, :5].reshape(n * B, 3, 5)
     XsT = np.zeros((n * B, 3, 9))
     XsT[:, :, :3] = _I3
     XsT[:, :, 3:] = (Xp[:, :, 3:].reshape(n * B, 6) @ _HAT_PAIR_T).reshape(n * B, 3, 6)
@@ -295,29 +293,28 @@ def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_
     G9t[:, :3] = Xp[:, :, :3].mT @ XsT
     G9t[:, 3:, 3:6] = Xp[:, :, :3].mT
     dt3 = dt_s.reshape(n * B, 1, 1)
-    F9t = np.zeros((n * B, STATE_DIM, 9))
-    F9t[:, :9] = np.eye(9)
-    F9t[:, _BIAS] = G9t * -dt3
-    F9t[:, E.V, E.P] = _I3 * dt3
+    # 3. P = F P F^T + Q_d as one product with [F | L] and blockdiag(P, I), Q_d = L L^T (L: the 9 x 6 noise factor
+    # G9 sqrt(q dt) and the random walks' standard deviations): two calls a step; F's identity rows and zero
+    # blocks are exact in the products. P is symmetrised once, before the update.
+    D = STATE_DIM
+    FL = np.zeros((n * B, D, D + 15))
+    FL[:, :, :D] = np.eye(D)
+    FL[:, :9, _BIAS] = G9t.mT * -dt3
+    FL[:, E.P, E.V] = _I3 * dt3
     if w.g_w is not None:
-        F9t[:, E.R, E.V] = w.skew_g_T * dt3
-    # 3. P = F P F^T + Q_d with the whole F and Q_d of each step (three calls a step; F's identity rows and
-    # zero blocks are exact in the products), symmetrised once before the update
-    F = np.zeros((n * B, STATE_DIM, STATE_DIM))
-    F[:, :9] = F9t.mT
-    F[:, 9:, 9:] = np.eye(STATE_DIM - 9)
-    Ft = np.ascontiguousarray(F.mT).reshape(n, B, STATE_DIM, STATE_DIM)
-    F = F.reshape(n, B, STATE_DIM, STATE_DIM)
-    Qd = np.zeros((n * B, STATE_DIM, STATE_DIM))
-    Qd[:, :9, :9] = (G9t * (w.q6 * dt3)).mT @ G9t
-    Qd.reshape(n * B, STATE_DIM * STATE_DIM)[:, 9 * (STATE_DIM + 1) :: STATE_DIM + 1] = (w.q_walk * dt_s).reshape(n * B, 9)
-    Qd = Qd.reshape(n, B, STATE_DIM, STATE_DIM)
-    P = w.P
+        FL[:, E.V, E.R] = w.skew_g_T.T * dt3
+    FL[:, :9, D : D + 6] = G9t.mT * np.sqrt(w.q6 * dt3).mT
+    FL.reshape(n * B, D * (D + 15))[:, 9 * (D + 15) + D + 6 :: D + 16] = np.sqrt(w.q_walk * dt_s).reshape(n * B, 9)
+    FLt = np.ascontiguousarray(FL.mT).reshape(n, B, D + 15, D)
+    FL = FL.reshape(n, B, D, D + 15)
+    Ps = np.zeros((n + 1, B, D + 15, D + 15))
+    Ps[:, :, D:, D:] = np.eye(15)
+    Ps[0, :, :D, :D] = w.P
     for k in range(n):
-        FP = F[k] @ P
-        np.matmul(FP, Ft[k], out=P)
-        P += Qd[k]
-        P_diag_out[k] = w.P_diag
+        np.matmul(FL[k] @ Ps[k], FLt[k], out=Ps[k + 1, :, :D, :D])
+    P = w.P
+    P[:] = Ps[n, :, :D, :D]
+    P_diag_out[:] = np.diagonal(Ps[1:, :, :D, :D], axis1=2, axis2=3)
     if symmetrise:
         np.add(P, P.mT.copy(), out=P)
         P *= 0.5
