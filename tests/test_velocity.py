@@ -146,11 +146,12 @@ def test_fast_loop_matches_reference(mode):
     assert np.flatnonzero(upd).tolist() == model.ends.tolist()
 
 
-@pytest.mark.parametrize("p_floor", [1e-12, 1e-5])
-def test_block_propagation_equals_step_by_step(p_floor, monkeypatch):
+@pytest.mark.parametrize("p_floor, absurd", [(1e-12, False), (1e-5, False), (1e-12, True)])
+def test_block_propagation_equals_step_by_step(p_floor, absurd, monkeypatch):
     """The fast loop propagates the steps between two velocity updates as one block; it must give the numbers of
     the step-by-step loop. With p_floor = 1e-5 the bias variances (1e-6) are floored inside the first block, so
-    the block is refused and redone step by step there (the fallback), and blocks resume after."""
+    the block is refused and redone step by step there (the fallback), and blocks resume after. With an absurd
+    acceleration inside a block, that recording stops at the same sample and the others go on alike."""
     from dataclasses import replace
 
     from pdr_core import fastfilter
@@ -160,6 +161,9 @@ def test_block_propagation_equals_step_by_step(p_floor, monkeypatch):
     gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], "raw")
     B, N = gyro.shape[:2]
     model, noise_e = _velocity_inputs(gyro, acc, B, 2)
+    if absurd:
+        acc = acc.copy()
+        acc[1, 1005:1010] = 1e200
     nd = dense_noise(N, model.ends, noise_e, cfg.N0)
     P0 = np.broadcast_to(cfg.P0, (B, 18, 18)).copy()
     calls = []
@@ -172,6 +176,7 @@ def test_block_propagation_equals_step_by_step(p_floor, monkeypatch):
     assert_same(out_block, out_step, tol=1e-12)
     assert h_block.n_floored.tolist() == h_step.n_floored.tolist()
     assert (max(h_step.n_floored) > 0) == (p_floor > 1e-6)
+    assert h_block.stop_sample.tolist() == h_step.stop_sample.tolist() == ([-1, 1007, -1] if absurd else [-1, -1, -1])
 
 
 @pytest.mark.parametrize("mode", ["linear", "raw"])
