@@ -31,7 +31,7 @@ E = ErrorState
 # an IMU axis whose horizontal part is shorter than this (|cos| of its angle to the vertical above ~0.94)
 # gives way to the other one as the local frame's x axis
 _MIN_HORIZONTAL = 0.35
-_CHUNK_WINDOWS = 2048
+_CHUNK_WINDOWS = 2048  # windows rotated at once (bounds the temporaries: 2048 x W x 3 x 2 for a recording)
 
 # the network's model contract (velocity mode): input and output names, output bounds, default window
 INPUT_NAME = "imu_local"  # (batch, 6, W) float32: gyro x y z, acceleration x y z in L
@@ -41,7 +41,7 @@ VAR_MAX_M2_S2 = 3.0**2
 Z_UP_MAX = 3.0
 DEFAULT_WINDOW = 400  # 2 s at 200 Hz
 DEFAULT_UPDATE_EVERY = 20  # 10 Hz
-ONNX_BATCH = 4096  # windows per onnxruntime call  # windows rotated at once (bounds the temporaries: 2048 x W x 3 x 3)
+ONNX_BATCH = 4096  # windows per onnxruntime call
 
 
 def window_ends(n_samples: int, update_every: int) -> np.ndarray:
