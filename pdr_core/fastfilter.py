@@ -15,6 +15,9 @@ matrices instead of dense products (equations of ``docs/method.md``):
 - H has only the V and RBI blocks (3 x 6; RBI zero for the velocity measurement), so ``P H^T`` and ``S`` are products of column slices; S (3 x 3)
   is inverted by its adjugate; the Joseph form reduces to ``P - K (P H^T)^T`` for the optimal gain;
 - the forward-speed measurement reads the recorded positions a window back (no ring buffer);
+- velocity mode: the steps between two updates are one block (:func:`_propagate_block`): their exponentials,
+  noise Jacobians, F and noise factors are computed at once, the state and the covariance take one product a step
+  each, and P is symmetrised before the update (to ~1e-12 of the step-by-step recursion);
 - all B recordings advance in lockstep; work arrays are allocated once and updated in place;
 - :class:`FastFilter` runs the recordings piece after piece (the last K positions of the speed window, the last
   sample's inputs, the velocity and Inter position cross the boundary), with the same numbers as one piece.
