@@ -5,14 +5,20 @@ For each person (Guillaume, Thibaud, OxIOD user1, OxIOD user2), train the veloci
 person's recordings, and compare with standing still, PDR and double integration from the same initial state.
 Writes OUT/rows.csv (one row per recording and method) and OUT/models/FOLD.onnx; prints the summary.
 
-    python scripts/velocity_lopo.py SEQS_DIR OUT [--epochs 25]
+    python scripts/velocity_lopo.py SEQS_DIR OUT [--epochs 25] [--folds Thibaud ...] [--reuse]
+        [--train KEY=VALUE ...] [--filter KEY=VALUE ...]
+
+``--train`` and ``--filter`` override fields of VelocityTrainConfig and of the velocity mode's FilterConfig
+(values in JSON: ``--train dropout=0.5 --train 'tempos=[0.6, 1.0, 1.5]' --filter velocity_noise_scale=2``).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import csv
+import dataclasses
+import json
+import os
 import fnmatch
 import sys
 import time
@@ -42,18 +48,21 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=25)
     ap.add_argument("--folds", nargs="*", default=list(FOLDS))
     ap.add_argument("--reuse", action="store_true", help="evaluate the models already in OUT/models (no training)")
+    ap.add_argument("--train", action="append", default=[], metavar="KEY=VALUE", help="a VelocityTrainConfig field (JSON value)")
+    ap.add_argument("--filter", action="append", default=[], metavar="KEY=VALUE", help="a FilterConfig field of the velocity mode (JSON value)")
     a = ap.parse_args()
+    train_over, filter_over = _overrides(a.train), _overrides(a.filter)
     import torch
 
     torch.set_num_threads(int(os.environ.get("PDR_TORCH_THREADS", "1")))
     paths = sequence_files((a.seqs,))
     (a.out / "models").mkdir(parents=True, exist_ok=True)
-    cfg = mode_defaults("velocity")
+    cfg = dataclasses.replace(mode_defaults("velocity"), **filter_over)
     rows = []
     for fold in a.folds:
         pat = FOLDS[fold]
         t0 = time.time()
-        vcfg = VelocityTrainConfig(val_patterns=(pat,), epochs=a.epochs, max_minutes=60.0, early_stopping=False)
+        vcfg = VelocityTrainConfig(val_patterns=(pat,), epochs=a.epochs, max_minutes=60.0, early_stopping=False, **train_over)
         model = a.out / "models" / f"{fold}.onnx"
         if not (a.reuse and model.exists()):
             train_velocity(paths, model, vcfg, cfg, echo=lambda m, f=fold: print(f"[{f}] {m}", file=sys.stderr, flush=True))
@@ -73,6 +82,17 @@ def main() -> None:
         w.writeheader()
         w.writerows(rows)
     print(summary(rows, a.folds))
+
+
+def _overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"expected KEY=VALUE, not {item!r}")
+        v = json.loads(value)
+        out[key] = tuple(v) if isinstance(v, list) else v
+    return out
 
 
 def _means(sel: list[dict]) -> list[float]:
