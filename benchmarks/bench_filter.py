@@ -22,15 +22,16 @@ from pdr_core.init import initial_state
 from pdr_core.sim import PLACEMENTS, SimConfig, simulate_walk
 
 
-def make_batch(B: int, n: int, cfg: FilterConfig, seed0: int = 0):
-    """B simulated walks of n samples (placements in turn, different seeds), their initial states and noise."""
+def make_batch(B: int, n: int, cfg: FilterConfig, seed0: int = 0, raw: bool = False):
+    """B simulated walks of n samples (placements in turn, different seeds), their initial states and noise
+    (``raw``: the accelerometer with gravity instead of the gravity-free acceleration)."""
     duration = max(n / 200.0 + 0.5, 8.0)
     gyro, acc, inits = [], [], []
     for b in range(B):
         seq, _ = simulate_walk(SimConfig(duration_s=duration, n_turns=0, n_stops=0, placement=PLACEMENTS[b % 5], seed=seed0 + b))
         ini = initial_state(seq, "gt")
         gyro.append(seq.gyro_rad_s[ini.index : ini.index + n])
-        acc.append(seq.acc_lin_m_s2[ini.index : ini.index + n])
+        acc.append((seq.acc_m_s2 if raw else seq.acc_lin_m_s2)[ini.index : ini.index + n])
         inits.append(ini)
     t = np.arange(n) / cfg.rate_hz
     state0 = make_state(
@@ -86,6 +87,41 @@ def main() -> None:
         t_f = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg), repeats) / B
         per = 1e6 / (n - 1)
         print(f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_f * per:9.2f} ({t_y / t_f:4.1f}x)")
+
+    velocity_mode(repeats, n_single, args.quick)
+
+
+def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
+    """The velocity mode (an update every 20 samples): the fast path with its block propagation, the same path step
+    by step (as before the blocks), the reference loop; the paper-mode yardstick as the common unit."""
+    from pdr_core import fastfilter
+    from pdr_core.config import mode_defaults
+    from pdr_core.velocity import LearnedVelocity, dense_noise, window_ends
+
+    cfg = mode_defaults("velocity")
+    print("velocity mode (update every 20 samples), cost per recording-step (us), speed-up over the paper-mode yardstick")
+    print(f"  {'B':>4s} {'steps':>6s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'fast, blocks':>16s}")
+    for B, n in ((1, n_single), (64, 1200)) if not quick else ((1, 2000), (64, 300)):
+        gyro, acc, t, _, state0 = make_batch(B, n, cfg, seed0=200, raw=True)
+        rng = np.random.default_rng(0)
+        ends = window_ends(n, 20)
+        y = np.concatenate([rng.normal(0, 1, (B, len(ends), 2)), np.zeros((B, len(ends), 1))], axis=-1)
+        model = LearnedVelocity(ends, y, np.broadcast_to(np.eye(3), (B, len(ends), 3, 3)).copy())
+        noise = dense_noise(n, ends, 10 ** rng.uniform(-2, 0, (B, len(ends), 3)), cfg.N0)
+        P0 = np.tile(cfg.P0, (B, 1, 1))
+        k = min(B, 2)
+        s = lambda b: [state0.R_wi[b], state0.v_w[b], state0.p_w[b], state0.R_bi[b]]  # noqa: E731
+        t_y = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg) for b in range(k)], repeats) / k
+        t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, model=model, fast=False), max(1, repeats - 2)) / B
+        t_b = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
+        block_min = fastfilter._BLOCK_MIN
+        fastfilter._BLOCK_MIN = 10**9  # every step on its own
+        try:
+            t_s = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
+        finally:
+            fastfilter._BLOCK_MIN = block_min
+        per = 1e6 / (n - 1)
+        print(f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_s * per:9.2f} ({t_y / t_s:4.1f}x) {t_b * per:9.2f} ({t_y / t_b:4.1f}x)")
 
 
 if __name__ == "__main__":

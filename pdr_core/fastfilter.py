@@ -71,8 +71,11 @@ _SCALAR_MAX_B = 2
 _CHUNK = 65536
 _INF = math.inf
 # velocity mode: runs of at least this many steps between updates are propagated as a block (1: all of them, so
-# that a piece boundary inside a run changes no number)
+# that a piece boundary inside a run changes no number), for up to _BLOCK_MAX_B recordings: the block's products
+# are larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43 us; B = 4:
+# 12 against 16; B = 8: 10 against 9; B = 16: 9.5 against 7.7)
 _BLOCK_MIN = 1
+_BLOCK_MAX_B = 4
 _TINY = 1e-300  # floor of a pivot under the square root (failed recordings only: a real pivot is far larger)
 _ZERO33 = [[0.0] * 3] * 3
 
@@ -575,7 +578,7 @@ class FastFilter:
                     # the steps up to the next update (or the piece's end) at once; step by step where a check
                     # fails inside the block (a floor or a stop changes P there)
                     j = min(next_end, L - 1)
-                    if j - i + 1 >= _BLOCK_MIN:
+                    if j - i + 1 >= _BLOCK_MIN and B <= _BLOCK_MAX_B:
                         X0, P0 = w.X.copy(), w.P.copy()
                         sl = slice(i, j + 1)
                         _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
