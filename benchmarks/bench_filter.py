@@ -114,12 +114,12 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
         t_y = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg) for b in range(k)], repeats) / k
         t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, model=model, fast=False), max(1, repeats - 2)) / B
         t_b = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
-        block_min = fastfilter._BLOCK_MIN
-        fastfilter._BLOCK_MIN = 10**9  # every step on its own
+        max_b = fastfilter._BLOCK_MAX_B
+        fastfilter._BLOCK_MAX_B = 0  # every step on its own
         try:
             t_s = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
         finally:
-            fastfilter._BLOCK_MIN = block_min
+            fastfilter._BLOCK_MAX_B = max_b
         per = 1e6 / (n - 1)
         print(f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_s * per:9.2f} ({t_y / t_s:4.1f}x) {t_b * per:9.2f} ({t_y / t_b:4.1f}x)")
 

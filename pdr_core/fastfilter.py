@@ -70,11 +70,10 @@ _SCALAR_MAX_B = 2
 # samples converted at once at the end (bounds the temporaries of rot_to_quat)
 _CHUNK = 65536
 _INF = math.inf
-# velocity mode: runs of at least this many steps between updates are propagated as a block (1: all of them, so
-# that a piece boundary inside a run changes no number), for up to _BLOCK_MAX_B recordings: the block's products
-# are larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43 us; B = 4:
+# velocity mode: every run of steps between two updates is propagated as a block (all of them, so that a piece
+# boundary inside a run changes no number) for up to _BLOCK_MAX_B recordings (0: never): the block's products are
+# larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43 us; B = 4:
 # 12 against 16; B = 8: 10 against 9; B = 16: 9.5 against 7.7)
-_BLOCK_MIN = 1
 _BLOCK_MAX_B = 4
 _TINY = 1e-300  # floor of a pivot under the square root (failed recordings only: a real pivot is far larger)
 _ZERO33 = [[0.0] * 3] * 3
@@ -229,17 +228,33 @@ class _Work:
         self.skew_g_T = (g_w @ _HAT).reshape(3, 3).T
 
 
+def _noise_jacobian_T(X: np.ndarray, XsT: np.ndarray, G9t: np.ndarray) -> None:
+    """G^T at the prior states X (M, 3, 5), into G9t (M, 6, 9): ``G^T[GYRO] = R^T [I | skew(v)^T | skew(p)^T]``,
+    ``G^T[ACC, V] = R^T``. XsT (M, 3, 9) is a work array whose first three columns hold I; the other entries of
+    G9t stay zero."""
+    M = X.shape[0]
+    R = X[:, :, :3]
+    XsT[:, :, 3:] = (X[:, :, 3:].reshape(M, 6) @ _HAT_PAIR_T).reshape(M, 3, 6)
+    np.matmul(R.mT, XsT, out=G9t[:, :3])
+    G9t[:, 3:, 3:6] = R.mT
+
+
+def _transition_T(w: _Work, G9t: np.ndarray, dt3: np.ndarray, F9t: np.ndarray) -> None:
+    """F^T = I + A^T dt in its R V P columns, into F9t (M, 18, 9) whose rows 0:9 hold I: A[0:9, BG:BA+3] = -G9
+    (gyro, acc columns), A[P, V] = I, A[V, R] = skew(g). dt3 (M, 1, 1)."""
+    np.multiply(G9t, -dt3, out=F9t[:, _BIAS])
+    F9t[:, E.V, E.P] = _I3 * dt3
+    if w.g_w is not None:
+        F9t[:, E.R, E.V] = w.skew_g_T * dt3
+
+
 def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray) -> None:
     """Propagation of the state and covariance over one step, in place (method.md, "Propagation").
 
     gyro_rad_s, acc_m_s2 (B, 3) of the previous sample; dt_s (B, 1).
     """
-    B = dt_s.shape[0]
-    R = w.X[:, :, :3]
-    # 1. noise Jacobian at the prior state: G^T[GYRO] = R^T [I | skew(v)^T | skew(p)^T], G^T[ACC, V] = R^T
-    w.XsT[:, :, 3:] = (w.X[:, :, 3:].reshape(B, 6) @ _HAT_PAIR_T).reshape(B, 3, 6)
-    np.matmul(R.mT, w.XsT, out=w.G9t[:, :3])
-    w.G9t[:, 3:, 3:6] = R.mT
+    # 1. noise Jacobian at the prior state
+    _noise_jacobian_T(w.X, w.XsT, w.G9t)
     # 2. state: R+ = R exp((w - bg) dt), v+ = v + (R (a - ba) + g) dt, p+ = p + v dt, as X+ = X Y
     w.Y[:, :3, :3] = _so3_exp_jacobian(((gyro_rad_s - w.bias[:, :3]) * dt_s)[:, None])[0][:, 0]
     w.Y[:, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
@@ -248,12 +263,9 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     if w.g_w is not None:
         X[:, :, 3] += w.g_w * dt_s
     w.X = X
-    # 3. F^T = I + A^T dt: A[0:9, BG:BA+3] = -G9 (gyro, acc columns), A[P, V] = I, A[V, R] = skew(g)
+    # 3. F^T
     dt3 = dt_s[:, :, None]
-    np.multiply(w.G9t, -dt3, out=w.F9t[:, _BIAS])
-    w.F9t[:, E.V, E.P] = _I3 * dt3
-    if w.g_w is not None:
-        w.F9t[:, E.R, E.V] = w.skew_g_T * dt3
+    _transition_T(w, w.G9t, dt3, w.F9t)
     # 4. P = F P F^T + G Q G^T dt; F differs from I in rows 0:9 only, G Q G^T dt is G9 Q6 G9^T dt plus the walks
     P = w.P
     M = w.F9t.mT @ P  # rows 0:9 of F P (rows 9:18 are those of P)
@@ -294,21 +306,19 @@ def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_
     Xp = Xs[:n, :, :, :5].reshape(n * B, 3, 5)
     XsT = np.zeros((n * B, 3, 9))
     XsT[:, :, :3] = _I3
-    XsT[:, :, 3:] = (Xp[:, :, 3:].reshape(n * B, 6) @ _HAT_PAIR_T).reshape(n * B, 3, 6)
     G9t = np.zeros((n * B, 6, 9))
-    G9t[:, :3] = Xp[:, :, :3].mT @ XsT
-    G9t[:, 3:, 3:6] = Xp[:, :, :3].mT
+    _noise_jacobian_T(Xp, XsT, G9t)
     dt3 = dt_s.reshape(n * B, 1, 1)
+    F9t = np.zeros((n * B, STATE_DIM, 9))
+    F9t[:, :9] = np.eye(9)
+    _transition_T(w, G9t, dt3, F9t)
     # 3. P = F P F^T + Q_d as one product with [F | L] and blockdiag(P, I), Q_d = L L^T (L: the 9 x 6 noise factor
     # G9 sqrt(q dt) and the random walks' standard deviations): two calls a step; F's identity rows and zero
     # blocks are exact in the products. P is symmetrised once, before the update.
     D = STATE_DIM
     FL = np.zeros((n * B, D, D + 15))
-    FL[:, :, :D] = np.eye(D)
-    FL[:, :9, _BIAS] = G9t.mT * -dt3
-    FL[:, E.P, E.V] = _I3 * dt3
-    if w.g_w is not None:
-        FL[:, E.V, E.R] = w.skew_g_T.T * dt3
+    FL[:, :9, :D] = F9t.mT
+    FL[:, 9:, 9:D] = np.eye(D - 9)
     FL[:, :9, D : D + 6] = G9t.mT * np.sqrt(w.q6 * dt3).mT
     FL.reshape(n * B, D * (D + 15))[:, 9 * (D + 15) + D + 6 :: D + 16] = np.sqrt(w.q_walk * dt_s).reshape(n * B, 9)
     FLt = np.ascontiguousarray(FL.mT).reshape(n, B, D + 15, D)
@@ -578,7 +588,7 @@ class FastFilter:
                     # the steps up to the next update (or the piece's end) at once; step by step where a check
                     # fails inside the block (a floor or a stop changes P there)
                     j = min(next_end, L - 1)
-                    if j - i + 1 >= _BLOCK_MIN and B <= _BLOCK_MAX_B:
+                    if B <= _BLOCK_MAX_B:
                         X0, P0 = w.X.copy(), w.P.copy()
                         sl = slice(i, j + 1)
                         _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)

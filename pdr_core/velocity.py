@@ -91,14 +91,22 @@ def local_frame_windows(gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: floa
 
 
 def _local_frame_chunk(gyro: np.ndarray, acc: np.ndarray, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    n_win, W = gyro.shape[:2]
-    # rotations from each sample's IMU frame to the end's: Q_k = Q_{k+1} exp(-w_k dt), Q_{W-1} = I
-    steps = so3_exp(-gyro[:, :-1] * dt_s)  # (E, W-1, 3, 3)
-    Q = np.empty((n_win, W, 3, 3))
-    Q[:, -1] = np.eye(3)
-    for k in range(W - 2, -1, -1):
-        np.matmul(Q[:, k + 1], steps[:, k], out=Q[:, k])
-    return _in_local_frame((Q @ gyro[..., None])[..., 0], (Q @ acc[..., None])[..., 0], up_i)
+    steps = so3_exp(-gyro * dt_s)  # (E, W, 3, 3)
+    ga = np.stack([gyro, acc], axis=-1)  # (E, W, 3, 2)
+    return _in_local_frame(*_rotated_to_end(lambda x, k: x[:, k], steps, ga, gyro.shape[0], gyro.shape[1]), up_i)
+
+
+def _rotated_to_end(at, steps: np.ndarray, ga: np.ndarray, n_win: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each window's samples rotated into the IMU frame of its last one: ``Q_k = Q_{k+1} exp(-w_k dt)``,
+    ``Q_{W-1} = I``. ``at(x, k)``: the k-th sample of every window of ``steps`` (the ``exp(-w dt)``) or of ``ga``
+    (gyro and acceleration as the two columns of (3, 2) blocks). Returns g_end, a_end (E, W, 3)."""
+    rotated = np.empty((window, n_win, 3, 2))
+    rotated[-1] = at(ga, window - 1)
+    Q = np.broadcast_to(np.eye(3), (n_win, 3, 3)).copy()
+    for k in range(window - 2, -1, -1):
+        Q = Q @ at(steps, k)
+        np.matmul(Q, at(ga, k), out=rotated[k])
+    return rotated[..., 0].transpose(1, 0, 2), rotated[..., 1].transpose(1, 0, 2)
 
 
 def _in_local_frame(g_end: np.ndarray, a_end: np.ndarray, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -127,8 +135,9 @@ def _local_axes(up: np.ndarray) -> np.ndarray:
 
 
 def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window: int, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`local_frame_windows` of the windows ending at ``ends`` of a recording (N, 3), number for number, with
-    the step rotations ``exp(-w_k dt)`` that overlapping windows share computed once per sample."""
+    """:func:`local_frame_windows` of the windows ending at ``ends`` of a recording (N, 3), number for number (the
+    same recursion, :func:`_rotated_to_end`), with the step rotations ``exp(-w_k dt)`` that overlapping windows
+    share computed once per sample."""
     lo, hi = int(ends.min()) - (window - 1), int(ends.max()) + 1
     if hi - lo > 4 * len(ends) * window:  # sparse windows share few samples: rotate each on its own
         return local_frame_windows(gather_windows(gyro, ends, window), gather_windows(acc, ends, window), dt_s, up_i)
@@ -143,15 +152,7 @@ def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window
         at = lambda x, k: x[first[0] + k :: d[0]][:n_win]  # noqa: E731
     else:
         at = lambda x, k: x[first + k]  # noqa: E731
-    rotated = np.empty((window, n_win, 3, 2))
-    rotated[-1] = at(ga, window - 1)
-    Q = np.broadcast_to(np.eye(3), (n_win, 3, 3)).copy()
-    for k in range(window - 2, -1, -1):  # Q_k = Q_{k+1} exp(-w_k dt), as _local_frame_chunk
-        Q = Q @ at(steps, k)
-        np.matmul(Q, at(ga, k), out=rotated[k])
-    g_end = rotated[..., 0].transpose(1, 0, 2)
-    a_end = rotated[..., 1].transpose(1, 0, 2)
-    return _in_local_frame(g_end, a_end, up_i)
+    return _in_local_frame(*_rotated_to_end(at, steps, ga, n_win, window), up_i)
 
 
 def recording_windows(
