@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from benchmarks.yardstick import check_parity, yardstick_filter
+from benchmarks.yardstick import check_parity, check_parity_velocity, yardstick_filter
 from pdr_core.config import FilterConfig
 from pdr_core.fastfilter import run_filter_fast
 from pdr_core.filter_loop import run_filter
@@ -93,25 +93,32 @@ def main() -> None:
 
 def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
     """The velocity mode (an update every 20 samples): the fast path with its block propagation, the same path step
-    by step (as before the blocks), the reference loop; the paper-mode yardstick as the common unit."""
+    by step (as before the blocks), the reference loop; the unit is the velocity mode's own dense yardstick (the
+    same updates, checked against the reference loop first), the paper-mode yardstick is printed beside it."""
     from pdr_core import fastfilter
     from pdr_core.config import mode_defaults
     from pdr_core.velocity import LearnedVelocity, dense_noise, window_ends
 
     cfg = mode_defaults("velocity")
-    print("velocity mode (update every 20 samples), cost per recording-step (us), speed-up over the paper-mode yardstick")
-    print(f"  {'B':>4s} {'steps':>6s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'fast, blocks':>16s}")
+    print("velocity mode (update every 20 samples), cost per recording-step (us), speed-up over its yardstick")
+    print(f"  {'B':>4s} {'steps':>6s} {'paper yardstick':>16s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'fast, blocks':>16s}")
     for B, n in ((1, n_single), (64, 1200)) if not quick else ((1, 2000), (64, 300)):
         gyro, acc, t, _, state0 = make_batch(B, n, cfg, seed0=200, raw=True)
         rng = np.random.default_rng(0)
         ends = window_ends(n, 20)
         y = np.concatenate([rng.normal(0, 1, (B, len(ends), 2)), np.zeros((B, len(ends), 1))], axis=-1)
-        model = LearnedVelocity(ends, y, np.broadcast_to(np.eye(3), (B, len(ends), 3, 3)).copy())
+        R_il = np.broadcast_to(np.eye(3), (B, len(ends), 3, 3)).copy()
+        model = LearnedVelocity(ends, y, R_il)
         noise = dense_noise(n, ends, 10 ** rng.uniform(-2, 0, (B, len(ends), 3)), cfg.N0)
         P0 = np.tile(cfg.P0, (B, 1, 1))
         k = min(B, 2)
         s = lambda b: [state0.R_wi[b], state0.v_w[b], state0.p_w[b], state0.R_bi[b]]  # noqa: E731
-        t_y = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg) for b in range(k)], repeats) / k
+        if B == 1:
+            worst = check_parity_velocity(gyro, acc, t, noise, state0, cfg, (ends, y, R_il))
+            print(f"  (velocity yardstick against run_filter(fast=False): largest relative difference {worst:.1e})")
+        t_p = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg) for b in range(k)], repeats) / k
+        vel = lambda b: (ends, y[b], R_il[b])  # noqa: E731
+        t_y = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg, velocity=vel(b)) for b in range(k)], repeats) / k
         t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, model=model, fast=False), max(1, repeats - 2)) / B
         t_b = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
         max_b = fastfilter._BLOCK_MAX_B
@@ -121,7 +128,7 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
         finally:
             fastfilter._BLOCK_MAX_B = max_b
         per = 1e6 / (n - 1)
-        print(f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_s * per:9.2f} ({t_y / t_s:4.1f}x) {t_b * per:9.2f} ({t_y / t_b:4.1f}x)")
+        print(f"  {B:4d} {n:6d} {t_p * per:16.2f} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_s * per:9.2f} ({t_y / t_s:4.1f}x) {t_b * per:9.2f} ({t_y / t_b:4.1f}x)")
 
 
 if __name__ == "__main__":

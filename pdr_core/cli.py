@@ -324,10 +324,11 @@ def with_options(options):
 @click.option("--tum", is_flag=True, help="Also write NAME.tum (IEKF) and NAME.inter.tum (Inter) trajectories.")
 @click.option("--plot", is_flag=True, help="Also write NAME.png (trajectory and speed).")
 @click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt), from the phone alone (device), or gt when a reference exists (auto).")
+@click.option("--compress", is_flag=True, help="Compress the result files (HDF5 shuffle + gzip 1: about half the size, about 3 s more per hour of 200 Hz data).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
 @guarded("pdr-run")
-def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, force, quiet) -> None:
+def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, compress, force, quiet) -> None:
     """Track the walker in each INPUT (sequence files, or folders of them).
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
@@ -367,7 +368,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
     bar = progress_bar(range(len(todo) + len(long)), "tracking") if len(todo) + len(long) > 1 else None
     for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.stream)
-        r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet)
+        r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet, compress)
         failures += failed
         if r is not None:
             rows.append(r)
@@ -387,7 +388,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             r.input_path = src
             stem = src.stem
             try:
-                write_result(r, out_dir / f"{stem}.h5")
+                write_result(r, out_dir / f"{stem}.h5", compress)
                 if tum:
                     write_tum(out_dir / f"{stem}.tum", r.t_s, r.est["p_w"], r.est["q_wi"])
                     write_tum(out_dir / f"{stem}.inter.tum", r.t_s, r.est["p_inter_w"], r.est["q_wi"])
@@ -417,7 +418,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         sys.exit(EXIT_BAD_INPUT)
 
 
-def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool):
+def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False):
     """``pdr-run`` on one long recording by :func:`pdr_core.stream.stream_run`: its outputs, its error and notice
     lines as for the others. Returns the RunResult (None when it could not run) and the number of failures (0, 1)."""
     from types import SimpleNamespace
@@ -428,7 +429,7 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
     out = out_dir / f"{f.stem}.h5"
     notices: list = []
     try:
-        r = stream_run(f, adapter, cfg, out, init_mode=init_mode, notices=notices)
+        r = stream_run(f, adapter, cfg, out, init_mode=init_mode, notices=notices, compress=compress)
     except InputError as e:
         model = getattr(adapter, "path", None)
         if model is not None and e.path == str(model):

@@ -102,6 +102,17 @@ def _so3_exp_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Exp, _I3 + b0 * K[:, 0] + ((1.0 - a0) / (th0 * th0)) * K2[:, 0]
 
 
+def _so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Exponentials of ``phi`` (M, 3) -> (M, 3, 3): ``cos t I + (sin t / t) K + ((1 - cos t) / t^2) phi phi^T``
+    (Rodrigues with ``K^2 = phi phi^T - t^2 I``; t floored at 1e-150 as :func:`_so3_exp_jacobian`)."""
+    th = np.sqrt(np.maximum(np.einsum("mi,mi->m", phi, phi), 1e-300))[:, None, None]
+    half_sinc = np.sin(0.5 * th) / th
+    Exp = (2.0 * half_sinc * half_sinc) * (phi[:, :, None] * phi[:, None, :])
+    Exp += (np.sin(th) / th) * (phi @ _HAT).reshape(-1, 3, 3)
+    Exp += np.cos(th) * _I3
+    return Exp
+
+
 def _so3_exp_jacobian_scalar(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_so3_exp_jacobian` in Python floats, for a few recordings."""
     B, k = phi.shape[:2]
@@ -226,6 +237,37 @@ class _Work:
         g_w = cfg.gravity_w
         self.g_w = g_w if np.any(g_w != 0) else None  # None: gravity-free input, no gravity terms
         self.skew_g_T = (g_w @ _HAT).reshape(3, 3).T
+        self.blocks: dict[int, _BlockWork] = {}  # work arrays of _propagate_block, by block length
+
+    def block(self, n: int) -> "_BlockWork":
+        """The work arrays for a block of n steps (made once per length)."""
+        bw = self.blocks.get(n)
+        if bw is None:
+            bw = self.blocks[n] = _BlockWork(n, self.P.shape[0], self.g_w)
+        return bw
+
+
+class _BlockWork:
+    """Work arrays of :func:`_propagate_block` for blocks of n steps of B recordings; their constant entries (zeros,
+    identities, gravity) are set once, every other entry is overwritten by each block."""
+
+    def __init__(self, n: int, B: int, g_w: np.ndarray | None) -> None:
+        D, M = STATE_DIM, n * B
+        self.Y = np.zeros((n, B, 6, 5))  # [[exp, u dt, 0], [0, 1, dt], [0, 0, 1], [0, dt, 0]] (last row: gravity)
+        self.Y[:, :, 3, 3] = self.Y[:, :, 4, 4] = 1.0
+        self.Xs = np.empty((n + 1, B, 3, 6))  # Xs[s, :, :, :5]: the state before step s; column 5: gravity
+        self.Xs[:, :, :, 5] = 0.0 if g_w is None else g_w
+        self.XsT = np.zeros((M, 3, 9))
+        self.XsT[:, :, :3] = _I3
+        self.G9t = np.zeros((M, 6, 9))
+        self.L = np.zeros((M, D, 15))  # noise factor, Q_d = L L^T
+        self.FQ = np.zeros((M, 2 * D, D))  # [[F^T], [Q_d]]; F^T's columns 9: are [0; I]
+        self.FQ[:, :9, :9] = np.eye(9)
+        self.FQ[:, 9:D, 9:] = np.eye(D - 9)
+        self.F9t = self.FQ[:, :D, :9]  # a view: F^T's R V P columns
+        self.FP = np.empty((B, D, 2 * D))  # [F P | I]
+        self.FP[:, :, D:] = np.eye(D)
+        self.Ps = np.empty((n + 1, B, D, D))
 
 
 def _noise_jacobian_T(X: np.ndarray, XsT: np.ndarray, G9t: np.ndarray) -> None:
@@ -289,48 +331,41 @@ def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_
     numbers of one piece.
     """
     n, B = gyro_rad_s.shape[:2]
+    bw = w.block(n)
     # 1. the states: X_{s+1} = [X_s | g] [[Y_s], [0 0 0 dt 0]] (X Y plus g dt on v, one product a step)
-    Y = np.zeros((n, B, 6, 5))
-    Y[:, :, :3, :3] = _so3_exp_jacobian(((gyro_rad_s - w.bias[:, :3]) * dt_s).reshape(n * B, 1, 3))[0].reshape(n, B, 3, 3)
+    Y = bw.Y
+    Y[:, :, :3, :3] = _so3_exp(((gyro_rad_s - w.bias[:, :3]) * dt_s).reshape(n * B, 3)).reshape(n, B, 3, 3)
     Y[:, :, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
-    Y[:, :, 3, 3] = Y[:, :, 4, 4] = 1.0
     Y[:, :, 3, 4] = Y[:, :, 5, 3] = dt_s[..., 0]
-    Xs = np.empty((n + 1, B, 3, 6))  # Xs[s, :, :, :5]: the state before step s; column 5: gravity
+    Xs = bw.Xs
     Xs[0, :, :, :5] = w.X
-    Xs[:, :, :, 5] = 0.0 if w.g_w is None else w.g_w
     for k in range(n):
         np.matmul(Xs[k], Y[k], out=Xs[k + 1, :, :, :5])
     w.X = Xs[n, :, :, :5].copy()
     R_out[:], v_out[:], p_out[:] = Xs[1:, :, :, :3], Xs[1:, :, :, 3], Xs[1:, :, :, 4]
     # 2. noise Jacobians at the prior states and F^T, all steps at once (as _propagate)
-    Xp = Xs[:n, :, :, :5].reshape(n * B, 3, 5)
-    XsT = np.zeros((n * B, 3, 9))
-    XsT[:, :, :3] = _I3
-    G9t = np.zeros((n * B, 6, 9))
-    _noise_jacobian_T(Xp, XsT, G9t)
+    _noise_jacobian_T(Xs[:n, :, :, :5].reshape(n * B, 3, 5), bw.XsT, bw.G9t)
     dt3 = dt_s.reshape(n * B, 1, 1)
-    F9t = np.zeros((n * B, STATE_DIM, 9))
-    F9t[:, :9] = np.eye(9)
-    _transition_T(w, G9t, dt3, F9t)
-    # 3. P = F P F^T + Q_d as one product with [F | L] and blockdiag(P, I), Q_d = L L^T (L: the 9 x 6 noise factor
-    # G9 sqrt(q dt) and the random walks' standard deviations): two calls a step; F's identity rows and zero
-    # blocks are exact in the products. P is symmetrised once, before the update.
+    _transition_T(w, bw.G9t, dt3, bw.F9t)
+    # 3. P = F P F^T + Q_d, two products a step: [F P | I] (F P written into a buffer whose right half is the
+    # identity) times [[F^T], [Q_d]] (Q_d = L L^T of all steps in one call; L: the 9 x 6 noise factor G9 sqrt(q dt)
+    # and the random walks' standard deviations). F's identity rows and zero blocks are exact in the products. P is
+    # symmetrised once, before the update.
     D = STATE_DIM
-    FL = np.zeros((n * B, D, D + 15))
-    FL[:, :9, :D] = F9t.mT
-    FL[:, 9:, 9:D] = np.eye(D - 9)
-    FL[:, :9, D : D + 6] = G9t.mT * np.sqrt(w.q6 * dt3).mT
-    FL.reshape(n * B, D * (D + 15))[:, 9 * (D + 15) + D + 6 :: D + 16] = np.sqrt(w.q_walk * dt_s).reshape(n * B, 9)
-    FLt = np.ascontiguousarray(FL.mT).reshape(n, B, D + 15, D)
-    FL = FL.reshape(n, B, D, D + 15)
-    Ps = np.zeros((n + 1, B, D + 15, D + 15))
-    Ps[:, :, D:, D:] = np.eye(15)
-    Ps[0, :, :D, :D] = w.P
+    L, FQ = bw.L, bw.FQ
+    np.multiply(bw.G9t.mT, np.sqrt(w.q6 * dt3).mT, out=L[:, :9, :6])
+    L.reshape(n * B, D * 15)[:, 9 * 15 + 6 :: 16] = np.sqrt(w.q_walk * dt_s).reshape(n * B, 9)
+    np.matmul(L, L.mT, out=FQ[:, D:])
+    FQn = FQ.reshape(n, B, 2 * D, D)
+    F = np.ascontiguousarray(FQn[:, :, :D].mT)
+    FP, Ps = bw.FP, bw.Ps
+    Ps[0] = w.P
     for k in range(n):
-        np.matmul(FL[k] @ Ps[k], FLt[k], out=Ps[k + 1, :, :D, :D])
+        np.matmul(F[k], Ps[k], out=FP[:, :, :D])
+        np.matmul(FP, FQn[k], out=Ps[k + 1])
     P = w.P
-    P[:] = Ps[n, :, :D, :D]
-    P_diag_out[:] = np.diagonal(Ps[1:, :, :D, :D], axis1=2, axis2=3)
+    P[:] = Ps[n]
+    P_diag_out[:] = np.diagonal(Ps[1:], axis1=2, axis2=3)
     if symmetrise:
         np.add(P, P.mT.copy(), out=P)
         P *= 0.5

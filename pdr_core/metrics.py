@@ -30,6 +30,15 @@ def _h(p: np.ndarray) -> np.ndarray:
     return p[:, :2]
 
 
+def _finite_rows(x: np.ndarray) -> np.ndarray:
+    """(N,) True where every column of ``x`` (N, k) is finite (column by column: ``np.all(axis=1)`` over a short
+    axis is several times slower)."""
+    ok = np.isfinite(x[:, 0])
+    for j in range(1, x.shape[1]):
+        ok &= np.isfinite(x[:, j])
+    return ok
+
+
 def _mask(valid, n: int) -> np.ndarray:
     valid = np.asarray(valid, dtype=bool)
     if valid.shape != (n,):
@@ -53,7 +62,7 @@ def ate(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray
     Returns NaN when no sample is valid.
     """
     e, r = _h(p_est), _h(p_ref)
-    ok = _mask(valid, len(e)) & np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(r), axis=1)
+    ok = _mask(valid, len(e)) & _finite_rows(e) & _finite_rows(r)
     if not ok.any():
         return float("nan")
     return float(np.sqrt(np.mean(np.sum((e[ok] - r[ok]) ** 2, axis=1))))
@@ -70,7 +79,7 @@ def rte(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray
     t_s = np.asarray(t_s, dtype=float)
     e, r = _h(p_est), _h(p_ref)
     n = len(e)
-    ok = _mask(valid, n) & np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(r), axis=1)
+    ok = _mask(valid, n) & _finite_rows(e) & _finite_rows(r)
     if n < 2:
         return float("nan")
     if t_s[-1] - t_s[0] < window_s:
@@ -100,7 +109,7 @@ def align_2d(p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray) -> tuple[n
     R2 : (2, 2) rotation. t2 : (2,) m. Identity and zero when fewer than 2 samples are valid.
     """
     e, r = _h(p_est), _h(p_ref)
-    ok = _mask(valid, len(e)) & np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(r), axis=1)
+    ok = _mask(valid, len(e)) & _finite_rows(e) & _finite_rows(r)
     if ok.sum() < 2:
         return np.eye(2), np.zeros(2)
     e, r = e[ok], r[ok]
@@ -117,7 +126,11 @@ def align_2d(p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray) -> tuple[n
 def apply_2d(R2: np.ndarray, t2: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply a 2-D alignment to positions (N, 2|3) (z kept), returning a new array."""
     out = np.array(p, dtype=float, copy=True)
-    out[:, :2] = out[:, :2] @ np.asarray(R2).T + np.asarray(t2)
+    (a, b), (c, d) = np.asarray(R2, dtype=float).tolist()
+    tx, ty = np.asarray(t2, dtype=float).tolist()
+    x, y = out[:, 0].copy(), out[:, 1].copy()
+    out[:, 0] = a * x + b * y + tx  # R2 [x, y] + t2 (not a product with the strided (N, 2) view: 20x slower)
+    out[:, 1] = c * x + d * y + ty
     return out
 
 
@@ -151,7 +164,7 @@ def velocity_rmse(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: 
     ends = np.zeros(n, bool)
     if 2 * k < n:
         ends[k : n - k] = valid[2 * k :] & valid[: n - 2 * k]
-    ok = oke & okr & valid & ends & np.all(np.isfinite(ve), axis=1) & np.all(np.isfinite(vr), axis=1)
+    ok = oke & okr & valid & ends & _finite_rows(ve) & _finite_rows(vr)
     if not ok.any():
         return float("nan")
     return float(np.sqrt(np.mean(np.sum((ve[ok] - vr[ok]) ** 2, axis=1))))
@@ -161,7 +174,7 @@ def distance_travelled(t_s: np.ndarray, p: np.ndarray, valid: np.ndarray, sample
     """Horizontal path length (m) with the path sampled every ``sample_s`` from the first sample;
     a segment counts when both its ends are valid."""
     ph = _h(p)
-    valid = _mask(valid, len(ph)) & np.all(np.isfinite(ph), axis=1)
+    valid = _mask(valid, len(ph)) & _finite_rows(ph)
     if len(ph) < 2:
         return 0.0
     k = _steps(np.asarray(t_s, dtype=float), sample_s)
@@ -197,7 +210,7 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     if p_est.shape[0] != len(t_s):
         raise ValueError(f"p_est has {p_est.shape[0]} rows for {len(t_s)} times")
     p_ref, _, valid = gt_on_clock(gt, t_s, orientations=False)
-    valid = valid & np.all(np.isfinite(p_est), axis=1)
+    valid = valid & _finite_rows(p_est)
     R2, t2 = align_2d(p_est, p_ref, valid)
     p_al = apply_2d(R2, t2, p_est)
     return {

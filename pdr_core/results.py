@@ -14,9 +14,14 @@ from pdr_core.sequence import atomic_output
 RESULT_FORMAT = "pdr-result"
 RESULT_VERSION = 1
 # datasets of /est, in the order written: name -> (attribute of RunResult.est, description)
-# the estimate datasets: HDF5's own shuffle and gzip filters (readable by any HDF5 reader); level 1 writes an hour
-# at 200 Hz in 3.8 s against 6.0 s for gzip 4 without shuffle, and 12% smaller (146 against 166 MB)
+# the estimate datasets with ``compress``: HDF5's own shuffle and gzip filters (readable by any HDF5 reader); level 1
+# writes an hour at 200 Hz in 3.8 s against 6.0 s for gzip 4 without shuffle, and 12% smaller (146 against 166 MB).
+# Without (the default) the same hour is written in 0.7 s and takes 277 MB (benchmarks/README.md).
 COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+
+
+def _filters(compress: bool) -> dict:
+    return COMPRESSION if compress else {}
 EST_FIELDS = {
     "p_w": "IEKF position (the state p), m, world",
     "p_inter_w": "Inter position (integral of the state v), m, world",
@@ -42,8 +47,8 @@ def _write_header(fh, res) -> None:
     fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note})
 
 
-def write_result(res, path: "str | os.PathLike[str]") -> Path:
-    """Write a :class:`pdr_core.run.RunResult` to ``path`` atomically."""
+def write_result(res, path: "str | os.PathLike[str]", compress: bool = False) -> Path:
+    """Write a :class:`pdr_core.run.RunResult` to ``path`` atomically (``compress``: gzip the estimates)."""
     import h5py
 
     with atomic_output(path) as tmp:
@@ -54,7 +59,7 @@ def write_result(res, path: "str | os.PathLike[str]") -> Path:
             g = fh.create_group("est")
             g.create_dataset("t", data=res.t_s)
             for k, desc in EST_FIELDS.items():
-                d = g.create_dataset(k, data=np.asarray(res.est[k]), **COMPRESSION)
+                d = g.create_dataset(k, data=np.asarray(res.est[k]), **_filters(compress))
                 d.attrs["description"] = desc
     return Path(path)
 
@@ -66,12 +71,12 @@ class ResultAppender:
     Parameters
     ----------
     fh : h5py.File open for writing.  res : the run's RunResult (name, input, config, adapter, init).
-    widths : per field of :data:`EST_FIELDS`, the number of columns.
+    widths : per field of :data:`EST_FIELDS`, the number of columns.  compress : as :func:`write_result`.
     """
 
-    ROWS_PER_CHUNK = 16384  # HDF5 chunk length (rows); filters as write_result (COMPRESSION)
+    ROWS_PER_CHUNK = 16384  # HDF5 chunk length (rows)
 
-    def __init__(self, fh, res, widths: dict[str, int]) -> None:
+    def __init__(self, fh, res, widths: dict[str, int], compress: bool = False) -> None:
         _write_header(fh, res)
         self.fh = fh
         self.n = 0
@@ -81,7 +86,7 @@ class ResultAppender:
         self.d = {}
         for k, desc in EST_FIELDS.items():
             w = widths[k]
-            self.d[k] = g.create_dataset(k, shape=(0, w), maxshape=(None, w), dtype="f8", chunks=(c, w), **COMPRESSION)
+            self.d[k] = g.create_dataset(k, shape=(0, w), maxshape=(None, w), dtype="f8", chunks=(c, w), **_filters(compress))
             self.d[k].attrs["description"] = desc
 
     def append(self, t_s: np.ndarray, est: dict[str, np.ndarray]) -> None:

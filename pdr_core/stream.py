@@ -128,6 +128,7 @@ def stream_run(
     evaluate: bool = True,
     repair_max_s: float = REPAIR_MAX_S,
     notices: list | None = None,
+    compress: bool = False,
 ):
     """Run one recording from its file in pieces and write its result file (see the module notes).
 
@@ -139,6 +140,7 @@ def stream_run(
     piece_s : length of a piece, s.  evaluate : compute the metrics when the file has a reference.
     repair_max_s : non-finite runs up to this long are repaired (per piece); each repair is appended to
         ``notices`` (a list of :class:`pdr_core.sequence.Repair`) when given.
+    compress : gzip the result's estimates (:func:`pdr_core.results.write_result`).
 
     Returns
     -------
@@ -172,7 +174,7 @@ def stream_run(
         with atomic_output(out_path) as tmp:
             with h5py.File(tmp, "w") as fh:
                 widths = {"p_w": 3, "p_inter_w": 3, "v_w": 3, "q_wi": 4, "bg": 3, "ba": 3, "q_bi": 4, "v_body": 3, "noise_diag": 3, "P_diag": 18}
-                app = ResultAppender(fh, res, widths)
+                app = ResultAppender(fh, res, widths, compress)
                 # the rows before the piece kept as context (a Sequence): before the first, the file's rows before
                 # the run's first sample (the paper adapter sees the whole recording)
                 prev = _rows(rd.piece(max(0, i0 - max(ctx, 1)), i0 + 1, repair_max_s), slice(0, -1)) if i0 > 0 else None

@@ -58,6 +58,20 @@ def test_run_writes_all_outputs(walks, tmp_path):
     assert run_cli("pdr-run", walks / "walk0.h5", "--no-model", "--out-dir", out, "--force").returncode == 0
 
 
+def test_compress_changes_only_the_size(walks, tmp_path):
+    """--compress: the estimates gzipped (HDF5 filters), the same numbers, a smaller file."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert run_cli("pdr-run", walks / "walk0.h5", "--no-model", "--out-dir", a).returncode == 0
+    res = run_cli("pdr-run", walks / "walk0.h5", "--no-model", "--out-dir", b, "--compress")
+    assert res.returncode == 0, res.stderr
+    with h5py.File(a / "walk0.h5") as fa, h5py.File(b / "walk0.h5") as fb:
+        for k in fa["est"]:
+            np.testing.assert_array_equal(fb[f"est/{k}"][()], fa[f"est/{k}"][()], err_msg=k)
+            if k != "t":
+                assert fa[f"est/{k}"].compression is None and fb[f"est/{k}"].compression == "gzip", k
+    assert (b / "walk0.h5").stat().st_size < 0.8 * (a / "walk0.h5").stat().st_size
+
+
 def test_batch_equals_single(walks, tmp_path):
     both = run_cli("pdr-run", walks, "--no-model", "--out-dir", tmp_path / "both", "--acc-mode", "raw")
     one = run_cli("pdr-run", walks / "walk1.h5", "--no-model", "--out-dir", tmp_path / "one", "--acc-mode", "raw")

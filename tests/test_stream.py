@@ -197,7 +197,8 @@ def test_stream_stops_cleanly_and_errors_leave_no_file(recording, tmp_path):
 
 
 def test_pdr_run_streams_long_recordings(recording, tmp_path, monkeypatch):
-    """pdr-run takes the streaming path above the threshold: the same file, the same table; TUM from the file."""
+    """pdr-run takes the streaming path above the threshold: the same file, the same table; TUM from the file;
+    ``--compress`` gzips the estimates and changes none of their numbers."""
     from tests.cli_helpers import run_cli
 
     out_a, out_b = tmp_path / "a", tmp_path / "b"
@@ -208,11 +209,13 @@ def test_pdr_run_streams_long_recordings(recording, tmp_path, monkeypatch):
 
     from tests.cli_helpers import REPO
 
-    res_b = subprocess.run([sys.executable, "-c", env_code, str(recording), "--no-model", "--tum", "--out-dir", str(out_b)], capture_output=True, text=True, cwd=REPO, timeout=600)
+    res_b = subprocess.run([sys.executable, "-c", env_code, str(recording), "--no-model", "--tum", "--compress", "--out-dir", str(out_b)], capture_output=True, text=True, cwd=REPO, timeout=600)
     assert res_a.returncode == 0 and res_b.returncode == 0, (res_a.stderr, res_b.stderr)
     assert res_a.stdout.replace(str(out_a), "OUT") == res_b.stdout.replace(str(out_b), "OUT")
     with h5py.File(out_a / "walk.h5") as fa, h5py.File(out_b / "walk.h5") as fb:
         for k in ("t", *EST_FIELDS):
             np.testing.assert_allclose(fb[f"est/{k}"][()], fa[f"est/{k}"][()], rtol=0, atol=1e-9, err_msg=k)
+        for k in EST_FIELDS:
+            assert fa[f"est/{k}"].compression is None and fb[f"est/{k}"].compression == "gzip", k
         assert fa.attrs["metrics"] == fb.attrs["metrics"]
     assert (out_a / "walk.tum").read_text() == (out_b / "walk.tum").read_text()
