@@ -183,7 +183,7 @@ def check_checkpoint(path: Path, tcfg, cfg) -> None:
         missing = [k for k in CHECKPOINT_KEYS if not isinstance(ck, dict) or k not in ck]
         raise InputError(path, f"is not a pdr-train checkpoint (lacks {', '.join(missing[:3])})")
     try:
-        NoiseAdapterNet(dropout=tcfg.dropout).load_state_dict(ck["net"])
+        NoiseAdapterNet(dropout=tcfg.dropout, inputs=tcfg.inputs).load_state_dict(ck["net"])
     except Exception as e:  # noqa: BLE001 - a state dict of another shape or of something else
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise InputError(path, f"holds another network than this version trains ({first[:160]})") from None

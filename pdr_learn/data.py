@@ -86,9 +86,15 @@ def split(recs: list[TrainRecording], val_patterns: tuple[str, ...]) -> tuple[li
     return [r for r, v in zip(recs, is_val) if not v], [r for r, v in zip(recs, is_val) if v]
 
 
-def normalisation(recs: list[TrainRecording]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel mean and std of the network input over the training recordings."""
+def normalisation(recs: list[TrainRecording], features=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std of the network input over the training recordings; ``features`` (a function of
+    a (1, 6, T) float64 tensor, e.g. ``NoiseAdapterNet.features``): of what it makes of the input instead."""
     x = np.concatenate([np.concatenate([r.seq.gyro_rad_s, r.acc_net], axis=1) for r in recs], axis=0)
+    if features is not None:
+        import torch
+
+        with torch.no_grad():
+            x = features(torch.as_tensor(x.T[None], dtype=torch.float64))[0].numpy().T
     return x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
 
 

@@ -31,7 +31,7 @@ from pdr_core.run import run_sequences
 from pdr_learn import data as D
 from pdr_learn import filter as tf
 from pdr_learn.export import export_onnx
-from pdr_learn.net import NoiseAdapterNet
+from pdr_learn.net import ADAPTER_INPUTS, NoiseAdapterNet
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,7 @@ class TrainConfig:
     loss: str = "velocity"  # "velocity" (the paper) or "velocity+displacement"
     displacement_weight: float = 0.1  # weight of the displacement term, per m^2
     acc_input: str = "linear"  # acceleration the network sees: "linear" (gravity-free) or "raw"
+    inputs: str = "imu"  # what the convolutions see: the six IMU axes ("imu") or rotation invariants ("invariant")
     val_patterns: tuple[str, ...] = ()  # recordings whose names match validate (glob); none: a fifth by name
     val_window: int = 8000
     seed: int = 0
@@ -62,6 +63,8 @@ class TrainConfig:
             raise ValueError(f"loss must be 'velocity' or 'velocity+displacement', not {self.loss!r}")
         if self.acc_input not in ("linear", "raw"):
             raise ValueError(f"acc_input must be 'linear' or 'raw', not {self.acc_input!r}")
+        if self.inputs not in ADAPTER_INPUTS:
+            raise ValueError(f"inputs must be one of {', '.join(ADAPTER_INPUTS)}, not {self.inputs!r}")
         for k in ("window", "batch", "epochs", "steps_per_epoch", "val_window", "threads"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"{k} must be at least 1")
@@ -208,8 +211,8 @@ def train(
     if not val_recs:
         raise InputError(None, f"no recording matches the validation patterns {list(pats)}")
     echo(f"training on {len(train_recs)} recording(s), validating on {len(val_recs)}: {', '.join(r.name for r in val_recs)}")
-    net = NoiseAdapterNet(dropout=tcfg.dropout)
-    net.set_normalisation(*D.normalisation(train_recs))
+    net = NoiseAdapterNet(dropout=tcfg.dropout, inputs=tcfg.inputs)
+    net.set_normalisation(*D.normalisation(train_recs, net.features))
     context = net.receptive_field - 1
     opt = torch.optim.Adam(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     val_windows = [w for r in val_recs for w in D.fixed_windows(r, tcfg.val_window, context)]

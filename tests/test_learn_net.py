@@ -65,3 +65,31 @@ def test_onnxruntime_matches_torch(tmp_path):
     md = a.contract.metadata
     assert md["receptive_field"] == "23" and md["acc_input"] == "linear" and md["mode"] == "paper"
     assert '"x": 1' in md["training"]
+
+
+def test_invariant_inputs_do_not_depend_on_how_the_phone_is_held(tmp_path):
+    """inputs = "invariant": any rotation of the phone frame (the same for gyro and acceleration at every sample)
+    leaves z unchanged; onnxruntime agrees with torch; the plain model does depend on it."""
+    from pdr_core.lie import so3_exp
+
+    net = NoiseAdapterNet(head_init_std=0.3, inputs="invariant").double().eval()
+    net.set_normalisation(np.array([1.0, 9.0, 0.1, 0.8]), np.array([0.8, 2.0, 0.5, 0.6]))
+    x = imu(T=2000)
+    x[:, 5] += 9.8
+    R = so3_exp(np.array([0.7, -1.9, 2.4]))
+    xr = x.copy()
+    xr[:, :3] = np.einsum("ij,bjt->bit", R, x[:, :3])
+    xr[:, 3:] = np.einsum("ij,bjt->bit", R, x[:, 3:])
+    with torch.no_grad():
+        z, zr = net(torch.as_tensor(x)).numpy(), net(torch.as_tensor(xr)).numpy()
+    assert np.abs(z).max() > 0.1
+    assert np.abs(z - zr).max() < 1e-9
+    plain = NoiseAdapterNet(head_init_std=0.3).double().eval()
+    with torch.no_grad():
+        assert np.abs(plain(torch.as_tensor(x)).numpy() - plain(torch.as_tensor(xr)).numpy()).max() > 1e-2
+    path = export_onnx(net, tmp_path / "inv.onnx", rate_hz=200.0, acc_input="raw")
+    with torch.no_grad():
+        zt = net.float()(torch.as_tensor(x, dtype=torch.float32)).numpy()
+    assert np.abs(OnnxAdapter(path).z(x) - zt).max() < 1e-5
+    with pytest.raises(ValueError, match="inputs"):
+        NoiseAdapterNet(inputs="axes")
