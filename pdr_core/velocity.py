@@ -135,9 +135,10 @@ def _local_axes(up: np.ndarray) -> np.ndarray:
 
 
 def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window: int, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`local_frame_windows` of the windows ending at ``ends`` of a recording (N, 3), number for number (the
-    same recursion, :func:`_rotated_to_end`), with the step rotations ``exp(-w_k dt)`` that overlapping windows
-    share computed once per sample."""
+    """:func:`local_frame_windows` of the windows ending at ``ends`` of a recording (N, 3), to rounding: the step
+    rotations ``exp(-w_k dt)`` that overlapping windows share are computed once per sample, and evenly spaced
+    windows (the runtime's, the training's) also share their segments' products (:func:`_by_segments`); others go
+    through the per-window recursion (:func:`_rotated_to_end`)."""
     lo, hi = int(ends.min()) - (window - 1), int(ends.max()) + 1
     if hi - lo > 4 * len(ends) * window:  # sparse windows share few samples: rotate each on its own
         return local_frame_windows(gather_windows(gyro, ends, window), gather_windows(acc, ends, window), dt_s, up_i)
@@ -148,11 +149,59 @@ def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window
     first = ends - lo - (window - 1)  # each window's first sample in the span
     n_win = len(ends)
     d = np.diff(first)
-    if n_win > 1 and np.all(d == d[0]) and d[0] > 0:  # evenly spaced: sample k of every window is a strided view
-        at = lambda x, k: x[first[0] + k :: d[0]][:n_win]  # noqa: E731
-    else:
-        at = lambda x, k: x[first + k]  # noqa: E731
+    if n_win > 1 and np.all(d == d[0]) and d[0] > 0 and window % d[0] == 0:  # evenly spaced, segments of d samples
+        return _by_segments(steps, ga, int(first[0]), int(d[0]), n_win, window, up_i)
+    at = lambda x, k: x[first + k]  # noqa: E731
     return _in_local_frame(*_rotated_to_end(at, steps, ga, n_win, window), up_i)
+
+
+def _by_segments(steps: np.ndarray, ga: np.ndarray, first: int, d: int, n_win: int, window: int, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The network input and R_il of ``n_win`` windows of ``window`` samples whose first samples in the span are
+    ``first, first + d, ...`` (``window = M d``), from the span's step rotations ``steps`` (S_j = exp(-w_j dt)) and
+    samples ``ga`` (gyro and acceleration as the columns of (3, 2) blocks).
+
+    The span from ``first`` is cut into G = n_win + M - 1 segments of d samples, each window being M consecutive
+    ones. For sample j of the segment whose last sample is b, and a window ending at e: ``Q_j = S_{e-1} ... S_j =
+    C (S_{b-1} ... S_j) = C T_j`` with C the product over the whole segments between b and e. The T_j, the rotated
+    samples ``u_j = T_j [w_j | a_j]`` and the segment products are computed once per segment (shared by the M
+    windows that contain it), C by a recursion over M segments per window; the rotation into L is folded into C,
+    and the acceleration's window mean comes from the segments' sums. The same numbers as the per-window
+    recursion to rounding, and the same in any cut of a recording into pieces (segments start on the grid of the
+    window ends)."""
+    M = window // d
+    G = n_win + M - 1
+    S = steps[first : first + G * d].reshape(G, d, 3, 3)
+    T = np.empty((G, d, 3, 3))
+    T[:, d - 1] = np.eye(3)
+    for o in range(d - 2, -1, -1):
+        np.matmul(T[:, o + 1], S[:, o], out=T[:, o])
+    u = T @ ga[first : first + G * d].reshape(G, d, 3, 2)  # (G, d, 3, 2)
+    # the whole segment below the end b of segment g: S_{b-1} ... S_{b-d} = T_{b-d+1} S_{b-d}, for g >= 1
+    seg = np.empty((G, 3, 3))
+    seg[1:] = T[1:, 0] @ S[:-1, d - 1]
+    # C[w, m]: segment m counted from the window's end (segment g = w + M - 1 - m); C[:, 0] = I
+    C = np.empty((n_win, M, 3, 3))
+    C[:, 0] = np.eye(3)
+    for m in range(M - 1):
+        g0 = M - 1 - m
+        np.matmul(C[:, m], seg[g0 : g0 + n_win], out=C[:, m + 1])
+    a_sum = u[..., 1].sum(axis=1)  # (G, 3): each segment's acceleration, rotated to its end
+    mean_a = np.zeros((n_win, 3))  # IMU frame at the window's end
+    for m in range(M):
+        g0 = M - 1 - m
+        mean_a += (C[:, m] @ a_sum[g0 : g0 + n_win, :, None])[..., 0]
+    mean_a /= window
+    R_il = _local_axes(mean_a if up_i is None else up_i)
+    CL = R_il.mT[:, None] @ C  # (E, M, 3, 3): into L
+    U = np.ascontiguousarray(u.transpose(0, 2, 3, 1)).reshape(G, 3, 2 * d)  # columns: gyro o = 0..d-1, acc o = 0..d-1
+    out = np.empty((n_win, M, 3, 2, d))  # (E, M, axis, kind, o)
+    for m in range(M):
+        g0 = M - 1 - m
+        np.matmul(CL[:, m], U[g0 : g0 + n_win], out=out[:, m].reshape(n_win, 3, 2 * d))
+    out[:, :, :, 1] -= (R_il.mT @ mean_a[:, :, None])[:, None]  # acceleration without its window mean, in L
+    imu = np.empty((n_win, 6, window), dtype=np.float32)  # (E, kind axis, time): segment m from the end
+    imu.reshape(n_win, 2, 3, M, d)[:] = np.transpose(out[:, ::-1], (0, 3, 2, 1, 4))
+    return imu, R_il
 
 
 def recording_windows(

@@ -41,14 +41,15 @@ def test_window_ends_and_gather():
     assert w[1, :, 0].tolist() == [46, 47, 48, 49, 50]
 
 
-@pytest.mark.parametrize("ends", [None, [3, 399, 400, 1000, 7999], list(range(1, 3000, 7))])
-def test_recording_windows_equal_the_per_window_frames(walk, ends):
-    """A whole recording's windows share their step rotations (evenly spaced, irregular and sparse ends): the
-    numbers of local_frame_windows on each window cut on its own."""
+@pytest.mark.parametrize("ends,gravity", [(None, True), (None, False), (list(range(7, 8000, 40)), False), ([3, 399, 400, 1000, 7999], True), (list(range(1, 3000, 7)), True)])
+def test_recording_windows_equal_the_per_window_frames(walk, ends, gravity):
+    """A whole recording's windows share their step rotations and segment products (evenly spaced ends, the up
+    axis from the phone's gravity or from the window's mean), or only the step rotations (irregular, sparse ends):
+    the numbers of local_frame_windows on each window cut on its own, to rounding."""
     seq, _ = walk
     grav = seq.acc_m_s2 - seq.acc_lin_m_s2
-    e, imu, R_il = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav, ends=None if ends is None else np.array(ends))
-    imu1, R1 = local_frame_windows(gather_windows(seq.gyro_rad_s, e, 400), gather_windows(seq.acc_m_s2, e, 400), 1 / RATE, grav[e])
+    e, imu, R_il = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav if gravity else None, ends=None if ends is None else np.array(ends))
+    imu1, R1 = local_frame_windows(gather_windows(seq.gyro_rad_s, e, 400), gather_windows(seq.acc_m_s2, e, 400), 1 / RATE, grav[e] if gravity else None)
     np.testing.assert_allclose(imu, imu1, rtol=0, atol=1e-6)
     np.testing.assert_allclose(R_il, R1, rtol=0, atol=1e-12)
 
