@@ -95,6 +95,10 @@ class FilterConfig:
     # squared (y - h)^T S^-1 (y - h) exceeds gate_chi2 is skipped (inf: no gating, the paper's filter)
     p_floor: float = 1e-12
     gate_chi2: float = float("inf")
+    # gyro bias at the start from the phone's own orientation (/imu/q_device; pdr_core.init.device_gyro_bias): used
+    # where its significance (|median| over its standard error across 10-s blocks) reaches this on some axis;
+    # inf: never, the biases start at zero (the paper's filter)
+    device_gyro_bias_min_z: float = float("inf")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -117,6 +121,10 @@ class FilterConfig:
             raise ValueError("gate_chi2 must be a positive number or inf (no gating)")
         object.__setattr__(self, "p_floor", p_floor)
         object.__setattr__(self, "gate_chi2", gate)
+        z = float(self.device_gyro_bias_min_z)
+        if not (z > 0):
+            raise ValueError("device_gyro_bias_min_z must be a positive number or inf (never)")
+        object.__setattr__(self, "device_gyro_bias_min_z", z)
 
     # --- derived matrices --------------------------------------------------------------------------
     @property
@@ -165,7 +173,7 @@ class FilterConfig:
 # mode, so that the filter estimates its tilt from gravity, and an accelerometer noise density that admits what
 # integrating a phone's accelerometer really costs (tilt errors of a degree or two, clipping at 2 g when
 # running), so that the learned velocity, not the integration, holds the velocity
-VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "q_acc": (1e-1, 1e-1, 1e-1)}
+VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "q_acc": (1e-1, 1e-1, 1e-1), "device_gyro_bias_min_z": 20.0}
 
 
 def mode_defaults(mode: str) -> FilterConfig:

@@ -8,11 +8,16 @@ valid.
 gravity (mean specific force over the first second; yaw 0) when the recording has none; velocity zero (most
 recordings start at rest); position at the origin; the walking direction relative to the phone from the first
 seconds of motion (:func:`pdr_core.heading.walking_direction`), which sets the misalignment R_bi.
+
+Either way the biases start at zero, unless the configuration asks for the gyro bias that the phone's own
+orientation implies (:func:`device_gyro_bias`, :func:`with_device_gyro_bias`; on in the velocity mode): a phone
+whose operating system calibrates its gyro internally but logs the uncalibrated rates shows it as a steady
+difference between the logged rates and the rate of its orientation.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -25,6 +30,9 @@ INIT_MODES = ("auto", "gt", "device")
 STILL_WINDOW_S = 1.0  # the first second is used for the gravity direction when there is no q_device
 MOTION_WINDOW_S = 5.0  # seconds of walking used to find the walking direction relative to the phone
 MOTION_ACC_STD_M_S2 = 0.6  # std of the acceleration magnitude over 0.5 s above which the walker moves
+DEVICE_BIAS_SPAN_S = 0.1  # the phone orientation's rate from rotations this far apart
+DEVICE_BIAS_BLOCK_S = 10.0  # the bias is the median of the medians of blocks this long
+DEVICE_BIAS_MIN_BLOCKS = 3
 
 
 @dataclass(frozen=True)
@@ -39,6 +47,53 @@ class InitialState:
     speed0_m_s: float  # initial forward speed (the paper's speed measurement during the first window)
     method: str  # "gt" or "device"
     note: str = ""
+    bg_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # gyro bias at the start, IMU frame
+
+
+@dataclass(frozen=True)
+class GyroBiasEstimate:
+    """The gyro bias implied by the phone's own orientation (:func:`device_gyro_bias`)."""
+
+    bg_rad_s: np.ndarray  # (3,) median over blocks of (logged rate - rate of the orientation), IMU frame
+    z: np.ndarray  # (3,) |bg| over its standard error (1.4826 MAD of the block medians / sqrt(blocks))
+    n_blocks: int
+
+
+def device_gyro_bias(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, t_s: np.ndarray, rate_hz: float) -> GyroBiasEstimate | None:
+    """The gyro bias that the phone's orientation implies: over spans of 0.1 s, the mean logged rate minus the
+    rotation rate of ``q_device`` (``log(R_k^T R_{k+n}) / (t_{k+n} - t_k)``), its median in each 10-s block, the
+    median of those, and its significance per axis. None when the recording holds fewer than three blocks."""
+    n = len(t_s)
+    k = max(1, int(round(DEVICE_BIAS_SPAN_S * rate_hz)))
+    L = int(round(DEVICE_BIAS_BLOCK_S * rate_hz))
+    if n - k < DEVICE_BIAS_MIN_BLOCKS * L:
+        return None
+    from pdr_core.lie import so3_log
+
+    R = quat_to_rot(q_device_wxyz)
+    w_dev = so3_log(np.einsum("nji,njk->nik", R[:-k], R[k:])) / (t_s[k:] - t_s[:-k])[:, None]
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(gyro_rad_s, axis=0)])
+    d = (c[k:n] - c[: n - k]) / k - w_dev  # (n - k, 3)
+    blocks = np.array([np.median(d[a : a + L], axis=0) for a in range(0, len(d) - L + 1, L)])
+    b = np.median(blocks, axis=0)
+    se = 1.4826 * np.median(np.abs(blocks - b), axis=0) / np.sqrt(len(blocks))
+    return GyroBiasEstimate(b, np.abs(b) / np.maximum(se, 1e-12), len(blocks))
+
+
+def with_device_gyro_bias(ini: InitialState, seq: Sequence, min_z: float) -> InitialState:
+    """``ini`` with the gyro bias of :func:`device_gyro_bias` on ``seq`` from the run's first sample, where it is
+    significant (z >= ``min_z`` on some axis; ``min_z`` inf: never), and a note saying what was found."""
+    if not np.isfinite(min_z) or seq.q_device_wxyz is None:
+        return ini
+    i = ini.index
+    est = device_gyro_bias(seq.gyro_rad_s[i:], seq.q_device_wxyz[i:], seq.t_s[i:], seq.rate_hz)
+    if est is None:
+        return replace(ini, note=f"{ini.note}; gyro bias: recording too short to take it from the phone's orientation")
+    deg = np.degrees(est.bg_rad_s)
+    found = f"[{deg[0]:.2f}, {deg[1]:.2f}, {deg[2]:.2f}] deg/s (z {est.z.max():.0f})"
+    if est.z.max() < min_z:
+        return replace(ini, note=f"{ini.note}; gyro bias from the phone's orientation {found} not significant: zero")
+    return replace(ini, bg_rad_s=np.array(est.bg_rad_s), note=f"{ini.note}; gyro bias {found} from the phone's orientation")
 
 
 def resolve_init_mode(seq: Sequence, mode: str) -> str:

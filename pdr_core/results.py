@@ -44,7 +44,7 @@ def _write_header(fh, res) -> None:
     fh.attrs["input"] = str(res.input_path or "")
     fh.attrs["config"] = json.dumps(res.config.to_dict())
     fh.attrs["adapter"] = json.dumps(res.adapter)
-    fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note})
+    fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note, "bg_rad_s": [float(x) for x in res.init.bg_rad_s]})
 
 
 def write_result(res, path: "str | os.PathLike[str]", compress: bool = False) -> Path:

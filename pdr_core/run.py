@@ -19,7 +19,7 @@ from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.filter_loop import run_filter_checked
 from pdr_core.iekf import make_state
-from pdr_core.init import InitialState, initial_state
+from pdr_core.init import InitialState, initial_state, with_device_gyro_bias
 from pdr_core.measurements import BodyVelocityPseudo
 from pdr_core.sequence import Sequence
 from pdr_core.velocity import LearnedVelocity, dense_noise
@@ -104,6 +104,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
         R_wi=np.stack([i.R_wi for i in inits]),
         v_w=np.stack([i.v_w for i in inits]),
         p_w=np.stack([i.p_w for i in inits]),
+        bg=np.stack([i.bg_rad_s for i in inits]),
         R_bi=np.stack([i.R_bi for i in inits]),
     )
     P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
@@ -142,7 +143,8 @@ def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, ad
     for b, (s, i) in enumerate(zip(seqs, inits)):
         acc = velocity_acc(s)[i.index :]
         grav = acc - s.acc_lin_m_s2[i.index :]
-        ends, y, nz, R_il = adapter.velocity_measurements(gyro[b], _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, rate_hz=s.rate_hz)
+        # the network's windows with the gyro bias the run starts with taken out (zero unless from the phone)
+        ends, y, nz, R_il = adapter.velocity_measurements(gyro[b] - i.bg_rad_s, _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, rate_hz=s.rate_hz)
         ys.append(y)
         noises.append(nz)
         rots.append(R_il)
@@ -166,7 +168,7 @@ def run_sequences(
     for s in seqs:
         _check_rate(s, cfg)
         filter_acc(s, cfg)
-        inits.append(initial_state(s, init_mode))
+        inits.append(with_device_gyro_bias(initial_state(s, init_mode), s, cfg.device_gyro_bias_min_z))
         if getattr(adapter, "mode", "paper") == "paper":
             noises.append(adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0])
     order = np.argsort([len(s) for s in seqs])  # similar lengths share a batch: little padding

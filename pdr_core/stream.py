@@ -150,7 +150,7 @@ def stream_run(
     import h5py
 
     from pdr_core.fastfilter import FastFilter
-    from pdr_core.init import initial_state
+    from pdr_core.init import initial_state, with_device_gyro_bias
     from pdr_core.results import ResultAppender
     from pdr_core.run import RunResult, _check_rate, filter_acc
 
@@ -164,11 +164,11 @@ def stream_run(
         filter_acc(head, cfg)
         if velocity and head.acc_m_s2 is None:
             raise InputError(rd.name, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
-        ini = initial_state(head, init_mode)
+        ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
         i0 = ini.index
         del head  # (memory: the pieces are read on their own)
         ctx = (adapter.contract.window_samples if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
-        state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], R_bi=ini.R_bi[None])
+        state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
         ff = FastFilter(state0, cfg.P0[None], cfg, v_fw0_m_s=None if velocity else np.array([ini.speed0_m_s]), velocity=velocity)
         res = RunResult(rd.name, np.array([np.nan, np.nan]), {}, ini, cfg, adapter.describe(), input_path=Path(path))
         with atomic_output(out_path) as tmp:
@@ -191,7 +191,7 @@ def stream_run(
                     k = len(ctx_seq) - len(cur)  # context rows in front
                     gyro, acc, t = _run_samples(cur, cfg, 0)
                     if velocity:
-                        model, noise = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg)
+                        model, noise = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s)
                         out = ff.advance(gyro[None], acc[None], t, noise[None], velocity=model)
                     else:
                         nz = adapter.noise_diag(ctx_seq.gyro_rad_s[None], ctx_seq.acc_lin_m_s2[None], None if ctx_seq.acc_m_s2 is None else ctx_seq.acc_m_s2[None], cfg, rate_hz=rd.rate_hz)[0]
@@ -239,10 +239,11 @@ def _keep_context(ctx_seq: Sequence, ctx: int) -> Sequence:
     return _rows(ctx_seq, slice(max(0, len(ctx_seq) - ctx), None))
 
 
-def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig):
+def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig, bg0_rad_s: np.ndarray):
     """The velocity measurements of one piece: a LearnedVelocity with the run's sample numbers and the per-sample
     variances (L, 3). ``ctx_seq`` holds ``k`` context rows, then the piece, whose first row is sample ``r0`` of the
-    run (the run starts at row ``i0`` of the file: windows never reach before it)."""
+    run (the run starts at row ``i0`` of the file: windows never reach before it). ``bg0_rad_s``: the gyro bias the
+    run starts with, taken out of the network's windows (as :func:`pdr_core.run.run_batch`)."""
     from pdr_core.velocity import LearnedVelocity, dense_noise
 
     L = len(ctx_seq) - k
@@ -254,7 +255,7 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     ends_run = np.arange(first, r0 + L, ue, dtype=np.int64)
     ends_loc = ends_run - r0 + k_run
     if len(ends_run):
-        _, y, nz, R_il = adapter.velocity_measurements(s.gyro_rad_s, s.acc_m_s2, s.acc_m_s2 - s.acc_lin_m_s2, cfg, rate_hz=s.rate_hz, ends=ends_loc)
+        _, y, nz, R_il = adapter.velocity_measurements(s.gyro_rad_s - bg0_rad_s, s.acc_m_s2, s.acc_m_s2 - s.acc_lin_m_s2, cfg, rate_hz=s.rate_hz, ends=ends_loc)
     else:
         y, nz, R_il = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
     noise = dense_noise(L, ends_run - r0, nz[None], cfg.N0)[0]
