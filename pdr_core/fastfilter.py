@@ -298,7 +298,8 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     # 1. noise Jacobian at the prior state
     _noise_jacobian_T(w.X, w.XsT, w.G9t)
     # 2. state: R+ = R exp((w - bg) dt), v+ = v + (R (a - ba) + g) dt, p+ = p + v dt, as X+ = X Y
-    w.Y[:, :3, :3] = _so3_exp_jacobian(((gyro_rad_s - w.bias[:, :3]) * dt_s)[:, None])[0][:, 0]
+    phi = (gyro_rad_s - w.bias[:, :3]) * dt_s
+    w.Y[:, :3, :3] = _so3_exp_jacobian(phi[:, None])[0][:, 0] if phi.shape[0] <= _SCALAR_MAX_B else _so3_exp(phi)
     w.Y[:, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
     w.Y[:, 3, 4] = dt_s[:, 0]
     X = w.X @ w.Y
