@@ -52,6 +52,7 @@ class TrainConfig:
     displacement_weight: float = 0.1  # weight of the displacement term, per m^2
     acc_input: str = "linear"  # acceleration the network sees: "linear" (gravity-free) or "raw"
     inputs: str = "imu"  # what the convolutions see: the six IMU axes ("imu") or rotation invariants ("invariant")
+    normalise: bool = True  # per-channel input normalisation from the training recordings; False: none (mean 0, std 1)
     val_patterns: tuple[str, ...] = ()  # recordings whose names match validate (glob); none: a fifth by name
     val_window: int = 8000
     seed: int = 0
@@ -212,7 +213,8 @@ def train(
         raise InputError(None, f"no recording matches the validation patterns {list(pats)}")
     echo(f"training on {len(train_recs)} recording(s), validating on {len(val_recs)}: {', '.join(r.name for r in val_recs)}")
     net = NoiseAdapterNet(dropout=tcfg.dropout, inputs=tcfg.inputs)
-    net.set_normalisation(*D.normalisation(train_recs, net.features))
+    if tcfg.normalise:
+        net.set_normalisation(*D.normalisation(train_recs, net.features))
     context = net.receptive_field - 1
     opt = torch.optim.Adam(net.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
     val_windows = [w for r in val_recs for w in D.fixed_windows(r, tcfg.val_window, context)]

@@ -67,6 +67,25 @@ def test_train_end_to_end_and_resume(data_dir, tmp_path):
     np.testing.assert_allclose(OnnxAdapter(half).z(x), a.z(x), atol=1e-6)
 
 
+def test_normalisation_from_the_training_recordings_or_none(data_dir, tmp_path):
+    """The exported model carries the training recordings' per-channel mean and std, or 0 and 1 with
+    ``normalise = false``; the invariant inputs have four channels."""
+    import json
+
+    for extra, n_ch in (("", 6), ('inputs = "invariant"\nacc_input = "raw"\n', 4), ("normalise = false\n", 6)):
+        cfg = tmp_path / "c.toml"
+        cfg.write_text(TOML.replace("[train]\n", "[train]\n" + extra).replace("epochs = 3", "epochs = 1"))
+        out = tmp_path / "n.onnx"
+        res = run_cli("pdr-train", "--data", data_dir, "--out", out, "--config", cfg, "--val", "sim_pocket", "--force")
+        assert res.returncode == 0, res.stderr[-3000:]
+        norm = json.loads(OnnxAdapter(out).contract.metadata["normalisation"])
+        assert len(norm["mean"]) == n_ch
+        if "normalise = false" in extra:
+            assert norm["mean"] == [0.0] * 6 and norm["std"] == [1.0] * 6
+        else:
+            assert max(norm["std"]) > 0.5 and norm["std"] != [1.0] * n_ch
+
+
 def test_non_finite_batch_is_skipped_and_weights_untouched(data_dir):
     cfg = FilterConfig()
     tcfg = T.TrainConfig(window=200, batch=2)
