@@ -38,7 +38,7 @@ import numpy as np
 
 from pdr_core.config import STATE_DIM, ErrorState, FilterConfig, ProcessNoise
 from pdr_core.iekf import BAD_INNOVATION, NONFINITE, NOT_PD, OK, FilterHealth, HealthLog, State
-from pdr_core.lie import rot_to_quat
+from pdr_core.lie import _rotation_coefficients, rot_to_quat
 from pdr_core.measurements import speed_window_samples
 
 E = ErrorState
@@ -103,13 +103,12 @@ def _so3_exp_jacobian(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Exponentials of ``phi`` (M, 3) -> (M, 3, 3): ``cos t I + (sin t / t) K + ((1 - cos t) / t^2) phi phi^T``
-    (Rodrigues with ``K^2 = phi phi^T - t^2 I``; t floored at 1e-150 as :func:`_so3_exp_jacobian`)."""
-    th = np.sqrt(np.maximum(np.einsum("mi,mi->m", phi, phi), 1e-300))[:, None, None]
-    half_sinc = np.sin(0.5 * th) / th
-    Exp = (2.0 * half_sinc * half_sinc) * (phi[:, :, None] * phi[:, None, :])
-    Exp += (np.sin(th) / th) * (phi @ _HAT).reshape(-1, 3, 3)
-    Exp += np.cos(th) * _I3
+    """Exponentials of ``phi`` (M, 3) -> (M, 3, 3): ``(1 - b t^2) I + a K + b phi phi^T`` (Rodrigues with ``K^2 =
+    phi phi^T - t^2 I``, no batched K @ K), with the coefficients a, b of :func:`pdr_core.lie._rotation_coefficients`."""
+    a, b, th2 = _rotation_coefficients(phi)
+    Exp = b * (phi[:, :, None] * phi[:, None, :])
+    Exp += a * (phi @ _HAT).reshape(-1, 3, 3)
+    Exp += (1.0 - b * th2) * _I3
     return Exp
 
 
