@@ -6,7 +6,10 @@ SI units; the normalisation is part of the model. Output ``vel`` (batch, 5): the
 noise scaling of the zero-vertical-velocity pseudo-measurement (``N_up = N0_up 10**z_up``).
 
 Layers: four strided 1-D convolutions (6 -> 32 -> 64 -> 64 -> 64, ReLU), average over time, dropout, a linear
-head. The head starts at zero for ``z_up`` (the paper's constant) and small for the rest.
+head. The head starts at zero for ``z_up`` (the paper's constant) and small for the rest. The velocity comes from
+the head either as its two Cartesian components (``head = "cartesian"``) or as a speed times a unit direction
+(``head = "polar"``: a softplus speed and a 2-vector normalised to length one, so that an uncertain direction
+cannot shrink the speed the way averaging vectors does).
 """
 
 from __future__ import annotations
@@ -21,14 +24,18 @@ from pdr_learn.net import NormalisedInput
 
 N_IN = 6
 N_OUT = 5
+HEADS = ("cartesian", "polar")
 
 
 class VelocityNet(NormalisedInput, nn.Module):
     """Window of local-frame IMU -> [v_x, v_y, var_x, var_y, z_up]."""
 
-    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None) -> None:
+    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None, head: str = "cartesian") -> None:
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {', '.join(HEADS)}, not {head!r}")
         self.window = int(window)
+        self.polar = head == "polar"
         w1 = width // 2
         self.features = nn.Sequential(
             nn.Conv1d(N_IN, w1, kernel_size=8, stride=4), nn.ReLU(),
@@ -37,7 +44,8 @@ class VelocityNet(NormalisedInput, nn.Module):
             nn.Conv1d(width, width, kernel_size=3, stride=1), nn.ReLU(),
         )
         self.drop = nn.Dropout(dropout)
-        self.head = nn.Linear(2 * width, N_OUT)
+        # cartesian: [v_x, v_y, var logits (2), z_up]; polar: the same and a speed logit (last)
+        self.head = nn.Linear(2 * width, N_OUT + int(self.polar))
         nn.init.normal_(self.head.weight, std=1e-3)
         nn.init.zeros_(self.head.bias)
         with torch.no_grad():
@@ -53,4 +61,8 @@ class VelocityNet(NormalisedInput, nn.Module):
         # log variance: a sigmoid between the bounds, centred at their geometric middle for a zero head
         var = torch.exp(lo + (hi - lo) * torch.sigmoid(o[:, 2:4]))
         z_up = Z_UP_MAX * torch.tanh(o[:, 4:5])
-        return torch.cat([o[:, :2], var, z_up], dim=-1)
+        v = o[:, :2]
+        if self.polar:
+            direction = v / torch.sqrt((v * v).sum(-1, keepdim=True) + 1e-12)
+            v = nn.functional.softplus(o[:, 5:6]) * direction
+        return torch.cat([v, var, z_up], dim=-1)

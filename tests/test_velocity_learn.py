@@ -163,3 +163,31 @@ def test_acceleration_scale_augmentation():
     np.testing.assert_allclose(x1[:, 3:], x0[:, 3:] * ratio[:, None, None], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="acc_scale_range"):
         VelocityTrainConfig(acc_scale_range=(1.4, 0.7))
+
+
+def test_polar_head_gives_speed_times_unit_direction(tmp_path):
+    """head = "polar": |v| is the softplus of the speed logit whatever the direction logits' length, the direction
+    is theirs, the variances and z_up are the Cartesian head's; onnxruntime gives the same numbers as torch."""
+    from pdr_core.adapter import load_adapter
+    from pdr_learn.export import export_velocity_onnx
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(1)
+    net = VelocityNet(head="polar", mean=np.zeros(6), std=np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])).eval()
+    with torch.no_grad():
+        net.head.weight.normal_(std=0.3)
+        x = torch.randn(16, 6, 400)
+        out = net(x)
+        f = net.features(net.normalise(x))
+        o = net.head(torch.cat([f.mean(dim=-1), f[:, :, -1]], dim=-1))
+    speed = torch.nn.functional.softplus(o[:, 5])
+    np.testing.assert_allclose(out[:, :2].norm(dim=-1).numpy(), speed.numpy(), rtol=1e-6)
+    cos = (out[:, :2] * o[:, :2]).sum(-1) / (out[:, :2].norm(dim=-1) * o[:, :2].norm(dim=-1))
+    np.testing.assert_allclose(cos.numpy(), 1.0, atol=1e-6)
+    assert out.shape == (16, 5) and float(out[:, 4].abs().max()) <= 3.0
+    path = export_velocity_onnx(net, tmp_path / "polar.onnx", rate_hz=200.0, update_every=20)
+    ad = load_adapter(path)
+    got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.numpy()})[0]
+    np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="head"):
+        VelocityNet(head="spherical")
