@@ -26,11 +26,12 @@ import torch
 
 from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
+from pdr_core.init import significant_device_gyro_bias
 from pdr_core.lie import quat_to_rot, so3_exp
 from pdr_core.reference import gt_on_clock, velocity_w
 from pdr_core.sequence import REPAIR_MAX_S, Sequence, read_sequence
 from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
-from pdr_learn.velocity_net import VelocityNet
+from pdr_learn.velocity_net import HEADS, VelocityNet
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,8 @@ class VelocityTrainConfig:
     weight_decay: float = 1e-4
     dropout: float = 0.2
     width: int = 64
+    # how the network gives the velocity: "cartesian" (two components) or "polar" (speed times unit direction)
+    head: str = "cartesian"
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
     # the window's acceleration scaled by a random factor, log-uniform in this range, the target kept (people and
@@ -84,6 +87,8 @@ class VelocityTrainConfig:
             raise ValueError("threads must be 0 (torch's default) or a positive whole number")
         if not self.tempos or min(self.tempos) <= 0:
             raise ValueError("tempos must be positive factors")
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {', '.join(HEADS)}")
         if not (0 <= self.dropout < 1):
             raise ValueError("dropout must be in [0, 1)")
         if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0 or self.ft_lr <= 0:
@@ -336,6 +341,18 @@ class VelocityTrainReport:
     val_paths: list[Path]
 
 
+def gyro_bias_removed(seq: Sequence, cfg: FilterConfig, echo: Callable[[str], None] = print) -> Sequence:
+    """``seq`` with the gyro bias from the phone's own orientation taken out where the runtime would take it
+    (``cfg.device_gyro_bias_min_z``, :func:`pdr_core.init.significant_device_gyro_bias`): the network and the
+    filter then train on the gyro they are fed at run time."""
+    b = significant_device_gyro_bias(seq, cfg.device_gyro_bias_min_z)
+    if b is None:
+        return seq
+    d = np.degrees(b)
+    echo(f"{seq.name}: gyro bias [{d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}] deg/s from the phone's orientation taken out")
+    return dataclasses.replace(seq, gyro_rad_s=seq.gyro_rad_s - b)
+
+
 def _predict(net: VelocityNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
     net.eval()
     with torch.no_grad():
@@ -362,6 +379,7 @@ def train_velocity(
     for s in seqs:
         if abs(s.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
             raise InputError(s.name, f"is at {s.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
+    seqs = [gyro_bias_removed(s, cfg, echo) for s in seqs]
     is_val = [any(fnmatch.fnmatch(s.name, p) for p in vcfg.val_patterns) for s in seqs]
     train_seqs = [s for s, v in zip(seqs, is_val) if not v]
     val_seqs = [s for s, v in zip(seqs, is_val) if v]
@@ -371,7 +389,7 @@ def train_velocity(
     tr = build_examples(train_seqs, vcfg, vcfg.tempos)
     va = build_examples(val_seqs, vcfg, (1.0,)) if val_seqs else None
     mean, std = normalisation(tr.imu[:: max(1, len(tr) // 5000)])
-    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std)
+    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head)
     opt = torch.optim.AdamW(net.parameters(), lr=vcfg.lr, weight_decay=vcfg.weight_decay)
     steps_per_epoch = max(1, len(tr) // vcfg.batch_size)
     total = steps_per_epoch * vcfg.epochs

@@ -81,3 +81,23 @@ def test_the_velocity_mode_starts_from_it_batch_and_stream_alike(tmp_path):
     # the paper mode keeps its zero biases
     paper = run_sequences([read_sequence(rec)], load_adapter(None), FilterConfig(), init_mode="gt")[0]
     assert not np.any(paper.init.bg_rad_s) and not np.any(paper.est["bg"][0])
+
+
+def test_velocity_training_takes_out_the_bias_the_runtime_uses():
+    """Training sees the gyro the runtime feeds its network: the significant bias of the phone's orientation
+    taken out (the same numbers as the run's initial bias), a calibrated gyro and the paper mode left as they are."""
+    pytest.importorskip("torch", reason="velocity training is torch")
+    from pdr_core.init import significant_device_gyro_bias
+    from pdr_learn.velocity_train import gyro_bias_removed
+
+    seq, truth = biased_walk(0.1, seed=1)
+    cfg = mode_defaults("velocity")
+    out = gyro_bias_removed(seq, cfg, echo=lambda m: None)
+    b = significant_device_gyro_bias(seq, cfg.device_gyro_bias_min_z)
+    np.testing.assert_array_equal(b, device_gyro_bias(seq.gyro_rad_s, seq.q_device_wxyz, seq.t_s, 200.0).bg_rad_s)
+    np.testing.assert_allclose(seq.gyro_rad_s - out.gyro_rad_s, np.broadcast_to(b, seq.gyro_rad_s.shape), atol=1e-15)
+    # what remains of the true bias is the small part the phone's orientation cannot explain
+    assert np.abs(np.median(out.gyro_rad_s - (seq.gyro_rad_s - truth.gyro_bias_rad_s), axis=0)).max() < np.radians(0.15)
+    seq2, _ = biased_walk(0.002, seed=2)
+    assert gyro_bias_removed(seq2, cfg, echo=lambda m: None) is seq2
+    assert gyro_bias_removed(seq, FilterConfig(), echo=lambda m: None) is seq
