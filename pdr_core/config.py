@@ -99,6 +99,13 @@ class FilterConfig:
     # where its significance (|median| over its standard error across 10-s blocks) reaches this on some axis;
     # inf: never, the biases start at zero (the paper's filter)
     device_gyro_bias_min_z: float = float("inf")
+    # velocity mode, optional yaw aiding from the phone's own orientation (/imu/q_device; pdr_core.velocity.DeviceYaw):
+    # every yaw_aid_every-th velocity update, the yaw between the filter's world frame and the phone's is measured
+    # against its value at the run's first sample, with this standard deviation (deg; inf: off, the default) and
+    # skipped where it disagrees by more than yaw_aid_gate_sigmas standard deviations of its innovation
+    yaw_aid_std_deg: float = float("inf")
+    yaw_aid_every: int = 10
+    yaw_aid_gate_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -125,6 +132,14 @@ class FilterConfig:
         if not (z > 0):
             raise ValueError("device_gyro_bias_min_z must be a positive number or inf (never)")
         object.__setattr__(self, "device_gyro_bias_min_z", z)
+        ys, yg = float(self.yaw_aid_std_deg), float(self.yaw_aid_gate_sigmas)
+        if not (ys > 0) or not (yg > 0):  # inf allowed (off, no gate); NaN refused
+            raise ValueError("yaw_aid_std_deg and yaw_aid_gate_sigmas must be positive numbers or inf")
+        if int(self.yaw_aid_every) != self.yaw_aid_every or int(self.yaw_aid_every) < 1:
+            raise ValueError("yaw_aid_every must be a positive whole number (velocity updates)")
+        object.__setattr__(self, "yaw_aid_std_deg", ys)
+        object.__setattr__(self, "yaw_aid_gate_sigmas", yg)
+        object.__setattr__(self, "yaw_aid_every", int(self.yaw_aid_every))
 
     # --- derived matrices --------------------------------------------------------------------------
     @property

@@ -426,6 +426,17 @@ def _update(
     return codes, gated
 
 
+def _yaw_update(w: _Work, yaw, e: int) -> np.ndarray | None:
+    """The yaw aiding's scalar update at velocity update ``e`` (:class:`pdr_core.velocity.DeviceYaw`), in place:
+    ``P -= K S K^T``, the state retracted by ``K (y - h)``. Returns the gated recordings (B,) or None."""
+    _, innovation, H = yaw.predict(w.X[:, :, :3], e)
+    K, S, take, gated = yaw.gain(w.P[:, :, E.R], H, innovation, e)
+    if np.any(take):
+        w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
+        _retract(w, K * np.where(take, innovation, 0.0)[:, None])
+    return gated if np.any(gated) else None
+
+
 def _retract(w: _Work, dx: np.ndarray) -> None:
     """Correction ``dx`` (B, 18) on the manifold, as :func:`pdr_core.iekf.retract`, in place."""
     B = dx.shape[0]
@@ -594,6 +605,7 @@ class FastFilter:
                 ends = velocity.ends - n0
                 if np.any(ends < i0) or np.any(ends >= L):
                     raise ValueError(f"the velocity updates of this piece must be at samples {n0 + i0}..{n0 + L - 1} of the run")
+                yaw = velocity.yaw
                 y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
                 R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
                 y_bad = [np.flatnonzero(~np.all(np.isfinite(y), axis=-1)) for y in y_T]  # measured values not finite
@@ -610,6 +622,10 @@ class FastFilter:
                         else:
                             y_e = y_T[e]
                         codes, gated = _update(w, y_e, noise_T[i], R_il_T[e], gate)
+                        if yaw is not None and yaw.any_at[e]:  # the yaw aiding's update (gated: counted once a step)
+                            yaw_gated = _yaw_update(w, yaw, e)
+                            if yaw_gated is not None:
+                                gated = yaw_gated if gated is None else gated | yaw_gated
                         if codes is not None or gated is not None:
                             self._after_update(codes, gated, n0 + i, t_T[i])
                         y_meas[i] = y_T[e]

@@ -128,6 +128,10 @@ def filter_step(
         elif np.any(accept):
             state = State(*(np.where(accept.reshape((B,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(new, state)))
             P = np.where(accept[:, None, None], P_new, P)
+    extra = getattr(model, "extra_update", None)  # 6b. a second measurement of the model at this step (yaw aiding)
+    if extra is not None:
+        state, P, gated_extra = extra(state, P, memory)
+        gated = gated | gated_extra
     P, floored, diag_failure = floor_covariance(P, cfg.p_floor)  # 7. the floor and the covariance check
     failure = np.where(failure == 0, diag_failure, failure)
     memory = model.remember(state, memory, t_s)  # 8. model memory after the update

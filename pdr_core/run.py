@@ -22,7 +22,7 @@ from pdr_core.iekf import make_state
 from pdr_core.init import InitialState, initial_state, with_device_gyro_bias
 from pdr_core.measurements import BodyVelocityPseudo
 from pdr_core.sequence import Sequence
-from pdr_core.velocity import LearnedVelocity, dense_noise
+from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw
 
 DEFAULT_BATCH = 64
 
@@ -139,7 +139,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
 
 def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, adapter) -> tuple[LearnedVelocity, np.ndarray]:
     """The velocity measurements of padded recordings (B, n): the model and the per-sample variances."""
-    ys, noises, rots, ends = [], [], [], None
+    ys, noises, rots, ends, yaws = [], [], [], None, []
     for b, (s, i) in enumerate(zip(seqs, inits)):
         acc = velocity_acc(s)[i.index :]
         grav = acc - s.acc_lin_m_s2[i.index :]
@@ -148,8 +148,16 @@ def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, ad
         ys.append(y)
         noises.append(nz)
         rots.append(R_il)
+        if np.isfinite(cfg.yaw_aid_std_deg):  # the yaw aiding's rows (none past the recording's end, in the padding)
+            q = None if s.q_device_wxyz is None else s.q_device_wxyz[i.index :]
+            at, R_di, yaw0 = device_yaw(None if q is None else _pad(q, n, q[-1]), ends, i.R_wi, cfg)
+            yaws.append((at & (ends < len(s) - i.index), R_di, yaw0))
     noise_e = np.stack(noises)
-    return LearnedVelocity(ends, np.stack(ys), np.stack(rots)), dense_noise(n, ends, noise_e, cfg.N0)
+    yaw = None
+    if yaws:
+        yaw = DeviceYaw(np.stack([a for a, _, _ in yaws]), np.stack([r for _, r, _ in yaws]), np.array([y0 for _, _, y0 in yaws]),
+                        np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas)
+    return LearnedVelocity(ends, np.stack(ys), np.stack(rots), yaw), dense_noise(n, ends, noise_e, cfg.N0)
 
 
 def run_sequences(

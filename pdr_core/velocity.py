@@ -16,7 +16,9 @@ expressed in a **local frame L** built from the window alone:
 ``R_bi`` replaced by a known rotation: ``h(x) = (R_wi R_il)^T v_w``, measured ``y = [v_x^L, v_y^L, 0]`` (the
 third row is the zero-vertical-velocity pseudo-measurement), and with the right-invariant error
 ``H[V] = (R_wi R_il)^T`` exactly, zero elsewhere. The heading therefore comes from the filter's own gyro
-integration (with its bias estimate), the speed and direction relative to the phone from the network.
+integration (with its bias estimate), the speed and direction relative to the phone from the network; an optional
+yaw aiding from the phone's own orientation (:class:`DeviceYaw`, ``FilterConfig.yaw_aid_std_deg``, off by default)
+measures the turn between the filter's world frame and the phone's.
 """
 
 from __future__ import annotations
@@ -238,6 +240,84 @@ def recording_windows(
     return ends, imu, R_il
 
 
+def yaw_of_rotation(M: np.ndarray) -> np.ndarray:
+    """Yaw (rad) of rotations (..., 3, 3) that are close to a turn about z: ``atan2(M10 - M01, M00 + M11)``."""
+    return np.arctan2(M[..., 1, 0] - M[..., 0, 1], M[..., 0, 0] + M[..., 1, 1])
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles (rad) into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+class DeviceYaw:
+    """Optional yaw aiding of the velocity mode from the phone's own orientation (``/imu/q_device``).
+
+    The rotation between the filter's world frame and the phone's, ``M = R_wi R_di^T`` (``R_di``: the phone's
+    orientation, its world from IMU), is a turn about the vertical that does not change while both are right; its
+    yaw at the run's first sample is the measured value: ``h(x) = yaw(R_wi R_di^T)``, ``y = yaw0``, innovation
+    wrapped to [-pi, pi). With the left (world-frame) rotation error ``R_wi = exp(xi_R) R_wi_hat``,
+    ``H[R] = [(a M21 - b M20) / r^2, -(b M21 + a M20) / r^2, 1]`` with ``a = M10 - M01``, ``b = M00 + M11``,
+    ``r^2 = a^2 + b^2`` (``[0, 0, 1]`` for a pure yaw), zero elsewhere. A magnetically disturbed or drifting phone
+    orientation disagrees with the filter: an update whose innovation exceeds ``gate_sigmas`` standard deviations
+    of its prediction is skipped (counted as gated).
+
+    Parameters
+    ----------
+    at : (B, E) bool, the velocity updates (of :class:`LearnedVelocity`'s ``ends``) that carry a yaw update.
+    R_di : (B, E, 3, 3) the phone's orientation at those samples (any value where ``at`` is False).
+    yaw0_rad : (B,) the yaw of ``R_wi R_di^T`` at the run's first sample.
+    var_rad2 : its variance; gate_sigmas : the gate (inf: none).
+    """
+
+    def __init__(self, at: np.ndarray, R_di: np.ndarray, yaw0_rad: np.ndarray, var_rad2: float, gate_sigmas: float) -> None:
+        self.at = np.asarray(at, dtype=bool)
+        self.R_di = np.asarray(R_di, dtype=float)
+        self.yaw0_rad = np.asarray(yaw0_rad, dtype=float)
+        if self.at.ndim != 2 or self.R_di.shape != self.at.shape + (3, 3) or self.yaw0_rad.shape != self.at.shape[:1]:
+            raise ValueError(f"at must be (B, E), R_di (B, E, 3, 3) and yaw0_rad (B,), not {self.at.shape}, {self.R_di.shape}, {self.yaw0_rad.shape}")
+        self.var_rad2, self.gate_sigmas = float(var_rad2), float(gate_sigmas)
+        self.any_at = self.at.any(axis=0)  # (E,)
+
+    def predict(self, R_wi: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At velocity update ``e``: ``h`` (B,), the wrapped innovation ``y - h`` (B,) and ``H[R]`` (B, 3)."""
+        M = R_wi @ self.R_di[:, e].mT
+        a = M[:, 1, 0] - M[:, 0, 1]
+        b = M[:, 0, 0] + M[:, 1, 1]
+        r2 = a * a + b * b
+        H = np.stack([(a * M[:, 2, 1] - b * M[:, 2, 0]) / r2, -(b * M[:, 2, 1] + a * M[:, 2, 0]) / r2, np.ones_like(a)], axis=-1)
+        h = np.arctan2(a, b)
+        return h, wrap_angle(self.yaw0_rad - h), H
+
+    def gain(self, P_rows_R: np.ndarray, H: np.ndarray, innovation: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scalar update at velocity update ``e`` from ``P[:, :, R]`` (B, 18, 3): the gain ``K`` (B, 18), ``S``
+        (B,), the recordings that take it (B,) bool (``at``, finite, inside the gate; K is zero elsewhere) and the
+        gated ones (B,) bool."""
+        PH = (P_rows_R @ H[:, :, None])[:, :, 0]  # (B, 18) = P H^T
+        S = np.einsum("bi,bi->b", PH[:, E.R], H) + self.var_rad2
+        ok = self.at[:, e] & np.isfinite(innovation) & np.isfinite(S) & (S > 0)
+        with np.errstate(invalid="ignore"):
+            inside = innovation * innovation <= self.gate_sigmas**2 * S
+        take = ok & inside
+        return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), S, take, ok & ~inside
+
+
+def device_yaw(q_device_wxyz: np.ndarray | None, ends: np.ndarray, R_wi0: np.ndarray, cfg, n_e: int | None = None):
+    """The :class:`DeviceYaw` rows of one recording whose run starts at its sample 0: the phone's orientation at the
+    velocity updates ``ends`` (every ``cfg.yaw_aid_every``-th of them), the yaw between the run's initial
+    orientation ``R_wi0`` and the phone's at sample 0; ``(at (E,), R_di (E, 3, 3), yaw0)``, all off without a
+    phone orientation. ``n_e``: the index of the first of ``ends`` among all of the run's updates (a piece)."""
+    from pdr_core.lie import quat_to_rot
+
+    E_ = len(ends)
+    if q_device_wxyz is None or not np.isfinite(cfg.yaw_aid_std_deg):
+        return np.zeros(E_, dtype=bool), np.broadcast_to(np.eye(3), (E_, 3, 3)), 0.0
+    k = (0 if n_e is None else n_e) + np.arange(E_)
+    at = (k + 1) % cfg.yaw_aid_every == 0
+    R_di = quat_to_rot(np.asarray(q_device_wxyz, dtype=float)[np.asarray(ends, dtype=np.int64)])
+    return at, R_di, float(yaw_of_rotation(R_wi0 @ quat_to_rot(np.asarray(q_device_wxyz[0], dtype=float)[None])[0].T))
+
+
 class LearnedVelocity:
     """The learned velocity measurement (interface of :class:`pdr_core.measurements.MeasurementModel`).
 
@@ -253,8 +333,9 @@ class LearnedVelocity:
 
     dim = MEAS_DIM
 
-    def __init__(self, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray) -> None:
+    def __init__(self, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray, yaw: DeviceYaw | None = None) -> None:
         self.ends = np.asarray(ends, dtype=np.int64)
+        self.yaw = yaw
         self.y_l = np.asarray(y_l, dtype=float)
         self.R_il = np.asarray(R_il, dtype=float)
         E_ = len(self.ends)
@@ -262,6 +343,8 @@ class LearnedVelocity:
             raise ValueError(f"y_l must be (B, E={E_}, 3) and R_il (B, E, 3, 3), not {self.y_l.shape} and {self.R_il.shape}")
         if E_ and (np.any(np.diff(self.ends) <= 0) or self.ends[0] < 1):
             raise ValueError("ends must be strictly increasing sample indices >= 1")
+        if yaw is not None and yaw.at.shape != self.y_l.shape[:2]:
+            raise ValueError(f"the yaw aiding must have one row per recording and update, (B, E) = {self.y_l.shape[:2]}, not {yaw.at.shape}")
         self._epoch = {int(n): e for e, n in enumerate(self.ends)}
 
     def init_memory(self, state0: State, t0_s: np.ndarray) -> int:
@@ -282,6 +365,27 @@ class LearnedVelocity:
 
     def remember(self, state: State, memory: int, t_s: np.ndarray) -> int:
         return memory + 1
+
+    def extra_update(self, state: State, P: np.ndarray, memory: int) -> tuple[State, np.ndarray, np.ndarray]:
+        """After the velocity update of the step after ``memory``: the yaw aiding's update where it has one
+        (:class:`DeviceYaw`; Joseph form); returns the state, P and the gated recordings (B,)."""
+        from pdr_core.iekf import update
+
+        B = state.p_w.shape[0]
+        e = self._epoch.get(memory + 1)
+        if self.yaw is None or e is None or not self.yaw.any_at[e]:
+            return state, P, np.zeros(B, dtype=bool)
+        h, innovation, H_R = self.yaw.predict(state.R_wi, e)
+        _, _, take, gated = self.yaw.gain(P[:, :, E.R], H_R, innovation, e)
+        if not np.any(take):
+            return state, P, gated
+        H = np.zeros((B, 1, STATE_DIM))
+        H[:, 0, E.R] = H_R
+        new, P_new, _ = update(state, P, (h + innovation)[:, None], h[:, None], H, np.full((B, 1), self.yaw.var_rad2))
+        if np.all(take):
+            return new, P_new, gated
+        state = State(*(np.where(take.reshape((B,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(new, state)))
+        return state, np.where(take[:, None, None], P_new, P), gated
 
 
 def velocity_noise(var_l: np.ndarray, z_up: np.ndarray, n0_up_m2_s2: float) -> np.ndarray:
