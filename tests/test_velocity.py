@@ -297,7 +297,7 @@ def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):
 
 def test_shipped_velocity_model_tracks_the_demo_walk():
     """The shipped default model on the bundled real walk (one of its training recordings): it loads as a velocity
-    model and tracks far better than standing still (measured: ATE 0.52 m against 2.84 m)."""
+    model and tracks far better than standing still (measured: ATE 0.79 m against 2.84 m)."""
     from pathlib import Path
 
     from pdr_core.adapter import load_adapter
