@@ -10,6 +10,10 @@ For each recording with a reference (filter in ``mode_defaults("velocity")``, re
   horizontal speed to the reference's while moving.
 A speed ratio well below 1 with a small angle says the network under-reads the speed; a good network with a
 large yaw error says the heading (the gyro bias about the vertical, which nothing here observes) is what fails.
+
+``--oracle-speed`` adds, per recording, the filter's ATE, velocity RMSE and |distance error| as run and with the
+network's velocities scaled by the recording's true ratio of mean reference speed to mean predicted speed (while
+moving; an oracle, not a method): what a right speed alone would give.
 """
 
 from __future__ import annotations
@@ -71,11 +75,35 @@ def filter_figures(seq, res) -> tuple[float, float, float]:
     return rms(_wrap(yaw)), rms(tilt), ratio
 
 
+def oracle_speed_figures(adapter, seq, cfg, res) -> tuple[float, ...]:
+    """ATE, velocity RMSE, |distance error| as run (``res``) and with the network's speed scaled to the truth."""
+    ends, y, _, R_il = adapter.velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, seq.acc_m_s2 - seq.acc_lin_m_s2, cfg, rate_hz=seq.rate_hz)
+    v, okv = velocity_w(seq.gt, seq.t_s[ends])
+    speed = np.linalg.norm(np.nan_to_num(v[:, :2]), axis=1)
+    m = okv & (speed > MOVING_M_S)
+    scale = speed[m].mean() / max(np.linalg.norm(y[m, :2], axis=1).mean(), 1e-9) if np.any(m) else 1.0
+
+    class Scaled:  # the adapter with its velocities scaled
+        def __getattr__(self, k):
+            return getattr(adapter, k)
+
+        def velocity_measurements(self, *a, **kw):
+            e, yy, nz, R = adapter.velocity_measurements(*a, **kw)
+            yy = yy.copy()
+            yy[:, :2] *= scale
+            return e, yy, nz, R
+
+    [r2] = run_sequences([seq], Scaled(), cfg)
+    fig = lambda r: (r.metrics["ate"], r.metrics["vel_rmse"], abs(r.metrics["dist_err"]))  # noqa: E731
+    return fig(res) + fig(r2) + (scale,)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model", type=Path)
     ap.add_argument("seqs", type=Path)
     ap.add_argument("--pattern", default="*")
+    ap.add_argument("--oracle-speed", action="store_true", help="also run the filter with the network's speed scaled to the truth")
     a = ap.parse_args()
     adapter = load_adapter(a.model)
     cfg = mode_defaults("velocity")
@@ -91,6 +119,16 @@ def main() -> None:
         print(f"| {s.name} | " + " | ".join(f"{x:.2f}" if i in (0, 1, 3, 6) else f"{x:.0f}" for i, x in enumerate(row)) + " |")
     m = np.nanmean(np.array(rows), axis=0)
     print(f"| mean ({len(rows)}) | " + " | ".join(f"{x:.2f}" if i in (0, 1, 3, 6) else f"{x:.0f}" for i, x in enumerate(m)) + " |")
+    if a.oracle_speed:
+        print("\n| recording | ATE (m) | vel RMSE (m/s) | abs dist err | speed x | ATE, oracle speed | vel RMSE, oracle | abs dist err, oracle |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        orows = []
+        for s, r in zip(seqs, results):
+            o = oracle_speed_figures(adapter, s, cfg, r)
+            orows.append(o)
+            print(f"| {s.name} | {o[0]:.2f} | {o[1]:.2f} | {o[2]:.2f} | {o[6]:.2f} | {o[3]:.2f} | {o[4]:.2f} | {o[5]:.2f} |")
+        o = np.mean(np.array(orows), axis=0)
+        print(f"| mean ({len(orows)}) | {o[0]:.2f} | {o[1]:.2f} | {o[2]:.2f} | {o[6]:.2f} | {o[3]:.2f} | {o[4]:.2f} | {o[5]:.2f} |")
 
 
 if __name__ == "__main__":
