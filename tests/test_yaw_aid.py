@@ -55,16 +55,20 @@ def _with_yaw(model: LearnedVelocity, s0, every: int, std_deg: float, gate: floa
     return LearnedVelocity(model.ends, model.y_l, model.R_il, DeviceYaw(at, R_di, yaw0, np.radians(std_deg) ** 2, gate))
 
 
+def _three_walks(cfg, seed: int, **yaw):
+    """Three simulated walks in ``cfg``'s acceleration mode, random velocity measurements, and the yaw aiding."""
+    gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], cfg.acc_mode)
+    acc_raw = acc if cfg.acc_mode == "raw" else walks(["hand", "pocket", "swinging"], "raw")[1]
+    B, N = gyro.shape[:2]
+    base, noise_e = _velocity_inputs(gyro, acc_raw, B, seed)
+    nd = dense_noise(N, base.ends, noise_e, cfg.N0)
+    return gyro, acc, t, s0, nd, np.broadcast_to(cfg.P0, (B, 18, 18)).copy(), base, _with_yaw(base, s0, **yaw)
+
+
 @pytest.mark.parametrize("mode", ["linear", "raw"])
 def test_fast_loop_matches_reference(mode):
     cfg = FilterConfig(acc_mode=mode)
-    gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], mode)
-    _, acc_raw, _, _ = walks(["hand", "pocket", "swinging"], "raw")
-    B, N = gyro.shape[:2]
-    base, noise_e = _velocity_inputs(gyro, acc_raw, B, 1)
-    model = _with_yaw(base, s0, every=3, std_deg=5.0, gate=3.0, jump_rad=1.0)
-    nd = dense_noise(N, model.ends, noise_e, cfg.N0)
-    P0 = np.broadcast_to(cfg.P0, (B, 18, 18)).copy()
+    gyro, acc, t, s0, nd, P0, base, model = _three_walks(cfg, 1, every=3, std_deg=5.0, gate=3.0, jump_rad=1.0)
     fast, h_fast = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
     ref, h_ref = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, False)
     assert_same(fast, ref)
@@ -82,12 +86,7 @@ def test_block_propagation_equals_step_by_step(monkeypatch):
     from pdr_core import fastfilter
 
     cfg = mode_defaults("velocity")
-    gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], "raw")
-    B, N = gyro.shape[:2]
-    base, noise_e = _velocity_inputs(gyro, acc, B, 2)
-    model = _with_yaw(base, s0, every=2, std_deg=3.0, gate=3.0, jump_rad=0.8)
-    nd = dense_noise(N, model.ends, noise_e, cfg.N0)
-    P0 = np.broadcast_to(cfg.P0, (B, 18, 18)).copy()
+    gyro, acc, t, s0, nd, P0, _, model = _three_walks(cfg, 2, every=2, std_deg=3.0, gate=3.0, jump_rad=0.8)
     out_block, h_block = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
     monkeypatch.setattr(fastfilter, "_BLOCK_MAX_B", 0)
     out_step, h_step = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
