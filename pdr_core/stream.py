@@ -247,7 +247,8 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     run starts with, taken out of the network's windows (as :func:`pdr_core.run.run_batch`). ``yaw_in``: the
     piece's phone orientation (L, 4), the phone's orientation and the filter's at the run's first sample, for the
     yaw aiding (``cfg.yaw_aid_std_deg``; the rows of :func:`pdr_core.velocity.device_yaw`, as the batch run)."""
-    from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw
+    from pdr_core.lie import quat_to_rot
+    from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, yaw_of_rotation
 
     L = len(ctx_seq) - k
     # the run's rows only: context rows before the run's first sample are not part of its windows
@@ -268,7 +269,7 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
         have = q_piece is not None and q0 is not None
         # the update's number among the run's (every update_every samples from update_every on)
         at, R_di, _ = device_yaw(q_piece if have else None, ends_run - r0, np.eye(3), cfg, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0)
-        yaw0 = device_yaw(q0[None], np.zeros(1, dtype=np.int64), R_wi0, cfg)[2] if have else 0.0
+        yaw0 = float(yaw_of_rotation(R_wi0 @ quat_to_rot(np.asarray(q0, dtype=float)[None])[0].T)) if have else 0.0
         yaw = DeviceYaw(at[None], R_di[None], np.array([yaw0]), np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas)
     return LearnedVelocity(ends_run, y[None], R_il[None], yaw), noise
 
