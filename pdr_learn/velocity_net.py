@@ -9,7 +9,9 @@ Layers: four strided 1-D convolutions (6 -> 32 -> 64 -> 64 -> 64, ReLU), average
 head. The head starts at zero for ``z_up`` (the paper's constant) and small for the rest. The velocity comes from
 the head either as its two Cartesian components (``head = "cartesian"``) or as a speed times a unit direction
 (``head = "polar"``: a softplus speed and a 2-vector normalised to length one, so that an uncertain direction
-cannot shrink the speed the way averaging vectors does).
+cannot shrink the speed the way averaging vectors does). With ``acc_channels = "shape"`` the convolutions see the
+acceleration divided by its window RMS and that RMS's log as a channel of its own (how hard the phone is shaken
+apart from the waveform).
 """
 
 from __future__ import annotations
@@ -25,20 +27,25 @@ from pdr_learn.net import NormalisedInput
 N_IN = 6
 N_OUT = 5
 HEADS = ("cartesian", "polar")
+ACC_CHANNELS = ("absolute", "shape")
 
 
 class VelocityNet(NormalisedInput, nn.Module):
     """Window of local-frame IMU -> [v_x, v_y, var_x, var_y, z_up]."""
 
-    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None, head: str = "cartesian") -> None:
+    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None, head: str = "cartesian", acc_channels: str = "absolute") -> None:
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}, not {head!r}")
+        if acc_channels not in ACC_CHANNELS:
+            raise ValueError(f"acc_channels must be one of {', '.join(ACC_CHANNELS)}, not {acc_channels!r}")
+        # "shape": the acceleration divided by its window RMS, and the log of that RMS as a channel of its own
+        self.shape = acc_channels == "shape"
         self.window = int(window)
         self.polar = head == "polar"
         w1 = width // 2
         self.features = nn.Sequential(
-            nn.Conv1d(N_IN, w1, kernel_size=8, stride=4), nn.ReLU(),
+            nn.Conv1d(N_IN + int(self.shape), w1, kernel_size=8, stride=4), nn.ReLU(),
             nn.Conv1d(w1, width, kernel_size=5, stride=2), nn.ReLU(),
             nn.Conv1d(width, width, kernel_size=5, stride=2), nn.ReLU(),
             nn.Conv1d(width, width, kernel_size=3, stride=1), nn.ReLU(),
@@ -52,9 +59,20 @@ class VelocityNet(NormalisedInput, nn.Module):
             self.head.weight[4].zero_()
         self._register_normalisation(N_IN, mean, std)
 
+    def inputs(self, imu_local: torch.Tensor) -> torch.Tensor:
+        """What the convolutions see: the normalised window (B, 6, W); with ``acc_channels = "shape"`` the gyro
+        normalised, the acceleration over its window RMS (m/s^2, over the three axes and the window) and log RMS
+        (B, 7, W)."""
+        x = self.normalise(imu_local)
+        if not self.shape:
+            return x
+        a = imu_local[:, 3:6]
+        rms = torch.sqrt((a * a).mean(dim=(1, 2), keepdim=True) + 1e-4)
+        return torch.cat([x[:, :3], a / rms, torch.log(rms).expand(-1, 1, a.shape[-1])], dim=1)
+
     def forward(self, imu_local: torch.Tensor) -> torch.Tensor:
         """(B, 6, W) -> (B, 5): v_x, v_y (m/s), var_x, var_y ((m/s)^2), z_up."""
-        f = self.features(self.normalise(imu_local))
+        f = self.features(self.inputs(imu_local))
         f = torch.cat([f.mean(dim=-1), f[:, :, -1]], dim=-1)  # the whole window, and its end
         o = self.head(self.drop(f))
         lo, hi = math.log(VAR_MIN_M2_S2), math.log(VAR_MAX_M2_S2)

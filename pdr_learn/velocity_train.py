@@ -31,7 +31,7 @@ from pdr_core.lie import quat_to_rot, so3_exp
 from pdr_core.reference import gt_on_clock, velocity_w
 from pdr_core.sequence import REPAIR_MAX_S, Sequence, read_sequence
 from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
-from pdr_learn.velocity_net import HEADS, VelocityNet
+from pdr_learn.velocity_net import ACC_CHANNELS, HEADS, VelocityNet
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,8 @@ class VelocityTrainConfig:
     width: int = 64
     # how the network gives the velocity: "cartesian" (two components) or "polar" (speed times unit direction)
     head: str = "cartesian"
+    # the acceleration channels: "absolute" (as measured) or "shape" (divided by the window's RMS, log RMS apart)
+    acc_channels: str = "absolute"
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
     # the window's acceleration scaled by a random factor, log-uniform in this range, the target kept (people and
@@ -89,6 +91,8 @@ class VelocityTrainConfig:
             raise ValueError("tempos must be positive factors")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}")
+        if self.acc_channels not in ACC_CHANNELS:
+            raise ValueError(f"acc_channels must be one of {', '.join(ACC_CHANNELS)}")
         if not (0 <= self.dropout < 1):
             raise ValueError("dropout must be in [0, 1)")
         if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0 or self.ft_lr <= 0:
@@ -389,7 +393,7 @@ def train_velocity(
     tr = build_examples(train_seqs, vcfg, vcfg.tempos)
     va = build_examples(val_seqs, vcfg, (1.0,)) if val_seqs else None
     mean, std = normalisation(tr.imu[:: max(1, len(tr) // 5000)])
-    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head)
+    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head, acc_channels=vcfg.acc_channels)
     opt = torch.optim.AdamW(net.parameters(), lr=vcfg.lr, weight_decay=vcfg.weight_decay)
     steps_per_epoch = max(1, len(tr) // vcfg.batch_size)
     total = steps_per_epoch * vcfg.epochs

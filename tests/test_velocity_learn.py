@@ -191,3 +191,38 @@ def test_polar_head_gives_speed_times_unit_direction(tmp_path):
     np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
     with pytest.raises(ValueError, match="head"):
         VelocityNet(head="spherical")
+
+
+def test_shape_channels_separate_the_amplitude(tmp_path):
+    """acc_channels = "shape": the acceleration channels do not change when the acceleration is scaled (only the
+    log-RMS channel does, by the log of the factor), they turn with a yaw of the window, and onnxruntime gives the
+    numbers of torch."""
+    from pdr_core.adapter import load_adapter
+    from pdr_learn.export import export_velocity_onnx
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(2)
+    net = VelocityNet(acc_channels="shape", mean=np.zeros(6), std=np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])).eval()
+    x = torch.randn(8, 6, 400, dtype=torch.float64)
+    x2 = x.clone()
+    x2[:, 3:] *= 2.5
+    a, b = net.inputs(x), net.inputs(x2)
+    assert a.shape == (8, 7, 400)
+    torch.testing.assert_close(a[:, :6], b[:, :6], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(b[:, 6] - a[:, 6], torch.full_like(a[:, 6], np.log(2.5)), rtol=0, atol=1e-4)
+    c, s = np.cos(0.7), np.sin(0.7)
+    xr = x.clone()
+    for i, j in ((0, 1), (3, 4)):
+        xr[:, i], xr[:, j] = c * x[:, i] - s * x[:, j], s * x[:, i] + c * x[:, j]
+    r = net.inputs(xr)
+    torch.testing.assert_close(r[:, 3], c * a[:, 3] - s * a[:, 4])
+    torch.testing.assert_close(r[:, 6], a[:, 6])
+    with torch.no_grad():
+        net.head.weight.normal_(std=0.3)
+        out = net(x.float())
+    path = export_velocity_onnx(net, tmp_path / "shape.onnx", rate_hz=200.0, update_every=20)
+    ad = load_adapter(path)
+    got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.float().numpy()})[0]
+    np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="acc_channels"):
+        VelocityNet(acc_channels="relative")
