@@ -52,8 +52,10 @@ class VelocityTrainConfig:
     width: int = 64
     # how the network gives the velocity: "cartesian" (two components) or "polar" (speed times unit direction)
     head: str = "cartesian"
-    # the acceleration channels: "absolute" (as measured) or "shape" (divided by the window's RMS, log RMS apart)
-    acc_channels: str = "absolute"
+    # the acceleration channels: "absolute" (as measured) or "shape" (divided by the window's RMS, log RMS apart;
+    # the default since 2026-12-12: leave-one-person-out mean ATE 2.22 / 2.33 m on Inria / OxIOD against 2.41 / 2.37,
+    # docs/velocity.md)
+    acc_channels: str = "shape"
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
     # the window's acceleration scaled by a random factor, log-uniform in this range, the target kept (people and
