@@ -160,6 +160,8 @@ def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper"):
         cfg = FilterConfig.from_dict(base)
     if acc_mode is not None:
         cfg = cfg.replace(acc_mode=acc_mode)
+    if mode != "velocity" and np.isfinite(cfg.yaw_aid_std_deg):
+        click.echo(f"notice: {config}: yaw_aid_std_deg applies to the velocity mode only; the {mode} mode runs without yaw aiding", err=True)
     return cfg
 
 

@@ -146,3 +146,17 @@ def test_eval_tables(walks, tmp_path):
     assert ndi["ate"] > 0 and np.isfinite(ndi["ate"])
     csv = run_cli("pdr-eval", walks, "--no-model", "--format", "csv")
     assert csv.stdout.splitlines()[0].startswith("recording,dataset,placement,method,ate,rte")
+
+
+def test_yaw_aiding_keys_in_the_paper_mode_give_a_notice(walks, tmp_path):
+    """The yaw aiding is the velocity mode's: asked for with the paper mode, the run says it runs without it and
+    its result equals the run without the keys."""
+    cfg = tmp_path / "yaw.toml"
+    cfg.write_text("yaw_aid_std_deg = 10.0\n")
+    res = run_cli("pdr-run", walks / "walk1.h5", "--no-model", "--config", cfg, "--out-dir", tmp_path / "a")
+    assert res.returncode == 0, res.stderr
+    assert "yaw_aid_std_deg applies to the velocity mode only" in res.stderr
+    plain = run_cli("pdr-run", walks / "walk1.h5", "--no-model", "--out-dir", tmp_path / "b")
+    assert plain.returncode == 0 and "yaw_aid" not in plain.stderr
+    with h5py.File(tmp_path / "a" / "walk1.h5") as fa, h5py.File(tmp_path / "b" / "walk1.h5") as fb:
+        assert np.array_equal(fa["est/p_w"][()], fb["est/p_w"][()])
