@@ -80,13 +80,13 @@ def device_gyro_bias(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, t_s: np.
     return GyroBiasEstimate(b, np.abs(b) / np.maximum(se, 1e-12), len(blocks))
 
 
-def significant_device_gyro_bias(seq: Sequence, min_z: float, start: int = 0) -> np.ndarray | None:
-    """The gyro bias of :func:`device_gyro_bias` on ``seq`` from sample ``start`` (rad/s, IMU frame) where it is
-    significant (z >= ``min_z`` on some axis), else None (also with no phone orientation, ``min_z`` inf, or a
-    recording too short). What the velocity mode's training takes out of its windows, as the runtime does."""
+def significant_device_gyro_bias(seq: Sequence, min_z: float) -> np.ndarray | None:
+    """The gyro bias of :func:`device_gyro_bias` on the whole of ``seq`` (rad/s, IMU frame) where it is significant
+    (z >= ``min_z`` on some axis), else None (also with no phone orientation, ``min_z`` inf, or a recording too
+    short). What the velocity mode's training takes out of its windows, as the runtime does."""
     if not np.isfinite(min_z) or seq.q_device_wxyz is None:
         return None
-    est = device_gyro_bias(seq.gyro_rad_s[start:], seq.q_device_wxyz[start:], seq.t_s[start:], seq.rate_hz)
+    est = device_gyro_bias(seq.gyro_rad_s, seq.q_device_wxyz, seq.t_s, seq.rate_hz)
     return None if est is None or est.z.max() < min_z else np.array(est.bg_rad_s)
 
 

@@ -22,7 +22,7 @@ from pdr_core.iekf import make_state
 from pdr_core.init import InitialState, initial_state, with_device_gyro_bias
 from pdr_core.measurements import BodyVelocityPseudo
 from pdr_core.sequence import Sequence
-from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw
+from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset
 
 DEFAULT_BATCH = 64
 
@@ -150,13 +150,13 @@ def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, ad
         rots.append(R_il)
         if np.isfinite(cfg.yaw_aid_std_deg):  # the yaw aiding's rows (none past the recording's end, in the padding)
             q = None if s.q_device_wxyz is None else s.q_device_wxyz[i.index :]
-            at, R_di, yaw0 = device_yaw(None if q is None else _pad(q, n, q[-1]), ends, i.R_wi, cfg)
-            yaws.append((at & (ends < len(s) - i.index), R_di, yaw0))
+            at, R_di = device_yaw(None if q is None else _pad(q, n, q[-1]), ends, cfg)
+            yaws.append((at & (ends < len(s) - i.index), R_di, 0.0 if q is None else device_yaw_offset(i.R_wi, q[0])))
     noise_e = np.stack(noises)
     yaw = None
     if yaws:
-        yaw = DeviceYaw(np.stack([a for a, _, _ in yaws]), np.stack([r for _, r, _ in yaws]), np.array([y0 for _, _, y0 in yaws]),
-                        np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas)
+        at, R_di, yaw0 = zip(*yaws)
+        yaw = DeviceYaw.from_config(np.stack(at), np.stack(R_di), np.array(yaw0), cfg)
     return LearnedVelocity(ends, np.stack(ys), np.stack(rots), yaw), dense_noise(n, ends, noise_e, cfg.N0)
 
 

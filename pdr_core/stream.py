@@ -152,6 +152,7 @@ def stream_run(
     from pdr_core.fastfilter import FastFilter
     from pdr_core.init import initial_state, with_device_gyro_bias
     from pdr_core.results import ResultAppender
+    from pdr_core.velocity import device_yaw_offset
     from pdr_core.run import RunResult, _check_rate, filter_acc
 
     velocity = getattr(adapter, "mode", "paper") == "velocity"
@@ -166,7 +167,8 @@ def stream_run(
             raise InputError(rd.name, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
         ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
         i0 = ini.index
-        q0 = None if head.q_device_wxyz is None else head.q_device_wxyz[i0]  # the yaw aiding's reference (velocity mode)
+        # the yaw aiding's measured value (velocity mode; None: no phone orientation)
+        yaw0 = None if head.q_device_wxyz is None else device_yaw_offset(ini.R_wi, head.q_device_wxyz[i0])
         del head  # (memory: the pieces are read on their own)
         ctx = (adapter.contract.window_samples if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
@@ -192,7 +194,7 @@ def stream_run(
                     k = len(ctx_seq) - len(cur)  # context rows in front
                     gyro, acc, t = _run_samples(cur, cfg, 0)
                     if velocity:
-                        model, noise = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (cur.q_device_wxyz, q0, ini.R_wi))
+                        model, noise = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (cur.q_device_wxyz, yaw0))
                         out = ff.advance(gyro[None], acc[None], t, noise[None], velocity=model)
                     else:
                         nz = adapter.noise_diag(ctx_seq.gyro_rad_s[None], ctx_seq.acc_lin_m_s2[None], None if ctx_seq.acc_m_s2 is None else ctx_seq.acc_m_s2[None], cfg, rate_hz=rd.rate_hz)[0]
@@ -245,10 +247,9 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     variances (L, 3). ``ctx_seq`` holds ``k`` context rows, then the piece, whose first row is sample ``r0`` of the
     run (the run starts at row ``i0`` of the file: windows never reach before it). ``bg0_rad_s``: the gyro bias the
     run starts with, taken out of the network's windows (as :func:`pdr_core.run.run_batch`). ``yaw_in``: the
-    piece's phone orientation (L, 4), the phone's orientation and the filter's at the run's first sample, for the
-    yaw aiding (``cfg.yaw_aid_std_deg``; the rows of :func:`pdr_core.velocity.device_yaw`, as the batch run)."""
-    from pdr_core.lie import quat_to_rot
-    from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, yaw_of_rotation
+    piece's phone orientation (L, 4) and the yaw aiding's measured value (``cfg.yaw_aid_std_deg``; the rows of
+    :func:`pdr_core.velocity.device_yaw`, as the batch run; either None: no aiding)."""
+    from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw
 
     L = len(ctx_seq) - k
     # the run's rows only: context rows before the run's first sample are not part of its windows
@@ -265,12 +266,11 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     noise = dense_noise(L, ends_run - r0, nz[None], cfg.N0)[0]
     yaw = None
     if np.isfinite(cfg.yaw_aid_std_deg):
-        q_piece, q0, R_wi0 = yaw_in if yaw_in is not None else (None, None, None)
-        have = q_piece is not None and q0 is not None
+        q_piece, yaw0 = yaw_in if yaw_in is not None else (None, None)
+        have = q_piece is not None and yaw0 is not None
         # the update's number among the run's (every update_every samples from update_every on)
-        at, R_di, _ = device_yaw(q_piece if have else None, ends_run - r0, np.eye(3), cfg, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0)
-        yaw0 = float(yaw_of_rotation(R_wi0 @ quat_to_rot(np.asarray(q0, dtype=float)[None])[0].T)) if have else 0.0
-        yaw = DeviceYaw(at[None], R_di[None], np.array([yaw0]), np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas)
+        at, R_di = device_yaw(q_piece if have else None, ends_run - r0, cfg, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0)
+        yaw = DeviceYaw.from_config(at[None], R_di[None], np.array([yaw0 if have else 0.0]), cfg)
     return LearnedVelocity(ends_run, y[None], R_il[None], yaw), noise
 
 

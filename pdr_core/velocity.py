@@ -279,6 +279,11 @@ class DeviceYaw:
         self.var_rad2, self.gate_sigmas = float(var_rad2), float(gate_sigmas)
         self.any_at = self.at.any(axis=0)  # (E,)
 
+    @classmethod
+    def from_config(cls, at: np.ndarray, R_di: np.ndarray, yaw0_rad: np.ndarray, cfg) -> "DeviceYaw":
+        """With the variance and gate of ``cfg`` (``yaw_aid_std_deg``, ``yaw_aid_gate_sigmas``)."""
+        return cls(at, R_di, yaw0_rad, np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas)
+
     def predict(self, R_wi: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At velocity update ``e``: ``h`` (B,), the wrapped innovation ``y - h`` (B,) and ``H[R]`` (B, 3)."""
         M = R_wi @ self.R_di[:, e].mT
@@ -302,20 +307,24 @@ class DeviceYaw:
         return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), S, take, ok & ~inside
 
 
-def device_yaw(q_device_wxyz: np.ndarray | None, ends: np.ndarray, R_wi0: np.ndarray, cfg, n_e: int | None = None):
-    """The :class:`DeviceYaw` rows of one recording whose run starts at its sample 0: the phone's orientation at the
-    velocity updates ``ends`` (every ``cfg.yaw_aid_every``-th of them), the yaw between the run's initial
-    orientation ``R_wi0`` and the phone's at sample 0; ``(at (E,), R_di (E, 3, 3), yaw0)``, all off without a
-    phone orientation. ``n_e``: the index of the first of ``ends`` among all of the run's updates (a piece)."""
+def device_yaw(q_device_wxyz: np.ndarray | None, ends: np.ndarray, cfg, n_e: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The :class:`DeviceYaw` rows of one recording: which of the velocity updates ``ends`` carry a yaw update
+    (every ``cfg.yaw_aid_every``-th of the run's; ``n_e``: the number of the first of ``ends`` among them, for a
+    piece) and the phone's orientation there; ``(at (E,), R_di (E, 3, 3))``, all off without a phone orientation."""
     from pdr_core.lie import quat_to_rot
 
     E_ = len(ends)
     if q_device_wxyz is None or not np.isfinite(cfg.yaw_aid_std_deg):
-        return np.zeros(E_, dtype=bool), np.broadcast_to(np.eye(3), (E_, 3, 3)), 0.0
-    k = (0 if n_e is None else n_e) + np.arange(E_)
-    at = (k + 1) % cfg.yaw_aid_every == 0
-    R_di = quat_to_rot(np.asarray(q_device_wxyz, dtype=float)[np.asarray(ends, dtype=np.int64)])
-    return at, R_di, float(yaw_of_rotation(R_wi0 @ quat_to_rot(np.asarray(q_device_wxyz[0], dtype=float)[None])[0].T))
+        return np.zeros(E_, dtype=bool), np.broadcast_to(np.eye(3), (E_, 3, 3))
+    at = (n_e + np.arange(E_) + 1) % cfg.yaw_aid_every == 0
+    return at, quat_to_rot(np.asarray(q_device_wxyz, dtype=float)[np.asarray(ends, dtype=np.int64)])
+
+
+def device_yaw_offset(R_wi0: np.ndarray, q0_device_wxyz: np.ndarray) -> float:
+    """The measured value of the yaw aiding: the yaw of ``R_wi R_di^T`` at the run's first sample (rad)."""
+    from pdr_core.lie import quat_to_rot
+
+    return float(yaw_of_rotation(R_wi0 @ quat_to_rot(np.asarray(q0_device_wxyz, dtype=float)[None])[0].T))
 
 
 class LearnedVelocity:

@@ -14,7 +14,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.filter_loop import run_filter, run_filter_checked
 from pdr_core.iekf import retract
 from pdr_core.lie import quat_to_rot, rot_to_quat, so3_exp
-from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, wrap_angle, yaw_of_rotation
+from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset, wrap_angle, yaw_of_rotation
 from tests.test_fastfilter import assert_same, walks
 from tests.test_velocity import _random_state, _velocity_inputs
 
@@ -165,15 +165,15 @@ def test_device_yaw_rows_and_config():
     cfg = replace(mode_defaults("velocity"), yaw_aid_std_deg=5.0, yaw_aid_every=3)
     ends = np.arange(20, 400, 20)
     q = rot_to_quat(so3_exp(np.random.default_rng(0).normal(size=(400, 3))))
-    at, R_di, yaw0 = device_yaw(q, ends, np.eye(3), cfg)
+    at, R_di = device_yaw(q, ends, cfg)
     assert np.flatnonzero(at).tolist() == [2, 5, 8, 11, 14, 17]
     np.testing.assert_allclose(R_di, quat_to_rot(q[ends]), atol=1e-15)
-    assert yaw0 == pytest.approx(float(yaw_of_rotation(quat_to_rot(q[:1])[0].T)))
+    assert device_yaw_offset(np.eye(3), q[0]) == pytest.approx(float(yaw_of_rotation(quat_to_rot(q[:1])[0].T)))
     # a piece whose first update is the run's 5th: the same updates as the whole run
-    at_piece = device_yaw(q, ends[4:], np.eye(3), cfg, n_e=4)[0]
+    at_piece = device_yaw(q, ends[4:], cfg, n_e=4)[0]
     assert np.array_equal(at_piece, at[4:])
-    assert not device_yaw(None, ends, np.eye(3), cfg)[0].any()
-    assert not device_yaw(q, ends, np.eye(3), mode_defaults("velocity"))[0].any()  # off by default
+    assert not device_yaw(None, ends, cfg)[0].any()
+    assert not device_yaw(q, ends, mode_defaults("velocity"))[0].any()  # off by default
     for bad in ({"yaw_aid_std_deg": 0.0}, {"yaw_aid_std_deg": float("nan")}, {"yaw_aid_every": 0}, {"yaw_aid_every": 1.5}, {"yaw_aid_gate_sigmas": -1.0}):
         with pytest.raises(ValueError, match="yaw_aid"):
             FilterConfig(**bad)
