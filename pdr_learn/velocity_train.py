@@ -56,6 +56,10 @@ class VelocityTrainConfig:
     # the default since 2026-12-12: leave-one-person-out mean ATE 2.22 / 2.33 m on Inria / OxIOD against 2.41 / 2.37,
     # docs/velocity.md)
     acc_channels: str = "shape"
+    # beta-NLL: each window's negative log-likelihood weighted by its predicted variance ** nll_beta (held
+    # constant in the gradient), so that windows the network calls uncertain still pull its mean; 0: the plain
+    # likelihood, 1: the mean learns as under a squared error
+    nll_beta: float = 0.0
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
     # the window's acceleration scaled by a random factor, log-uniform in this range, the target kept (people and
@@ -95,6 +99,8 @@ class VelocityTrainConfig:
             raise ValueError(f"head must be one of {', '.join(HEADS)}")
         if self.acc_channels not in ACC_CHANNELS:
             raise ValueError(f"acc_channels must be one of {', '.join(ACC_CHANNELS)}")
+        if not (0 <= self.nll_beta <= 1):
+            raise ValueError("nll_beta must be in [0, 1]")
         if not (0 <= self.dropout < 1):
             raise ValueError("dropout must be in [0, 1)")
         if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0 or self.ft_lr <= 0:
@@ -194,10 +200,14 @@ def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.ra
     return x, y
 
 
-def nll_loss(out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean Gaussian negative log-likelihood of the horizontal target under ``out`` = [v, var, z_up]."""
+def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+    """Mean Gaussian negative log-likelihood of the horizontal target under ``out`` = [v, var, z_up]; with
+    ``beta > 0`` each term is weighted by ``var ** beta`` taken as a constant (beta-NLL)."""
     var = out[:, 2:4]
-    return (0.5 * ((out[:, :2] - target) ** 2 / var + torch.log(var))).sum(-1).mean()
+    nll = 0.5 * ((out[:, :2] - target) ** 2 / var + torch.log(var))
+    if beta > 0:
+        nll = nll * var.detach() ** beta
+    return nll.sum(-1).mean()
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -414,7 +424,7 @@ def train_velocity(
             lr = vcfg.lr_min + 0.5 * (vcfg.lr - vcfg.lr_min) * (1 + math.cos(math.pi * min(step, total) / total))
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y))
+            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y), vcfg.nll_beta)
             if not torch.isfinite(loss):
                 continue
             opt.zero_grad()

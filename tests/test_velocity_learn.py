@@ -226,3 +226,25 @@ def test_shape_channels_separate_the_amplitude(tmp_path):
     np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
     with pytest.raises(ValueError, match="acc_channels"):
         VelocityNet(acc_channels="relative")
+
+
+def test_beta_nll_weights_by_the_variance_held_constant():
+    """nll_beta = 0 is the plain Gaussian likelihood; nll_beta = 1 gives the mean the gradient of a squared error
+    (half the squared difference) whatever the variance, and the variance the plain likelihood's gradient times the
+    variance; outside [0, 1] is refused."""
+    from pdr_learn.velocity_train import VelocityTrainConfig, nll_loss
+
+    rng = np.random.default_rng(0)
+    target = torch.tensor(rng.normal(size=(16, 2)))
+    mean = torch.tensor(rng.normal(size=(16, 2)), requires_grad=True)
+    var = torch.tensor(10 ** rng.uniform(-2, 0, (16, 2)), requires_grad=True)
+    out = lambda: torch.cat([mean, var, torch.zeros(16, 1, dtype=F64)], -1)  # noqa: E731
+    plain = float(0.5 * ((mean - target) ** 2 / var + torch.log(var)).sum(-1).mean())
+    assert float(nll_loss(out(), target)) == pytest.approx(plain, rel=1e-12)
+    g_mean0, g_var0 = torch.autograd.grad(nll_loss(out(), target), (mean, var))
+    g_mean1, g_var1 = torch.autograd.grad(nll_loss(out(), target, beta=1.0), (mean, var))
+    np.testing.assert_allclose(g_mean1.numpy(), ((mean - target) / 16).detach().numpy(), rtol=1e-12)
+    np.testing.assert_allclose(g_var1.numpy(), (g_var0 * var).detach().numpy(), rtol=1e-12)
+    assert not np.allclose(g_mean0.numpy(), g_mean1.numpy())
+    with pytest.raises(ValueError, match="nll_beta"):
+        VelocityTrainConfig(nll_beta=1.5)
