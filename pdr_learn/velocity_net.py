@@ -33,19 +33,29 @@ ACC_CHANNELS = ("absolute", "shape")
 class VelocityNet(NormalisedInput, nn.Module):
     """Window of local-frame IMU -> [v_x, v_y, var_x, var_y, z_up]."""
 
-    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None, head: str = "cartesian", acc_channels: str = "absolute") -> None:
+    def __init__(self, window: int = 400, width: int = 64, dropout: float = 0.2, mean=None, std=None, head: str = "cartesian", acc_channels: str = "absolute", gyro_channels: str = "absolute", lowpass_samples: int = 0) -> None:
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}, not {head!r}")
         if acc_channels not in ACC_CHANNELS:
             raise ValueError(f"acc_channels must be one of {', '.join(ACC_CHANNELS)}, not {acc_channels!r}")
+        if gyro_channels not in ACC_CHANNELS:
+            raise ValueError(f"gyro_channels must be one of {', '.join(ACC_CHANNELS)}, not {gyro_channels!r}")
+        if int(lowpass_samples) < 0:
+            raise ValueError("lowpass_samples must be 0 (off) or a positive whole number")
         # "shape": the acceleration divided by its window RMS, and the log of that RMS as a channel of its own
         self.shape = acc_channels == "shape"
+        self.gyro_shape = gyro_channels == "shape"  # the same for the gyro
+        # a Hann low-pass of this many samples over every channel before the convolutions (0: none)
+        self.lowpass = int(lowpass_samples)
+        if self.lowpass:
+            k = torch.hann_window(self.lowpass + 2, periodic=False, dtype=torch.float64)[1:-1]
+            self.register_buffer("lowpass_kernel", (k / k.sum()).expand(N_IN, 1, -1).clone())
         self.window = int(window)
         self.polar = head == "polar"
         w1 = width // 2
         self.features = nn.Sequential(
-            nn.Conv1d(N_IN + int(self.shape), w1, kernel_size=8, stride=4), nn.ReLU(),
+            nn.Conv1d(N_IN + int(self.shape) + int(self.gyro_shape), w1, kernel_size=8, stride=4), nn.ReLU(),
             nn.Conv1d(w1, width, kernel_size=5, stride=2), nn.ReLU(),
             nn.Conv1d(width, width, kernel_size=5, stride=2), nn.ReLU(),
             nn.Conv1d(width, width, kernel_size=3, stride=1), nn.ReLU(),
@@ -62,13 +72,28 @@ class VelocityNet(NormalisedInput, nn.Module):
     def inputs(self, imu_local: torch.Tensor) -> torch.Tensor:
         """What the convolutions see: the normalised window (B, 6, W); with ``acc_channels = "shape"`` the gyro
         normalised, the acceleration over its window RMS (m/s^2, over the three axes and the window) and log RMS
-        (B, 7, W)."""
+        (B, 7, W); with ``gyro_channels = "shape"`` the gyro likewise (over its RMS in rad/s, log RMS last). With
+        ``lowpass_samples`` the window is first smoothed by a Hann kernel of that length."""
+        if self.lowpass:
+            k = self.lowpass_kernel.to(imu_local.dtype)
+            imu_local = nn.functional.conv1d(imu_local, k, padding=self.lowpass // 2, groups=N_IN)[..., : imu_local.shape[-1]]
         x = self.normalise(imu_local)
-        if not self.shape:
+        if not (self.shape or self.gyro_shape):
             return x
-        a = imu_local[:, 3:6]
-        rms = torch.sqrt((a * a).mean(dim=(1, 2), keepdim=True) + 1e-4)
-        return torch.cat([x[:, :3], a / rms, torch.log(rms).expand(-1, 1, a.shape[-1])], dim=1)
+
+        def shape(a):
+            rms = torch.sqrt((a * a).mean(dim=(1, 2), keepdim=True) + 1e-4)
+            return a / rms, torch.log(rms).expand(-1, 1, a.shape[-1])
+
+        g, a = x[:, :3], x[:, 3:6]
+        extra = []
+        if self.gyro_shape:
+            g, lg = shape(imu_local[:, :3])
+            extra.append(lg)
+        if self.shape:
+            a, la = shape(imu_local[:, 3:6])
+            extra.insert(0, la)
+        return torch.cat([g, a] + extra, dim=1)
 
     def forward(self, imu_local: torch.Tensor) -> torch.Tensor:
         """(B, 6, W) -> (B, 5): v_x, v_y (m/s), var_x, var_y ((m/s)^2), z_up."""

@@ -56,6 +56,8 @@ class VelocityTrainConfig:
     # the default since 2026-12-12: leave-one-person-out mean ATE 2.22 / 2.33 m on Inria / OxIOD against 2.41 / 2.37,
     # docs/velocity.md)
     acc_channels: str = "shape"
+    gyro_channels: str = "absolute"  # the same choice for the gyro channels
+    lowpass_samples: int = 0  # a Hann low-pass of this many samples over the window inside the model (0: none)
     # beta-NLL: each window's negative log-likelihood weighted by its predicted variance ** nll_beta (held
     # constant in the gradient), so that windows the network calls uncertain still pull its mean; 0: the plain
     # likelihood, 1: the mean learns as under a squared error
@@ -97,8 +99,10 @@ class VelocityTrainConfig:
             raise ValueError("tempos must be positive factors")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}")
-        if self.acc_channels not in ACC_CHANNELS:
-            raise ValueError(f"acc_channels must be one of {', '.join(ACC_CHANNELS)}")
+        if self.acc_channels not in ACC_CHANNELS or self.gyro_channels not in ACC_CHANNELS:
+            raise ValueError(f"acc_channels and gyro_channels must be one of {', '.join(ACC_CHANNELS)}")
+        if int(self.lowpass_samples) < 0:
+            raise ValueError("lowpass_samples must be 0 (off) or a positive whole number")
         if not (0 <= self.nll_beta <= 1):
             raise ValueError("nll_beta must be in [0, 1]")
         if not (0 <= self.dropout < 1):
@@ -405,7 +409,7 @@ def train_velocity(
     tr = build_examples(train_seqs, vcfg, vcfg.tempos)
     va = build_examples(val_seqs, vcfg, (1.0,)) if val_seqs else None
     mean, std = normalisation(tr.imu[:: max(1, len(tr) // 5000)])
-    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head, acc_channels=vcfg.acc_channels)
+    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head, acc_channels=vcfg.acc_channels, gyro_channels=vcfg.gyro_channels, lowpass_samples=vcfg.lowpass_samples)
     opt = torch.optim.AdamW(net.parameters(), lr=vcfg.lr, weight_decay=vcfg.weight_decay)
     steps_per_epoch = max(1, len(tr) // vcfg.batch_size)
     total = steps_per_epoch * vcfg.epochs

@@ -248,3 +248,38 @@ def test_beta_nll_weights_by_the_variance_held_constant():
     assert not np.allclose(g_mean0.numpy(), g_mean1.numpy())
     with pytest.raises(ValueError, match="nll_beta"):
         VelocityTrainConfig(nll_beta=1.5)
+
+
+def test_gyro_shape_channels_and_lowpass(tmp_path):
+    """gyro_channels = "shape" divides the gyro by its window RMS (its log RMS a channel of its own, after the
+    acceleration's); lowpass_samples smooths every channel with a normalised Hann kernel (a constant stays, a
+    Nyquist-rate oscillation goes); onnxruntime gives the numbers of torch."""
+    from pdr_core.adapter import load_adapter
+    from pdr_learn.export import export_velocity_onnx
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(3)
+    net = VelocityNet(acc_channels="shape", gyro_channels="shape", mean=np.zeros(6), std=np.ones(6)).eval()
+    x = torch.randn(4, 6, 400, dtype=torch.float64)
+    x2 = x.clone()
+    x2[:, :3] *= 3.0
+    a, b = net.inputs(x), net.inputs(x2)
+    assert a.shape == (4, 8, 400)
+    torch.testing.assert_close(a[:, :7], b[:, :7], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(b[:, 7] - a[:, 7], torch.full_like(a[:, 7], np.log(3.0)), rtol=0, atol=1e-4)
+    smooth = VelocityNet(lowpass_samples=9, mean=np.zeros(6), std=np.ones(6)).eval()
+    n = torch.arange(400, dtype=torch.float64)
+    z = torch.stack([torch.full_like(n, 2.0), torch.cos(np.pi * n)] * 3)[None]
+    s = smooth.inputs(z)
+    torch.testing.assert_close(s[0, 0, 10:-10], torch.full_like(n[10:-10], 2.0))
+    assert s[0, 1, 10:-10].abs().max() < 1e-12 and s.shape == z.shape
+    for model in (net, smooth):
+        with torch.no_grad():
+            model.head.weight.normal_(std=0.3)
+            out = model(x.float())
+        path = export_velocity_onnx(model, tmp_path / "m.onnx", rate_hz=200.0, update_every=20)
+        ad = load_adapter(path)
+        got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.float().numpy()})[0]
+        np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="gyro_channels"):
+        VelocityNet(gyro_channels="relative")
