@@ -33,6 +33,18 @@ def _inputs(mode, n=2200, seed=0):
     return gyro, acc, t, s0, ends, y, np.stack([r[2] for r in rw]), noise_e
 
 
+def _onnx_matches_torch(net, x, path) -> None:
+    """The exported ``net`` run by onnxruntime on ``x`` (float32) gives torch's numbers (1e-5)."""
+    from pdr_core.adapter import load_adapter
+    from pdr_learn.export import export_velocity_onnx
+
+    with torch.no_grad():
+        out = net(x)
+    ad = load_adapter(export_velocity_onnx(net, path, rate_hz=200.0, update_every=20))
+    got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.numpy()})[0]
+    np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+
+
 @pytest.mark.parametrize("mode", ["linear", "raw"])
 def test_replica_matches_numpy(mode):
     cfg = FilterConfig(acc_mode=mode)
@@ -168,8 +180,6 @@ def test_acceleration_scale_augmentation():
 def test_polar_head_gives_speed_times_unit_direction(tmp_path):
     """head = "polar": |v| is the softplus of the speed logit whatever the direction logits' length, the direction
     is theirs, the variances and z_up are the Cartesian head's; onnxruntime gives the same numbers as torch."""
-    from pdr_core.adapter import load_adapter
-    from pdr_learn.export import export_velocity_onnx
     from pdr_learn.velocity_net import VelocityNet
 
     torch.manual_seed(1)
@@ -185,10 +195,7 @@ def test_polar_head_gives_speed_times_unit_direction(tmp_path):
     cos = (out[:, :2] * o[:, :2]).sum(-1) / (out[:, :2].norm(dim=-1) * o[:, :2].norm(dim=-1))
     np.testing.assert_allclose(cos.numpy(), 1.0, atol=1e-6)
     assert out.shape == (16, 5) and float(out[:, 4].abs().max()) <= 3.0
-    path = export_velocity_onnx(net, tmp_path / "polar.onnx", rate_hz=200.0, update_every=20)
-    ad = load_adapter(path)
-    got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.numpy()})[0]
-    np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+    _onnx_matches_torch(net, x, tmp_path / "polar.onnx")
     with pytest.raises(ValueError, match="head"):
         VelocityNet(head="spherical")
 
@@ -197,8 +204,6 @@ def test_shape_channels_separate_the_amplitude(tmp_path):
     """acc_channels = "shape": the acceleration channels do not change when the acceleration is scaled (only the
     log-RMS channel does, by the log of the factor), they turn with a yaw of the window, and onnxruntime gives the
     numbers of torch."""
-    from pdr_core.adapter import load_adapter
-    from pdr_learn.export import export_velocity_onnx
     from pdr_learn.velocity_net import VelocityNet
 
     torch.manual_seed(2)
@@ -219,11 +224,7 @@ def test_shape_channels_separate_the_amplitude(tmp_path):
     torch.testing.assert_close(r[:, 6], a[:, 6])
     with torch.no_grad():
         net.head.weight.normal_(std=0.3)
-        out = net(x.float())
-    path = export_velocity_onnx(net, tmp_path / "shape.onnx", rate_hz=200.0, update_every=20)
-    ad = load_adapter(path)
-    got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.float().numpy()})[0]
-    np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+    _onnx_matches_torch(net, x.float(), tmp_path / "shape.onnx")
     with pytest.raises(ValueError, match="acc_channels"):
         VelocityNet(acc_channels="relative")
 
@@ -254,8 +255,6 @@ def test_gyro_shape_channels_and_lowpass(tmp_path):
     """gyro_channels = "shape" divides the gyro by its window RMS (its log RMS a channel of its own, after the
     acceleration's); lowpass_samples smooths every channel with a normalised Hann kernel (a constant stays, a
     Nyquist-rate oscillation goes); onnxruntime gives the numbers of torch."""
-    from pdr_core.adapter import load_adapter
-    from pdr_learn.export import export_velocity_onnx
     from pdr_learn.velocity_net import VelocityNet
 
     torch.manual_seed(3)
@@ -273,13 +272,9 @@ def test_gyro_shape_channels_and_lowpass(tmp_path):
     s = smooth.inputs(z)
     torch.testing.assert_close(s[0, 0, 10:-10], torch.full_like(n[10:-10], 2.0))
     assert s[0, 1, 10:-10].abs().max() < 1e-12 and s.shape == z.shape
-    for model in (net, smooth):
+    for k, model in enumerate((net, smooth)):
         with torch.no_grad():
             model.head.weight.normal_(std=0.3)
-            out = model(x.float())
-        path = export_velocity_onnx(model, tmp_path / "m.onnx", rate_hz=200.0, update_every=20)
-        ad = load_adapter(path)
-        got = ad.session.run(None, {ad.session.get_inputs()[0].name: x.float().numpy()})[0]
-        np.testing.assert_allclose(got, out.numpy(), atol=1e-5)
+        _onnx_matches_torch(model, x.float(), tmp_path / f"m{k}.onnx")
     with pytest.raises(ValueError, match="gyro_channels"):
         VelocityNet(gyro_channels="relative")
