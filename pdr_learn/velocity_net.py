@@ -27,7 +27,7 @@ from pdr_learn.net import NormalisedInput
 N_IN = 6
 N_OUT = 5
 HEADS = ("cartesian", "polar")
-ACC_CHANNELS = ("absolute", "shape")
+CHANNEL_SCALINGS = ("absolute", "shape")  # acc_channels and gyro_channels
 
 
 class VelocityNet(NormalisedInput, nn.Module):
@@ -37,10 +37,10 @@ class VelocityNet(NormalisedInput, nn.Module):
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}, not {head!r}")
-        if acc_channels not in ACC_CHANNELS:
-            raise ValueError(f"acc_channels must be one of {', '.join(ACC_CHANNELS)}, not {acc_channels!r}")
-        if gyro_channels not in ACC_CHANNELS:
-            raise ValueError(f"gyro_channels must be one of {', '.join(ACC_CHANNELS)}, not {gyro_channels!r}")
+        if acc_channels not in CHANNEL_SCALINGS:
+            raise ValueError(f"acc_channels must be one of {', '.join(CHANNEL_SCALINGS)}, not {acc_channels!r}")
+        if gyro_channels not in CHANNEL_SCALINGS:
+            raise ValueError(f"gyro_channels must be one of {', '.join(CHANNEL_SCALINGS)}, not {gyro_channels!r}")
         if int(lowpass_samples) < 0:
             raise ValueError("lowpass_samples must be 0 (off) or a positive whole number")
         # "shape": the acceleration divided by its window RMS, and the log of that RMS as a channel of its own
@@ -85,15 +85,9 @@ class VelocityNet(NormalisedInput, nn.Module):
             rms = torch.sqrt((a * a).mean(dim=(1, 2), keepdim=True) + 1e-4)
             return a / rms, torch.log(rms).expand(-1, 1, a.shape[-1])
 
-        g, a = x[:, :3], x[:, 3:6]
-        extra = []
-        if self.gyro_shape:
-            g, lg = shape(imu_local[:, :3])
-            extra.append(lg)
-        if self.shape:
-            a, la = shape(imu_local[:, 3:6])
-            extra.insert(0, la)
-        return torch.cat([g, a] + extra, dim=1)
+        g, log_g = shape(imu_local[:, :3]) if self.gyro_shape else (x[:, :3], None)
+        a, log_a = shape(imu_local[:, 3:6]) if self.shape else (x[:, 3:6], None)
+        return torch.cat([c for c in (g, a, log_a, log_g) if c is not None], dim=1)
 
     def forward(self, imu_local: torch.Tensor) -> torch.Tensor:
         """(B, 6, W) -> (B, 5): v_x, v_y (m/s), var_x, var_y ((m/s)^2), z_up."""

@@ -31,7 +31,7 @@ from pdr_core.lie import quat_to_rot, so3_exp
 from pdr_core.reference import gt_on_clock, velocity_w
 from pdr_core.sequence import REPAIR_MAX_S, Sequence, read_sequence
 from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
-from pdr_learn.velocity_net import ACC_CHANNELS, HEADS, VelocityNet
+from pdr_learn.velocity_net import CHANNEL_SCALINGS, HEADS, VelocityNet
 
 
 @dataclass(frozen=True)
@@ -99,8 +99,8 @@ class VelocityTrainConfig:
             raise ValueError("tempos must be positive factors")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}")
-        if self.acc_channels not in ACC_CHANNELS or self.gyro_channels not in ACC_CHANNELS:
-            raise ValueError(f"acc_channels and gyro_channels must be one of {', '.join(ACC_CHANNELS)}")
+        if self.acc_channels not in CHANNEL_SCALINGS or self.gyro_channels not in CHANNEL_SCALINGS:
+            raise ValueError(f"acc_channels and gyro_channels must be one of {', '.join(CHANNEL_SCALINGS)}")
         if int(self.lowpass_samples) < 0:
             raise ValueError("lowpass_samples must be 0 (off) or a positive whole number")
         if not (0 <= self.nll_beta <= 1):

@@ -20,10 +20,7 @@ from pdr_core.lie import quat_to_rot
 from pdr_core.metrics import velocity_h
 from pdr_core.reference import gt_on_clock
 from pdr_core.sequence import read_sequence
-
-
-def wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
+from pdr_core.velocity import wrap_angle
 
 
 def diagnose(seq, run_file):
@@ -36,9 +33,9 @@ def diagnose(seq, run_file):
     v_ref, okr = velocity_h(t, np.where(ok[:, None], p_ref, 0.0))
     v_est, oke = velocity_h(t, p)
     m = ok & okr & oke & (np.linalg.norm(v_ref, axis=1) > 0.3)
-    hd = wrap(np.arctan2(v_est[:, 1], v_est[:, 0]) - np.arctan2(v_ref[:, 1], v_ref[:, 0]))
+    hd = wrap_angle(np.arctan2(v_est[:, 1], v_est[:, 0]) - np.arctan2(v_ref[:, 1], v_ref[:, 0]))
     x_b = (quat_to_rot(q_wi) @ quat_to_rot(q_bi))[:, :, 0]
-    bd = wrap(np.arctan2(x_b[:, 1], x_b[:, 0]) - np.arctan2(v_ref[:, 1], v_ref[:, 0]))
+    bd = wrap_angle(np.arctan2(x_b[:, 1], x_b[:, 0]) - np.arctan2(v_ref[:, 1], v_ref[:, 0]))
     speed_ratio = np.linalg.norm(v_est[m], axis=1).mean() / np.linalg.norm(v_ref[m], axis=1).mean()
     v0 = np.linalg.norm(v_ref[np.argmax(okr & ok)])
     return np.degrees(np.sqrt(np.mean(hd[m] ** 2))), speed_ratio, np.degrees(np.sqrt(np.mean(bd[m] ** 2))), v0

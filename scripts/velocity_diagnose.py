@@ -30,17 +30,9 @@ from pdr_core.lie import quat_to_rot
 from pdr_core.reference import gt_on_clock, velocity_w
 from pdr_core.run import run_sequences
 from pdr_core.sequence import read_sequence, sequence_files
+from pdr_core.velocity import wrap_angle, yaw_of_rotation
 
 MOVING_M_S = 0.4
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
-def _yaw(dR: np.ndarray) -> np.ndarray:
-    """Rotation angle about world z of (N, 3, 3) rotations close to a yaw."""
-    return np.arctan2(dR[:, 1, 0] - dR[:, 0, 1], dR[:, 0, 0] + dR[:, 1, 1])
 
 
 def network_figures(adapter, seq, cfg) -> tuple[float, float, float, float]:
@@ -55,7 +47,7 @@ def network_figures(adapter, seq, cfg) -> tuple[float, float, float, float]:
         return (np.nan,) * 4
     yp, vr = y[m, :2], v_l[m]
     speed = np.linalg.norm(vr, axis=1)
-    angle = np.degrees(np.abs(_wrap(np.arctan2(yp[:, 1], yp[:, 0]) - np.arctan2(vr[:, 1], vr[:, 0]))))
+    angle = np.degrees(np.abs(wrap_angle(np.arctan2(yp[:, 1], yp[:, 0]) - np.arctan2(vr[:, 1], vr[:, 0]))))
     along = np.mean(np.sum(yp * vr, axis=1) / speed) / speed.mean()
     rmse = np.sqrt(np.mean(np.sum((yp - vr) ** 2, axis=1)))
     return np.linalg.norm(yp, axis=1).mean() / speed.mean(), along, float(np.median(angle)), rmse
@@ -66,13 +58,13 @@ def filter_figures(seq, res) -> tuple[float, float, float]:
     _, q, ok = gt_on_clock(seq.gt, t)
     R_ref = quat_to_rot(np.where(ok[:, None], q, np.array([1.0, 0, 0, 0])))
     R_est = quat_to_rot(res.est["q_wi"])
-    yaw = _yaw(np.einsum("nij,nkj->nik", R_ref, R_est))[ok]
+    yaw = yaw_of_rotation(np.einsum("nij,nkj->nik", R_ref, R_est))[ok]
     tilt = np.arccos(np.clip(np.sum(R_ref[:, 2, :] * R_est[:, 2, :], axis=1), -1, 1))[ok]
     v_ref, okv = velocity_w(seq.gt, t)
     moving = ok & okv & (np.linalg.norm(np.nan_to_num(v_ref[:, :2]), axis=1) > MOVING_M_S)
     ratio = np.linalg.norm(res.est["v_w"][moving, :2], axis=1).mean() / np.linalg.norm(v_ref[moving, :2], axis=1).mean()
     rms = lambda a: float(np.degrees(np.sqrt(np.mean(a**2))))  # noqa: E731
-    return rms(_wrap(yaw)), rms(tilt), ratio
+    return rms(wrap_angle(yaw)), rms(tilt), ratio
 
 
 def oracle_speed_figures(adapter, seq, cfg, res) -> tuple[float, ...]:
