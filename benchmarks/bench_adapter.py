@@ -3,7 +3,7 @@
 Run from the repository root: ``.venv/bin/python -m benchmarks.bench_adapter [--hours H]``. Builds an
 (untrained, randomly initialised) :class:`pdr_learn.net.NoiseAdapterNet`, exports it with
 :func:`pdr_learn.export.export_onnx` into a temporary file and times
-:meth:`pdr_core.adapter.OnnxAdapter.noise_diag` on a simulated walk (median of 3).
+:meth:`pdr_core.model.adapter.OnnxAdapter.noise_diag` on a simulated walk (median of 3).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core.adapter import OnnxAdapter
+from pdr_core.model.adapter import OnnxAdapter
 from pdr_core.config import FilterConfig
 from pdr_core.sim import SimConfig, simulate_walk
 

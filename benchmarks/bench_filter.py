@@ -15,10 +15,10 @@ import numpy as np
 
 from benchmarks.yardstick import check_parity, check_parity_velocity, yardstick_filter
 from pdr_core.config import FilterConfig
-from pdr_core.fastfilter import run_filter_fast
-from pdr_core.filter_loop import run_filter
-from pdr_core.iekf import make_state
-from pdr_core.init import initial_state
+from pdr_core.filter.fast import run_filter_fast
+from pdr_core.filter.loop import run_filter
+from pdr_core.filter.iekf import make_state
+from pdr_core.pipeline.init import initial_state
 from pdr_core.sim import PLACEMENTS, SimConfig, simulate_walk
 
 
@@ -95,9 +95,9 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
     """The velocity mode (an update every 20 samples): the fast path with its block propagation, the same path step
     by step (as before the blocks), the reference loop; the unit is the velocity mode's own dense yardstick (the
     same updates, checked against the reference loop first), the paper-mode yardstick is printed beside it."""
-    from pdr_core import fastfilter
+    from pdr_core.filter import fast as fastfilter
     from pdr_core.config import mode_defaults
-    from pdr_core.velocity import LearnedVelocity, dense_noise, window_ends
+    from pdr_core.model.velocity import LearnedVelocity, dense_noise, window_ends
 
     cfg = mode_defaults("velocity")
     print("velocity mode (update every 20 samples), cost per recording-step (us), speed-up over its yardstick")

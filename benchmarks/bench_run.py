@@ -1,7 +1,7 @@
 """``pdr-run`` end to end on a one-hour 200 Hz simulated recording: wall time and peak memory.
 
 Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--stages]``.
-Writes the recording with :func:`pdr_core.sequence.write_sequence` into a temporary folder, then runs the
+Writes the recording with :func:`pdr_core.io.sequence.write_sequence` into a temporary folder, then runs the
 ``pdr-run`` console script in a subprocess with ``--no-model``, with an (untrained) paper-mode ONNX model and with
 the shipped default ``models/velocity.onnx`` (velocity mode), under
 ``/usr/bin/time -v`` when present. ``--stages`` also runs the pipeline in this process (the calls of
@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 from benchmarks._measure import console_script, run_measured
-from pdr_core.sequence import write_sequence
+from pdr_core.io.sequence import write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
 
@@ -34,11 +34,11 @@ def stage_memory(rec: Path, out: Path) -> None:
     """
     import resource
 
-    from pdr_core.adapter import ConstantAdapter
+    from pdr_core.model.adapter import ConstantAdapter
     from pdr_core.config import FilterConfig
-    from pdr_core.results import write_result
-    from pdr_core.run import run_sequences
-    from pdr_core.sequence import read_sequence
+    from pdr_core.io.sinks import write_result
+    from pdr_core.pipeline.run import run_sequences
+    from pdr_core.io.sequence import read_sequence
 
     peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # noqa: E731
     print(f"stages (peak resident memory so far): start {peak():.0f} MB")

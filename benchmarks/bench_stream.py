@@ -5,7 +5,7 @@ Run from the repository root: ``.venv/bin/python -m benchmarks.bench_stream [--h
 1. Writes a simulated 200 Hz recording of ``--hours`` to a sequence file in pieces: a ten-minute
    :func:`pdr_core.sim.simulate_walk` (phone in the hand, turns and stops) tiled end to end on one clock, appended to
    resizable datasets, so the day is never in memory. No reference: the run initialises from the device.
-2. Runs :func:`pdr_core.stream.stream_run` on it with the shipped default model in a fresh process and prints its
+2. Runs :func:`pdr_core.pipeline.stream.stream_run` on it with the shipped default model in a fresh process and prints its
    wall time, its peak resident memory (``getrusage``), the status, the safety counts and, at the last sample,
    whether the estimate is finite and the largest variance of each block of P.
 """
@@ -30,7 +30,7 @@ def write_long_recording(path: Path, hours: float, rate_hz: float = 200.0) -> in
     """A simulated recording of ``hours`` at ``rate_hz`` written to ``path`` tile by tile; returns its samples."""
     import h5py
 
-    from pdr_core.sequence import FORMAT_NAME, FORMAT_VERSION, _attr_store
+    from pdr_core.io.sequence import FORMAT_NAME, FORMAT_VERSION, _attr_store
     from pdr_core.sim import SimConfig, simulate_walk
 
     seq, _ = simulate_walk(SimConfig(duration_s=TILE_S, n_turns=10, n_stops=2, placement="hand", seed=7, rate_hz=rate_hz))
@@ -61,9 +61,9 @@ def run_only(rec: Path, out: Path, piece_s: float) -> None:
     """The streaming run (this process): prints one JSON line of figures."""
     import h5py
 
-    from pdr_core.adapter import load_adapter
+    from pdr_core.model.adapter import load_adapter
     from pdr_core.cli import default_model, load_config
-    from pdr_core.stream import stream_run
+    from pdr_core.pipeline.stream import stream_run
 
     adapter = load_adapter(default_model(None))
     cfg = load_config(None, None, adapter.mode)
@@ -88,12 +88,12 @@ def run_only(rec: Path, out: Path, piece_s: float) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=24.0)
-    ap.add_argument("--piece-s", type=float, default=None, help="piece length, s (default pdr_core.stream.DEFAULT_PIECE_S)")
+    ap.add_argument("--piece-s", type=float, default=None, help="piece length, s (default pdr_core.pipeline.stream.DEFAULT_PIECE_S)")
     ap.add_argument("--keep", type=Path, default=None, help="write the recording and the result here (default: a temporary folder)")
     ap.add_argument("--run-only", nargs=2, type=Path, default=None, help=argparse.SUPPRESS)  # the fresh process
     args = ap.parse_args()
     if args.piece_s is None:
-        from pdr_core.stream import DEFAULT_PIECE_S
+        from pdr_core.pipeline.stream import DEFAULT_PIECE_S
 
         args.piece_s = DEFAULT_PIECE_S
     if args.run_only is not None:

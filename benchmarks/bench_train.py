@@ -18,7 +18,7 @@ CHILD = r"""
 import json, resource, sys, tempfile, time
 import numpy as np, torch
 from pdr_core.config import FilterConfig
-from pdr_core.sequence import write_sequence
+from pdr_core.io.sequence import write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 from pdr_learn import data as D, train as T, filter as tf
 from pdr_learn.net import NoiseAdapterNet

@@ -4,7 +4,7 @@ This is the straightforward implementation of ``docs/method.md`` (body-velocity 
 the full F (18 x 18), G (18 x 15) and H (3 x 18) at every step, propagates ``P = F P F^T + G Q G^T dt`` with
 dense products, inverts the 3 x 3 innovation covariance with ``np.linalg.inv`` and applies the Joseph form.
 It is the baseline the benchmarks compare against; ``check_parity`` asserts that it gives the numbers of
-:func:`pdr_core.filter_loop.run_filter`, so the comparison is fair.
+:func:`pdr_core.filter.loop.run_filter`, so the comparison is fair.
 
 With ``velocity=(ends, y_l, R_il)`` it is the velocity mode's plain filter instead: the same dense propagation at
 every step, and the learned velocity measurement (``h = (R_wi R_il)^T v_w``, ``H[V] = (R_wi R_il)^T``) as a dense
@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from pdr_core.config import ErrorState, FilterConfig, ProcessNoise
-from pdr_core.lie import skew, so3_exp, so3_left_jacobian, so3_orthonormalize
-from pdr_core.measurements import speed_window_samples
+from pdr_core.filter.lie import skew, so3_exp, so3_left_jacobian, so3_orthonormalize
+from pdr_core.filter.measurements import speed_window_samples
 
 E = ErrorState
 W = ProcessNoise
@@ -146,8 +146,8 @@ def check_parity(gyro, acc, t_s, noise_diag, state0, cfg, v_fw0_m_s=None, atol=1
     gyro, acc (1, N, 3), t_s (N,), noise_diag (1, N, 3), state0 a batch-of-one State with zero biases.
     Returns the largest absolute difference over the compared outputs.
     """
-    from pdr_core.filter_loop import run_filter
-    from pdr_core.measurements import BodyVelocityPseudo
+    from pdr_core.filter.loop import run_filter
+    from pdr_core.filter.measurements import BodyVelocityPseudo
 
     v0 = None if v_fw0_m_s is None else np.atleast_1d(v_fw0_m_s)
     ref = run_filter(gyro, acc, t_s, noise_diag, state0, cfg.P0[None], cfg, model=BodyVelocityPseudo(cfg, v0), fast=False)
@@ -158,10 +158,10 @@ def check_parity(gyro, acc, t_s, noise_diag, state0, cfg, v_fw0_m_s=None, atol=1
 
 def check_parity_velocity(gyro, acc, t_s, noise_diag, state0, cfg, velocity, atol=1e-8) -> float:
     """Assert that the yardstick with ``velocity=(ends, y_l (1, E, 3), R_il (1, E, 3, 3))`` reproduces ``run_filter``
-    (reference per-step path) with :class:`pdr_core.velocity.LearnedVelocity` on recording 0; returns the largest
+    (reference per-step path) with :class:`pdr_core.model.velocity.LearnedVelocity` on recording 0; returns the largest
     relative difference."""
-    from pdr_core.filter_loop import run_filter
-    from pdr_core.velocity import LearnedVelocity
+    from pdr_core.filter.loop import run_filter
+    from pdr_core.model.velocity import LearnedVelocity
 
     ends, y_l, R_il = velocity
     ref = run_filter(gyro, acc, t_s, noise_diag, state0, cfg.P0[None], cfg, model=LearnedVelocity(ends, y_l, R_il), fast=False)
@@ -172,7 +172,7 @@ def check_parity_velocity(gyro, acc, t_s, noise_diag, state0, cfg, velocity, ato
 
 def _compare(ys: dict, ref, atol: float, with_y_meas: bool = False) -> float:
     """Largest relative difference between the yardstick's outputs and ``run_filter``'s (recording 0); asserts ``atol``."""
-    from pdr_core.lie import rot_to_quat
+    from pdr_core.filter.lie import rot_to_quat
 
     pairs = {
         "p_w": (ys["p_w"], ref.p_w[0]), "v_w": (ys["v_w"], ref.v_w[0]), "bg": (ys["bg"], ref.bg[0]),

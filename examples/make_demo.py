@@ -5,7 +5,7 @@ Deterministic (fixed seed): ``python examples/make_demo.py`` rewrites the same f
 
 from pathlib import Path
 
-from pdr_core.sequence import write_sequence
+from pdr_core.io.sequence import write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
 if __name__ == "__main__":

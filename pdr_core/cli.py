@@ -99,7 +99,7 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
     folders directly inside it). SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
     file name ending in .h5 when SRC is one recording. Existing outputs are kept unless --force.
     """
-    from pdr_core.importing import import_recordings
+    from pdr_core.io.importing import import_recordings
 
     summary = import_recordings(fmt, src, out, rate_hz=rate_hz, force=force, progress=lambda it: progress_bar(it, "importing"))
     if not quiet:
@@ -135,7 +135,7 @@ def default_model(mode: str | None = None) -> Path | None:
 
 def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
     """Files as given; folders -> the ``*.h5`` files inside, sorted. Missing paths are an InputError."""
-    from pdr_core.sequence import sequence_files
+    from pdr_core.io.sequence import sequence_files
 
     return sequence_files(inputs)
 
@@ -167,7 +167,7 @@ def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper"):
 
 def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | None = None):
     """The adapter of ``--model`` / ``--no-model`` / the shipped default, checked against ``--mode``."""
-    from pdr_core.adapter import load_adapter
+    from pdr_core.model.adapter import load_adapter
 
     if model is not None and no_model:
         raise InputError(None, "--model and --no-model exclude each other")
@@ -192,10 +192,10 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | No
 def read_inputs(files: list[Path], prog: str, quiet: bool = False) -> tuple[list, list[str]]:
     """Read sequence files; bad ones are reported and skipped.
 
-    Runs of non-finite IMU samples up to :data:`pdr_core.sequence.REPAIR_MAX_S` are interpolated, with a
+    Runs of non-finite IMU samples up to :data:`pdr_core.io.sequence.REPAIR_MAX_S` are interpolated, with a
     notice naming the file, the dataset and the samples (unless ``quiet``).
     """
-    from pdr_core.sequence import REPAIR_MAX_S, read_sequence
+    from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 
     seqs, errors = [], []
     for f in files:
@@ -226,8 +226,8 @@ def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
     """Everything ``run_sequences`` needs of one recording, checked on its own: the rate, the acceleration of
     the mode, the initial state, and the adapter on the first samples. Raises :class:`InputError`: about the
     model (its path) when the adapter refuses the recording, about the recording (no path) otherwise."""
-    from pdr_core.init import initial_state
-    from pdr_core.run import _check_rate, filter_acc, velocity_acc
+    from pdr_core.pipeline.init import initial_state
+    from pdr_core.pipeline.run import _check_rate, filter_acc, velocity_acc
 
     _check_rate(seq, cfg)
     if adapter.mode == "velocity":
@@ -293,7 +293,7 @@ def check_output_file(path: Path, force: bool) -> None:
         raise InputError(path, "is a folder; give a file name")
     if path.exists() and not force:
         raise InputError(path, "exists (use --force to overwrite)")
-    from pdr_core.sequence import check_creatable
+    from pdr_core.io.sequence import check_creatable
 
     check_creatable(path)
 
@@ -335,9 +335,9 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
     """
-    from pdr_core import stream
-    from pdr_core.results import write_plot, write_result, write_tum
-    from pdr_core.run import DEFAULT_BATCH, run_sequences
+    from pdr_core.io.sinks import feed, run_outputs
+    from pdr_core.pipeline import stream
+    from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
@@ -369,7 +369,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     todo = [f for f in todo if f not in set(long)]
     groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
     bar = progress_bar(range(len(todo) + len(long)), "tracking") if len(todo) + len(long) > 1 else None
-    for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.stream)
+    for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream)
         r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet, compress)
         failures += failed
         if r is not None:
@@ -390,12 +390,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             r.input_path = src
             stem = src.stem
             try:
-                write_result(r, out_dir / f"{stem}.h5", compress)
-                if tum:
-                    write_tum(out_dir / f"{stem}.tum", r.t_s, r.est["p_w"], r.est["q_wi"])
-                    write_tum(out_dir / f"{stem}.inter.tum", r.t_s, r.est["p_inter_w"], r.est["q_wi"])
-                if plot:
-                    write_plot(out_dir / f"{stem}.png", r, s)
+                feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, gt=s.gt, compress=compress))
             except OSError as e:
                 click.echo(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})", err=True)
                 failures += 1
@@ -421,17 +416,20 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
 
 
 def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False):
-    """``pdr-run`` on one long recording by :func:`pdr_core.stream.stream_run`: its outputs, its error and notice
-    lines as for the others. Returns the RunResult (None when it could not run) and the number of failures (0, 1)."""
-    from types import SimpleNamespace
+    """``pdr-run`` on one long recording by :func:`pdr_core.pipeline.stream.stream_run`, its pieces fed to every
+    output as they are produced; its error and notice lines as for the others. Returns the RunResult (None when
+    it could not run) and the number of failures (0, 1)."""
+    from pdr_core.io.sinks import run_outputs
+    from pdr_core.pipeline.stream import SequenceReader, stream_run
 
-    from pdr_core.results import write_plot, write_tum
-    from pdr_core.stream import SequenceReader, read_est, stream_run
-
-    out = out_dir / f"{f.stem}.h5"
     notices: list = []
     try:
-        r = stream_run(f, adapter, cfg, out, init_mode=init_mode, notices=notices, compress=compress)
+        gt, rate_hz, n = None, None, None
+        if plot:
+            with SequenceReader(f) as rd:
+                gt, rate_hz, n = rd.reference(), rd.rate_hz, rd.n
+        sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, gt=gt, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress)
+        r = stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress)
     except InputError as e:
         model = getattr(adapter, "path", None)
         if model is not None and e.path == str(model):
@@ -447,19 +445,6 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
     if not quiet:
         for rep in notices:
             click.echo(f"pdr-run: notice: {f}: {rep.describe()}", err=True)
-    try:
-        if tum or plot:
-            t, est = read_est(out)
-            if tum:
-                write_tum(out_dir / f"{f.stem}.tum", t, est["p_w"], est["q_wi"])
-                write_tum(out_dir / f"{f.stem}.inter.tum", t, est["p_inter_w"], est["q_wi"])
-            if plot:
-                with SequenceReader(f) as rd:
-                    gt = rd.reference()
-                write_plot(out_dir / f"{f.stem}.png", SimpleNamespace(t_s=t, est=est, name=r.name, metrics=r.metrics), SimpleNamespace(gt=gt))
-    except OSError as e:
-        click.echo(f"pdr-run: error: {out_dir / f.stem}.*: cannot write ({e.strerror or e})", err=True)
-        return None, 1
     if r.status != "ok":
         click.echo(f"pdr-run: error: {f}: {r.status}", err=True)
         return r, 1
@@ -480,8 +465,8 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, quiet) -> None:
     """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
     with a reference; print a table per recording and the averages per dataset."""
-    from pdr_core.evaluation import evaluate_sequences, format_report
-    from pdr_core.sequence import atomic_output
+    from pdr_core.pipeline.evaluate import evaluate_sequences, format_report
+    from pdr_core.io.sequence import atomic_output
 
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)

@@ -95,11 +95,11 @@ class FilterConfig:
     # squared (y - h)^T S^-1 (y - h) exceeds gate_chi2 is skipped (inf: no gating, the paper's filter)
     p_floor: float = 1e-12
     gate_chi2: float = float("inf")
-    # gyro bias at the start from the phone's own orientation (/imu/q_device; pdr_core.init.device_gyro_bias): used
+    # gyro bias at the start from the phone's own orientation (/imu/q_device; pdr_core.pipeline.init.device_gyro_bias): used
     # where its significance (|median| over its standard error across 10-s blocks) reaches this on some axis;
     # inf: never, the biases start at zero (the paper's filter)
     device_gyro_bias_min_z: float = float("inf")
-    # velocity mode, optional yaw aiding from the phone's own orientation (/imu/q_device; pdr_core.velocity.DeviceYaw):
+    # velocity mode, optional yaw aiding from the phone's own orientation (/imu/q_device; pdr_core.model.velocity.DeviceYaw):
     # every yaw_aid_every-th velocity update, the yaw between the filter's world frame and the phone's is measured
     # against its value at the run's first sample, with this standard deviation (deg; inf: off, the default) and
     # skipped where it disagrees by more than yaw_aid_gate_sigmas standard deviations of its innovation

@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core.lie import rot_to_quat, so3_exp, so3_log
-from pdr_core.sequence import Reference, Sequence, validate
+from pdr_core.filter.lie import rot_to_quat, so3_exp, so3_log
+from pdr_core.io.sequence import Reference, Sequence, validate
 
 PLACEMENTS = ("hand", "texting", "swinging", "pocket", "phoning")
 

@@ -103,9 +103,9 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
         paths, refused = training_files(data, cfg, "raw", Path(tmp))
         report = train_velocity(paths, out, vcfg, cfg, progress=_bar, echo=lambda m: click.echo(m, err=True))
         if report.val_names:
-            from pdr_core.adapter import load_adapter
-            from pdr_core.evaluation import evaluate_sequences
-            from pdr_core.sequence import REPAIR_MAX_S, read_sequence
+            from pdr_core.model.adapter import load_adapter
+            from pdr_core.pipeline.evaluate import evaluate_sequences
+            from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 
             seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in report.val_paths]
             rows = evaluate_sequences(seqs, load_adapter(out), cfg, methods=("iekf", "still", "pdr"))
@@ -133,7 +133,7 @@ def training_files(data, cfg, acc_input: str, tmp: Path) -> tuple[list[Path], in
     read, has no reference, or does not fit the configuration is reported and left out.
     """
     from pdr_core.cli import expand_inputs
-    from pdr_core.sequence import write_sequence
+    from pdr_core.io.sequence import write_sequence
     from pdr_learn.data import prepare
 
     files = expand_inputs(tuple(Path(d) for d in data))

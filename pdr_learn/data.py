@@ -1,6 +1,6 @@
 """Training data: recordings in the sequence format, their targets, and windows cut from them.
 
-Targets come from :mod:`pdr_core.reference`: the body-frame velocity ``[|v_h|, 0, v_z]`` of the reference
+Targets come from :mod:`pdr_core.evaluation.reference`: the body-frame velocity ``[|v_h|, 0, v_z]`` of the reference
 velocity on the IMU clock. A window starts where the reference is valid and carries the paper's initial state
 there (``reference_initial_state``), with the position re-centred at the origin (``docs/method.md``: keep p near
 the origin), plus ``context`` IMU samples before its start so the causal network has no start-up transient.
@@ -16,8 +16,8 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.reference import ReferenceInit, body_velocity_target, gt_on_clock, reference_initial_state, velocity_w
-from pdr_core.sequence import Sequence, read_sequence, sequence_files
+from pdr_core.evaluation.reference import ReferenceInit, body_velocity_target, gt_on_clock, reference_initial_state, velocity_w
+from pdr_core.io.sequence import Sequence, read_sequence, sequence_files
 
 
 @dataclass(eq=False)

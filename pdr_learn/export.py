@@ -1,4 +1,4 @@
-"""Export the adapter to ONNX with the metadata contract that :class:`pdr_core.adapter.OnnxAdapter` checks."""
+"""Export the adapter to ONNX with the metadata contract that :class:`pdr_core.model.adapter.OnnxAdapter` checks."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from typing import Any
 
 import torch
 
-from pdr_core.adapter import INPUT_NAME, OUTPUT_NAME, contract_metadata
-from pdr_core.sequence import atomic_output
+from pdr_core.model.adapter import INPUT_NAME, OUTPUT_NAME, contract_metadata
+from pdr_core.io.sequence import atomic_output
 
 
 def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_input: str, mode: str = "paper", extra: dict[str, Any] | None = None) -> Path:
@@ -40,7 +40,7 @@ def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_inpu
 def export_velocity_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, update_every: int, extra: dict[str, Any] | None = None) -> Path:
     """Write a :class:`pdr_learn.velocity_net.VelocityNet` with input ``imu_local`` (batch, 6, window) and output
     ``vel`` (batch, 5), and the velocity-mode contract metadata. Written atomically."""
-    from pdr_core import velocity as V
+    from pdr_core.model import velocity as V
 
     m = copy.deepcopy(net).float().eval()
     x = torch.zeros(2, 6, m.window, dtype=torch.float32)

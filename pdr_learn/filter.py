@@ -1,6 +1,6 @@
 """The invariant EKF of ``docs/method.md`` in torch, differentiable end to end.
 
-A replica of :mod:`pdr_core.iekf`, :mod:`pdr_core.measurements` and :mod:`pdr_core.filter_loop`,
+A replica of :mod:`pdr_core.filter.iekf`, :mod:`pdr_core.filter.measurements` and :mod:`pdr_core.filter.loop`,
 function for function with the same names, arguments and step comments, so the two can be read side by
 side; float64 results agree with the NumPy filter to rounding error (``tests/test_parity.py``). The
 configuration, the error-state layout and every constant come from :mod:`pdr_core`; NumPy matrices of the
@@ -23,8 +23,8 @@ import torch
 import torch.utils.checkpoint
 
 from pdr_core.config import MEAS_DIM, NOISE_DIM, STATE_DIM, ErrorState, FilterConfig, ProcessNoise
-from pdr_core.filter_loop import RATE_RTOL
-from pdr_core.measurements import speed_window_samples
+from pdr_core.filter.inputs import RATE_RTOL
+from pdr_core.filter.measurements import speed_window_samples
 from pdr_learn.lie import hat, rot_to_quat, so3_exp_left_jacobian, so3_exp_small, so3_orthonormalize
 
 Tensor = torch.Tensor
@@ -92,9 +92,9 @@ def _norm(d: Tensor) -> Tensor:
     return torch.where(pos, torch.sqrt(torch.where(pos, n2, torch.ones_like(n2))), torch.zeros_like(n2))
 
 
-# --- state, propagation, retraction, update (pdr_core.iekf) -----------------------------------------------------
+# --- state, propagation, retraction, update (pdr_core.filter.iekf) -----------------------------------------------------
 class State(NamedTuple):
-    """Filter state, batched over B (tensors; fields as :class:`pdr_core.iekf.State`).
+    """Filter state, batched over B (tensors; fields as :class:`pdr_core.filter.iekf.State`).
 
     R_wi (B, 3, 3) world-from-IMU; v_w, p_w (B, 3) m/s, m, world frame; bg (B, 3) rad/s and ba (B, 3) m/s^2,
     IMU frame; R_bi (B, 3, 3) body-to-IMU misalignment (world-from-body is ``R_wi @ R_bi``).
@@ -190,7 +190,7 @@ def _dt_column(dt_s: Any, like: Tensor) -> Tensor:
 def propagate(
     state: State, gyro_rad_s: Tensor, acc_m_s2: Tensor, dt_s: Tensor | float, cfg: FilterConfig, *, g_w: Tensor | None = None
 ) -> tuple[State, Tensor, Tensor]:
-    """One propagation step (method.md, "Propagation"), as :func:`pdr_core.iekf.propagate`.
+    """One propagation step (method.md, "Propagation"), as :func:`pdr_core.filter.iekf.propagate`.
 
     ``R+ = R exp((w - bg) dt)``, ``v+ = v + (R (a - ba) + g) dt``, ``p+ = p + v dt``; biases and R_bi unchanged.
 
@@ -227,7 +227,7 @@ def propagate_cov(P: Tensor, F: Tensor, G: Tensor, Q: Tensor, dt_s: Tensor | flo
 
 
 def retract(state: State, dx: Tensor) -> State:
-    """Apply an error-state correction ``dx`` (B, 18) on the manifold, as :func:`pdr_core.iekf.retract`.
+    """Apply an error-state correction ``dx`` (B, 18) on the manifold, as :func:`pdr_core.filter.iekf.retract`.
 
     ``R = exp(xi_R) R``, ``v = exp(xi_R) v + J xi_v``, ``p = exp(xi_R) p + J xi_p``; ``bg += xi_bg``,
     ``ba += xi_ba``; ``R_bi = R_bi exp(xi_c)``; both rotations then re-orthonormalised.
@@ -250,7 +250,7 @@ def retract(state: State, dx: Tensor) -> State:
 
 
 def update(state: State, P: Tensor, y: Tensor, h: Tensor, H: Tensor, N: Tensor) -> tuple[State, Tensor, UpdateInfo]:
-    """Kalman update on the manifold (method.md, "Pseudo-measurements"), as :func:`pdr_core.iekf.update`.
+    """Kalman update on the manifold (method.md, "Pseudo-measurements"), as :func:`pdr_core.filter.iekf.update`.
 
     state, P (B, 18, 18) the prior; y, h (B, m) measured and predicted values; H (B, m, 18);
     N (B, m, m) measurement covariance or (B, m) its diagonal. Returns the posterior state, the Joseph-form
@@ -270,9 +270,9 @@ def update(state: State, P: Tensor, y: Tensor, h: Tensor, H: Tensor, N: Tensor) 
     return new, P, UpdateInfo(innovation=innovation, S=S)
 
 
-# --- the body-velocity pseudo-measurement (pdr_core.measurements) -----------------------------------------------
+# --- the body-velocity pseudo-measurement (pdr_core.filter.measurements) -----------------------------------------------
 class SpeedMemory(NamedTuple):
-    """The filter's past horizontal positions, holding the samples of :class:`pdr_core.measurements.SpeedMemory`.
+    """The filter's past horizontal positions, holding the samples of :class:`pdr_core.filter.measurements.SpeedMemory`.
 
     p_h_m and t_s: tuples of the last (at most) K horizontal positions (B, 2) m and times (B,) s (float64),
     oldest first, so that ``p_h_m[0]`` is the sample K steps back once ``count >= K``; K (int) the window in
@@ -321,7 +321,7 @@ def forward_speed(memory: SpeedMemory, p_w: Tensor, t_s: Tensor, cfg: FilterConf
 class BodyVelocityPseudo:
     """Body-frame velocity pseudo-measurement ``y = [v_fw, 0, 0]``, ``h(x) = (R_wi R_bi)^T v_w``;
     ``H[V] = (R_wi R_bi)^T``, ``H[RBI] = skew(h)``, zero elsewhere. Interface of
-    :class:`pdr_core.measurements.MeasurementModel` on tensors."""
+    :class:`pdr_core.filter.measurements.MeasurementModel` on tensors."""
 
     dim = MEAS_DIM
 
@@ -358,9 +358,9 @@ class BodyVelocityPseudo:
         return push_speed_memory(memory, state.p_w, t_s)
 
 
-# --- the learned velocity measurement (pdr_core.velocity) ------------------------------------------------------
+# --- the learned velocity measurement (pdr_core.model.velocity) ------------------------------------------------------
 class LearnedVelocity:
-    """The velocity mode's measurement, as :class:`pdr_core.velocity.LearnedVelocity` on tensors:
+    """The velocity mode's measurement, as :class:`pdr_core.model.velocity.LearnedVelocity` on tensors:
     ``h = (R_wi R_il)^T v_w``, ``H[V] = (R_wi R_il)^T``, updates only at the samples ``ends``.
 
     ends : (E,) sample indices (ints).  y_l : (B, E, 3) measured values (may require grad).
@@ -392,10 +392,10 @@ class LearnedVelocity:
         return memory + 1
 
 
-# --- the loop (pdr_core.filter_loop) ----------------------------------------------------------------------------
+# --- the loop (pdr_core.filter.loop) ----------------------------------------------------------------------------
 class FilterOutput(NamedTuple):
     """Per-sample outputs of :func:`run_filter`, leading axes (B, N), fields of
-    :class:`pdr_core.filter_loop.FilterOutput`; with ``outputs="train"`` only ``t_s``, ``p_w``, ``v_w``,
+    :class:`pdr_core.filter.loop.FilterOutput`; with ``outputs="train"`` only ``t_s``, ``p_w``, ``v_w``,
     ``v_body``, ``state`` and ``P`` are filled, the others are None."""
 
     t_s: Tensor
@@ -429,7 +429,7 @@ def filter_step(
     *,
     g_w: Tensor | None = None,
 ) -> tuple[State, Tensor, Any, Tensor, UpdateInfo | None]:
-    """One step, as :func:`pdr_core.filter_loop.filter_step`: propagate with sample n-1's inputs over ``dt_s``
+    """One step, as :func:`pdr_core.filter.loop.filter_step`: propagate with sample n-1's inputs over ``dt_s``
     (B,), then update at ``t_s`` (B,) with the variances ``noise_diag`` (B, m) of sample n; Q (15, 15) tensor."""
     state, F, G = propagate(state, gyro_rad_s, acc_m_s2, dt_s, cfg, g_w=g_w)  # 1. state propagation
     P = propagate_cov(P, F, G, Q, dt_s)  # 2. covariance propagation
@@ -515,7 +515,7 @@ def run_filter(
     outputs: str = "all",
     checkpoint_steps: int | None = None,
 ) -> FilterOutput:
-    """Run the filter over whole recordings, as :func:`pdr_core.filter_loop.run_filter` (sample 0 is the initial
+    """Run the filter over whole recordings, as :func:`pdr_core.filter.loop.run_filter` (sample 0 is the initial
     state; step n propagates with the inputs of sample n-1, then updates with ``noise_diag[:, n]``).
 
     Parameters

@@ -1,17 +1,17 @@
-"""SO(3) and SE_2(3) helpers in torch, batched over leading axes: the replica of :mod:`pdr_core.lie`.
+"""SO(3) and SE_2(3) helpers in torch, batched over leading axes: the replica of :mod:`pdr_core.filter.lie`.
 
 Same conventions (rotation matrices ``R_ab`` map frame-B vectors to frame-A; quaternions Hamilton, w x y z)
 and the same formulas, so that float64 results agree with the NumPy side to rounding error. Every function
 is differentiable with finite gradients everywhere, zero angle included: small-angle coefficients switch
 to their Taylor series by ``torch.where`` below ``|phi|^2 = SMALL_ANGLE2_RAD2`` (the threshold of
-:mod:`pdr_core.lie`), and the closed forms only ever see a safe denominator.
+:mod:`pdr_core.filter.lie`), and the closed forms only ever see a safe denominator.
 """
 
 from __future__ import annotations
 
 import torch
 
-from pdr_core.lie import _SMALL_J as SMALL_ANGLE2_RAD2
+from pdr_core.filter.lie import _SMALL_J as SMALL_ANGLE2_RAD2
 
 Tensor = torch.Tensor
 

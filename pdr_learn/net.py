@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pdr_core.adapter import Z_MAX
+from pdr_core.model.adapter import Z_MAX
 from pdr_core.config import IMU_CHANNELS
 
 N_CHANNELS = len(IMU_CHANNELS)

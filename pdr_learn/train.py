@@ -21,13 +21,13 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from pdr_core.adapter import ConstantAdapter, OnnxAdapter
+from pdr_core.model.adapter import ConstantAdapter, OnnxAdapter
 from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
-from pdr_core.filter_loop import run_filter as run_filter_np
-from pdr_core.iekf import make_state as make_state_np
-from pdr_core.measurements import BodyVelocityPseudo as BodyVelocityPseudoNp
-from pdr_core.run import run_sequences
+from pdr_core.filter.loop import run_filter as run_filter_np
+from pdr_core.filter.iekf import make_state as make_state_np
+from pdr_core.filter.measurements import BodyVelocityPseudo as BodyVelocityPseudoNp
+from pdr_core.pipeline.run import run_sequences
 from pdr_learn import data as D
 from pdr_learn import filter as tf
 from pdr_learn.export import export_onnx

@@ -1,4 +1,4 @@
-"""The velocity-measurement network (velocity mode, :mod:`pdr_core.velocity`).
+"""The velocity-measurement network (velocity mode, :mod:`pdr_core.model.velocity`).
 
 Input ``imu_local`` (batch, 6, W): a window of gyro and acceleration (minus its mean) in the local frame L,
 SI units; the normalisation is part of the model. Output ``vel`` (batch, 5): the horizontal velocity in L
@@ -21,7 +21,7 @@ import math
 import torch
 from torch import nn
 
-from pdr_core.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, Z_UP_MAX
+from pdr_core.model.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, Z_UP_MAX
 from pdr_learn.net import NormalisedInput
 
 N_IN = 6

@@ -1,7 +1,7 @@
 """Training the velocity-measurement network (``pdr-train --mode velocity``).
 
 Supervised on reference velocities: for each recording with a reference, windows every ``train_every``
-samples are cut exactly as the runtime cuts them (:func:`pdr_core.velocity.recording_windows`), and the target is
+samples are cut exactly as the runtime cuts them (:func:`pdr_core.model.velocity.recording_windows`), and the target is
 the reference's horizontal velocity in the window's local frame L, ``(R_wi_ref R_il)^T v_ref``. Augmentation:
 gait tempo (the recording resampled in time by a factor s: gyro x s, gravity-free acceleration x s^2,
 velocity x s), a random yaw of each window and its target (the network must not depend on how the phone is
@@ -26,11 +26,11 @@ import torch
 
 from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
-from pdr_core.init import significant_device_gyro_bias
-from pdr_core.lie import quat_to_rot, so3_exp
-from pdr_core.reference import gt_on_clock, velocity_w
-from pdr_core.sequence import REPAIR_MAX_S, Sequence, read_sequence
-from pdr_core.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
+from pdr_core.pipeline.init import significant_device_gyro_bias
+from pdr_core.filter.lie import quat_to_rot, so3_exp
+from pdr_core.evaluation.reference import gt_on_clock, velocity_w
+from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, read_sequence
+from pdr_core.model.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
 from pdr_learn.velocity_net import CHANNEL_SCALINGS, HEADS, VelocityNet
 
 
@@ -363,7 +363,7 @@ class VelocityTrainReport:
 
 def gyro_bias_removed(seq: Sequence, cfg: FilterConfig, echo: Callable[[str], None] = print) -> Sequence:
     """``seq`` with the gyro bias from the phone's own orientation taken out where the runtime would take it
-    (``cfg.device_gyro_bias_min_z``, :func:`pdr_core.init.significant_device_gyro_bias`): the network and the
+    (``cfg.device_gyro_bias_min_z``, :func:`pdr_core.pipeline.init.significant_device_gyro_bias`): the network and the
     filter then train on the gyro they are fed at run time."""
     b = significant_device_gyro_bias(seq, cfg.device_gyro_bias_min_z)
     if b is None:

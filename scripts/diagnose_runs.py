@@ -16,11 +16,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from pdr_core.lie import quat_to_rot
-from pdr_core.metrics import velocity_h
-from pdr_core.reference import gt_on_clock
-from pdr_core.sequence import read_sequence
-from pdr_core.velocity import wrap_angle
+from pdr_core.filter.lie import quat_to_rot
+from pdr_core.evaluation.metrics import velocity_h
+from pdr_core.evaluation.reference import gt_on_clock
+from pdr_core.io.sequence import read_sequence
+from pdr_core.model.velocity import wrap_angle
 
 
 def diagnose(seq, run_file):

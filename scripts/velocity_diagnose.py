@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core.adapter import load_adapter
+from pdr_core.model.adapter import load_adapter
 from pdr_core.config import mode_defaults
-from pdr_core.lie import quat_to_rot
-from pdr_core.reference import gt_on_clock, velocity_w
-from pdr_core.run import run_sequences
-from pdr_core.sequence import read_sequence, sequence_files
-from pdr_core.velocity import wrap_angle, yaw_of_rotation
+from pdr_core.filter.lie import quat_to_rot
+from pdr_core.evaluation.reference import gt_on_clock, velocity_w
+from pdr_core.pipeline.run import run_sequences
+from pdr_core.io.sequence import read_sequence, sequence_files
+from pdr_core.model.velocity import wrap_angle, yaw_of_rotation
 
 MOVING_M_S = 0.4
 

@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core.adapter import load_adapter
+from pdr_core.model.adapter import load_adapter
 from pdr_core.config import FilterConfig, mode_defaults
-from pdr_core.evaluation import evaluate_sequences
-from pdr_core.sequence import read_sequence, sequence_files
+from pdr_core.pipeline.evaluate import evaluate_sequences
+from pdr_core.io.sequence import read_sequence, sequence_files
 from pdr_learn.velocity_train import VelocityTrainConfig, train_velocity
 
 FOLDS = {"Guillaume": "Guillaume_*", "Thibaud": "Thibaud_*", "oxiod_user1": "oxiod_handheld_*", "oxiod_user2": "oxiod_multi_users_user2_*"}

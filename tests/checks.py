@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pdr_core.lie import quat_to_rot, so3_log
+from pdr_core.filter.lie import quat_to_rot, so3_log
 
 
 def gyro_vs_reference(seq, max_lag_s: float = 0.5, step_s: float = 0.01, smooth_s: float = 0.03) -> tuple[float, float]:

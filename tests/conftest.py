@@ -32,7 +32,8 @@ def _importer_fingerprint() -> str:
     import hashlib
 
     h = hashlib.sha1()
-    for p in sorted((REPO / "pdr_core").glob("importers/*.py")) + [REPO / "pdr_core" / "sequence.py", REPO / "pdr_core" / "importing.py"]:
+    io = REPO / "pdr_core" / "io"
+    for p in sorted(io.glob("importers/*.py")) + [io / "sequence.py", io / "importing.py"]:
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
 

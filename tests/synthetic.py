@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.io
 
-from pdr_core.importers._sync import GRAVITY_M_S2 as GRAVITY
+from pdr_core.io.importers._sync import GRAVITY_M_S2 as GRAVITY
 
 
 def write_rows(path, rows):

@@ -9,7 +9,7 @@ pytest.importorskip("onnx")
 
 from onnx_models import causal_conv_model, reference_z  # noqa: E402
 
-from pdr_core.adapter import ConstantAdapter, OnnxAdapter, contract_metadata  # noqa: E402
+from pdr_core.model.adapter import ConstantAdapter, OnnxAdapter, contract_metadata  # noqa: E402
 from pdr_core.config import FilterConfig  # noqa: E402
 from pdr_core.errors import InputError  # noqa: E402
 

@@ -7,11 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from pdr_core import baselines as B
-from pdr_core.heading import phone_yaw, walking_direction
-from pdr_core.lie import rot_to_quat, so3_exp
-from pdr_core.reference import ReferenceInit, rot_z
-from pdr_core.sequence import Sequence
+from pdr_core.evaluation import baselines as B
+from pdr_core.evaluation.heading import phone_yaw, walking_direction
+from pdr_core.filter.lie import rot_to_quat, so3_exp
+from pdr_core.evaluation.reference import ReferenceInit, rot_z
+from pdr_core.io.sequence import Sequence
 
 RATE = 200.0
 

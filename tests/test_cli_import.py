@@ -8,7 +8,7 @@ import scipy.io
 from cli_helpers import assert_clean_error, run_cli
 from synthetic import synthetic_inria_recording, write_rows
 
-from pdr_core.sequence import read_sequence
+from pdr_core.io.sequence import read_sequence
 
 
 def no_outputs(folder) -> bool:

@@ -10,7 +10,7 @@ import pytest
 
 from cli_helpers import assert_clean_error, run_cli
 
-from pdr_core.sequence import read_sequence, write_sequence
+from pdr_core.io.sequence import read_sequence, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
 
@@ -119,7 +119,7 @@ def test_bad_inputs(walks, tmp_path):
 
 def test_bad_models(walks, tmp_path):
     onnx_models = pytest.importorskip("onnx_models")
-    from pdr_core.adapter import contract_metadata
+    from pdr_core.model.adapter import contract_metadata
 
     rng = np.random.default_rng(0)
     W, b = rng.normal(size=(3, 4, 5)) * 0.1, np.zeros(3)

@@ -12,9 +12,9 @@ import pytest
 from scipy.stats import chi2
 
 from pdr_core.config import ErrorState, FilterConfig
-from pdr_core.filter_loop import StreamingFilter
-from pdr_core.iekf import local_error, make_state, retract
-from pdr_core.measurements import BodyVelocityPseudo
+from pdr_core.filter.loop import StreamingFilter
+from pdr_core.filter.iekf import local_error, make_state, retract
+from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.sim import SimConfig, simulate_walk
 
 RUNS = 24

@@ -9,13 +9,13 @@ import h5py
 import numpy as np
 import pytest
 
-from pdr_core.adapter import load_adapter
+from pdr_core.model.adapter import load_adapter
 from pdr_core.config import FilterConfig, mode_defaults
-from pdr_core.init import device_gyro_bias, initial_state, with_device_gyro_bias
-from pdr_core.run import run_sequences
-from pdr_core.sequence import read_sequence, write_sequence
+from pdr_core.pipeline.init import device_gyro_bias, initial_state, with_device_gyro_bias
+from pdr_core.pipeline.run import run_sequences
+from pdr_core.io.sequence import read_sequence, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
-from pdr_core.stream import stream_run
+from pdr_core.pipeline.stream import stream_run
 
 
 def biased_walk(bias_rad_s: float, seed: int):
@@ -87,7 +87,7 @@ def test_velocity_training_takes_out_the_bias_the_runtime_uses():
     """Training sees the gyro the runtime feeds its network: the significant bias of the phone's orientation
     taken out (the same numbers as the run's initial bias), a calibrated gyro and the paper mode left as they are."""
     pytest.importorskip("torch", reason="velocity training is torch")
-    from pdr_core.init import significant_device_gyro_bias
+    from pdr_core.pipeline.init import significant_device_gyro_bias
     from pdr_learn.velocity_train import gyro_bias_removed
 
     seq, truth = biased_walk(0.1, seed=1)

@@ -9,12 +9,12 @@ import pytest
 
 from benchmarks.yardstick import yardstick_filter
 from pdr_core.config import FilterConfig, mode_defaults
-from pdr_core.filter_loop import FilterOutput, run_filter_checked
-from pdr_core.iekf import State, make_state
-from pdr_core.init import initial_state
+from pdr_core.filter.loop import FilterOutput, run_filter_checked
+from pdr_core.filter.iekf import State, make_state
+from pdr_core.pipeline.init import initial_state
 from pdr_core.sim import SimConfig, simulate_walk
-from pdr_core.measurements import BodyVelocityPseudo
-from pdr_core.velocity import LearnedVelocity, dense_noise, recording_windows
+from pdr_core.filter.measurements import BodyVelocityPseudo
+from pdr_core.model.velocity import LearnedVelocity, dense_noise, recording_windows
 from tests.test_fastfilter import assert_same, varying_noise, walks
 
 N = 1500
@@ -240,7 +240,7 @@ def test_pdr_run_reports_a_diverged_recording(tmp_path):
     counts; the other recording of the batch is processed as usual."""
     import h5py
 
-    from pdr_core.sequence import write_sequence
+    from pdr_core.io.sequence import write_sequence
     from tests.cli_helpers import assert_clean_error, run_cli
 
     good, _ = simulate_walk(SimConfig(duration_s=25.0, n_turns=1, placement="hand", seed=90))

@@ -15,7 +15,7 @@ import pytest
 from cli_helpers import assert_clean_error, run_cli
 
 from pdr_core.errors import InputError
-from pdr_core.sequence import REPAIR_MAX_S, Reference, Sequence, read_sequence, write_sequence
+from pdr_core.io.sequence import REPAIR_MAX_S, Reference, Sequence, read_sequence, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
 RATE = 200.0
@@ -322,7 +322,7 @@ def test_same_name_twice_in_one_run(walks, tmp_path):
 
 def test_models_that_do_not_fit_pdr_eval(walks, tmp_path):
     onnx_models = pytest.importorskip("onnx_models")
-    from pdr_core.adapter import contract_metadata
+    from pdr_core.model.adapter import contract_metadata
 
     rng = np.random.default_rng(0)
     (tmp_path / "text.onnx").write_text("nope")

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pdr_core import fastfilter
+from pdr_core.filter import fast as fastfilter
 from pdr_core.config import FilterConfig
-from pdr_core.fastfilter import run_filter_fast
-from pdr_core.filter_loop import FilterOutput, run_filter
-from pdr_core.iekf import State, make_state
-from pdr_core.init import initial_state
-from pdr_core.lie import so3_exp_left_jacobian
-from pdr_core.measurements import BodyVelocityPseudo
+from pdr_core.filter.fast import run_filter_fast
+from pdr_core.filter.loop import FilterOutput, run_filter
+from pdr_core.filter.iekf import State, make_state
+from pdr_core.pipeline.init import initial_state
+from pdr_core.filter.lie import so3_exp_left_jacobian
+from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.sim import SimConfig, simulate_walk
 
 N_STEPS = 4200  # more than four speed windows of 1000 samples
@@ -150,7 +150,7 @@ def test_bad_input_is_refused():
 
 @pytest.mark.parametrize("scale", [0.0, 1e-12, 1e-6, 1e-3, 0.3, 3.0])
 def test_rotation_algebra_matches_lie(scale, monkeypatch):
-    """Exponential and left Jacobian, both the vectorised and the Python-float forms, against pdr_core.lie."""
+    """Exponential and left Jacobian, both the vectorised and the Python-float forms, against pdr_core.filter.lie."""
     phi = np.random.default_rng(1).normal(size=(4, 2, 3)) * scale
     Exp_ref, J_ref = so3_exp_left_jacobian(phi)
     for scalar_max_b in (0, 10):

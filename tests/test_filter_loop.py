@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from pdr_core.config import STATE_DIM, FilterConfig
-from pdr_core.filter_loop import FilterOutput, StreamingFilter, run_filter
-from pdr_core.iekf import State, make_state
-from pdr_core.lie import quat_to_rot, rot_to_quat, so3_exp
-from pdr_core.measurements import BodyVelocityPseudo, forward_speed, init_speed_memory, push_speed_memory
+from pdr_core.filter.loop import FilterOutput, StreamingFilter, run_filter
+from pdr_core.filter.iekf import State, make_state
+from pdr_core.filter.lie import quat_to_rot, rot_to_quat, so3_exp
+from pdr_core.filter.measurements import BodyVelocityPseudo, forward_speed, init_speed_memory, push_speed_memory
 
 RATE_HZ = 200.0
 MODES = ("linear", "raw")

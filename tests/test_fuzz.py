@@ -13,10 +13,10 @@ from hypothesis.extra import numpy as hnp
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.filter_loop import run_filter
-from pdr_core.iekf import make_state
-from pdr_core.importers._sync import SyncReport, clean_stream, read_table
-from pdr_core.sequence import REPAIR_MAX_S, Sequence, read_sequence, write_sequence
+from pdr_core.filter.loop import run_filter
+from pdr_core.filter.iekf import make_state
+from pdr_core.io.importers._sync import SyncReport, clean_stream, read_table
+from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, read_sequence, write_sequence
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 ATTRS = {"format": "pdr-sequence", "format_version": 1, "rate_hz": 200.0, "source_format": "fuzz", "acc_lin_source": "fuzz"}

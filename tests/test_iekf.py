@@ -7,8 +7,8 @@ import pytest
 import scipy.linalg
 
 from pdr_core.config import NOISE_DIM, STATE_DIM, ErrorState as E, FilterConfig, ProcessNoise as W
-from pdr_core.iekf import error_jacobians, local_error, make_state, propagate, propagate_cov, retract, update
-from pdr_core.lie import (
+from pdr_core.filter.iekf import error_jacobians, local_error, make_state, propagate, propagate_cov, retract, update
+from pdr_core.filter.lie import (
     se23_exp,
     se23_log,
     skew,
@@ -20,7 +20,7 @@ from pdr_core.lie import (
     so3_log,
     so3_orthonormalize,
 )
-from pdr_core.measurements import BodyVelocityPseudo
+from pdr_core.filter.measurements import BodyVelocityPseudo
 
 MODES = ("linear", "raw")
 

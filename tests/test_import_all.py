@@ -7,8 +7,8 @@ import pytest
 
 from checks import gyro_vs_reference
 
-from pdr_core.reference import velocity_w
-from pdr_core.sequence import read_sequence
+from pdr_core.evaluation.reference import velocity_w
+from pdr_core.io.sequence import read_sequence
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import pytest
 import scipy.io
 
 from pdr_core.errors import InputError
-from pdr_core.importers import inria
-from pdr_core.lie import quat_slerp, quat_to_rot
-from pdr_core.sequence import Reference, Sequence
+from pdr_core.io.importers import inria
+from pdr_core.filter.lie import quat_slerp, quat_to_rot
+from pdr_core.io.sequence import Reference, Sequence
 
 from checks import gyro_vs_reference
 from synthetic import synthetic_inria_recording, write_rows

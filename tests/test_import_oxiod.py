@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from pdr_core.errors import InputError
-from pdr_core.importers import oxiod
+from pdr_core.io.importers import oxiod
 
 from checks import gyro_vs_reference
-from pdr_core.lie import quat_mul, quat_to_rot, rot_to_quat, so3_exp, so3_log
+from pdr_core.filter.lie import quat_mul, quat_to_rot, rot_to_quat, so3_exp, so3_log
 
 EXPECTED = [
     "oxiod_handheld_data1_2",

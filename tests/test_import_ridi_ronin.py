@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pdr_core.errors import InputError
-from pdr_core.importers import ridi, ronin
-from pdr_core.lie import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat
+from pdr_core.io.importers import ridi, ronin
+from pdr_core.filter.lie import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat
 
 AXIS = np.array([0.3, -0.2, 0.9]) / np.linalg.norm([0.3, -0.2, 0.9])
 Q0 = rotvec_to_quat(np.array([0.2, -0.1, 0.4]))
@@ -38,7 +38,7 @@ def _sim(n: int = 1200, seed: int = 1):
 
 
 def _rot(q):
-    from pdr_core.lie import quat_to_rot
+    from pdr_core.filter.lie import quat_to_rot
 
     return quat_to_rot(q)
 
@@ -74,7 +74,7 @@ def _check_common(seq, sim, rate_hz):
 
 
 def _interp_q(tq, t, q):
-    from pdr_core.lie import quat_slerp
+    from pdr_core.filter.lie import quat_slerp
 
     return quat_slerp(tq, t, q)
 

@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
-from pdr_core.adapter import ConstantAdapter, OnnxAdapter  # noqa: E402
+from pdr_core.model.adapter import ConstantAdapter, OnnxAdapter  # noqa: E402
 from pdr_core.config import FilterConfig  # noqa: E402
 from pdr_learn.export import export_onnx  # noqa: E402
 from pdr_learn.net import NoiseAdapterNet  # noqa: E402
@@ -70,7 +70,7 @@ def test_onnxruntime_matches_torch(tmp_path):
 def test_invariant_inputs_do_not_depend_on_how_the_phone_is_held(tmp_path):
     """inputs = "invariant": any rotation of the phone frame (the same for gyro and acceleration at every sample)
     leaves z unchanged; onnxruntime agrees with torch; the plain model does depend on it."""
-    from pdr_core.lie import so3_exp
+    from pdr_core.filter.lie import so3_exp
 
     net = NoiseAdapterNet(head_init_std=0.3, inputs="invariant").double().eval()
     net.set_normalisation(np.array([1.0, 9.0, 0.1, 0.8]), np.array([0.8, 2.0, 0.5, 0.6]))

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from pdr_core.config import FilterConfig
-from pdr_core.filter_loop import run_filter
-from pdr_core.iekf import make_state
-from pdr_core.measurements import BodyVelocityPseudo
-from pdr_core.reference import reference_initial_state
+from pdr_core.filter.loop import run_filter
+from pdr_core.filter.iekf import make_state
+from pdr_core.filter.measurements import BodyVelocityPseudo
+from pdr_core.evaluation.reference import reference_initial_state
 from pdr_core.sim import SimConfig, simulate_walk
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pdr_core import metrics as M
-from pdr_core.sequence import Reference
+from pdr_core.evaluation import metrics as M
+from pdr_core.io.sequence import Reference
 
 RATE = 50.0
 

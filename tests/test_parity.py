@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from pdr_core import filter_loop as np_loop
-from pdr_core import iekf as np_iekf
-from pdr_core import lie as np_lie
-from pdr_core import measurements as np_meas
+from pdr_core.filter import loop as np_loop
+from pdr_core.filter import iekf as np_iekf
+from pdr_core.filter import lie as np_lie
+from pdr_core.filter import measurements as np_meas
 from pdr_core.config import STATE_DIM, FilterConfig
-from pdr_core.reference import reference_initial_state
+from pdr_core.evaluation.reference import reference_initial_state
 from pdr_core.sim import SimConfig, simulate_walk
 from pdr_learn import filter as tf
 from pdr_learn import lie as tl

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pdr_core.lie import quat_to_rot, rot_to_quat
-from pdr_core.reference import (
+from pdr_core.filter.lie import quat_to_rot, rot_to_quat
+from pdr_core.evaluation.reference import (
     body_frame,
     body_velocity_target,
     gt_on_clock,
@@ -13,7 +13,7 @@ from pdr_core.reference import (
     rot_z,
     velocity_w,
 )
-from pdr_core.sequence import Reference, Sequence
+from pdr_core.io.sequence import Reference, Sequence
 
 
 def circle_reference(rate=60.0, T=30.0, r=2.0, w=0.5, jitter_m=0.0, seed=0):

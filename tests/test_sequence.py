@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pdr_core.errors import InputError
-from pdr_core.sequence import FORMAT_VERSION, Reference, Sequence, read_sequence, write_sequence
+from pdr_core.io.sequence import FORMAT_VERSION, Reference, Sequence, read_sequence, write_sequence
 
 
 def make_seq(n: int = 400, rate: float = 200.0, with_gt: bool = True) -> Sequence:
@@ -120,7 +120,7 @@ def test_write_is_atomic_on_failure(tmp_path, monkeypatch):
     s = make_seq()
     dest = tmp_path / "out.h5"
     dest.write_bytes(b"previous")
-    import pdr_core.sequence as sq
+    import pdr_core.io.sequence as sq
 
     def boom(*a, **k):
         raise RuntimeError("disk on fire")

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from pdr_core.config import FilterConfig
-from pdr_core.lie import quat_to_rot, so3_exp, so3_log
-from pdr_core.sequence import read_sequence, validate, write_sequence
+from pdr_core.filter.lie import quat_to_rot, so3_exp, so3_log
+from pdr_core.io.sequence import read_sequence, validate, write_sequence
 from pdr_core.sim import PLACEMENTS, SimConfig, simulate_walk
 
 G = FilterConfig().gravity_m_s2

@@ -8,17 +8,17 @@ import h5py
 import numpy as np
 import pytest
 
-from pdr_core.adapter import ConstantAdapter, load_adapter
+from pdr_core.model.adapter import ConstantAdapter, load_adapter
 from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
-from pdr_core.fastfilter import FastFilter, run_filter_fast_checked
-from pdr_core.filter_loop import FilterOutput
-from pdr_core.results import EST_FIELDS
-from pdr_core.run import run_sequences
-from pdr_core.sequence import read_sequence, write_sequence
+from pdr_core.filter.fast import FastFilter, run_filter_fast_checked
+from pdr_core.filter.loop import FilterOutput
+from pdr_core.io.results import EST_FIELDS
+from pdr_core.pipeline.run import run_sequences
+from pdr_core.io.sequence import read_sequence, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
-from pdr_core.stream import stream_run
-from pdr_core.velocity import LearnedVelocity, recording_windows
+from pdr_core.pipeline.stream import stream_run
+from pdr_core.model.velocity import LearnedVelocity, recording_windows
 from tests.test_fastfilter import TOL, assert_same, varying_noise, walks
 
 MODEL = "models/paper.onnx"
@@ -209,7 +209,7 @@ def test_pdr_run_streams_long_recordings(recording, tmp_path, monkeypatch):
 
     out_a, out_b = tmp_path / "a", tmp_path / "b"
     res_a = run_cli("pdr-run", recording, "--no-model", "--tum", "--out-dir", out_a)
-    env_code = "import pdr_core.stream as s; s.STREAM_MIN_S = 10.0; from pdr_core.cli import run_cmd; run_cmd()"
+    env_code = "import pdr_core.pipeline.stream as s; s.STREAM_MIN_S = 10.0; from pdr_core.cli import run_cmd; run_cmd()"
     import subprocess
     import sys
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pdr_core.config import FilterConfig
-from pdr_core.reference import body_velocity_target, reference_initial_state
+from pdr_core.evaluation.reference import body_velocity_target, reference_initial_state
 from pdr_core.sim import SimConfig, simulate_walk
 from pdr_learn import filter as tf
 

@@ -15,9 +15,9 @@ import pdr_core
 mods = [m.name for m in pkgutil.walk_packages(pdr_core.__path__, "pdr_core.")]
 for m in mods:
     importlib.import_module(m)
-from pdr_core.adapter import ConstantAdapter
+from pdr_core.model.adapter import ConstantAdapter
 from pdr_core.config import FilterConfig
-from pdr_core.run import run_sequences
+from pdr_core.pipeline.run import run_sequences
 from pdr_core.sim import SimConfig, simulate_walk
 seq, _ = simulate_walk(SimConfig(duration_s=20.0, n_turns=1, n_stops=0))
 res = run_sequences([seq], ConstantAdapter(), FilterConfig())[0]

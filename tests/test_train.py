@@ -11,9 +11,9 @@ torch = pytest.importorskip("torch")
 
 from cli_helpers import assert_clean_error, run_cli  # noqa: E402
 
-from pdr_core.adapter import OnnxAdapter  # noqa: E402
+from pdr_core.model.adapter import OnnxAdapter  # noqa: E402
 from pdr_core.config import FilterConfig  # noqa: E402
-from pdr_core.sequence import write_sequence  # noqa: E402
+from pdr_core.io.sequence import write_sequence  # noqa: E402
 from pdr_core.sim import SimConfig, simulate_walk  # noqa: E402
 from pdr_learn import data as D  # noqa: E402
 from pdr_learn import train as T  # noqa: E402

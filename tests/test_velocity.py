@@ -1,4 +1,4 @@
-"""Velocity mode (pdr_core.velocity): the local frame, the measurement's Jacobian, the fast loop against the
+"""Velocity mode (pdr_core.model.velocity): the local frame, the measurement's Jacobian, the fast loop against the
 reference loop, the filter fed exact velocities, the ONNX contract, and the commands."""
 
 from __future__ import annotations
@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from pdr_core.config import FilterConfig, mode_defaults
-from pdr_core.filter_loop import run_filter
-from pdr_core.iekf import make_state, retract
-from pdr_core.init import initial_state
-from pdr_core.lie import so3_exp
-from pdr_core.metrics import evaluate
+from pdr_core.filter.loop import run_filter
+from pdr_core.filter.iekf import make_state, retract
+from pdr_core.pipeline.init import initial_state
+from pdr_core.filter.lie import so3_exp
+from pdr_core.evaluation.metrics import evaluate
 from pdr_core.sim import SimConfig, simulate_walk
-from pdr_core.velocity import (
+from pdr_core.model.velocity import (
     LearnedVelocity,
     dense_noise,
     gather_windows,
@@ -155,8 +155,8 @@ def test_block_propagation_equals_step_by_step(p_floor, absurd, monkeypatch):
     acceleration inside a block, that recording stops at the same sample and the others go on alike."""
     from dataclasses import replace
 
-    from pdr_core import fastfilter
-    from pdr_core.filter_loop import run_filter_checked
+    from pdr_core.filter import fast as fastfilter
+    from pdr_core.filter.loop import run_filter_checked
 
     cfg = replace(mode_defaults("velocity"), p_floor=p_floor)
     gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], "raw")
@@ -185,7 +185,7 @@ def test_exact_velocities_track_the_walk(mode):
     """Fed the true velocity in L, the filter follows the simulated walk: far closer than standing still and with
     the right distance (a frame or sign error in L, in h or in H would send it off). The heading still drifts
     with the gyro bias (the measurement does not observe yaw), so the bound is relative."""
-    from pdr_core.baselines import standing_still
+    from pdr_core.evaluation.baselines import standing_still
 
     seq, truth = simulate_walk(SimConfig(duration_s=60.0, n_turns=3, placement="pocket", seed=5))
     # exact velocities let the filter learn the simulated gyro bias: give it the room (a wider initial bias prior)
@@ -235,7 +235,7 @@ def velocity_model(tmp_path_factory):
 
 
 def test_onnx_matches_torch_and_selects_the_mode(velocity_model, walk):
-    from pdr_core.adapter import load_adapter
+    from pdr_core.model.adapter import load_adapter
 
     net, path = velocity_model
     ad = load_adapter(path)
@@ -261,7 +261,7 @@ def test_onnx_matches_torch_and_selects_the_mode(velocity_model, walk):
 def test_contract_refuses_a_velocity_model_without_its_window(velocity_model, tmp_path):
     import onnx
 
-    from pdr_core.adapter import load_adapter
+    from pdr_core.model.adapter import load_adapter
     from pdr_core.errors import InputError
 
     _, path = velocity_model
@@ -276,7 +276,7 @@ def test_contract_refuses_a_velocity_model_without_its_window(velocity_model, tm
 
 
 def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):
-    from pdr_core.sequence import write_sequence
+    from pdr_core.io.sequence import write_sequence
     from tests.cli_helpers import assert_clean_error, run_cli
 
     _, path = velocity_model
@@ -301,10 +301,10 @@ def test_shipped_velocity_model_tracks_the_demo_walk():
     earlier trainings: one recording's figure moves with the draw, so the bound is relative)."""
     from pathlib import Path
 
-    from pdr_core.adapter import load_adapter
-    from pdr_core.baselines import standing_still
-    from pdr_core.run import run_sequences
-    from pdr_core.sequence import read_sequence
+    from pdr_core.model.adapter import load_adapter
+    from pdr_core.evaluation.baselines import standing_still
+    from pdr_core.pipeline.run import run_sequences
+    from pdr_core.io.sequence import read_sequence
 
     root = Path(__file__).resolve().parents[1]
     ad = load_adapter(root / "models" / "velocity.onnx")
@@ -320,7 +320,7 @@ def test_velocity_mode_refuses_a_recording_without_the_accelerometer(velocity_mo
     """The velocity mode (the default) needs /imu/acc: one line naming the file and the way out, exit 2, no output."""
     import dataclasses
 
-    from pdr_core.sequence import write_sequence
+    from pdr_core.io.sequence import write_sequence
     from tests.cli_helpers import assert_clean_error, run_cli
 
     _, path = velocity_model

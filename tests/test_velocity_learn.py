@@ -10,9 +10,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from pdr_core.config import FilterConfig, mode_defaults  # noqa: E402
-from pdr_core.filter_loop import run_filter as np_run  # noqa: E402
-from pdr_core.velocity import LearnedVelocity as NpLV  # noqa: E402
-from pdr_core.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, dense_noise, recording_windows  # noqa: E402
+from pdr_core.filter.loop import run_filter as np_run  # noqa: E402
+from pdr_core.model.velocity import LearnedVelocity as NpLV  # noqa: E402
+from pdr_core.model.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2, dense_noise, recording_windows  # noqa: E402
 from pdr_learn import filter as tf  # noqa: E402
 from tests.test_fastfilter import walks  # noqa: E402
 
@@ -35,7 +35,7 @@ def _inputs(mode, n=2200, seed=0):
 
 def _onnx_matches_torch(net, x, path) -> None:
     """The exported ``net`` run by onnxruntime on ``x`` (float32) gives torch's numbers (1e-5)."""
-    from pdr_core.adapter import load_adapter
+    from pdr_core.model.adapter import load_adapter
     from pdr_learn.export import export_velocity_onnx
 
     with torch.no_grad():
@@ -113,8 +113,8 @@ def test_network_output_bounds_and_yaw_of_the_untrained_head():
 def test_pdr_train_velocity_mode(tmp_path):
     """pdr-train --mode velocity on simulated walks: a velocity model the runtime loads, a fine-tuning pass
     through the filter, the validation table, and the CSV log."""
-    from pdr_core.adapter import load_adapter
-    from pdr_core.sequence import write_sequence
+    from pdr_core.model.adapter import load_adapter
+    from pdr_core.io.sequence import write_sequence
     from pdr_core.sim import SimConfig, simulate_walk
     from tests.cli_helpers import run_cli
 

@@ -8,8 +8,8 @@ import numpy as np
 from benchmarks.bench_filter import make_batch
 from benchmarks.yardstick import check_parity, check_parity_velocity, yardstick_filter
 from pdr_core.config import FilterConfig, mode_defaults
-from pdr_core.lie import so3_exp
-from pdr_core.velocity import dense_noise, window_ends
+from pdr_core.filter.lie import so3_exp
+from pdr_core.model.velocity import dense_noise, window_ends
 
 
 def test_paper_yardstick_equals_run_filter():

@@ -1,4 +1,4 @@
-"""The velocity mode's optional yaw aiding from the phone's own orientation (pdr_core.velocity.DeviceYaw): its
+"""The velocity mode's optional yaw aiding from the phone's own orientation (pdr_core.model.velocity.DeviceYaw): its
 Jacobian by finite differences, the fast loop against the reference loop (gates and recordings without it
 included), the block path, the batch against the streamed run, and what it is for: a heading that does not drift
 with a gyro bias about the vertical when the phone's orientation is right, and a gate that refuses a wrong one."""
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from pdr_core.config import FilterConfig, mode_defaults
-from pdr_core.filter_loop import run_filter, run_filter_checked
-from pdr_core.iekf import retract
-from pdr_core.lie import quat_to_rot, rot_to_quat, so3_exp
-from pdr_core.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset, wrap_angle, yaw_of_rotation
+from pdr_core.filter.loop import run_filter, run_filter_checked
+from pdr_core.filter.iekf import retract
+from pdr_core.filter.lie import quat_to_rot, rot_to_quat, so3_exp
+from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset, wrap_angle, yaw_of_rotation
 from tests.test_fastfilter import assert_same, walks
 from tests.test_velocity import _random_state, _velocity_inputs
 
@@ -83,7 +83,7 @@ def test_fast_loop_matches_reference(mode):
 
 
 def test_block_propagation_equals_step_by_step(monkeypatch):
-    from pdr_core import fastfilter
+    from pdr_core.filter import fast as fastfilter
 
     cfg = mode_defaults("velocity")
     gyro, acc, t, s0, nd, P0, _, model = _three_walks(cfg, 2, every=2, std_deg=3.0, gate=3.0, jump_rad=0.8)
@@ -102,8 +102,8 @@ def test_a_right_phone_orientation_stops_the_heading_drift_and_a_wrong_one_is_ga
     """A gyro bias about the vertical (nothing else observes it) turns the heading steadily; with a phone
     orientation that is right up to a constant yaw, the aiding holds the heading; with one that jumps by 60 deg
     for a while (a magnetic disturbance), the gate refuses those updates and the heading stays close."""
-    from pdr_core.init import initial_state
-    from pdr_core.run import run_sequences
+    from pdr_core.pipeline.init import initial_state
+    from pdr_core.pipeline.run import run_sequences
     from pdr_core.sim import SimConfig, simulate_walk
 
     seq, truth = simulate_walk(SimConfig(duration_s=90.0, n_turns=3, placement="hand", seed=8))
@@ -147,7 +147,7 @@ class _ExactVelocity:
         return {"adapter": "exact"}
 
     def velocity_measurements(self, gyro_rad_s, acc_m_s2, gravity_i, cfg, rate_hz=None, ends=None):
-        from pdr_core.velocity import recording_windows
+        from pdr_core.model.velocity import recording_windows
 
         e, _, R_il = recording_windows(gyro_rad_s, acc_m_s2, rate_hz, 400, 20, gravity_i=gravity_i, ends=ends)
         n0 = len(self.truth.R_wi) - len(gyro_rad_s)  # the run's first sample in the truth

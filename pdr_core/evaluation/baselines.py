@@ -1,0 +1,200 @@
+"""Baseline trackers to compare the filter against (``docs/method.md``, "Outputs and metrics").
+
+All start at a :class:`~pdr_core.evaluation.reference.ReferenceInit` and return world positions ``(N - index, 3)`` m
+for the samples ``t_s[index:]`` of the sequence:
+
+- :func:`standing_still`: the initial position throughout.
+- :func:`double_integration` (NDI): the gravity-free acceleration integrated twice, the orientation
+  integrated from the gyro.
+- :func:`step_heading_pdr`: classic step-and-heading dead reckoning (peak step detection, Weinberg step
+  length, heading from the phone's own orientation plus the walking direction relative to the phone).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pdr_core.evaluation.heading import phone_yaw, walking_direction
+from pdr_core.filter.lie import quat_to_rot, so3_exp
+from pdr_core.evaluation.reference import ReferenceInit, rot_z
+
+# Weinberg constant (m per (m/s^2)^(1/4)): a generic value, not fitted to any recording. A typical walking
+# step (about 0.7 m) swings the low-passed specific-force magnitude by about 4 m/s^2 peak to peak:
+# 0.7 / 4^(1/4) = 0.495.
+WEINBERG_K = 0.5
+GRAVITY_M_S2 = 9.81
+STEP_LOWPASS_S = 0.25  # length of the Hann smoothing window of the step signal (-6 dB near 4 Hz)
+STEP_MIN_INTERVAL_S = 0.3  # at most about 3.3 steps per second
+STEP_MIN_PEAK_M_S2 = 0.6  # a step peak rises at least this far above 1 g
+STEP_MIN_SWING_M_S2 = 1.0  # and swings at least this much from the preceding trough
+HEADING_WINDOW_S = 10.0  # walking used for the walking-direction offset, from the first step
+
+
+def _n_out(seq, init: ReferenceInit) -> int:
+    n = len(seq.t_s) - int(init.index)
+    if n < 1:
+        raise ValueError(f"{seq.name}: initial index {init.index} is past the end ({len(seq.t_s)} samples)")
+    return n
+
+
+def standing_still(seq, init: ReferenceInit) -> np.ndarray:
+    """The initial position ``init.p_w`` at every sample from ``init.index``, (N - index, 3) m."""
+    return np.tile(np.asarray(init.p_w, dtype=float), (_n_out(seq, init), 1))
+
+
+def _prefix_products(M: np.ndarray) -> np.ndarray:
+    """Inclusive left-to-right products ``P_k = M_0 M_1 ... M_k`` of (K, 3, 3) matrices.
+
+    Hillis-Steele scan: log2(K) rounds of batched products instead of K sequential ones.
+    """
+    P = np.array(M, dtype=float, copy=True)
+    shift = 1
+    while shift < len(P):
+        P[shift:] = P[:-shift] @ P[shift:]
+        shift *= 2
+    return P
+
+
+def integrate_gyro(gyro_rad_s: np.ndarray, t_s: np.ndarray, R0: np.ndarray) -> np.ndarray:
+    """Orientations ``R_{n+1} = R_n exp(gyro_n dt_n)`` from ``R_0 = R0``, (N, 3, 3) for (N, 3) rad/s and (N,) s."""
+    t_s = np.asarray(t_s, dtype=float)
+    R = np.empty((len(t_s), 3, 3))
+    R[0] = R0
+    if len(t_s) > 1:
+        dR = so3_exp(np.asarray(gyro_rad_s, dtype=float)[:-1] * np.diff(t_s)[:, None])
+        R[1:] = np.asarray(R0, dtype=float) @ _prefix_products(dR)
+    return R
+
+
+def double_integration(seq, init: ReferenceInit) -> np.ndarray:
+    """Naive double integration (NDI) from the reference initial state, (N - index, 3) m.
+
+    ``R_{n+1} = R_n exp(omega_n dt)``, ``v_{n+1} = v_n + R_n a_n dt``, ``p_{n+1} = p_n + v_n dt`` with
+    ``a`` the gravity-free acceleration and ``dt`` from the timestamps; no bias, no correction.
+    """
+    i0 = int(init.index)
+    n = _n_out(seq, init)
+    t = np.asarray(seq.t_s, dtype=float)[i0:]
+    R = integrate_gyro(np.asarray(seq.gyro_rad_s)[i0:], t, init.R_wi)
+    a_w = np.einsum("nij,nj->ni", R, np.asarray(seq.acc_lin_m_s2, dtype=float)[i0:])
+    p = np.empty((n, 3))
+    p[0] = init.p_w
+    if n > 1:
+        dt = np.diff(t)[:, None]
+        v = np.empty((n, 3))
+        v[0] = init.v_w
+        v[1:] = init.v_w + np.cumsum(a_w[:-1] * dt, axis=0)
+        p[1:] = init.p_w + np.cumsum(v[:-1] * dt, axis=0)
+    return p
+
+
+def step_signal(acc_lin_m_s2: np.ndarray, R_wi: np.ndarray, gravity_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+    """Specific-force magnitude minus 1 g, (N,) m/s^2: ``|R_wi a + g z| - g`` from the gravity-free
+    acceleration (N, 3) and the orientation (N, 3, 3). It peaks once per step."""
+    a_w = np.einsum("nij,nj->ni", np.asarray(R_wi, dtype=float), np.asarray(acc_lin_m_s2, dtype=float))
+    a_w[:, 2] += gravity_m_s2
+    return np.linalg.norm(a_w, axis=1) - gravity_m_s2
+
+
+def _smooth(x: np.ndarray, rate_hz: float, length_s: float) -> np.ndarray:
+    """Zero-phase low-pass: convolution with a normalised Hann window of ``length_s``, edges padded."""
+    m = max(3, int(round(length_s * rate_hz)) | 1)
+    w = np.hanning(m + 2)[1:-1]
+    w /= w.sum()
+    h = m // 2
+    xp = np.concatenate([np.full(h, x[0]), x, np.full(h, x[-1])])
+    return np.convolve(xp, w, mode="valid")
+
+
+def detect_steps(
+    signal_m_s2: np.ndarray,
+    rate_hz: float,
+    min_interval_s: float = STEP_MIN_INTERVAL_S,
+    min_peak_m_s2: float = STEP_MIN_PEAK_M_S2,
+    min_swing_m_s2: float = STEP_MIN_SWING_M_S2,
+    lowpass_s: float = STEP_LOWPASS_S,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Steps as peaks of the low-passed step signal (see :func:`step_signal`).
+
+    A step is a local maximum at least ``min_peak_m_s2`` high, at least ``min_interval_s`` from any higher
+    accepted peak, and at least ``min_swing_m_s2`` above the lowest value since the previous step.
+
+    Returns
+    -------
+    idx : (K,) int sample indices of the steps, increasing.
+    swing_m_s2 : (K,) ``a_max - a_min`` of each step (peak minus the trough before it) for the step length.
+    """
+    s = _smooth(np.asarray(signal_m_s2, dtype=float), rate_hz, lowpass_s)
+    if len(s) < 3:
+        return np.zeros(0, int), np.zeros(0)
+    cand = np.flatnonzero((s[1:-1] > s[:-2]) & (s[1:-1] >= s[2:]) & (s[1:-1] >= min_peak_m_s2)) + 1
+    gap = max(1, int(round(min_interval_s * rate_hz)))
+    taken = np.zeros(len(s), bool)
+    keep = []
+    for i in cand[np.argsort(-s[cand], kind="stable")]:
+        lo, hi = max(0, i - gap + 1), min(len(s), i + gap)
+        if not taken[lo:hi].any():
+            keep.append(i)
+            taken[i] = True
+    idx = np.sort(np.asarray(keep, dtype=int))
+    if len(idx) == 0:
+        return idx, np.zeros(0)
+    # trough before each peak: since the previous peak (the first: over one typical step before it)
+    typical = int(np.median(np.diff(idx))) if len(idx) > 1 else gap
+    starts = np.concatenate([[max(0, idx[0] - typical)], idx[:-1]])
+    swing = np.array([s[i] - s[a : i + 1].min() for a, i in zip(starts, idx)])
+    ok = swing >= min_swing_m_s2
+    return idx[ok], swing[ok]
+
+
+def _circ_mean(a: np.ndarray) -> float:
+    return float(np.angle(np.mean(np.exp(1j * a))))
+
+
+def step_heading_pdr(
+    seq,
+    init: ReferenceInit,
+    step_length_k: float = WEINBERG_K,
+    heading_window_s: float = HEADING_WINDOW_S,
+    gravity_m_s2: float = GRAVITY_M_S2,
+) -> np.ndarray:
+    """Step-and-heading dead reckoning from the reference initial position, (N - index, 3) m.
+
+    1. The phone's own orientation ``seq.q_device_wxyz`` is brought to the reference world by the yaw of
+       ``init.R_wi R_dev(index)^T`` (its world frame differs from the reference's by a yaw).
+    2. Steps: :func:`detect_steps` on :func:`step_signal`; each step is ``L = K (a_max - a_min)^(1/4)`` long.
+    3. Heading of a step: the circular mean of the phone's yaw since the previous step plus the
+       walking-direction offset of :func:`~pdr_core.evaluation.heading.walking_direction` over the first
+       ``heading_window_s`` after the first step.
+    4. Positions advance by one step at each step sample, linearly in between; height stays at the start.
+
+    Raises ``ValueError`` when the sequence has no device orientation.
+    """
+    if seq.q_device_wxyz is None:
+        raise ValueError(f"{seq.name}: step-and-heading PDR needs the phone's own orientation (q_device)")
+    i0 = int(init.index)
+    n = _n_out(seq, init)
+    t = np.asarray(seq.t_s, dtype=float)[i0:]
+    rate = float(seq.rate_hz)
+    R_dev = quat_to_rot(np.asarray(seq.q_device_wxyz, dtype=float)[i0:])
+    d_yaw = phone_yaw(np.asarray(init.R_wi) @ R_dev[0].T)
+    R_wi = rot_z(d_yaw) @ R_dev
+    acc = np.asarray(seq.acc_lin_m_s2, dtype=float)[i0:]
+
+    p = np.tile(np.asarray(init.p_w, dtype=float), (n, 1))
+    idx, swing = detect_steps(step_signal(acc, R_wi, gravity_m_s2), rate)
+    if len(idx) == 0:
+        return p
+    w = slice(idx[0], min(n, idx[0] + int(round(heading_window_s * rate))))
+    offset, _ = walking_direction(acc[w], R_wi[w], rate, heading_window_s)
+    yaw = phone_yaw(R_wi)
+    length = step_length_k * np.maximum(swing, 0.0) ** 0.25
+    typical = int(np.median(np.diff(idx))) if len(idx) > 1 else int(round(0.5 * rate))
+    starts = np.concatenate([[max(0, idx[0] - typical)], idx[:-1]])
+    head = np.array([_circ_mean(yaw[a : b + 1]) for a, b in zip(starts, idx)]) + offset
+    steps = length[:, None] * np.stack([np.cos(head), np.sin(head)], axis=1)
+    knots_xy = np.vstack([np.zeros(2), np.cumsum(steps, axis=0)]) + np.asarray(init.p_w, dtype=float)[:2]
+    knots_t = np.concatenate([[t[starts[0]]], t[idx]])
+    for j in range(2):
+        p[:, j] = np.interp(t, knots_t, knots_xy[:, j])
+    return p

@@ -1,0 +1,636 @@
+"""The filter loop of :func:`pdr_core.filter.loop.run_filter` for the body-velocity pseudo-measurement and the
+learned velocity measurement, fast. (Over 600 lines on purpose: one loop whose step, block and piece paths share
+their work arrays; its small kernels are in :mod:`pdr_core.filter.fast_kernels`.)
+
+Same recursions, same outputs (to rounding error) as the per-step reference (``run_filter(..., fast=False)``,
+built from :mod:`pdr_core.filter.iekf` and :mod:`pdr_core.filter.measurements`), computed with the structure of the
+matrices instead of dense products (equations of ``docs/method.md``):
+
+- the state is held as the 3 x 5 matrix ``X = [R_wi | v_w | p_w]``; propagation is one product ``X Y``
+  with ``Y = [[exp((w - bg) dt), (a - ba) dt, 0], [0, 1, dt], [0, 0, 1]]`` (plus ``g dt`` on v), the
+  retraction one product ``exp(xi_R) X`` plus ``J [xi_v, xi_p]``;
+- ``F = I + A dt`` differs from I only in its first nine rows, and the blocks of A in the bias columns are
+  minus those of G in its gyro and accelerometer columns: ``G9 = [[R, 0], [skew(v) R, R], [skew(p) R, 0]]``
+  (9 x 6). So ``F P F^T`` is two products with the 9 x 18 top rows of F, and ``G Q G^T dt`` is
+  ``G9 Q6 G9^T dt`` on the top-left 9 x 9 block plus the random-walk variances on the diagonal;
+- H has only the V and RBI blocks (3 x 6; RBI zero for the velocity measurement), so ``P H^T`` and ``S`` are products of column slices; S (3 x 3)
+  is inverted by its adjugate; the Joseph form reduces to ``P - K (P H^T)^T`` for the optimal gain;
+- the forward-speed measurement reads the recorded positions a window back (no ring buffer);
+- velocity mode: the steps between two updates are one block (:func:`_propagate_block`): their exponentials,
+  noise Jacobians, F and noise factors are computed at once, the state and the covariance take one product a step
+  each, and P is symmetrised before the update (to ~1e-12 of the step-by-step recursion);
+- the small kernels (exponentials, the 3 x 3 Cholesky inverse) are in :mod:`pdr_core.filter.fast_kernels`;
+- all B recordings advance in lockstep; work arrays are allocated once and updated in place;
+- :class:`FastFilter` runs the recordings piece after piece (the last K positions of the speed window, the last
+  sample's inputs, the velocity and Inter position cross the boundary), with the same numbers as one piece.
+
+Numerical safety (``docs/errors.md``, "Divergence"), the checks of :func:`pdr_core.filter.loop.filter_step`
+without extra products: a pivot of the closed-form Cholesky factor of S that is not a positive finite number
+refuses the update; with a finite ``cfg.gate_chi2`` the Mahalanobis distance squared is ``z^T z`` of the
+``z = L^-1 (y - h)`` the update computes anyway; the diagonal of P is checked after each step by one conversion
+to Python floats (its minimum against ``cfg.p_floor``, its sum finite).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from pdr_core.config import STATE_DIM, ErrorState, FilterConfig, ProcessNoise
+from pdr_core.filter.iekf import BAD_INNOVATION, NONFINITE, NOT_PD, OK, FilterHealth, HealthLog, State
+from pdr_core.filter.lie import rot_to_quat
+from pdr_core.filter.inputs import FilterOutput, body_velocity, mask_stopped, prepare_inputs
+from pdr_core.filter.fast_kernels import (
+    _HAT, _I3, _INF, _SCALAR_MAX_B, _cholesky_inverse_checked, _hat_pair_transposed, _so3_exp, _so3_exp_jacobian,
+)
+from pdr_core.filter.measurements import speed_window_samples
+
+E = ErrorState
+_VP = slice(E.V.start, E.P.stop)  # velocity and position, contiguous in the layout
+_BIAS = slice(E.BG.start, E.BA.stop)  # gyro and accelerometer biases, contiguous in the layout
+W = ProcessNoise
+
+
+_HAT_PAIR_T = _hat_pair_transposed()
+# error-state components seen by the measurement (velocity, misalignment), and the two rotation corrections
+_MEAS_IDX = np.r_[np.arange(STATE_DIM)[E.V], np.arange(STATE_DIM)[E.RBI]]
+_ROT_IDX = np.r_[np.arange(STATE_DIM)[E.R], np.arange(STATE_DIM)[E.RBI]]
+# samples converted at once at the end (bounds the temporaries of rot_to_quat)
+_CHUNK = 65536
+# velocity mode: every run of steps between two updates is propagated as a block (all of them, so that a piece
+# boundary inside a run changes no number) for up to _BLOCK_MAX_B recordings (0: never): the block's products are
+# larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43 us; B = 4:
+# 12 against 16; B = 8: 10 against 9; B = 16: 9.5 against 7.7)
+_BLOCK_MAX_B = 4
+
+
+# --- the filter step ---------------------------------------------------------------------------------------------
+class _Work:
+    """State and work arrays of one run (B recordings), allocated once and updated in place.
+
+    Transposed factors (``F9t``, ``G9t``) are stored so that the right operand of every product is
+    row-contiguous: NumPy's batched products are two to three times slower with a transposed one.
+    """
+
+    def __init__(self, state0: State, P0: np.ndarray, cfg: FilterConfig) -> None:
+        B = state0.p_w.shape[0]
+        self.X = np.concatenate([state0.R_wi, state0.v_w[:, :, None], state0.p_w[:, :, None]], axis=-1)  # (B, 3, 5)
+        self.bias = np.concatenate([state0.bg, state0.ba], axis=-1)  # (B, 6): bg, ba
+        self.R_bi = np.array(state0.R_bi, dtype=float)
+        self.P = np.array(P0, dtype=float)  # (B, 18, 18), never rebound
+        st = self.P.strides
+        self.P_diag = np.lib.stride_tricks.as_strided(self.P, (B, STATE_DIM), (st[0], st[1] + st[2]))  # a view
+        self.walk_diag = self.P_diag[:, 9:]  # the bias and misalignment variances
+        self.Y = np.zeros((B, 5, 5))  # propagation factor [[exp, u dt, 0], [0, 1, dt], [0, 0, 1]]
+        self.Y[:, 3, 3] = self.Y[:, 4, 4] = 1.0
+        self.XsT = np.zeros((B, 3, 9))  # [I | skew(v)^T | skew(p)^T]
+        self.XsT[:, :, :3] = _I3
+        self.G9t = np.zeros((B, 6, 9))  # G^T, gyro and acc rows, R V P columns
+        self.F9t = np.zeros((B, STATE_DIM, 9))  # F^T, R V P columns
+        self.F9t[:, :9] = np.eye(9)
+        self.H6 = np.zeros((B, 3, 6))  # H restricted to the V and RBI columns
+        self.rot = np.empty((B, 2, 3, 3))  # R_wi and R_bi after a correction, re-orthonormalised together
+        self.q6 = np.concatenate([cfg.q_gyro, cfg.q_acc])[None, :, None]  # (1, 6, 1)
+        self.q_walk = np.concatenate([cfg.q_bg_walk, cfg.q_ba_walk, cfg.q_rbi_walk])[None, :]  # (1, 9)
+        g_w = cfg.gravity_w
+        self.g_w = g_w if np.any(g_w != 0) else None  # None: gravity-free input, no gravity terms
+        self.skew_g_T = (g_w @ _HAT).reshape(3, 3).T
+        self.blocks: dict[int, _BlockWork] = {}  # work arrays of _propagate_block, by block length
+
+    def block(self, n: int) -> "_BlockWork":
+        """The work arrays for a block of n steps (made once per length)."""
+        bw = self.blocks.get(n)
+        if bw is None:
+            bw = self.blocks[n] = _BlockWork(n, self.P.shape[0], self.g_w)
+        return bw
+
+
+class _BlockWork:
+    """Work arrays of :func:`_propagate_block` for blocks of n steps of B recordings; their constant entries (zeros,
+    identities, gravity) are set once, every other entry is overwritten by each block."""
+
+    def __init__(self, n: int, B: int, g_w: np.ndarray | None) -> None:
+        D, M = STATE_DIM, n * B
+        self.Y = np.zeros((n, B, 6, 5))  # [[exp, u dt, 0], [0, 1, dt], [0, 0, 1], [0, dt, 0]] (last row: gravity)
+        self.Y[:, :, 3, 3] = self.Y[:, :, 4, 4] = 1.0
+        self.Xs = np.empty((n + 1, B, 3, 6))  # Xs[s, :, :, :5]: the state before step s; column 5: gravity
+        self.Xs[:, :, :, 5] = 0.0 if g_w is None else g_w
+        self.XsT = np.zeros((M, 3, 9))
+        self.XsT[:, :, :3] = _I3
+        self.G9t = np.zeros((M, 6, 9))
+        self.L = np.zeros((M, D, 15))  # noise factor, Q_d = L L^T
+        self.FQ = np.zeros((M, 2 * D, D))  # [[F^T], [Q_d]]; F^T's columns 9: are [0; I]
+        self.FQ[:, :9, :9] = np.eye(9)
+        self.FQ[:, 9:D, 9:] = np.eye(D - 9)
+        self.F9t = self.FQ[:, :D, :9]  # a view: F^T's R V P columns
+        self.FP = np.empty((B, D, 2 * D))  # [F P | I]
+        self.FP[:, :, D:] = np.eye(D)
+        self.Ps = np.empty((n + 1, B, D, D))
+
+
+def _noise_jacobian_T(X: np.ndarray, XsT: np.ndarray, G9t: np.ndarray) -> None:
+    """G^T at the prior states X (M, 3, 5), into G9t (M, 6, 9): ``G^T[GYRO] = R^T [I | skew(v)^T | skew(p)^T]``,
+    ``G^T[ACC, V] = R^T``. XsT (M, 3, 9) is a work array whose first three columns hold I; the other entries of
+    G9t stay zero."""
+    M = X.shape[0]
+    R = X[:, :, :3]
+    XsT[:, :, 3:] = (X[:, :, 3:].reshape(M, 6) @ _HAT_PAIR_T).reshape(M, 3, 6)
+    np.matmul(R.mT, XsT, out=G9t[:, :3])
+    G9t[:, 3:, 3:6] = R.mT
+
+
+def _transition_T(w: _Work, G9t: np.ndarray, dt3: np.ndarray, F9t: np.ndarray) -> None:
+    """F^T = I + A^T dt in its R V P columns, into F9t (M, 18, 9) whose rows 0:9 hold I: A[0:9, BG:BA+3] = -G9
+    (gyro, acc columns), A[P, V] = I, A[V, R] = skew(g). dt3 (M, 1, 1)."""
+    np.multiply(G9t, -dt3, out=F9t[:, _BIAS])
+    F9t[:, E.V, E.P] = _I3 * dt3
+    if w.g_w is not None:
+        F9t[:, E.R, E.V] = w.skew_g_T * dt3
+
+
+def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray) -> None:
+    """Propagation of the state and covariance over one step, in place (method.md, "Propagation").
+
+    gyro_rad_s, acc_m_s2 (B, 3) of the previous sample; dt_s (B, 1).
+    """
+    # 1. noise Jacobian at the prior state
+    _noise_jacobian_T(w.X, w.XsT, w.G9t)
+    # 2. state: R+ = R exp((w - bg) dt), v+ = v + (R (a - ba) + g) dt, p+ = p + v dt, as X+ = X Y
+    phi = (gyro_rad_s - w.bias[:, :3]) * dt_s
+    w.Y[:, :3, :3] = _so3_exp_jacobian(phi[:, None])[0][:, 0] if phi.shape[0] <= _SCALAR_MAX_B else _so3_exp(phi)
+    w.Y[:, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
+    w.Y[:, 3, 4] = dt_s[:, 0]
+    X = w.X @ w.Y
+    if w.g_w is not None:
+        X[:, :, 3] += w.g_w * dt_s
+    w.X = X
+    # 3. F^T
+    dt3 = dt_s[:, :, None]
+    _transition_T(w, w.G9t, dt3, w.F9t)
+    # 4. P = F P F^T + G Q G^T dt; F differs from I in rows 0:9 only, G Q G^T dt is G9 Q6 G9^T dt plus the walks
+    P = w.P
+    M = w.F9t.mT @ P  # rows 0:9 of F P (rows 9:18 are those of P)
+    P9 = M @ w.F9t
+    P9 += (w.G9t * (w.q6 * dt3)).mT @ w.G9t
+    np.add(P9, P9.mT, out=P[:, :9, :9])
+    P[:, :9, :9] *= 0.5
+    P[:, :9, 9:] = M[:, :, 9:]
+    P[:, 9:, :9] = M[:, :, 9:].mT
+    w.walk_diag += w.q_walk * dt_s
+
+
+def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out, symmetrise: bool) -> None:
+    """:func:`_propagate` over n steps without a measurement between them, in place, recording the state and the
+    diagonal of P after each step into the (n, B, ...) outputs.
+
+    gyro_rad_s, acc_m_s2 (n, B, 3), dt_s (n, B, 1). The biases do not change within the block, so the
+    exponentials, the noise Jacobians and ``G Q G^T dt`` of all n steps are computed at once; only the state
+    product and the covariance recursion go step by step. ``symmetrise``: P is made symmetric after the last step
+    (before an update); a block cut by the end of a piece is not, so that the next piece continues it with the
+    numbers of one piece.
+    """
+    n, B = gyro_rad_s.shape[:2]
+    bw = w.block(n)
+    # 1. the states: X_{s+1} = [X_s | g] [[Y_s], [0 0 0 dt 0]] (X Y plus g dt on v, one product a step)
+    Y = bw.Y
+    Y[:, :, :3, :3] = _so3_exp(((gyro_rad_s - w.bias[:, :3]) * dt_s).reshape(n * B, 3)).reshape(n, B, 3, 3)
+    Y[:, :, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
+    Y[:, :, 3, 4] = Y[:, :, 5, 3] = dt_s[..., 0]
+    Xs = bw.Xs
+    Xs[0, :, :, :5] = w.X
+    for k in range(n):
+        np.matmul(Xs[k], Y[k], out=Xs[k + 1, :, :, :5])
+    w.X = Xs[n, :, :, :5].copy()
+    R_out[:], v_out[:], p_out[:] = Xs[1:, :, :, :3], Xs[1:, :, :, 3], Xs[1:, :, :, 4]
+    # 2. noise Jacobians at the prior states and F^T, all steps at once (as _propagate)
+    _noise_jacobian_T(Xs[:n, :, :, :5].reshape(n * B, 3, 5), bw.XsT, bw.G9t)
+    dt3 = dt_s.reshape(n * B, 1, 1)
+    _transition_T(w, bw.G9t, dt3, bw.F9t)
+    # 3. P = F P F^T + Q_d, two products a step: [F P | I] (F P written into a buffer whose right half is the
+    # identity) times [[F^T], [Q_d]] (Q_d = L L^T of all steps in one call; L: the 9 x 6 noise factor G9 sqrt(q dt)
+    # and the random walks' standard deviations). F's identity rows and zero blocks are exact in the products. P is
+    # symmetrised once, before the update.
+    D = STATE_DIM
+    L, FQ = bw.L, bw.FQ
+    np.multiply(bw.G9t.mT, np.sqrt(w.q6 * dt3).mT, out=L[:, :9, :6])
+    L.reshape(n * B, D * 15)[:, 9 * 15 + 6 :: 16] = np.sqrt(w.q_walk * dt_s).reshape(n * B, 9)
+    np.matmul(L, L.mT, out=FQ[:, D:])
+    FQn = FQ.reshape(n, B, 2 * D, D)
+    F = np.ascontiguousarray(FQn[:, :, :D].mT)
+    FP, Ps = bw.FP, bw.Ps
+    Ps[0] = w.P
+    for k in range(n):
+        np.matmul(F[k], Ps[k], out=FP[:, :, :D])
+        np.matmul(FP, FQn[k], out=Ps[k + 1])
+    P = w.P
+    P[:] = Ps[n]
+    P_diag_out[:] = np.diagonal(Ps[1:], axis1=2, axis2=3)
+    if symmetrise:
+        np.add(P, P.mT.copy(), out=P)
+        P *= 0.5
+
+
+def _update(
+    w: _Work, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | None = None, gate_chi2: float = _INF
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Update with the measured ``y`` (B, 3) and variances ``noise_diag`` (B, 3), in place.
+
+    Paper (``R_il`` None; method.md, "Pseudo-measurements"): ``h = (R R_bi)^T v``, ``H[V] = (R R_bi)^T``,
+    ``H[RBI] = skew(h)``. Velocity mode (:mod:`pdr_core.model.velocity`): ``h = (R R_il)^T v`` with the known
+    ``R_il`` (B, 3, 3), ``H[V] = (R R_il)^T``, ``H[RBI] = 0``.
+
+    Returns the failure codes (B,) where a pivot of S is not a positive finite number (or, with a gate, the
+    innovation is not finite), and the gated recordings (B,) bool (with a finite ``gate_chi2``: ``z^T z`` above
+    it); None for each when there is none. Those recordings keep their propagated state and P.
+    """
+    B = y.shape[0]
+    P = w.P
+    # 1. prediction and Jacobian
+    R_wb = w.X[:, :, :3] @ (w.R_bi if R_il is None else R_il)
+    h = (R_wb.mT @ w.X[:, :, 3:4])[:, :, 0]
+    w.H6[:, :, :3] = R_wb.mT
+    w.H6[:, :, 3:] = 0.0 if R_il is not None else (h @ _HAT).reshape(B, 3, 3)
+    # 2. S = H P H^T + N = L L^T; with HP = H P = (P H^T)^T and Wt = L^-1 HP: K = Wt^T L^-1, K S K^T = Wt^T Wt
+    HP = w.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
+    L_inv, codes = _cholesky_inverse_checked(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
+    z = L_inv @ (y - h)[:, :, None]
+    gated = None
+    if gate_chi2 < _INF:  # 3. the gate on the Mahalanobis distance squared z^T z
+        if B <= _SCALAR_MAX_B:
+            d2 = np.array([a * a + b * b + c * c for a, b, c in z.reshape(B, 3).tolist()])
+        else:
+            d2 = (z * z).sum(axis=(1, 2))
+        ok = np.ones(B, dtype=bool) if codes is None else codes == OK  # S factored
+        if not np.all(np.isfinite(d2[ok])):
+            codes = np.zeros(B, dtype=np.int64) if codes is None else codes
+            codes[ok & ~np.isfinite(d2)] = BAD_INNOVATION
+            ok &= np.isfinite(d2)
+        g = ok & (d2 > gate_chi2)
+        gated = g if np.any(g) else None
+    if codes is not None or gated is not None:
+        reject = np.zeros(B, dtype=bool) if codes is None else codes != OK
+        if gated is not None:
+            reject |= gated
+        if np.all(reject):
+            return codes, gated
+        z[reject] = 0.0
+    Wt = L_inv @ HP
+    if codes is not None or gated is not None:
+        Wt[reject] = 0.0
+    dx = (z.mT @ Wt)[:, 0]  # K (y - h)
+    # 4. covariance: Joseph form with the optimal gain, (I-KH) P (I-KH)^T + K N K^T = P - K S K^T = P - Wt^T Wt
+    # (a product of two buffers: NumPy's special case for A^T A with one buffer is slow for small matrices)
+    P -= Wt.mT @ Wt.copy()
+    _retract(w, dx)
+    return codes, gated
+
+
+def _yaw_update(w: _Work, yaw, e: int) -> np.ndarray | None:
+    """The yaw aiding's scalar update at velocity update ``e`` (:class:`pdr_core.model.velocity.DeviceYaw`), in place:
+    ``P -= K S K^T``, the state retracted by ``K (y - h)``. Returns the gated recordings (B,) or None."""
+    _, innovation, H = yaw.predict(w.X[:, :, :3], e)
+    K, S, take, gated = yaw.gain(w.P[:, :, E.R], H, innovation, e)
+    if np.any(take):
+        w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
+        _retract(w, K * np.where(take, innovation, 0.0)[:, None])
+    return gated if np.any(gated) else None
+
+
+def _retract(w: _Work, dx: np.ndarray) -> None:
+    """Correction ``dx`` (B, 18) on the manifold, as :func:`pdr_core.filter.iekf.retract`, in place."""
+    B = dx.shape[0]
+    Exp, J = _so3_exp_jacobian(dx[:, _ROT_IDX].reshape(B, 2, 3))  # xi_R, xi_c
+    # (R, v, p) <- exp(xi_R) (R, v, p) + (0, J xi_v, J xi_p); R_bi <- R_bi exp(xi_c); both re-orthonormalised
+    X = Exp[:, 0] @ w.X
+    X[:, :, 3:] += J @ np.ascontiguousarray(dx[:, _VP].reshape(B, 2, 3).mT)
+    rot = w.rot
+    rot[:, 0] = X[:, :, :3]
+    np.matmul(w.R_bi, Exp[:, 1], out=rot[:, 1])
+    rot = rot @ (1.5 * _I3 - 0.5 * (rot.mT @ rot.copy()))  # copy: see step 3 of _update
+    X[:, :, :3] = rot[:, 0]
+    w.X = X
+    w.R_bi = rot[:, 1]
+    w.bias += dx[:, _BIAS]
+
+
+class FastFilter:
+    """The fast loop over consecutive pieces of the same B recordings (:meth:`advance` piece after piece, the
+    first holding sample 0): the outputs of the pieces, put end to end, are those of one call on the whole
+    recordings (:func:`run_filter_fast`). What crosses a boundary: the state and P, the last sample's inputs,
+    the last ``K`` positions and times of the speed window (paper mode), the last velocity and Inter position.
+
+    Parameters
+    ----------
+    state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.  cfg : FilterConfig.
+    v_fw0_m_s : (B,) forward speed used during the first window, m/s; default the horizontal speed of ``state0``.
+    velocity : True for the learned velocity measurement (each piece then gets its :class:`LearnedVelocity`).
+    """
+
+    def __init__(self, state0: State, P0: np.ndarray, cfg: FilterConfig, v_fw0_m_s: np.ndarray | None = None, velocity: bool = False) -> None:
+        B = state0.p_w.shape[0]
+        self.cfg, self.state0, self.P0, self.velocity = cfg, state0, np.asarray(P0, dtype=float), velocity
+        self.B = B
+        self.n = 0  # samples processed so far
+        self.K = speed_window_samples(cfg)
+        self.log = HealthLog(B)
+        self._w: _Work | None = None
+        self._all_stopped = False
+        if v_fw0_m_s is None:
+            v_fw0_m_s = np.linalg.norm(state0.v_w[:, :2], axis=-1)
+        self._y0_initial = np.minimum(np.broadcast_to(np.asarray(v_fw0_m_s, dtype=float), (B,)), cfg.speed_cap_m_s)
+        self._p_hist = np.zeros((self.K, B, 3))  # the last K recorded positions (time-major)
+        self._t_hist = np.zeros((self.K, B))  # and their times
+        self._last = None  # t (B,), gyro (B, 3), acc (B, 3), v_w (B, 3), p_inter_w (B, 3) of the last sample
+
+    @property
+    def health(self) -> FilterHealth:
+        """Where and why recordings stopped so far, and the counts of the safety measures."""
+        return self.log.freeze()
+
+    # --- failures and the covariance check ----------------------------------------------------------------------
+    def _fail(self, b: int, n: int, t_s: float, code: int) -> None:
+        """Stop recording b at sample n; it goes on from its initial state, unseen (its outputs are NaN)."""
+        self.log.fail(b, n, t_s, code)
+        self._all_stopped = not np.any(self.log.active())
+        w, s0 = self._w, self.state0
+        X = w.X.copy()
+        X[b] = np.concatenate([s0.R_wi[b], s0.v_w[b][:, None], s0.p_w[b][:, None]], axis=-1)
+        w.X = X
+        w.bias[b] = np.concatenate([s0.bg[b], s0.ba[b]])
+        R_bi = w.R_bi.copy()
+        R_bi[b] = s0.R_bi[b]
+        w.R_bi = R_bi
+        w.P[b] = self.P0[b]
+
+    def _diag_event(self, b: int, n: int, t_s: float) -> None:
+        """The diagonal of P of recording b failed the quick check: floor it, or stop the recording."""
+        row = self._w.P_diag[b]
+        floor = self.cfg.p_floor
+        if not float(np.sum(row)) < _INF:
+            self._fail(b, n, t_s, NONFINITE)
+        elif floor > 0:
+            np.maximum(row, floor, out=row)
+            if self.log.stop[b] < 0:
+                self.log.n_floored[b] += 1
+        else:
+            self._fail(b, n, t_s, NOT_PD)
+
+    def _after_update(self, codes, gated, n: int, t_n: np.ndarray) -> None:
+        if gated is not None:
+            self.log.n_gated += gated & self.log.active()
+        if codes is not None:
+            for b in np.flatnonzero(codes):
+                self._fail(int(b), n, float(t_n[b]), int(codes[b]))
+
+    # --- one piece ----------------------------------------------------------------------------------------------
+    def advance(self, gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity=None):
+        """Run the next piece of the recordings.
+
+        Parameters
+        ----------
+        gyro_rad_s, acc_m_s2 : (B, L, 3) the inputs of the piece's samples (see :func:`run_filter_fast`).
+        t_s : (L,) or (B, L) their times, s, after those of the previous piece.
+        noise_diag : (B, L, 3) measurement variances.
+        velocity : velocity mode, a :class:`pdr_core.model.velocity.LearnedVelocity` whose ``ends`` are the samples of
+            the run (counted from its sample 0) inside this piece where it updates.
+
+        Returns
+        -------
+        FilterOutput of the piece's L samples; ``state`` and ``P`` after its last sample.
+        """
+
+        cfg = self.cfg
+        gyro, acc, t, noise_diag, _ = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, self.state0, self.P0, cfg)
+        B, L = gyro.shape[:2]
+        if noise_diag.shape[2] != 3:
+            raise ValueError(f"noise_diag must be (B, N, 3) for the body-velocity pseudo-measurement, not {noise_diag.shape}")
+        if (velocity is not None) != self.velocity:
+            raise ValueError("a LearnedVelocity must be given with every piece in the velocity mode, and only there")
+        first = self.n == 0
+        if first:
+            self._w = _Work(self.state0, self.P0, cfg)
+            prev_t, prev_g, prev_a = t[:, 0], gyro[:, 0], acc[:, 0]
+        else:
+            prev_t, prev_g, prev_a = self._last[:3]
+            if not np.all(t[:, 0] > prev_t):
+                raise ValueError("t_s must be strictly increasing (across pieces too)")
+        w, n0, K = self._w, self.n, self.K
+        # 1. time-major inputs of each step: the previous sample's gyro and acc, dt to the previous sample
+        gyro_T = np.concatenate([prev_g[None], np.moveaxis(gyro[:, :-1], 1, 0)])
+        acc_T = np.concatenate([prev_a[None], np.moveaxis(acc[:, :-1], 1, 0)])
+        t_T = np.ascontiguousarray(t.T)  # (L, B)
+        dt_T = (t_T - np.concatenate([prev_t[None], t_T[:-1]]))[:, :, None]
+        noise_T = np.ascontiguousarray(np.moveaxis(noise_diag, 1, 0))
+        # 2. the loop, recording time-major outputs; positions and times with the previous K in front (speed window)
+        R_out, R_bi_out = np.empty((L, B, 3, 3)), np.empty((L, B, 3, 3))
+        v_out = np.empty((L, B, 3))
+        p_ext = np.empty((K + L, B, 3))
+        p_ext[:K] = self._p_hist
+        t_ext = np.concatenate([self._t_hist, t_T])
+        bias_out = np.empty((L, B, 6))
+        P_diag = np.empty((L, B, STATE_DIM))
+        y_meas = np.full((L, B, 3), np.nan)
+        log = self.log
+        floor = cfg.p_floor
+        gate = cfg.gate_chi2
+        scalar = B <= _SCALAR_MAX_B
+
+        def record(i: int) -> None:
+            X = w.X
+            R_out[i], v_out[i], p_ext[K + i] = X[:, :, :3], X[:, :, 3], X[:, :, 4]
+            R_bi_out[i], bias_out[i], P_diag[i] = w.R_bi, w.bias, w.P_diag
+
+        def check(i: int) -> None:  # the covariance after step n0 + i: one conversion, then Python floats
+            if scalar:
+                for b, row in enumerate(w.P_diag.tolist()):
+                    if not (min(row) >= floor and sum(row) < _INF):
+                        self._diag_event(b, n0 + i, float(t_T[i, b]))
+            elif not (w.P_diag.min() >= floor and w.P_diag.sum() < _INF):
+                for b, row in enumerate(w.P_diag.tolist()):
+                    if not (min(row) >= floor and sum(row) < _INF):
+                        self._diag_event(b, n0 + i, float(t_T[i, b]))
+
+        i0 = 1 if first else 0
+        if first:
+            record(0)
+        # a diverging recording's arithmetic overflows: no warnings (np.errstate would cost ~2 us a step; these
+        # filters cost nothing until a warning is raised)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            if not np.any(log.active()):
+                pass  # every recording has stopped: all NaN
+            elif velocity is not None:
+                ends = velocity.ends - n0
+                if np.any(ends < i0) or np.any(ends >= L):
+                    raise ValueError(f"the velocity updates of this piece must be at samples {n0 + i0}..{n0 + L - 1} of the run")
+                yaw = velocity.yaw
+                y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
+                R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
+                y_bad = [np.flatnonzero(~np.all(np.isfinite(y), axis=-1)) for y in y_T]  # measured values not finite
+                ends = ends.tolist()
+                e, next_end = 0, (ends[0] if ends else L)
+
+                def finish(i: int) -> None:  # after step i's propagation: its update (at a window end), check, record
+                    nonlocal e, next_end
+                    if i == next_end:
+                        if len(y_bad[e]):
+                            for b in y_bad[e]:
+                                self._fail(int(b), n0 + i, float(t_T[i, b]), BAD_INNOVATION)
+                            y_e = np.where(np.isfinite(y_T[e]), y_T[e], 0.0)
+                        else:
+                            y_e = y_T[e]
+                        codes, gated = _update(w, y_e, noise_T[i], R_il_T[e], gate)
+                        if yaw is not None and yaw.any_at[e]:  # the yaw aiding's update (gated: counted once a step)
+                            yaw_gated = _yaw_update(w, yaw, e)
+                            if yaw_gated is not None:
+                                gated = yaw_gated if gated is None else gated | yaw_gated
+                        if codes is not None or gated is not None:
+                            self._after_update(codes, gated, n0 + i, t_T[i])
+                        y_meas[i] = y_T[e]
+                        e += 1
+                        next_end = ends[e] if e < len(ends) else L
+                    check(i)
+                    record(i)
+
+                i = i0
+                while i < L and not self._all_stopped:
+                    # the steps up to the next update (or the piece's end) at once; step by step where a check
+                    # fails inside the block (a floor or a stop changes P there)
+                    j = min(next_end, L - 1)
+                    if B <= _BLOCK_MAX_B:
+                        X0, P0 = w.X.copy(), w.P.copy()
+                        sl = slice(i, j + 1)
+                        _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
+                        R_bi_out[sl], bias_out[sl] = w.R_bi, w.bias
+                        inner = P_diag[i:j]  # the steps before j: checked right after their propagation
+                        if j == i or (inner.min() >= floor and inner.sum() < _INF):
+                            finish(j)
+                            i = j + 1
+                            continue
+                        w.X = X0
+                        w.P[:] = P0
+                    for k in range(i, j + 1):
+                        _propagate(w, gyro_T[k], acc_T[k], dt_T[k])
+                        finish(k)
+                        if self._all_stopped:
+                            break
+                    i = j + 1
+            else:
+                span_T = t_ext[K:] - t_ext[:L]  # t[n] - t[n - K], read for n >= K only
+                y = np.zeros((B, 3))
+                y0_initial = self._y0_initial
+                for i in range(i0, L):
+                    _propagate(w, gyro_T[i], acc_T[i], dt_T[i])
+                    # measured forward speed: horizontal distance to the recorded position a window back, over the window
+                    if n0 + i >= K:
+                        d = w.X[:, :2, 4] - p_ext[i, :, :2]
+                        y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[i], cfg.speed_cap_m_s)
+                    else:
+                        y0 = y0_initial
+                    y[:, 0] = y0
+                    codes, gated = _update(w, y, noise_T[i], None, gate)
+                    if codes is not None or gated is not None:
+                        self._after_update(codes, gated, n0 + i, t_T[i])
+                    check(i)
+                    y_meas[i, :, 0] = y0
+                    record(i)
+                    if self._all_stopped:
+                        break
+                y_meas[i0:, :, 1:] = 0.0
+        self.n = n0 + L
+        self._p_hist = p_ext[L:].copy()
+        self._t_hist = t_ext[L:].copy()
+
+        # 3. outputs in the layout of run_filter, (B, L, ...); derived quantities in chunks of samples
+        stop_local = np.where(log.stop >= 0, np.maximum(log.stop - n0, 0), -1)
+        for b in np.flatnonzero(stop_local >= 0):  # never read what a stopped recording left (or never wrote)
+            for x in (R_out, R_bi_out, v_out, bias_out, P_diag, y_meas):
+                x[stop_local[b]:, b] = np.nan
+            p_ext[K + stop_local[b]:, b] = np.nan
+
+        def batch_major(x: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.moveaxis(x, 0, 1))
+
+        v_w, p_w = batch_major(v_out), batch_major(p_ext[K:])
+        v_out = p_ext = None  # (memory)
+        q_wi, q_bi, v_body = np.empty((B, L, 4)), np.empty((B, L, 4)), np.empty((B, L, 3))
+        with np.errstate(invalid="ignore"):
+            for k in range(0, L, _CHUNK):
+                sl = slice(k, k + _CHUNK)
+                R_wi, R_bi = np.moveaxis(R_out[sl], 0, 1), np.moveaxis(R_bi_out[sl], 0, 1)
+                q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
+                v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
+        R_out = R_bi_out = None  # (memory)
+        # Inter: trapezoid increments from the previous sample (the first: the initial position), summed on
+        dt_b = dt_T[:, :, 0].T
+        if first:
+            increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt_b[:, 1:, None]], axis=1)
+            p_inter = np.cumsum(increments, axis=1)
+        else:
+            v_prev = np.concatenate([self._last[3][:, None], v_w[:, :-1]], axis=1)
+            increments = np.concatenate([self._last[4][:, None], 0.5 * (v_prev + v_w) * dt_b[..., None]], axis=1)
+            p_inter = np.cumsum(increments, axis=1)[:, 1:]
+        self._last = (t[:, -1].copy(), gyro[:, -1].copy(), acc[:, -1].copy(), v_w[:, -1].copy(), p_inter[:, -1].copy())
+        bias = batch_major(bias_out)
+        state = State(
+            R_wi=w.X[:, :, :3].copy(), v_w=w.X[:, :, 3].copy(), p_w=w.X[:, :, 4].copy(),
+            bg=w.bias[:, :3].copy(), ba=w.bias[:, 3:].copy(), R_bi=w.R_bi.copy(),
+        )
+        out = FilterOutput(
+            t_s=np.array(t),
+            p_w=p_w,
+            p_inter_w=p_inter,
+            v_w=v_w,
+            q_wi_wxyz=q_wi,
+            bg=bias[:, :, :3],
+            ba=bias[:, :, 3:],
+            q_bi_wxyz=q_bi,
+            v_body=v_body,
+            noise_diag=noise_diag.copy(),
+            P_diag=batch_major(P_diag),
+            y_meas=batch_major(y_meas),
+            state=state,
+            P=w.P.copy(),
+        )
+        return mask_stopped(out, stop_local)
+
+
+def run_filter_fast(
+    gyro_rad_s: np.ndarray,
+    acc_m_s2: np.ndarray,
+    t_s: np.ndarray,
+    noise_diag: np.ndarray,
+    state0: State,
+    P0: np.ndarray,
+    cfg: FilterConfig,
+    v_fw0_m_s: np.ndarray | None = None,
+    velocity=None,
+):
+    """:func:`pdr_core.filter.loop.run_filter` with the body-velocity pseudo-measurement, or with the learned
+    velocity measurement (``velocity``), fast.
+
+    Parameters
+    ----------
+    gyro_rad_s : (B, N, 3) angular velocity, IMU frame, rad/s.
+    acc_m_s2 : (B, N, 3) acceleration, IMU frame, m/s^2 (gravity-free or with gravity per ``cfg.acc_mode``).
+    t_s : (N,) or (B, N) sample times, s, strictly increasing, at about ``cfg.rate_hz``.
+    noise_diag : (B, N, 3) measurement variances per sample, (m/s)^2.
+    state0 : State, the initial state (sample 0).  P0 : (B, 18, 18) its covariance.
+    cfg : FilterConfig.
+    v_fw0_m_s : (B,) forward speed used during the first window, m/s; default the horizontal speed of ``state0``.
+    velocity : a :class:`pdr_core.model.velocity.LearnedVelocity`: update only at its samples ``ends``, with its
+        measured values and rotations and the variances ``noise_diag`` there (velocity mode).
+
+    Returns
+    -------
+    FilterOutput, the same fields and definitions as :func:`~pdr_core.filter.loop.run_filter`.
+    """
+    return run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, v_fw0_m_s, velocity)[0]
+
+
+def run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0: State, P0, cfg: FilterConfig, v_fw0_m_s=None, velocity=None):
+    """:func:`run_filter_fast` and the :class:`~pdr_core.filter.iekf.FilterHealth` of the run (one piece of :class:`FastFilter`)."""
+    ff = FastFilter(state0, P0, cfg, v_fw0_m_s=v_fw0_m_s, velocity=velocity is not None)
+    out = ff.advance(gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity=velocity)
+    return out, ff.health

@@ -1,0 +1,146 @@
+"""Shared reading and synchronisation for the importers.
+
+Asynchronous sensor streams are cleaned (duplicate stamps removed, decreasing time refused), then
+interpolated onto one uniform clock over the span where every needed stream exists: linearly for
+vectors, by slerp for orientations. Gaps longer than :data:`GAP_S` are reported.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pdr_core.errors import InputError
+from pdr_core.filter.lie import quat_slerp, quat_to_rot
+
+DEFAULT_RATE_HZ = 200.0
+GAP_S = 0.1  # a hole in a stream longer than this is reported
+GRAVITY_M_S2 = 9.81
+MAX_SPAN_S = 2 * 86400.0  # a longer recording means a time column that is not in seconds (ms, ns)
+
+
+@dataclass
+class SyncReport:
+    """What synchronisation found: removed duplicate stamps and gaps, per stream."""
+
+    duplicates: dict[str, int] = field(default_factory=dict)
+    gaps: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        parts = [f"{k}: {n} duplicate stamps removed" for k, n in self.duplicates.items() if n]
+        parts += [f"{k}: {len(g)} gap(s), longest {max(b - a for a, b in g):.2f} s" for k, g in self.gaps.items() if g]
+        return "; ".join(parts)
+
+
+def read_table(path: "str | os.PathLike[str]", ncols: int, *, delimiter: str | None = None, min_rows: int = 2) -> np.ndarray:
+    """Read a numeric text table with at least ``ncols`` columns; return (rows, ncols) float64.
+
+    Raises :class:`InputError` for a missing or empty file, non-numeric content or too few columns.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "no such file")
+    if path.is_dir():
+        raise InputError(path, "is a folder, not a data file")
+    try:
+        with open(path, "r", encoding="utf-8", errors="strict") as fh:
+            rows = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file") from None
+    if not rows:
+        raise InputError(path, "file is empty")
+    split = (lambda s: s.split(delimiter)) if delimiter else (lambda s: s.split())
+    first = split(rows[0])
+    try:
+        [float(v) for v in first]
+    except ValueError:
+        rows = rows[1:]  # a header line
+        if not rows:
+            raise InputError(path, "file holds a header but no data")
+    cells = [split(r) for r in rows]
+    short = [i for i, c in enumerate(cells) if len(c) < ncols]
+    if short:
+        raise InputError(path, f"expected at least {ncols} columns, found {len(cells[short[0]])} (data row {short[0] + 1})")
+    try:
+        data = np.array([[float(v) for v in c[:ncols]] for c in cells], dtype=float)
+    except ValueError as e:
+        raise InputError(path, f"non-numeric value ({e})") from None
+    if len(data) < min_rows:
+        raise InputError(path, f"has {len(data)} data row(s); at least {min_rows} are needed")
+    return data
+
+
+def clean_stream(path, name: str, t: np.ndarray, x: np.ndarray, report: SyncReport | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Drop rows with repeated stamps (keep the first), refuse time that goes backwards or is not finite.
+
+    ``t`` (N,) s and ``x`` (N, ...) are the stream's time column and values; returns them without the
+    repeated rows. Duplicates and gaps longer than :data:`GAP_S` go into ``report``. Raises
+    :class:`InputError` (naming ``path`` and the stream) for anything unusable.
+    """
+    try:
+        t = np.asarray(t, dtype=float)
+        x = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(path, f"{name}: time column or values are not numeric") from None
+    if t.ndim != 1 or x.ndim < 1 or len(x) != len(t):
+        raise InputError(path, f"{name}: time column ({t.shape}) and values ({x.shape}) do not have one row per stamp")
+    if len(t) < 2:
+        raise InputError(path, f"{name}: fewer than 2 time stamps")
+    if not np.all(np.isfinite(t)):
+        i = int(np.argmax(~np.isfinite(t)))
+        raise InputError(path, f"{name}: time column has non-finite values (first at row {i})")
+    dt = np.diff(t)
+    if np.any(dt < 0):
+        i = int(np.argmax(dt < 0)) + 1
+        raise InputError(path, f"{name}: time goes backwards at row {i} ({t[i - 1]:.6f} -> {t[i]:.6f} s)")
+    keep = np.concatenate([[True], dt > 0])
+    if report is not None:
+        report.duplicates[name] = int(np.sum(~keep))
+    t, x = t[keep], x[keep]
+    if len(t) < 2:
+        raise InputError(path, f"{name}: fewer than 2 distinct time stamps")
+    if report is not None:
+        d = np.diff(t)
+        big = np.nonzero(d > GAP_S)[0]
+        report.gaps[name] = [(float(t[i]), float(t[i + 1])) for i in big]
+    return t, x
+
+
+def uniform_clock(path, spans: dict[str, tuple[float, float]], rate_hz: float) -> np.ndarray:
+    """A uniform clock at ``rate_hz`` over the intersection of the streams' spans (start of the latest
+    stream to end of the earliest)."""
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise InputError(None, f"rate must be a positive number of Hz, not {rate_hz}")
+    if not spans or not all(np.isfinite(a) and np.isfinite(b) for a, b in spans.values()):
+        raise InputError(path, "the sensor streams have no finite time span")
+    t0 = max(a for a, _ in spans.values())
+    t1 = min(b for _, b in spans.values())
+    if t1 - t0 < 2.0 / rate_hz:
+        desc = ", ".join(f"{k} {a:.3f}-{b:.3f} s" for k, (a, b) in spans.items())
+        raise InputError(path, f"the sensor streams do not overlap in time ({desc})")
+    if t1 - t0 > MAX_SPAN_S:
+        raise InputError(path, f"the recording would span {t1 - t0:.4g} s (over {MAX_SPAN_S / 86400:g} days): is the time column in seconds?")
+    n = int(np.floor((t1 - t0) * rate_hz + 1e-9)) + 1
+    return t0 + np.arange(n) / rate_hz
+
+
+def interp_linear(t_query: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Linear interpolation of (M, k) samples onto ``t_query`` (clamped at the ends)."""
+    x = np.asarray(x, dtype=float)
+    return np.stack([np.interp(t_query, t, x[:, j]) for j in range(x.shape[1])], axis=1)
+
+
+def interp_quat(t_query: np.ndarray, t: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
+    """Slerp of (M, 4) w x y z quaternions onto ``t_query``."""
+    return quat_slerp(t_query, t, q_wxyz)
+
+
+def derive_acc_lin(acc_m_s2: np.ndarray, q_wi_wxyz: np.ndarray, g_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+    """Gravity-free acceleration from the specific force and world-from-phone orientation (z up):
+    ``acc - R_wi^T [0, 0, g]``."""
+    R = quat_to_rot(q_wi_wxyz)
+    g_i = np.einsum("nji,j->ni", R, np.array([0.0, 0.0, g_m_s2]))
+    return np.asarray(acc_m_s2, dtype=float) - g_i

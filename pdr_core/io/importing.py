@@ -1,0 +1,188 @@
+"""Library entry point of ``pdr-import``: raw recordings -> sequence files, one per recording."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from pdr_core.errors import InputError
+from pdr_core.io.importers import get_importer
+from pdr_core.io.importers._sync import DEFAULT_RATE_HZ
+from pdr_core.io.sequence import Sequence, check_creatable, write_sequence
+
+
+@dataclass
+class ImportRow:
+    """One line of the import summary."""
+
+    name: str
+    path: Path | None
+    duration_s: float = float("nan")
+    rate_hz: float = float("nan")
+    valid_fraction: float = float("nan")
+    path_length_m: float = float("nan")
+    acc_lin_source: str = ""
+    error: str | None = None
+
+
+@dataclass
+class ImportSummary:
+    rows: list[ImportRow] = field(default_factory=list)
+    notices: list[str] = field(default_factory=list)
+
+    @property
+    def failed(self) -> list[ImportRow]:
+        return [r for r in self.rows if r.error is not None]
+
+    def table(self) -> str:
+        """The summary as a Markdown table."""
+        head = "| recording | duration (s) | rate (Hz) | valid reference | path length (m) | acc_lin from |"
+        lines = [head, "|---|---:|---:|---:|---:|---|"]
+        for r in self.rows:
+            if r.error is not None:
+                lines.append(f"| {r.name} | failed: {r.error} | | | | |")
+                continue
+            vf = "none" if np.isnan(r.valid_fraction) else f"{100 * r.valid_fraction:.1f}%"
+            pl = "" if np.isnan(r.path_length_m) else f"{r.path_length_m:.1f}"
+            lines.append(f"| {r.name} | {r.duration_s:.1f} | {r.rate_hz:.0f} | {vf} | {pl} | {r.acc_lin_source} |")
+        return "\n".join(lines)
+
+
+def reference_path_length_m(seq: Sequence) -> float:
+    """Horizontal length of the reference path (valid samples, sampled once a second), m."""
+    if seq.gt is None or not np.any(seq.gt.valid):
+        return float("nan")
+    g = seq.gt
+    t = np.arange(g.t_s[0], g.t_s[-1], 1.0)
+    v = g.valid
+    p = np.stack([np.interp(t, g.t_s[v], g.p_m[v, j]) for j in range(2)], axis=1)
+    return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+def summarise(seq: Sequence, path: Path | None) -> ImportRow:
+    return ImportRow(
+        name=seq.name,
+        path=path,
+        duration_s=seq.duration_s,
+        rate_hz=seq.rate_hz,
+        valid_fraction=seq.gt.valid_fraction if seq.gt is not None else float("nan"),
+        path_length_m=reference_path_length_m(seq),
+        acc_lin_source=str(seq.attrs.get("acc_lin_source", "")),
+    )
+
+
+AUTO = "auto"
+
+
+def _find_any(src: Path, fmt: str) -> tuple[list[tuple[str, Path, str]], list[str]]:
+    """Recordings of ``fmt`` (or of every known format for ``auto``) under ``src``: ``[(format, recording,
+    name)]`` and notices. ``auto`` tries each format on ``src`` and on each folder directly inside it."""
+    from pdr_core.io.importers import FORMAT_MODULES
+
+    fmts = list(FORMAT_MODULES) if fmt == AUTO else [fmt]
+    found: list[tuple[str, Path, str]] = []
+    notices: list[str] = []
+    seen: set[Path] = set()
+    candidates = [src] + (sorted(p for p in src.iterdir() if p.is_dir()) if fmt == AUTO and src.is_dir() else [])
+    for cand in candidates:
+        for f in fmts:
+            imp = get_importer(f)
+            try:
+                recs, notes = imp.find(cand)
+            except InputError:
+                if fmt != AUTO:
+                    raise
+                continue
+            root = cand if cand.is_dir() else cand.parent
+            for r in recs:
+                key = r.resolve()
+                if key not in seen:
+                    seen.add(key)
+                    found.append((f, r, imp.name_for(r, root)))
+            notices.extend(n for n in notes if n not in notices)
+    return found, notices
+
+
+def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike[str]") -> tuple[list[tuple[str, Path, str, Path]], list[str]]:
+    """Find the recordings under ``src`` and where each goes: ``[(format, recording, name, output path)]`` and
+    notices.
+
+    ``fmt`` is a format name or ``auto`` (every dataset found under ``src``). ``out`` ending in ``.h5`` names one
+    output file (``src`` must hold exactly one recording); otherwise it is a folder that receives ``NAME.h5`` per
+    recording.
+    """
+    if fmt != AUTO:
+        get_importer(fmt)  # an unknown format is an InputError
+    src = Path(src)
+    out = Path(out)
+    if not src.exists():
+        raise InputError(src, "no such file or folder")
+    found, notices = _find_any(src, fmt)
+    if not found:
+        raise InputError(src, "no recording of a known format found" if fmt == AUTO else f"no {fmt} recording found")
+    if out.suffix.lower() in (".h5", ".hdf5"):
+        if len(found) != 1:
+            raise InputError(out, f"is a file name but {src} holds {len(found)} recordings: give a folder")
+        if out.is_dir():
+            raise InputError(out, "is a folder; a .h5 output names a file")
+        check_creatable(out)
+        f, r, n = found[0]
+        if out.exists() and out.resolve() in _input_files(r):
+            raise InputError(out, "is an input file of the recording; give another output name")
+        return [(f, r, n, out)], notices
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+    check_creatable(out)
+    names = [n for _, _, n in found]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise InputError(src, f"two recordings would get the same name: {sorted(dup)[0]}")
+    return [(f, r, n, out / f"{n}.h5") for f, r, n in found], notices
+
+
+def _input_files(rec: Path) -> set[Path]:
+    """The files a recording is read from (the recording file, or every file in its folder), resolved."""
+    rec = Path(rec)
+    if rec.is_dir():
+        return {p.resolve() for p in rec.rglob("*") if p.is_file()}
+    return {rec.resolve()}
+
+
+def import_recordings(
+    fmt: str,
+    src: "str | os.PathLike[str]",
+    out: "str | os.PathLike[str]",
+    rate_hz: float = DEFAULT_RATE_HZ,
+    force: bool = False,
+    progress: Callable[[Iterable], Iterable] | None = None,
+) -> ImportSummary:
+    """Import every recording of format ``fmt`` under ``src`` into ``out``.
+
+    A recording that fails (bad file, existing output without ``force``) is reported in its summary row and
+    skipped; the others are imported. Outputs are written atomically; inputs are never modified.
+    """
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise InputError(None, f"--rate must be a positive number of Hz, not {rate_hz}")
+    plan, notices = plan_import(fmt, src, out)
+    summary = ImportSummary(notices=list(notices))
+    items = progress(plan) if progress is not None else plan
+    for f, rec, name, dest in items:
+        if dest.exists() and not force:
+            summary.rows.append(ImportRow(name, dest, error=f"{dest} exists (use --force to overwrite)"))
+            continue
+        try:
+            seq = get_importer(f).load(rec, rate_hz=rate_hz)
+            seq.name = name
+            write_sequence(seq, dest)
+        except InputError as e:
+            summary.rows.append(ImportRow(name, None, error=str(e)))
+            continue
+        except OSError as e:
+            summary.rows.append(ImportRow(name, None, error=f"{dest}: cannot write ({e.strerror or e})"))
+            continue
+        summary.rows.append(summarise(seq, dest))
+    return summary

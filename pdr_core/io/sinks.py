@@ -1,0 +1,250 @@
+"""The outputs of a run as sinks fed by one estimate stream (``docs/outputs.md``).
+
+A run produces its estimates once, as a whole recording (:func:`pdr_core.pipeline.run.run_sequences`) or piece
+by piece (:func:`pdr_core.pipeline.stream.stream_run`), and hands each piece to every requested output: the result
+HDF5 file, the TUM trajectories, the PNG plot, the metrics. Nothing is written and read back to make another output.
+
+A sink has three calls: ``open(res)`` with the run's header (a :class:`~pdr_core.pipeline.run.RunResult` whose
+name, configuration, model and initial state are known), ``append(t_s, est)`` per piece (times (L,) and the fields
+of :data:`~pdr_core.io.results.EST_FIELDS`, (L, width) each), and ``close(res)`` with the final result (metrics,
+health). ``abort()`` ends a sink that will not be completed: files are written under a temporary name and renamed
+only by ``close``, so an aborted or failed run leaves no partial output.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from pdr_core.io.results import ResultAppender
+from pdr_core.io.sequence import atomic_output
+
+# widths of the estimate fields (columns), in the order of EST_FIELDS
+EST_WIDTHS = {"p_w": 3, "p_inter_w": 3, "v_w": 3, "q_wi": 4, "bg": 3, "ba": 3, "q_bi": 4, "v_body": 3, "noise_diag": 3, "P_diag": 18}
+
+
+class Sink(Protocol):
+    def open(self, res) -> None: ...
+
+    def append(self, t_s: np.ndarray, est: dict[str, np.ndarray]) -> None: ...
+
+    def close(self, res) -> None: ...
+
+    def abort(self) -> None: ...
+
+
+class _AtomicFile:
+    """A file under a temporary name beside ``path``, renamed onto it by :meth:`commit`, removed by :meth:`discard`."""
+
+    def __init__(self, path: "str | os.PathLike[str]") -> None:
+        self.path = Path(path)
+        self._cm = None
+        self.tmp: Path | None = None
+
+    def begin(self) -> Path:
+        self._cm = atomic_output(self.path)
+        self.tmp = self._cm.__enter__()
+        return self.tmp
+
+    def commit(self) -> None:
+        cm, self._cm = self._cm, None
+        if cm is not None:
+            cm.__exit__(None, None, None)
+
+    def discard(self) -> None:
+        cm, self._cm = self._cm, None
+        if cm is not None:
+            with contextlib.suppress(Exception):
+                cm.__exit__(RuntimeError, RuntimeError("aborted"), None)
+
+
+class ResultSink:
+    """The result HDF5 file (``docs/outputs.md``), written piece by piece (``compress``: HDF5 gzip of the estimates)."""
+
+    def __init__(self, path: "str | os.PathLike[str]", compress: bool = False) -> None:
+        self.file = _AtomicFile(path)
+        self.compress = compress
+        self.fh = None
+        self.app: ResultAppender | None = None
+
+    @property
+    def path(self) -> Path:
+        return self.file.path
+
+    @property
+    def n(self) -> int:
+        """Rows written so far."""
+        return 0 if self.app is None else self.app.n
+
+    def open(self, res) -> None:
+        import h5py
+
+        self.fh = h5py.File(self.file.begin(), "w")
+        self.app = ResultAppender(self.fh, res, EST_WIDTHS, self.compress)
+
+    def append(self, t_s, est) -> None:
+        self.app.append(t_s, est)
+
+    def close(self, res) -> None:
+        self.app.finish(res)
+        self.fh.close()
+        self.fh = None
+        self.file.commit()
+
+    def abort(self) -> None:
+        if self.fh is not None:
+            with contextlib.suppress(Exception):
+                self.fh.close()
+            self.fh = None
+        self.file.discard()
+
+
+class TumSink:
+    """A TUM trajectory file, ``t x y z qx qy qz qw`` per line (evo reads it), of the position field ``position``
+    (``p_w``: IEKF, ``p_inter_w``: Inter) with the orientation ``q_wi``."""
+
+    def __init__(self, path: "str | os.PathLike[str]", position: str = "p_w") -> None:
+        self.file = _AtomicFile(path)
+        self.position = position
+        self.fh = None
+
+    def open(self, res) -> None:
+        self.fh = open(self.file.begin(), "w")
+
+    def append(self, t_s, est) -> None:
+        q = np.asarray(est["q_wi"])
+        rows = np.column_stack([t_s, est[self.position], q[:, 1], q[:, 2], q[:, 3], q[:, 0]])
+        np.savetxt(self.fh, rows, fmt="%.9f")
+
+    def close(self, res) -> None:
+        self.fh.close()
+        self.fh = None
+        self.file.commit()
+
+    def abort(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+        self.file.discard()
+
+
+class TrajectorySink:
+    """Keeps the named fields of the stream in memory (one copy, the pieces concatenated at the end): what the plot,
+    the report and the metrics need of the whole trajectory. ``every`` keeps every ``every``-th sample only (for
+    display; the metrics keep all)."""
+
+    def __init__(self, fields=("p_w", "p_inter_w", "v_w", "q_wi", "v_body", "P_diag"), every: int = 1) -> None:
+        self.fields = tuple(fields)
+        self.every = max(1, int(every))
+        self._t: list[np.ndarray] = []
+        self._est: dict[str, list[np.ndarray]] = {k: [] for k in self.fields}
+        self._seen = 0
+        self.t_s: np.ndarray | None = None
+        self.est: dict[str, np.ndarray] = {}
+
+    def open(self, res) -> None:
+        pass
+
+    def append(self, t_s, est) -> None:
+        first = (-self._seen) % self.every  # keep samples 0, every, 2 every, ... of the whole run
+        sl = slice(first, None, self.every)
+        self._seen += len(t_s)
+        self._t.append(np.array(t_s[sl]))
+        for k in self.fields:
+            self._est[k].append(np.array(est[k][sl]))
+
+    def close(self, res) -> None:
+        self.t_s = np.concatenate(self._t) if self._t else np.empty(0)
+        self.est = {k: np.concatenate(v) if v else np.empty((0,)) for k, v in self._est.items()}
+        self._t, self._est = [], {k: [] for k in self.fields}
+
+    def abort(self) -> None:
+        self._t, self._est = [], {k: [] for k in self.fields}
+
+
+class PlotSink(TrajectorySink):
+    """The PNG plot (:func:`pdr_core.io.plot.write_plot`), drawn at ``close`` from the trajectory it kept (at most
+    about ``max_points`` samples: decimated for display only). ``gt`` is the recording's reference (or None)."""
+
+    def __init__(self, path: "str | os.PathLike[str]", gt=None, rate_hz: float | None = None, duration_s: float | None = None, max_points: int = 200_000) -> None:
+        every = 1
+        if rate_hz and duration_s and rate_hz * duration_s > max_points:
+            every = int(np.ceil(rate_hz * duration_s / max_points))
+        super().__init__(("p_w", "p_inter_w", "v_w", "v_body"), every)
+        self.path = Path(path)
+        self.gt = gt
+
+    def close(self, res) -> None:
+        from types import SimpleNamespace
+
+        from pdr_core.io.plot import write_plot
+
+        super().close(res)
+        view = SimpleNamespace(t_s=self.t_s, est=self.est, name=res.name, metrics=res.metrics, adapter=res.adapter)
+        write_plot(self.path, view, SimpleNamespace(gt=self.gt))
+
+
+class Sinks:
+    """Several sinks fed together; if any call fails, every sink is aborted (no partial output) and the error raised."""
+
+    def __init__(self, sinks) -> None:
+        self.sinks = list(sinks)
+        self._opened: list = []
+
+    def _guard(self, call):
+        try:
+            call()
+        except BaseException:
+            self.abort()
+            raise
+
+    def open(self, res) -> None:
+        def go():
+            for s in self.sinks:
+                s.open(res)
+                self._opened.append(s)
+
+        self._guard(go)
+
+    def append(self, t_s, est) -> None:
+        self._guard(lambda: [s.append(t_s, est) for s in self.sinks])
+
+    def close(self, res) -> None:
+        self._guard(lambda: [s.close(res) for s in self.sinks])
+        self._opened = []
+
+    def abort(self) -> None:
+        for s in self._opened:
+            with contextlib.suppress(Exception):
+                s.abort()
+        self._opened = []
+
+
+def feed(res, sinks) -> None:
+    """A whole-recording result (``res.t_s``, ``res.est``) through ``sinks`` as one piece."""
+    group = sinks if isinstance(sinks, Sinks) else Sinks(sinks)
+    group.open(res)
+    group.append(res.t_s, res.est)
+    group.close(res)
+
+
+def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, gt=None, rate_hz=None, duration_s=None, compress: bool = False) -> list:
+    """The sinks of ``pdr-run``'s outputs for one recording: ``OUT_DIR/STEM.h5``, and with ``tum`` ``STEM.tum`` /
+    ``STEM.inter.tum``, with ``plot`` ``STEM.png``."""
+    sinks: list = [ResultSink(out_dir / f"{stem}.h5", compress)]
+    if tum:
+        sinks += [TumSink(out_dir / f"{stem}.tum", "p_w"), TumSink(out_dir / f"{stem}.inter.tum", "p_inter_w")]
+    if plot:
+        sinks.append(PlotSink(out_dir / f"{stem}.png", gt, rate_hz, duration_s))
+    return sinks
+
+
+def write_result(res, path: "str | os.PathLike[str]", compress: bool = False) -> Path:
+    """Write a whole-recording :class:`pdr_core.pipeline.run.RunResult` to ``path`` atomically (``compress``: gzip
+    the estimates): the file a streamed run writes through :class:`ResultSink`."""
+    feed(res, [ResultSink(path, compress)])
+    return Path(path)

@@ -1,0 +1,201 @@
+"""Initial state of a run: from the reference (evaluation, as the paper) or from the device alone.
+
+``init="gt"``: the paper's initialisation (``docs/method.md``, "Initialisation") through
+:func:`pdr_core.evaluation.reference.reference_initial_state`; the run starts at the first sample where the reference is
+valid.
+
+``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``), or from
+gravity (mean specific force over the first second; yaw 0) when the recording has none; velocity zero (most
+recordings start at rest); position at the origin; the walking direction relative to the phone from the first
+seconds of motion (:func:`pdr_core.evaluation.heading.walking_direction`), which sets the misalignment R_bi.
+
+Either way the biases start at zero, unless the configuration asks for the gyro bias that the phone's own
+orientation implies (:func:`device_gyro_bias`, :func:`with_device_gyro_bias`; on in the velocity mode): a phone
+whose operating system calibrates its gyro internally but logs the uncalibrated rates shows it as a steady
+difference between the logged rates and the rate of its orientation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pdr_core.errors import InputError
+from pdr_core.filter.lie import quat_to_rot
+from pdr_core.evaluation.reference import reference_initial_state, rot_z
+from pdr_core.io.sequence import Sequence
+
+INIT_MODES = ("auto", "gt", "device")
+STILL_WINDOW_S = 1.0  # the first second is used for the gravity direction when there is no q_device
+MOTION_WINDOW_S = 5.0  # seconds of walking used to find the walking direction relative to the phone
+MOTION_ACC_STD_M_S2 = 0.6  # std of the acceleration magnitude over 0.5 s above which the walker moves
+DEVICE_BIAS_SPAN_S = 0.1  # the phone orientation's rate from rotations this far apart
+DEVICE_BIAS_BLOCK_S = 10.0  # the bias is the median of the medians of blocks this long
+DEVICE_BIAS_MIN_BLOCKS = 3
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Initial state of the filter, and where it comes from."""
+
+    index: int  # first sample of the run
+    R_wi: np.ndarray  # (3, 3)
+    v_w: np.ndarray  # (3,)
+    p_w: np.ndarray  # (3,)
+    R_bi: np.ndarray  # (3, 3), world-from-body = R_wi @ R_bi
+    speed0_m_s: float  # initial forward speed (the paper's speed measurement during the first window)
+    method: str  # "gt" or "device"
+    note: str = ""
+    bg_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # gyro bias at the start, IMU frame
+
+
+@dataclass(frozen=True)
+class GyroBiasEstimate:
+    """The gyro bias implied by the phone's own orientation (:func:`device_gyro_bias`)."""
+
+    bg_rad_s: np.ndarray  # (3,) median over blocks of (logged rate - rate of the orientation), IMU frame
+    z: np.ndarray  # (3,) |bg| over its standard error (1.4826 MAD of the block medians / sqrt(blocks))
+    n_blocks: int
+
+
+def device_gyro_bias(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, t_s: np.ndarray, rate_hz: float) -> GyroBiasEstimate | None:
+    """The gyro bias that the phone's orientation implies: over spans of 0.1 s, the mean logged rate minus the
+    rotation rate of ``q_device`` (``log(R_k^T R_{k+n}) / (t_{k+n} - t_k)``), its median in each 10-s block, the
+    median of those, and its significance per axis. None when the recording holds fewer than three blocks."""
+    n = len(t_s)
+    k = max(1, int(round(DEVICE_BIAS_SPAN_S * rate_hz)))
+    L = int(round(DEVICE_BIAS_BLOCK_S * rate_hz))
+    if n - k < DEVICE_BIAS_MIN_BLOCKS * L:
+        return None
+    from pdr_core.filter.lie import so3_log
+
+    R = quat_to_rot(q_device_wxyz)
+    w_dev = so3_log(np.einsum("nji,njk->nik", R[:-k], R[k:])) / (t_s[k:] - t_s[:-k])[:, None]
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(gyro_rad_s, axis=0)])
+    d = (c[k:n] - c[: n - k]) / k - w_dev  # (n - k, 3)
+    blocks = np.array([np.median(d[a : a + L], axis=0) for a in range(0, len(d) - L + 1, L)])
+    b = np.median(blocks, axis=0)
+    se = 1.4826 * np.median(np.abs(blocks - b), axis=0) / np.sqrt(len(blocks))
+    return GyroBiasEstimate(b, np.abs(b) / np.maximum(se, 1e-12), len(blocks))
+
+
+def significant_device_gyro_bias(seq: Sequence, min_z: float) -> np.ndarray | None:
+    """The gyro bias of :func:`device_gyro_bias` on the whole of ``seq`` (rad/s, IMU frame) where it is significant
+    (z >= ``min_z`` on some axis), else None (also with no phone orientation, ``min_z`` inf, or a recording too
+    short). What the velocity mode's training takes out of its windows, as the runtime does."""
+    if not np.isfinite(min_z) or seq.q_device_wxyz is None:
+        return None
+    est = device_gyro_bias(seq.gyro_rad_s, seq.q_device_wxyz, seq.t_s, seq.rate_hz)
+    return None if est is None or est.z.max() < min_z else np.array(est.bg_rad_s)
+
+
+def with_device_gyro_bias(ini: InitialState, seq: Sequence, min_z: float) -> InitialState:
+    """``ini`` with the gyro bias of :func:`device_gyro_bias` on ``seq`` from the run's first sample, where it is
+    significant (z >= ``min_z`` on some axis; ``min_z`` inf: never), and a note saying what was found."""
+    if not np.isfinite(min_z) or seq.q_device_wxyz is None:
+        return ini
+    i = ini.index
+    est = device_gyro_bias(seq.gyro_rad_s[i:], seq.q_device_wxyz[i:], seq.t_s[i:], seq.rate_hz)
+    if est is None:
+        return replace(ini, note=f"{ini.note}; gyro bias: recording too short to take it from the phone's orientation")
+    deg = np.degrees(est.bg_rad_s)
+    found = f"[{deg[0]:.2f}, {deg[1]:.2f}, {deg[2]:.2f}] deg/s (z {est.z.max():.0f})"
+    if est.z.max() < min_z:
+        return replace(ini, note=f"{ini.note}; gyro bias from the phone's orientation {found} not significant: zero")
+    return replace(ini, bg_rad_s=np.array(est.bg_rad_s), note=f"{ini.note}; gyro bias {found} from the phone's orientation")
+
+
+def resolve_init_mode(seq: Sequence, mode: str) -> str:
+    if mode not in INIT_MODES:
+        raise InputError(None, f"--init must be one of {', '.join(INIT_MODES)}, not {mode!r}")
+    if mode == "auto":
+        return "gt" if seq.gt is not None and np.any(seq.gt.valid) else "device"
+    return mode
+
+
+def tilt_from_gravity(acc_m_s2: np.ndarray) -> np.ndarray:
+    """World-from-phone rotation (yaw 0) that puts the mean specific force ``acc_m_s2`` (3,) on world +z."""
+    f = np.asarray(acc_m_s2, dtype=float)
+    z_i = f / np.linalg.norm(f)  # world up, in the phone frame
+    x_ref = np.array([1.0, 0.0, 0.0]) if abs(z_i[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x_i = x_ref - z_i * (x_ref @ z_i)
+    x_i /= np.linalg.norm(x_i)
+    y_i = np.cross(z_i, x_i)
+    return np.stack([x_i, y_i, z_i], axis=0)  # rows: world axes in the phone frame -> R_wi
+
+
+def motion_onset(acc_lin_m_s2: np.ndarray, rate_hz: float, threshold: float = MOTION_ACC_STD_M_S2) -> int:
+    """First sample where the walker moves (std of |acc_lin| over 0.5 s above ``threshold``), or 0."""
+    a = np.linalg.norm(acc_lin_m_s2, axis=1)
+    w = max(2, int(round(0.5 * rate_hz)))
+    if len(a) < w:
+        return 0
+    c1 = np.concatenate([[0.0], np.cumsum(a)])
+    c2 = np.concatenate([[0.0], np.cumsum(a * a)])
+    mean = (c1[w:] - c1[:-w]) / w
+    var = np.maximum((c2[w:] - c2[:-w]) / w - mean**2, 0.0)
+    moving = np.flatnonzero(np.sqrt(var) > threshold)
+    return int(moving[0]) if len(moving) else 0
+
+
+def device_initial_state(seq: Sequence) -> InitialState:
+    """Initial state from the recording alone (no reference)."""
+    from pdr_core.evaluation.heading import walking_direction
+
+    rate = seq.rate_hz
+    if seq.q_device_wxyz is not None:
+        R_wi = quat_to_rot(seq.q_device_wxyz[0])
+        R_series = quat_to_rot(seq.q_device_wxyz)
+        src = "phone orientation"
+    else:
+        if seq.acc_m_s2 is None:
+            raise InputError(seq.name or None, "--init device needs /imu/q_device or /imu/acc (gravity), and the recording has neither")
+        n1 = max(1, int(STILL_WINDOW_S * rate))
+        R_wi = tilt_from_gravity(seq.acc_m_s2[:n1].mean(axis=0))
+        # orientation over the first seconds from the gyro, for the walking-direction estimate
+        from pdr_core.filter.lie import so3_exp
+
+        dt = 1.0 / rate
+        steps = so3_exp(seq.gyro_rad_s * dt)
+        R_series = np.empty((len(seq), 3, 3))
+        R = R_wi
+        for k in range(len(seq)):
+            R_series[k] = R
+            R = R @ steps[k]
+        src = "gravity (yaw 0)"
+    k0 = motion_onset(seq.acc_lin_m_s2, rate)
+    k1 = min(len(seq), k0 + int(MOTION_WINDOW_S * rate))
+    if k1 - k0 < int(1.0 * rate):
+        offset, conf = 0.0, 0.0
+    else:
+        offset, conf = walking_direction(seq.acc_lin_m_s2[k0:k1], R_series[k0:k1], rate, MOTION_WINDOW_S)
+    # body yaw = yaw of the phone's projected x axis + offset
+    x_w = R_wi[:, 0]
+    yaw_phone = np.arctan2(x_w[1], x_w[0]) if np.hypot(x_w[0], x_w[1]) > 1e-3 else 0.0
+    R_wb = rot_z(yaw_phone + offset)
+    return InitialState(
+        index=0,
+        R_wi=R_wi,
+        v_w=np.zeros(3),
+        p_w=np.zeros(3),
+        R_bi=R_wi.T @ R_wb,
+        speed0_m_s=0.0,
+        method="device",
+        note=f"orientation from {src}; walking direction offset {np.degrees(offset):.0f} deg (confidence {conf:.2f}) from samples {k0}-{k1}",
+    )
+
+
+def initial_state(seq: Sequence, mode: str = "auto") -> InitialState:
+    """The initial state for ``seq`` by ``mode`` ("auto": "gt" when a reference exists, else "device")."""
+    mode = resolve_init_mode(seq, mode)
+    if mode == "gt":
+        if seq.gt is None:
+            raise InputError(seq.name or None, "--init gt needs a reference (/gt), and the recording has none")
+        try:
+            ri = reference_initial_state(seq)
+        except ValueError as e:
+            raise InputError(seq.name or None, str(e)) from None
+        vb = ri.R_wb.T @ ri.v_w
+        return InitialState(ri.index, ri.R_wi, ri.v_w, ri.p_w, ri.R_bi, float(vb[0]), "gt", f"from the reference at t = {ri.t_s:.3f} s")
+    return device_initial_state(seq)

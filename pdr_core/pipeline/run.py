@@ -1,0 +1,199 @@
+"""Library entry point of ``pdr-run``: sequences in, trajectories (and metrics) out.
+
+``run_sequences`` computes the adapter's noise for each whole recording in one call (paper mode) or the velocity
+model's measurements (velocity mode), then runs the filter over recordings of equal rate in lockstep (a leading batch axis; shorter ones are padded with still samples whose
+outputs are dropped). A recording whose filter diverges gets ``status`` ``diverged at sample N (t = T s): REASON``
+and NaN estimates from there; the others of its batch go on. Long recordings are streamed instead by
+:func:`pdr_core.pipeline.stream.stream_run` (``pdr-run`` does it above :data:`pdr_core.pipeline.stream.STREAM_MIN_S`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from pdr_core.config import FilterConfig
+from pdr_core.errors import InputError
+from pdr_core.filter.loop import run_filter_checked
+from pdr_core.filter.iekf import make_state
+from pdr_core.pipeline.init import InitialState, initial_state, with_device_gyro_bias
+from pdr_core.filter.measurements import BodyVelocityPseudo
+from pdr_core.io.sequence import Sequence
+from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset
+
+DEFAULT_BATCH = 64
+
+
+@dataclass
+class RunResult:
+    """A run over one recording: per-sample estimates from the first sample of the run (``init.index``)."""
+
+    name: str
+    t_s: np.ndarray  # (N,)
+    est: dict[str, np.ndarray]  # see pdr_core.io.results.EST_FIELDS
+    init: InitialState
+    config: FilterConfig
+    adapter: dict[str, str]
+    metrics: dict[str, float] | None = None
+    metrics_inter: dict[str, float] | None = None
+    status: str = "ok"  # "ok", or "diverged at sample N (t = T s): REASON" (N a row of est)
+    input_path: "str | os.PathLike[str] | None" = None
+    extra: dict = field(default_factory=dict)
+    n_gated: int = 0  # updates skipped by the gate (cfg.gate_chi2)
+    n_floored: int = 0  # steps after which a diagonal entry of P was raised to cfg.p_floor
+    stop_sample: int = -1  # the first NaN row of est when the run stopped, else -1
+
+
+def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
+    """The acceleration the filter propagates with: ``acc_lin`` (linear mode) or ``acc`` (raw mode)."""
+    if cfg.acc_mode == "raw":
+        if seq.acc_m_s2 is None:
+            raise InputError(seq.name or None, "raw acceleration mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
+        return seq.acc_m_s2
+    return seq.acc_lin_m_s2
+
+
+def velocity_acc(seq: Sequence) -> np.ndarray:
+    """The accelerometer with gravity, which the velocity mode needs (its network's input and its gravity)."""
+    if seq.acc_m_s2 is None:
+        raise InputError(seq.name or None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
+    return seq.acc_m_s2
+
+
+def _check_rate(seq: Sequence, cfg: FilterConfig) -> None:
+    if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
+        raise InputError(seq.name or None, f"recording is at {seq.rate_hz:g} Hz but the filter is configured for {cfg.rate_hz:g} Hz (re-import with --rate {cfg.rate_hz:g} or set rate_hz)")
+
+
+def _pad(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
+    if len(a) == n:
+        return a
+    pad = np.empty((n - len(a),) + a.shape[1:])
+    pad[...] = value
+    return np.concatenate([a, pad], axis=0)
+
+
+def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.ndarray] | None, cfg: FilterConfig, adapter=None) -> list[dict[str, np.ndarray]]:
+    """Run the filter over several recordings in lockstep; per-recording estimate dictionaries.
+
+    Paper mode: ``noises`` (per recording (N, 3)) are the measurement variances. Velocity mode (``adapter`` a
+    velocity model, ``noises`` None): the adapter's velocity measurements on the padded recordings. Each
+    dictionary also holds ``_health`` (the recording's status, gate and floor counts, stop sample).
+    """
+    lens = [len(s) - i.index for s, i in zip(seqs, inits)]
+    n = max(lens)
+    dt = 1.0 / cfg.rate_hz
+    gyro = np.stack([_pad(s.gyro_rad_s[i.index :], n) for s, i in zip(seqs, inits)])
+    accs = []
+    for s, i in zip(seqs, inits):
+        a = filter_acc(s, cfg)[i.index :]
+        # padding: the last sample's acceleration keeps a still phone still in raw mode, zero in linear mode
+        accs.append(_pad(a, n, a[-1] if cfg.acc_mode == "raw" else 0.0))
+    acc = np.stack(accs)
+    # the recording's own clock, extended uniformly over the padding
+    t = np.stack([np.concatenate([s.t_s[i.index :], s.t_s[-1] + dt * np.arange(1, n - L + 1)]) for s, i, L in zip(seqs, inits, lens)])
+    velocity = getattr(adapter, "mode", "paper") == "velocity"
+    if velocity:
+        model, noise = _velocity_model(seqs, inits, gyro, n, cfg, adapter)
+    else:
+        noise = np.stack([_pad(nz[i.index :], n, cfg.N0) for nz, i in zip(noises, inits)])
+    state0 = make_state(
+        R_wi=np.stack([i.R_wi for i in inits]),
+        v_w=np.stack([i.v_w for i in inits]),
+        p_w=np.stack([i.p_w for i in inits]),
+        bg=np.stack([i.bg_rad_s for i in inits]),
+        R_bi=np.stack([i.R_bi for i in inits]),
+    )
+    P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
+    if not velocity:
+        model = BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([i.speed0_m_s for i in inits]))
+    out, health = run_filter_checked(gyro, acc, t, noise, state0, P0, cfg, model=model)
+    res = []
+    for b, L in enumerate(lens):
+        stop = int(health.stop_sample[b])
+        res.append(
+            {
+                "_health": {
+                    "status": health.status(b) if 0 <= stop < L else "ok",
+                    "n_gated": int(health.n_gated[b]),
+                    "n_floored": int(health.n_floored[b]),
+                    "stop_sample": stop if 0 <= stop < L else -1,
+                },
+                "p_w": out.p_w[b, :L],
+                "p_inter_w": out.p_inter_w[b, :L],
+                "v_w": out.v_w[b, :L],
+                "q_wi": out.q_wi_wxyz[b, :L],
+                "bg": out.bg[b, :L],
+                "ba": out.ba[b, :L],
+                "q_bi": out.q_bi_wxyz[b, :L],
+                "v_body": out.v_body[b, :L],
+                "noise_diag": out.noise_diag[b, :L],
+                "P_diag": out.P_diag[b, :L],
+            }
+        )
+    return res
+
+
+def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, adapter) -> tuple[LearnedVelocity, np.ndarray]:
+    """The velocity measurements of padded recordings (B, n): the model and the per-sample variances."""
+    ys, noises, rots, ends, yaws = [], [], [], None, []
+    for b, (s, i) in enumerate(zip(seqs, inits)):
+        acc = velocity_acc(s)[i.index :]
+        grav = acc - s.acc_lin_m_s2[i.index :]
+        # the network's windows with the gyro bias the run starts with taken out (zero unless from the phone)
+        ends, y, nz, R_il = adapter.velocity_measurements(gyro[b] - i.bg_rad_s, _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, rate_hz=s.rate_hz)
+        ys.append(y)
+        noises.append(nz)
+        rots.append(R_il)
+        if np.isfinite(cfg.yaw_aid_std_deg):  # the yaw aiding's rows (none past the recording's end, in the padding)
+            q = None if s.q_device_wxyz is None else s.q_device_wxyz[i.index :]
+            at, R_di = device_yaw(None if q is None else _pad(q, n, q[-1]), ends, cfg)
+            yaws.append((at & (ends < len(s) - i.index), R_di, 0.0 if q is None else device_yaw_offset(i.R_wi, q[0])))
+    noise_e = np.stack(noises)
+    yaw = None
+    if yaws:
+        at, R_di, yaw0 = zip(*yaws)
+        yaw = DeviceYaw.from_config(np.stack(at), np.stack(R_di), np.array(yaw0), cfg)
+    return LearnedVelocity(ends, np.stack(ys), np.stack(rots), yaw), dense_noise(n, ends, noise_e, cfg.N0)
+
+
+def run_sequences(
+    seqs: list[Sequence],
+    adapter,
+    cfg: FilterConfig,
+    init_mode: str = "auto",
+    evaluate: bool = True,
+    batch_size: int = DEFAULT_BATCH,
+    progress: Callable[[Iterable], Iterable] | None = None,
+) -> list[RunResult]:
+    """Run the filter over ``seqs`` with the noise of ``adapter``; metrics where a reference exists."""
+    from pdr_core.evaluation.metrics import evaluate as eval_metrics
+
+    inits, noises = [], []
+    for s in seqs:
+        _check_rate(s, cfg)
+        filter_acc(s, cfg)
+        inits.append(with_device_gyro_bias(initial_state(s, init_mode), s, cfg.device_gyro_bias_min_z))
+        if getattr(adapter, "mode", "paper") == "paper":
+            noises.append(adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0])
+    order = np.argsort([len(s) for s in seqs])  # similar lengths share a batch: little padding
+    groups = [order[k : k + batch_size] for k in range(0, len(seqs), max(1, batch_size))]
+    results: list[RunResult | None] = [None] * len(seqs)
+    for g in progress(groups) if progress is not None else groups:
+        ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], [noises[i] for i in g] if noises else None, cfg, adapter)
+        for i, est in zip(g, ests):
+            s, ini = seqs[i], inits[i]
+            t = s.t_s[ini.index :]
+            h = est.pop("_health")
+            status = h["status"]
+            if status == "ok" and not all(np.all(np.isfinite(v)) for v in est.values()):
+                status = "diverged (non-finite estimate)"
+            r = RunResult(s.name, t, est, ini, cfg, adapter.describe(), status=status, n_gated=h["n_gated"], n_floored=h["n_floored"], stop_sample=h["stop_sample"])
+            if evaluate and s.gt is not None and status == "ok":
+                r.metrics = eval_metrics(t, est["p_w"], s.gt)
+                r.metrics_inter = eval_metrics(t, est["p_inter_w"], s.gt)
+            results[i] = r
+    return results  # type: ignore[return-value]

@@ -1,0 +1,290 @@
+"""Long recordings run from their file in pieces, with memory that does not grow with their length.
+
+:func:`stream_run` reads ``/imu/*`` slices of a sequence file (h5py, never the whole file), computes the adapter
+for each piece with the left context its output needs, advances one :class:`pdr_core.filter.fast.FastFilter` across
+the pieces and appends the per-sample outputs to the result file (``docs/outputs.md``, the same format as
+:func:`pdr_core.io.sinks.write_result`), written to a temporary name and renamed when complete. The numbers are
+those of :func:`pdr_core.pipeline.run.run_sequences` on the whole recording (to rounding error), with these limits:
+
+- the initial state is found in the first :data:`INIT_HEAD_S` seconds: a reference that becomes valid, or a walker
+  who starts moving, only after that gives another initial state than a whole-recording run;
+- short runs of non-finite samples are repaired within their piece (held, not interpolated, at a piece's edge);
+  the unit checks look at the first piece;
+- the metrics (when the file has a reference) read the written positions and the reference back, so they need
+  memory for those (about 50 bytes a sample), not for every output.
+
+Context per piece: paper mode, ``receptive_field - 1`` samples of IMU before the piece (the causal network's
+input, :meth:`pdr_core.model.adapter.OnnxAdapter.z`); velocity mode, ``window_samples - 1`` samples and the window ends
+counted from the run's first sample (:func:`pdr_core.model.velocity.recording_windows`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from pdr_core.config import FilterConfig
+from pdr_core.errors import InputError
+from pdr_core.filter.iekf import make_state
+from pdr_core.io.sequence import REPAIR_MAX_S, Reference, Sequence, _repair_imu, validate
+
+STREAM_MIN_S = 600.0  # pdr-run streams recordings longer than this (s)
+INIT_HEAD_S = 600.0  # the initial state is found in this first part of the recording (s)
+DEFAULT_PIECE_S = 60.0  # samples per piece, in seconds of recording (memory: ~1 MB per second of piece)
+_IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"))
+
+
+def recording_duration_s(path: "str | os.PathLike[str]") -> float | None:
+    """Duration (s) of a sequence file from its ``/imu/t`` and ``rate_hz`` without reading its data; None when the
+    file cannot be read that way (the regular reader then reports why)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as fh:
+            n = int(fh["/imu/t"].shape[0])
+            return (n - 1) / float(fh.attrs["rate_hz"])
+    except Exception:  # noqa: BLE001 - any problem is for read_sequence to report
+        return None
+
+
+class SequenceReader:
+    """Slices of one sequence file: its attributes, the IMU by rows, the reference (``with`` closes the file)."""
+
+    def __init__(self, path: "str | os.PathLike[str]") -> None:
+        import h5py
+
+        self.path = Path(path)
+        try:
+            self.fh = h5py.File(self.path, "r")
+        except OSError:
+            raise InputError(self.path, "not an HDF5 file (or truncated)") from None
+        try:
+            from pdr_core.io.sequence import _attr_value
+
+            self.attrs = {k: _attr_value(v) for k, v in self.fh.attrs.items()}
+            self.n = int(self.fh["/imu/t"].shape[0])
+        except Exception as e:  # noqa: BLE001
+            self.fh.close()
+            raise InputError(self.path, f"cannot be read as a sequence file ({type(e).__name__}: {e})") from None
+        self.rate_hz = float(self.attrs.get("rate_hz", np.nan))
+        self.name = str(self.attrs.get("name") or self.path.stem)
+
+    def __enter__(self) -> "SequenceReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.fh.close()
+
+    def reference(self) -> Reference | None:
+        """The whole reference (``/gt``), or None."""
+        if "/gt" not in self.fh:
+            return None
+        g = self.fh["/gt"]
+        return Reference(g["t"][()], g["p"][()], g["q"][()], np.asarray(g["valid"][()]))
+
+    def piece(self, a: int, b: int, repair_max_s: float = 0.0, units: bool = False, gt: bool = False) -> Sequence:
+        """Rows ``a:b`` as a validated :class:`Sequence` (short non-finite runs repaired up to ``repair_max_s``);
+        ``gt``: with the reference samples up to 2 s after the piece's end."""
+        kw = {}
+        try:
+            for attr, name in _IMU:
+                kw[attr] = self.fh[name][a:b] if name in self.fh else None
+        except (OSError, RuntimeError, ValueError):
+            raise InputError(self.path, f"{name} cannot be read (file truncated or corrupt)") from None
+        if kw["t_s"] is None or kw["gyro_rad_s"] is None or kw["acc_lin_m_s2"] is None:
+            raise InputError(self.path, "missing dataset /imu/t, /imu/gyro or /imu/acc_lin")
+        seq = Sequence(**kw, attrs=dict(self.attrs), name=self.name)
+        if gt and "/gt" in self.fh:
+            g = self.fh["/gt"]
+            m = int(np.searchsorted(g["t"][()], float(seq.t_s[-1]) + 2.0, side="right"))
+            seq.gt = Reference(g["t"][:m], g["p"][:m], g["q"][:m], np.asarray(g["valid"][:m]))
+        try:
+            if repair_max_s > 0:
+                _repair_imu(seq, self.path, repair_max_s)
+            return validate(seq, self.path, units=units)
+        except InputError as e:
+            if a == 0:
+                raise
+            raise InputError(self.path, f"{e.problem} (in the rows from {a}; row numbers above count from there)") from None
+
+
+def _run_samples(seq: Sequence, cfg: FilterConfig, i0: int):
+    """The filter's inputs of rows of the file from ``i0``: gyro, acc (per the mode), times."""
+    from pdr_core.pipeline.run import filter_acc
+
+    return seq.gyro_rad_s[i0:], filter_acc(seq, cfg)[i0:], seq.t_s[i0:]
+
+
+def stream_run(
+    path: "str | os.PathLike[str]",
+    adapter,
+    cfg: FilterConfig,
+    out: "str | os.PathLike[str] | list",
+    init_mode: str = "auto",
+    piece_s: float = DEFAULT_PIECE_S,
+    evaluate: bool = True,
+    repair_max_s: float = REPAIR_MAX_S,
+    notices: list | None = None,
+    compress: bool = False,
+):
+    """Run one recording from its file in pieces and write its result file (see the module notes).
+
+    Parameters
+    ----------
+    path : the sequence file.  adapter : ConstantAdapter or OnnxAdapter (paper or velocity mode).
+    cfg : FilterConfig.  out : the result file (written atomically), or the sinks to feed
+        (:mod:`pdr_core.io.sinks`; a result file is one of them when wanted).
+    init_mode : "auto", "gt" or "device" (:func:`pdr_core.pipeline.init.initial_state`, on the first ``INIT_HEAD_S``).
+    piece_s : length of a piece, s.  evaluate : compute the metrics when the file has a reference.
+    repair_max_s : non-finite runs up to this long are repaired (per piece); each repair is appended to
+        ``notices`` (a list of :class:`pdr_core.io.sequence.Repair`) when given.
+    compress : gzip the result's estimates (:func:`pdr_core.io.sinks.write_result`).
+
+    Returns
+    -------
+    RunResult with ``est`` empty (the per-sample outputs went to the sinks), ``t_s`` the first and last time
+    of the run, ``extra["n_samples"]`` the number of samples of the run.
+    """
+    from pdr_core.filter.fast import FastFilter
+    from pdr_core.pipeline.init import initial_state, with_device_gyro_bias
+    from pdr_core.io.sinks import ResultSink, Sinks, TrajectorySink
+    from pdr_core.model.velocity import device_yaw_offset
+    from pdr_core.pipeline.run import RunResult, _check_rate, filter_acc
+
+    velocity = getattr(adapter, "mode", "paper") == "velocity"
+    with SequenceReader(path) as rd:
+        if not (np.isfinite(rd.rate_hz) and rd.rate_hz > 0):
+            raise InputError(rd.path, f"attribute 'rate_hz' must be a positive number of Hz, found {rd.attrs.get('rate_hz')!r}")
+        n_piece = max(2, int(round(piece_s * rd.rate_hz)))
+        head = rd.piece(0, min(rd.n, max(n_piece, int(round(INIT_HEAD_S * rd.rate_hz)))), repair_max_s, units=True, gt=True)
+        _check_rate(head, cfg)
+        filter_acc(head, cfg)
+        if velocity and head.acc_m_s2 is None:
+            raise InputError(rd.name, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
+        ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
+        i0 = ini.index
+        # the yaw aiding's measured value (velocity mode; None: no phone orientation)
+        yaw0 = None if head.q_device_wxyz is None else device_yaw_offset(ini.R_wi, head.q_device_wxyz[i0])
+        del head  # (memory: the pieces are read on their own)
+        ctx = (adapter.contract.window_samples if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
+        state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
+        ff = FastFilter(state0, cfg.P0[None], cfg, v_fw0_m_s=None if velocity else np.array([ini.speed0_m_s]), velocity=velocity)
+        res = RunResult(rd.name, np.array([np.nan, np.nan]), {}, ini, cfg, adapter.describe(), input_path=Path(path))
+        sinks = Sinks([ResultSink(out, compress)] if isinstance(out, (str, os.PathLike)) else out)
+        # the metrics need the whole trajectory: kept in memory from the stream (never read back from an output)
+        track = TrajectorySink(("p_w", "p_inter_w")) if evaluate and "/gt" in rd.fh else None
+        sinks.open(res)
+        try:
+            # the rows before the piece kept as context (a Sequence): before the first, the file's rows before
+            # the run's first sample (the paper adapter sees the whole recording)
+            prev = _rows(rd.piece(max(0, i0 - max(ctx, 1)), i0 + 1, repair_max_s), slice(0, -1)) if i0 > 0 else None
+            a = i0  # first row of the file in this piece
+            n_rows = 0
+            while a < rd.n:
+                b = min(rd.n, a + n_piece)
+                b = rd.n if rd.n - b == 1 else b  # no one-sample piece (a piece is validated as a recording)
+                cur = rd.piece(a, b, repair_max_s)
+                if notices is not None:
+                    notices.extend(replace(r, first_row=r.first_row + a) for r in cur.repairs)
+                if prev is not None and not (0.5 / rd.rate_hz < cur.t_s[0] - prev.t_s[-1] < 1.5 / rd.rate_hz):
+                    raise InputError(rd.path, f"/imu/t is not uniform across rows {a - 1}-{a} ({prev.t_s[-1]:.6f} s, {cur.t_s[0]:.6f} s)")
+                ctx_seq = _with_context(prev, cur, ctx)
+                k = len(ctx_seq) - len(cur)  # context rows in front
+                gyro, acc, t = _run_samples(cur, cfg, 0)
+                if velocity:
+                    model, noise = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (cur.q_device_wxyz, yaw0))
+                    out_piece = ff.advance(gyro[None], acc[None], t, noise[None], velocity=model)
+                else:
+                    nz = adapter.noise_diag(ctx_seq.gyro_rad_s[None], ctx_seq.acc_lin_m_s2[None], None if ctx_seq.acc_m_s2 is None else ctx_seq.acc_m_s2[None], cfg, rate_hz=rd.rate_hz)[0]
+                    out_piece = ff.advance(gyro[None], acc[None], t, nz[None, k:])
+                est = _est_of(out_piece)
+                sinks.append(t, est)
+                if track is not None:
+                    track.append(t, est)
+                n_rows += len(t)
+                if np.isnan(res.t_s[0]):
+                    res.t_s[0] = t[0]
+                res.t_s[1] = t[-1]
+                prev = _keep_context(ctx_seq, ctx)
+                a = b
+            h = ff.health
+            del ff, out_piece, est, cur, ctx_seq, prev, gyro, acc, t
+            stop = int(h.stop_sample[0])
+            res.status, res.n_gated, res.n_floored, res.stop_sample = h.status(0), int(h.n_gated[0]), int(h.n_floored[0]), stop
+            res.extra["n_samples"] = n_rows
+            gt = rd.reference() if track is not None and res.status == "ok" else None
+            if gt is not None:
+                track.close(res)
+                from pdr_core.evaluation.metrics import evaluate as eval_metrics
+
+                res.metrics = eval_metrics(track.t_s, track.est["p_w"], gt)
+                res.metrics_inter = eval_metrics(track.t_s, track.est["p_inter_w"], gt)
+            sinks.close(res)
+        except BaseException:
+            sinks.abort()
+            raise
+    return res
+
+
+def _with_context(prev: Sequence | None, cur: Sequence, ctx: int) -> Sequence:
+    """``cur`` with up to ``ctx`` rows of ``prev`` in front (only the arrays the adapters read)."""
+    if prev is None or ctx <= 0:
+        return cur
+    keep = prev if len(prev) <= ctx else _rows(prev, slice(len(prev) - ctx, None))
+    cat = lambda x, y: None if x is None or y is None else np.concatenate([x, y])  # noqa: E731
+    return Sequence(cat(keep.t_s, cur.t_s), cat(keep.gyro_rad_s, cur.gyro_rad_s), cat(keep.acc_lin_m_s2, cur.acc_lin_m_s2), cat(keep.acc_m_s2, cur.acc_m_s2), attrs=cur.attrs, name=cur.name)
+
+
+def _rows(s: Sequence, sl: slice) -> Sequence:
+    pick = lambda x: None if x is None else x[sl]  # noqa: E731
+    return Sequence(s.t_s[sl], s.gyro_rad_s[sl], s.acc_lin_m_s2[sl], pick(s.acc_m_s2), attrs=s.attrs, name=s.name)
+
+
+def _keep_context(ctx_seq: Sequence, ctx: int) -> Sequence:
+    """The rows the next piece needs in front: the last ``ctx`` (at least the last row, for the clock check)."""
+    if ctx <= 0:
+        return _rows(ctx_seq, slice(len(ctx_seq) - 1, None))  # the last row, for the clock check
+    return _rows(ctx_seq, slice(max(0, len(ctx_seq) - ctx), None))
+
+
+def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig, bg0_rad_s: np.ndarray, yaw_in=None):
+    """The velocity measurements of one piece: a LearnedVelocity with the run's sample numbers and the per-sample
+    variances (L, 3). ``ctx_seq`` holds ``k`` context rows, then the piece, whose first row is sample ``r0`` of the
+    run (the run starts at row ``i0`` of the file: windows never reach before it). ``bg0_rad_s``: the gyro bias the
+    run starts with, taken out of the network's windows (as :func:`pdr_core.pipeline.run.run_batch`). ``yaw_in``: the
+    piece's phone orientation (L, 4) and the yaw aiding's measured value (``cfg.yaw_aid_std_deg``; the rows of
+    :func:`pdr_core.model.velocity.device_yaw`, as the batch run; either None: no aiding)."""
+    from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw
+
+    L = len(ctx_seq) - k
+    # the run's rows only: context rows before the run's first sample are not part of its windows
+    k_run = min(k, r0)
+    s = _rows(ctx_seq, slice(k - k_run, None))
+    ue = adapter.contract.update_every
+    first = max(ue, -(-r0 // ue) * ue)
+    ends_run = np.arange(first, r0 + L, ue, dtype=np.int64)
+    ends_loc = ends_run - r0 + k_run
+    if len(ends_run):
+        _, y, nz, R_il = adapter.velocity_measurements(s.gyro_rad_s - bg0_rad_s, s.acc_m_s2, s.acc_m_s2 - s.acc_lin_m_s2, cfg, rate_hz=s.rate_hz, ends=ends_loc)
+    else:
+        y, nz, R_il = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
+    noise = dense_noise(L, ends_run - r0, nz[None], cfg.N0)[0]
+    yaw = None
+    if np.isfinite(cfg.yaw_aid_std_deg):
+        q_piece, yaw0 = yaw_in if yaw_in is not None else (None, None)
+        have = q_piece is not None and yaw0 is not None
+        # the update's number among the run's (every update_every samples from update_every on)
+        at, R_di = device_yaw(q_piece if have else None, ends_run - r0, cfg, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0)
+        yaw = DeviceYaw.from_config(at[None], R_di[None], np.array([yaw0 if have else 0.0]), cfg)
+    return LearnedVelocity(ends_run, y[None], R_il[None], yaw), noise
+
+
+def _est_of(out) -> dict[str, np.ndarray]:
+    """The result-file fields of one recording's FilterOutput piece (B = 1)."""
+    return {
+        "p_w": out.p_w[0], "p_inter_w": out.p_inter_w[0], "v_w": out.v_w[0], "q_wi": out.q_wi_wxyz[0], "bg": out.bg[0],
+        "ba": out.ba[0], "q_bi": out.q_bi_wxyz[0], "v_body": out.v_body[0], "noise_diag": out.noise_diag[0], "P_diag": out.P_diag[0],
+    }
