@@ -8,6 +8,11 @@ for the samples ``t_s[index:]`` of the sequence:
   integrated from the gyro.
 - :func:`step_heading_pdr`: classic step-and-heading dead reckoning (peak step detection, Weinberg step
   length, heading from the phone's own orientation plus the walking direction relative to the phone).
+
+For recordings with a sparse reference (waypoints, no reference orientation) the baselines start at the first
+waypoint ``w_0`` instead: :func:`standing_still_waypoints`, and :func:`step_heading_pdr_waypoints` with the
+heading of the phone's own orientation and a step length constant fitted on training recordings by
+:func:`fit_step_length` (``docs/metrics.md``).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import numpy as np
 
 from pdr_core.heading import phone_yaw, walking_direction
 from pdr_core.lie import quat_to_rot, so3_exp
+from pdr_core.metrics import waypoint_metrics, waypoints_in_span
 from pdr_core.reference import ReferenceInit, rot_z
 
 # Weinberg constant (m per (m/s^2)^(1/4)): a generic value, not fitted to any recording. A typical walking
@@ -28,6 +34,7 @@ STEP_MIN_INTERVAL_S = 0.3  # at most about 3.3 steps per second
 STEP_MIN_PEAK_M_S2 = 0.6  # a step peak rises at least this far above 1 g
 STEP_MIN_SWING_M_S2 = 1.0  # and swings at least this much from the preceding trough
 HEADING_WINDOW_S = 10.0  # walking used for the walking-direction offset, from the first step
+STEP_MODELS = ("weinberg", "constant")  # step length K (a_max - a_min)^(1/4), or a constant length
 
 
 def _n_out(seq, init: ReferenceInit) -> int:
@@ -173,28 +180,142 @@ def step_heading_pdr(
     if seq.q_device_wxyz is None:
         raise ValueError(f"{seq.name}: step-and-heading PDR needs the phone's own orientation (q_device)")
     i0 = int(init.index)
-    n = _n_out(seq, init)
+    _n_out(seq, init)
     t = np.asarray(seq.t_s, dtype=float)[i0:]
     rate = float(seq.rate_hz)
     R_dev = quat_to_rot(np.asarray(seq.q_device_wxyz, dtype=float)[i0:])
     d_yaw = phone_yaw(np.asarray(init.R_wi) @ R_dev[0].T)
     R_wi = rot_z(d_yaw) @ R_dev
     acc = np.asarray(seq.acc_lin_m_s2, dtype=float)[i0:]
+    return step_heading_track(t, acc, R_wi, rate, init.p_w, step_length_k, "weinberg", heading_window_s, gravity_m_s2)
 
-    p = np.tile(np.asarray(init.p_w, dtype=float), (n, 1))
+
+def step_heading_track(
+    t_s: np.ndarray,
+    acc_lin_m_s2: np.ndarray,
+    R_wi: np.ndarray,
+    rate_hz: float,
+    p0_w: np.ndarray,
+    step_length: float = WEINBERG_K,
+    step_model: str = "weinberg",
+    heading_window_s: float = HEADING_WINDOW_S,
+    gravity_m_s2: float = GRAVITY_M_S2,
+) -> np.ndarray:
+    """Step-and-heading positions (N, 3) m from ``p0_w`` (3,) at ``t_s[0]``, in the world of ``R_wi``.
+
+    Steps 2-4 of :func:`step_heading_pdr` on arrays: ``acc_lin_m_s2`` (N, 3) phone frame, ``R_wi`` (N, 3, 3)
+    world-from-phone (its yaw gives the heading), ``rate_hz`` Hz. A step's length is
+    ``step_length * (a_max - a_min)^(1/4)`` (``step_model = "weinberg"``, ``step_length`` the Weinberg constant
+    K) or ``step_length`` metres (``"constant"``). The displacement from ``p0_w`` is proportional to
+    ``step_length`` (what :func:`fit_step_length` relies on).
+    """
+    if step_model not in STEP_MODELS:
+        raise ValueError(f"step_model must be one of {STEP_MODELS}, not {step_model!r}")
+    t = np.asarray(t_s, dtype=float)
+    acc = np.asarray(acc_lin_m_s2, dtype=float)
+    R_wi = np.asarray(R_wi, dtype=float)
+    rate = float(rate_hz)
+    n = len(t)
+    p = np.tile(np.asarray(p0_w, dtype=float), (n, 1))
     idx, swing = detect_steps(step_signal(acc, R_wi, gravity_m_s2), rate)
     if len(idx) == 0:
         return p
     w = slice(idx[0], min(n, idx[0] + int(round(heading_window_s * rate))))
     offset, _ = walking_direction(acc[w], R_wi[w], rate, heading_window_s)
     yaw = phone_yaw(R_wi)
-    length = step_length_k * np.maximum(swing, 0.0) ** 0.25
+    if step_model == "weinberg":
+        length = step_length * np.maximum(swing, 0.0) ** 0.25
+    else:
+        length = np.full(len(idx), float(step_length))
     typical = int(np.median(np.diff(idx))) if len(idx) > 1 else int(round(0.5 * rate))
     starts = np.concatenate([[max(0, idx[0] - typical)], idx[:-1]])
     head = np.array([_circ_mean(yaw[a : b + 1]) for a, b in zip(starts, idx)]) + offset
     steps = length[:, None] * np.stack([np.cos(head), np.sin(head)], axis=1)
-    knots_xy = np.vstack([np.zeros(2), np.cumsum(steps, axis=0)]) + np.asarray(init.p_w, dtype=float)[:2]
+    knots_xy = np.vstack([np.zeros(2), np.cumsum(steps, axis=0)]) + np.asarray(p0_w, dtype=float)[:2]
     knots_t = np.concatenate([[t[starts[0]]], t[idx]])
     for j in range(2):
         p[:, j] = np.interp(t, knots_t, knots_xy[:, j])
     return p
+
+
+# --- baselines of recordings with a sparse reference (waypoints) ------------------------------------------
+
+
+def _first_waypoint(t_s: np.ndarray, p_ref: np.ndarray, t_wp_s: np.ndarray, p_wp: np.ndarray) -> tuple[float, np.ndarray]:
+    """Time (s) and position (3,) m (z 0 where unknown) of the first waypoint that the metrics at waypoints
+    use for an estimate on ``t_s`` (finite ``p_ref``: any finite estimate)."""
+    used = waypoints_in_span(t_s, p_ref, t_wp_s, p_wp)
+    if not used.any():
+        raise ValueError("no waypoint inside the recording's time span")
+    k = int(np.argmax(used))
+    w = np.asarray(p_wp, dtype=float)[k]
+    z = float(w[2]) if len(w) > 2 and np.isfinite(w[2]) else 0.0
+    return float(np.asarray(t_wp_s, dtype=float)[k]), np.array([w[0], w[1], z])
+
+
+def standing_still_waypoints(t_s: np.ndarray, t_wp_s: np.ndarray, p_wp: np.ndarray) -> np.ndarray:
+    """Standing still at ``w_0``: the first used waypoint's position (z 0 where unknown) at every sample, (N, 3) m.
+
+    Parameters
+    ----------
+    t_s : (N,) s, the estimate's clock. t_wp_s : (K,) s. p_wp : (K, 2|3) m.
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    _, w0 = _first_waypoint(t_s, np.zeros((len(t_s), 2)), t_wp_s, p_wp)
+    return np.tile(w0, (len(t_s), 1))
+
+
+def step_heading_pdr_waypoints(
+    seq,
+    t_wp_s: np.ndarray,
+    p_wp: np.ndarray,
+    step_length: float = WEINBERG_K,
+    step_model: str = "weinberg",
+    heading_window_s: float = HEADING_WINDOW_S,
+    gravity_m_s2: float = GRAVITY_M_S2,
+) -> np.ndarray:
+    """Step-and-heading PDR on a recording with waypoints, (N, 3) m on ``seq.t_s``.
+
+    :func:`step_heading_track` with the heading from the phone's own orientation ``seq.q_device_wxyz`` as it is
+    (its world frame: east-north-up with magnetic north on Android, not the map's frame; the yaw fit of
+    :func:`~pdr_core.metrics.waypoint_metrics` absorbs the map's rotation), translated so that it passes
+    through the first used waypoint ``w_0`` at its time (z 0 where unknown). ``step_length``: see
+    :func:`fit_step_length` (fit it on training recordings only).
+
+    Raises ``ValueError`` when the sequence has no device orientation or no waypoint inside its span.
+    """
+    if seq.q_device_wxyz is None:
+        raise ValueError(f"{seq.name}: step-and-heading PDR needs the phone's own orientation (q_device)")
+    t = np.asarray(seq.t_s, dtype=float)
+    R_dev = quat_to_rot(np.asarray(seq.q_device_wxyz, dtype=float))
+    p = step_heading_track(t, seq.acc_lin_m_s2, R_dev, seq.rate_hz, np.zeros(3), step_length, step_model, heading_window_s, gravity_m_s2)
+    try:
+        t0, w0 = _first_waypoint(t, p, t_wp_s, p_wp)
+    except ValueError as exc:
+        raise ValueError(f"{seq.name}: {exc}") from None
+    shift = w0 - np.array([np.interp(t0, t, p[:, 0]), np.interp(t0, t, p[:, 1]), 0.0])
+    return p + shift
+
+
+def fit_step_length(recordings, step_model: str = "weinberg", heading_window_s: float = HEADING_WINDOW_S) -> float:
+    """The step length constant of :func:`step_heading_pdr_waypoints` fitted on TRAINING recordings.
+
+    ``recordings``: an iterable of ``(seq, t_wp_s, p_wp)``, the training recordings only. The PDR track's
+    displacement is proportional to the constant, so the fit is the ratio of pooled path lengths at the
+    waypoints: ``sum_rec dist_ref_m / sum_rec dist_est_m(constant = 1)`` (the sums of
+    :func:`~pdr_core.metrics.waypoint_metrics`); it makes the pooled distance error of the training
+    recordings zero; recordings with fewer than 2 waypoints inside their span are skipped. Returns K (m per (m/s^2)^(1/4)) for ``"weinberg"``, the step length (m) for
+    ``"constant"``. Raises ``ValueError`` when no training recording has a detected step between two waypoints.
+    """
+    ref = est = 0.0
+    for seq, t_wp_s, p_wp in recordings:
+        if waypoints_in_span(seq.t_s, np.zeros((len(seq.t_s), 2)), t_wp_s, p_wp).sum() < 2:
+            continue  # nothing to compare a distance with
+        p = step_heading_pdr_waypoints(seq, t_wp_s, p_wp, 1.0, step_model, heading_window_s)
+        m = waypoint_metrics(seq.t_s, p, t_wp_s, p_wp)
+        if m["n_wp"] >= 2:
+            ref += m["dist_ref_m"]
+            est += m["dist_est_m"]
+    if not est > 0:
+        raise ValueError("no step detected between two waypoints in the training recordings: no step length to fit")
+    return float(ref / est)

@@ -8,6 +8,10 @@ Positions are ``(N, 2)`` or ``(N, 3)`` in metres on a uniform clock ``t_s`` (N,)
   horizontal error in relative displacement; a sequence shorter than the window is one window over its
   whole length, the error scaled by ``window_s / duration`` (RoNIN's convention).
 - Velocity RMSE from central differences over +-0.5 s; distance travelled with the path sampled once a second.
+
+A sparse reference (waypoints: a few positions a minute, no orientation) has its own metrics, at the waypoint
+times: :func:`waypoint_metrics` per recording and :func:`aggregate_waypoint_metrics` per dataset
+(``docs/metrics.md``).
 """
 
 from __future__ import annotations
@@ -225,3 +229,201 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
         "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) > 1 else 0.0,
         "valid_fraction": float(np.mean(valid)) if len(valid) else 0.0,
     }
+
+
+# --- metrics at waypoints (sparse references, docs/metrics.md) -----------------------------------------
+
+WP_PERCENTILE = 75.0  # the IPIN competitions' score: the 75th percentile of the landmark errors
+# A waypoint up to this far outside the estimate's span still counts, with the estimate held at its end value:
+# in every xyz10 walk the first tap precedes the first IMU sample (median 0.12 s, at most 0.4 s); a strict span
+# drops 15% of the waypoints, the start among them. At walking speed the hold costs at most about 0.7 m,
+# below the taps' metre-level accuracy.
+WP_SPAN_TOL_S = 0.5
+
+
+def waypoints_in_span(
+    t_est_s: np.ndarray, p_est_w: np.ndarray, t_wp_s: np.ndarray, p_wp: np.ndarray, span_tol_s: float = WP_SPAN_TOL_S
+) -> np.ndarray:
+    """(K,) bool: the waypoints that the metrics at waypoints use.
+
+    A waypoint is used when its time lies inside ``[t_est_s[0] - span_tol_s, t_est_s[-1] + span_tol_s]``
+    (:data:`WP_SPAN_TOL_S`; the estimate is interpolated linearly inside its span and held at its first or last
+    value outside), its x and y are finite and the estimate there is finite (a run that stopped leaves NaN
+    rows: the waypoints after the stop are not used).
+
+    Parameters
+    ----------
+    t_est_s : (N,) s, strictly increasing. p_est_w : (N, 2|3) m. t_wp_s : (K,) s. p_wp : (K, 2|3) m.
+    span_tol_s : s, 0 for the strict span.
+    """
+    return _wp_select(t_est_s, p_est_w, t_wp_s, p_wp, span_tol_s)[0]
+
+
+def _wp_select(t_est_s, p_est_w, t_wp_s, p_wp, span_tol_s):
+    """The used-waypoint mask (K,), the estimate at the waypoints (K, 2) and the waypoints (K, 2)."""
+    t = np.asarray(t_est_s, dtype=float)
+    e = _h(p_est_w)
+    tw = np.asarray(t_wp_s, dtype=float)
+    w = _h(p_wp)
+    if t.ndim != 1 or len(t) != len(e):
+        raise ValueError(f"t_est_s must have shape ({len(e)},), found {t.shape}")
+    if tw.ndim != 1 or len(tw) != len(w):
+        raise ValueError(f"t_wp_s must have shape ({len(w)},), found {tw.shape}")
+    if len(t) > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("t_est_s must be strictly increasing")
+    e_wp = np.full((len(tw), 2), np.nan)
+    ok = np.isfinite(tw) & _finite_rows(w)
+    if len(t):
+        ok &= (tw >= t[0] - span_tol_s) & (tw <= t[-1] + span_tol_s)  # np.interp holds the end values
+        for j in range(2):
+            e_wp[ok, j] = np.interp(tw[ok], t, e[:, j])
+        ok &= _finite_rows(e_wp)
+    else:
+        ok[:] = False
+    used = tw[ok]
+    if len(used) > 1 and not np.all(np.diff(used) > 0):
+        raise ValueError("the waypoint times must be strictly increasing")
+    return ok, e_wp, w
+
+
+def fit_yaw_2d(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None) -> float:
+    """Yaw (rad) minimising ``sum_k c_k |R(yaw) a_k - b_k|^2`` over 2-D vectors ``a, b`` (K, 2).
+
+    Closed form: with ``a_k, b_k`` as complex numbers, ``yaw = arg sum_k c_k conj(a_k) b_k``, that is
+    ``atan2(sum c (a_x b_y - a_y b_x), sum c (a_x b_x + a_y b_y))``. 0 when the sum vanishes (every yaw is
+    equally good, e.g. an estimate that never moves).
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    c = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=float)
+    s = np.sum(c * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    co = np.sum(c * (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    if s == 0.0 and co == 0.0:
+        return 0.0
+    return float(np.arctan2(s, co))
+
+
+def _rot2(yaw: float, v: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], axis=1)
+
+
+def _wrms(x: np.ndarray, c: np.ndarray) -> float:
+    """Weighted RMS ``sqrt(sum c x^2 / sum c)``; NaN when empty or the weights sum to 0."""
+    if len(x) == 0 or not np.sum(c) > 0:
+        return float("nan")
+    return float(np.sqrt(np.sum(c * x**2) / np.sum(c)))
+
+
+def waypoint_metrics(
+    t_est_s: np.ndarray,
+    p_est_w: np.ndarray,
+    t_wp_s: np.ndarray,
+    p_wp: np.ndarray,
+    weights: np.ndarray | None = None,
+    span_tol_s: float = WP_SPAN_TOL_S,
+) -> dict:
+    """Horizontal metrics of an estimate at sparse reference positions (waypoints, landmarks, fixes).
+
+    The estimate is interpolated linearly at the waypoint times; only the waypoints of
+    :func:`waypoints_in_span` are used (those inside the estimate's span, give or take ``span_tol_s``),
+    renumbered ``k = 0..K-1``, with ``e_k`` the estimate and ``w_k`` the waypoint (x, y). With ``a_k = e_k - e_0`` and ``b_k = w_k - w_0`` (the estimate translated so that
+    ``e_0 = w_0``) and weights ``c_k``:
+
+    - ``yaw_rad``: the yaw about ``w_0`` minimising ``sum_k c_k |R(yaw) a_k - b_k|^2`` (:func:`fit_yaw_2d`);
+    - ``wp_rmse_aligned`` (m): ``sqrt(sum_{k>=1} c_k |R a_k - b_k|^2 / sum_{k>=1} c_k)``;
+    - ``wp_rmse_abs`` (m): the same with the estimate translated only, ``|a_k - b_k|``;
+    - ``dist_err``: ``sum_k |e_k - e_{k-1}| / sum_k |w_k - w_{k-1}| - 1`` (signed, unweighted);
+    - ``seg_vel_rmse`` (m/s): over the segments ``k = 1..K-1``, the weighted RMS of
+      ``|R (e_k - e_{k-1}) - (w_k - w_{k-1})| / (t_k - t_{k-1})`` with segment weights
+      ``c_{k-1} c_k / (c_{k-1} + c_k)`` (the inverse of the summed variances when ``c = 1 / sigma^2``).
+
+    Parameters
+    ----------
+    t_est_s : (N,) s, strictly increasing. p_est_w : (N, 2|3) m (NaN rows allowed: see
+    :func:`waypoints_in_span`). t_wp_s : (K,) s. p_wp : (K, 2|3) m, NaN where unknown.
+    weights : (K,) non-negative, optional
+        Per waypoint, for example ``1 / accuracy_m^2`` of GPS fixes; None: all 1. They weight the yaw fit and
+        the RMS figures, not the anchor ``e_0 = w_0``, ``dist_err`` or the per-waypoint errors.
+    span_tol_s : s
+        How far outside the estimate's span a waypoint still counts (:func:`waypoints_in_span`).
+
+    Returns
+    -------
+    dict with ``wp_rmse_aligned, wp_rmse_abs`` (m), ``dist_err``, ``seg_vel_rmse`` (m/s), ``yaw_rad``,
+    ``n_wp`` (waypoints used), ``dist_ref_m, dist_est_m`` (the two sums of ``dist_err``, m), ``duration_s``
+    (from the first to the last used waypoint), ``wp_index`` (n_wp,) indices of the used waypoints in the
+    input, ``err_aligned_m, err_abs_m`` (n_wp - 1,) the errors at ``wp_index[1:]`` (k >= 1), m.
+    With fewer than 2 waypoints used, every figure is NaN (the errors empty).
+    """
+    ok, e_all, w_all = _wp_select(t_est_s, p_est_w, t_wp_s, p_wp, span_tol_s)
+    if weights is None:
+        c_all = np.ones(len(ok))
+    else:
+        c_all = np.asarray(weights, dtype=float)
+        if c_all.shape != ok.shape:
+            raise ValueError(f"weights must have shape {ok.shape}, found {c_all.shape}")
+        if not np.all(np.isfinite(c_all[ok]) & (c_all[ok] >= 0)):
+            raise ValueError("weights must be finite and non-negative")
+    idx = np.flatnonzero(ok)
+    nan = float("nan")
+    out = {
+        "wp_rmse_aligned": nan, "wp_rmse_abs": nan, "dist_err": nan, "seg_vel_rmse": nan, "yaw_rad": nan,
+        "n_wp": int(len(idx)), "dist_ref_m": nan, "dist_est_m": nan, "duration_s": nan,
+        "wp_index": idx, "err_aligned_m": np.zeros(0), "err_abs_m": np.zeros(0),
+    }
+    if len(idx) < 2:
+        return out
+    tw = np.asarray(t_wp_s, dtype=float)[idx]
+    e, w, c = e_all[idx], w_all[idx], c_all[idx]
+    a, b = e - e[0], w - w[0]
+    yaw = fit_yaw_2d(a[1:], b[1:], c[1:])
+    err_al = np.linalg.norm(_rot2(yaw, a[1:]) - b[1:], axis=1)
+    err_abs = np.linalg.norm(a[1:] - b[1:], axis=1)
+    de, dw = np.diff(e, axis=0), np.diff(w, axis=0)
+    dist_est, dist_ref = float(np.sum(np.linalg.norm(de, axis=1))), float(np.sum(np.linalg.norm(dw, axis=1)))
+    v_err = np.linalg.norm(_rot2(yaw, de) - dw, axis=1) / np.diff(tw)
+    cs = c[:-1] + c[1:]
+    c_seg = np.divide(c[:-1] * c[1:], cs, out=np.zeros_like(cs), where=cs > 0)
+    out.update(
+        wp_rmse_aligned=_wrms(err_al, c[1:]),
+        wp_rmse_abs=_wrms(err_abs, c[1:]),
+        dist_err=float(dist_est / dist_ref - 1.0) if dist_ref > 0 else nan,
+        seg_vel_rmse=_wrms(v_err, c_seg),
+        yaw_rad=yaw,
+        dist_ref_m=dist_ref,
+        dist_est_m=dist_est,
+        duration_s=float(tw[-1] - tw[0]),
+        err_aligned_m=err_al,
+        err_abs_m=err_abs,
+    )
+    return out
+
+
+WP_MEAN_KEYS = ("wp_rmse_aligned", "wp_rmse_abs", "dist_err", "seg_vel_rmse")
+
+
+def aggregate_waypoint_metrics(results) -> dict:
+    """Dataset figures from the per-recording results of :func:`waypoint_metrics`.
+
+    Means over the recordings where a figure is finite (``n_evaluated``: those with at least 2 waypoints used;
+    ``n_recordings``: all), unweighted; ``mean_abs_dist_err``: the mean of ``|dist_err|``;
+    ``wp_p75_aligned``, ``wp_p75_abs`` (m): the 75th percentile (:data:`WP_PERCENTILE`, numpy's linear interpolation) of the
+    per-waypoint errors ``err_aligned_m``, ``err_abs_m`` of all recordings pooled (``n_wp_errors`` of them;
+    the anchors ``k = 0``, zero by construction, are not among them). NaN where there is nothing to average.
+    """
+    results = list(results)
+    out: dict = {"n_recordings": len(results)}
+    out["n_evaluated"] = int(sum(np.isfinite(r["wp_rmse_aligned"]) for r in results))
+
+    def mean(vals):
+        v = np.asarray([x for x in vals if np.isfinite(x)], dtype=float)
+        return float(np.mean(v)) if len(v) else float("nan")
+
+    for k in WP_MEAN_KEYS:
+        out[k] = mean(r[k] for r in results)
+    out["mean_abs_dist_err"] = mean(abs(r["dist_err"]) for r in results)
+    for key, name in (("err_aligned_m", "wp_p75_aligned"), ("err_abs_m", "wp_p75_abs")):
+        errs = np.concatenate([np.asarray(r[key], dtype=float) for r in results] or [np.zeros(0)])
+        out[name] = float(np.percentile(errs, WP_PERCENTILE)) if len(errs) else float("nan")
+    out["n_wp_errors"] = int(sum(len(r["err_aligned_m"]) for r in results))
+    return out
