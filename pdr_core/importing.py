@@ -27,6 +27,8 @@ class ImportRow:
     path_length_m: float = float("nan")
     acc_lin_source: str = ""
     error: str | None = None
+    gt_kind: str = ""  # "" without a reference
+    n_waypoints: int = 0  # valid samples of a sparse reference
 
 
 @dataclass
@@ -40,23 +42,30 @@ class ImportSummary:
 
     def table(self) -> str:
         """The summary as a Markdown table."""
-        head = "| recording | duration (s) | rate (Hz) | valid reference | path length (m) | acc_lin from |"
+        head = "| recording | duration (s) | rate (Hz) | reference | path length (m) | acc_lin from |"
         lines = [head, "|---|---:|---:|---:|---:|---|"]
         for r in self.rows:
             if r.error is not None:
                 lines.append(f"| {r.name} | failed: {r.error} | | | | |")
                 continue
-            vf = "none" if np.isnan(r.valid_fraction) else f"{100 * r.valid_fraction:.1f}%"
+            if r.gt_kind not in ("", "dense"):
+                vf = f"{r.n_waypoints} {'waypoints' if r.gt_kind == 'waypoints' else r.gt_kind + ' fixes'}"
+            else:
+                vf = "none" if np.isnan(r.valid_fraction) else f"{100 * r.valid_fraction:.1f}% valid"
             pl = "" if np.isnan(r.path_length_m) else f"{r.path_length_m:.1f}"
             lines.append(f"| {r.name} | {r.duration_s:.1f} | {r.rate_hz:.0f} | {vf} | {pl} | {r.acc_lin_source} |")
         return "\n".join(lines)
 
 
 def reference_path_length_m(seq: Sequence) -> float:
-    """Horizontal length of the reference path (valid samples, sampled once a second), m."""
+    """Horizontal length of the reference path, m: a dense reference's valid samples sampled once a second; a
+    sparse one's straight segments between successive valid waypoints (a lower bound of the walk)."""
     if seq.gt is None or not np.any(seq.gt.valid):
         return float("nan")
     g = seq.gt
+    if not g.is_dense:
+        w = g.p_m[g.valid, :2]
+        return float(np.sum(np.linalg.norm(np.diff(w, axis=0), axis=1)))
     t = np.arange(g.t_s[0], g.t_s[-1], 1.0)
     v = g.valid
     p = np.stack([np.interp(t, g.t_s[v], g.p_m[v, j]) for j in range(2)], axis=1)
@@ -72,6 +81,8 @@ def summarise(seq: Sequence, path: Path | None) -> ImportRow:
         valid_fraction=seq.gt.valid_fraction if seq.gt is not None else float("nan"),
         path_length_m=reference_path_length_m(seq),
         acc_lin_source=str(seq.attrs.get("acc_lin_source", "")),
+        gt_kind="" if seq.gt is None else seq.gt.kind,
+        n_waypoints=0 if seq.gt is None or seq.gt.is_dense else int(np.sum(seq.gt.valid)),
     )
 
 

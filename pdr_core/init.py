@@ -4,6 +4,12 @@
 :func:`pdr_core.reference.reference_initial_state`; the run starts at the first sample where the reference is
 valid.
 
+On a recording whose reference is sparse (``gt_kind`` waypoints or gps: positions without orientation),
+``init="gt"`` (and ``auto``) starts at the first sample like ``device`` (orientation from the phone, velocity zero,
+walking direction from the first seconds of motion), at the reference's position at that sample: x and y
+linearly interpolated between the waypoints around it, or the first waypoint when the recording starts before it
+(:func:`pdr_core.reference.waypoint_position_at`); method ``"waypoints"``.
+
 ``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``), or from
 gravity (mean specific force over the first second; yaw 0) when the recording has none; velocity zero (most
 recordings start at rest); position at the origin; the walking direction relative to the phone from the first
@@ -23,7 +29,7 @@ import numpy as np
 
 from pdr_core.errors import InputError
 from pdr_core.lie import quat_to_rot
-from pdr_core.reference import reference_initial_state, rot_z
+from pdr_core.reference import reference_initial_state, rot_z, waypoint_position_at
 from pdr_core.sequence import Sequence
 
 INIT_MODES = ("auto", "gt", "device")
@@ -45,7 +51,7 @@ class InitialState:
     p_w: np.ndarray  # (3,)
     R_bi: np.ndarray  # (3, 3), world-from-body = R_wi @ R_bi
     speed0_m_s: float  # initial forward speed (the paper's speed measurement during the first window)
-    method: str  # "gt" or "device"
+    method: str  # "gt", "device" or "waypoints"
     note: str = ""
     bg_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # gyro bias at the start, IMU frame
 
@@ -186,12 +192,29 @@ def device_initial_state(seq: Sequence) -> InitialState:
     )
 
 
+def waypoint_initial_state(seq: Sequence) -> InitialState:
+    """The initial state of a recording with a sparse reference: :func:`device_initial_state` (the first sample,
+    the phone's orientation, at rest) placed at the reference's position at the first sample
+    (:func:`pdr_core.reference.waypoint_position_at`)."""
+    ini = device_initial_state(seq)
+    try:
+        p = waypoint_position_at(seq.gt, float(seq.t_s[ini.index]))
+    except ValueError as e:
+        raise InputError(seq.name or None, str(e)) from None
+    t0 = float(seq.gt.t_s[np.flatnonzero(seq.gt.valid)[0]])
+    how = "the first waypoint" if seq.t_s[ini.index] <= t0 else "interpolated between waypoints"
+    return replace(ini, p_w=p, method="waypoints", note=f"position from the {seq.gt.kind} reference ({how}); {ini.note}")
+
+
 def initial_state(seq: Sequence, mode: str = "auto") -> InitialState:
-    """The initial state for ``seq`` by ``mode`` ("auto": "gt" when a reference exists, else "device")."""
+    """The initial state for ``seq`` by ``mode`` ("auto": "gt" when a reference exists, else "device"; "gt" on a
+    sparse reference: :func:`waypoint_initial_state`)."""
     mode = resolve_init_mode(seq, mode)
     if mode == "gt":
         if seq.gt is None:
             raise InputError(seq.name or None, "--init gt needs a reference (/gt), and the recording has none")
+        if not seq.gt.is_dense:
+            return waypoint_initial_state(seq)
         try:
             ri = reference_initial_state(seq)
         except ValueError as e:

@@ -203,12 +203,17 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     Returns
     -------
     dict with ``ate, rte, ate_aligned, rte_aligned, rte_10s`` (m), ``vel_rmse`` (m/s), ``dist_err``
-    (signed, relative), ``dist_ref_m`` (m), ``duration_s`` (s), ``valid_fraction``.
+    (signed, relative), ``dist_ref_m`` (m), ``duration_s`` (s), ``valid_fraction``. Against a sparse reference
+    (waypoints: no motion capture to compare every sample with) every figure but ``duration_s`` is NaN.
     """
     t_s = np.asarray(t_s, dtype=float)
     p_est = np.asarray(p_est, dtype=float)
     if p_est.shape[0] != len(t_s):
         raise ValueError(f"p_est has {p_est.shape[0]} rows for {len(t_s)} times")
+    if not getattr(gt, "is_dense", True):
+        nan = float("nan")
+        keys = ("ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse", "dist_err", "dist_ref_m")
+        return {**{k: nan for k in keys}, "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) > 1 else 0.0, "valid_fraction": nan}
     p_ref, _, valid = gt_on_clock(gt, t_s, orientations=False)
     valid = valid & _finite_rows(p_est)
     R2, t2 = align_2d(p_est, p_ref, valid)

@@ -1,5 +1,6 @@
 """Quantities derived from a motion-capture reference: positions and orientations on the IMU clock,
-world velocity, the walker's body frame, the body-frame velocity target and the reference initial state.
+world velocity, the walker's body frame, the body-frame velocity target and the reference initial state; and
+the position of a sparse (waypoint) reference at a time.
 
 The reference (:class:`~pdr_core.sequence.Reference`) keeps its own rate with times on the phone clock;
 everything here resamples it onto the IMU clock with a validity mask. Differentiation is robust to
@@ -42,13 +43,22 @@ def _valid_on(t_query: np.ndarray, t: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return inside & ok[i] & ok[i + 1]
 
 
+def require_dense(gt, what: str) -> None:
+    """``ValueError`` unless ``gt`` is a dense (motion-capture) reference: ``what`` needs one."""
+    kind = getattr(gt, "kind", "dense")
+    if kind != "dense":
+        raise ValueError(f"{what} needs a dense (motion-capture) reference; this one is of kind {kind!r}")
+
+
 def gt_on_clock(gt, t_s: np.ndarray, max_bridge_s: float = MAX_BRIDGE_S, orientations: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """Reference positions (N,3) m, orientations (N,4) w x y z and validity (N,) at the times ``t_s``.
 
     Positions interpolate linearly and orientations by slerp over valid samples; holes up to
     ``max_bridge_s`` are bridged, longer ones and times outside the reference are invalid (NaN there).
     ``orientations=False`` skips the slerp (None in their place: the metrics need positions only).
+    A dense reference only (``ValueError`` otherwise: see :func:`waypoint_position_at` for a sparse one).
     """
+    require_dense(gt, "the reference on the IMU clock")
     t_s = np.asarray(t_s, dtype=float)
     v = np.asarray(gt.valid, dtype=bool)
     if v.sum() < 2:
@@ -69,8 +79,10 @@ def velocity_w(gt, t_s: np.ndarray, half_window_s: float = VEL_HALF_WINDOW_S, ma
     """World velocity of the reference (N,3) m/s at ``t_s`` and its validity (N,).
 
     ``v(t) = (p(t + h) - p(t - h)) / 2h`` with ``h = half_window_s`` on the bridged reference; valid where
-    the whole window ``[t - h, t + h]`` is covered by valid (or bridged) reference samples.
+    the whole window ``[t - h, t + h]`` is covered by valid (or bridged) reference samples. A dense reference
+    only (``ValueError`` otherwise).
     """
+    require_dense(gt, "the reference velocity")
     t_s = np.asarray(t_s, dtype=float)
     vmask = np.asarray(gt.valid, dtype=bool)
     n = len(t_s)
@@ -89,6 +101,22 @@ def velocity_w(gt, t_s: np.ndarray, half_window_s: float = VEL_HALF_WINDOW_S, ma
     ok = (hi == lo) & (t_s - h >= gt.t_s[0]) & (t_s + h <= gt.t_s[-1])
     v[~ok] = np.nan
     return v, ok
+
+
+def waypoint_position_at(gt, t_s: float) -> np.ndarray:
+    """Position (3,) m of a sparse reference at the time ``t_s``: x and y linearly interpolated between the valid
+    waypoints around it (held at the first or last one outside their span), z likewise over the waypoints with a
+    known height, 0 when none has one. ``ValueError`` when no waypoint is valid."""
+    v = np.asarray(gt.valid, dtype=bool) & np.all(np.isfinite(gt.p_m[:, :2]), axis=1)
+    if not v.any():
+        raise ValueError("the reference has no valid waypoint")
+    p = np.zeros(3)
+    for j in range(2):
+        p[j] = np.interp(t_s, gt.t_s[v], gt.p_m[v, j])
+    vz = v & np.isfinite(gt.p_m[:, 2])
+    if vz.any():
+        p[2] = np.interp(t_s, gt.t_s[vz], gt.p_m[vz, 2])
+    return p
 
 
 def yaw_of(v_w: np.ndarray) -> np.ndarray:
@@ -139,9 +167,13 @@ class ReferenceInit:
 
 def reference_initial_state(seq, start_index: int = 0) -> ReferenceInit:
     """The reference-initialised state at the first IMU sample at or after ``start_index`` where the reference
-    is valid. Raises ``ValueError`` when the sequence has no reference or no valid sample."""
+    is valid. Raises ``ValueError`` when the sequence has no reference, no valid sample, or a sparse reference
+    (no orientation: :func:`pdr_core.init.initial_state` starts such a recording from its waypoints and the
+    phone's orientation)."""
     if seq.gt is None:
         raise ValueError(f"{seq.name}: no reference to initialise from")
+    if not getattr(seq.gt, "is_dense", True):
+        raise ValueError(f"{seq.name}: the reference is of kind {seq.gt.kind!r}, without the orientation the reference initial state needs")
     t = seq.t_s[start_index:]
     p, q, okp = gt_on_clock(seq.gt, t)
     v, okv = velocity_w(seq.gt, t)

@@ -136,7 +136,10 @@ def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None 
 
     t = res.t_s
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))
-    if seq.gt is not None:
+    if seq.gt is not None and not seq.gt.is_dense:  # the waypoints as they are (their frame may differ by a yaw)
+        w = seq.gt.p_m[seq.gt.valid]
+        ax1.plot(w[:, 0], w[:, 1], "ks--", lw=0.6, ms=4, label=f"{seq.gt.kind} (reference frame)")
+    elif seq.gt is not None:
         p_ref, _, ok = gt_on_clock(seq.gt, t, orientations=False)
         ax1.plot(p_ref[:, 0], p_ref[:, 1], "k-", lw=1.5, label="reference")
         v_ref, okv = velocity_w(seq.gt, t)
@@ -151,7 +154,7 @@ def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None 
     ax1.set_ylabel("y (m)")
     ax1.legend(loc="best", fontsize=8)
     title = res.name
-    if res.metrics:
+    if res.metrics and np.isfinite(res.metrics.get("ate", np.nan)):
         title += f"   ATE {res.metrics['ate']:.2f} m, RTE {res.metrics['rte']:.2f} m"
     ax1.set_title(title, fontsize=10)
     v = res.est["v_w"]

@@ -36,17 +36,37 @@ ACC_MEDIAN_MAX_M_S2 = 50.0  # median of |acc| (with gravity, about 10 walking, 1
 ACC_LIN_MEDIAN_MAX_M_S2 = 50.0  # median of |acc_lin| (below 2 walking, about 15 running) above this: not m/s^2
 
 
+GT_KINDS = ("dense", "waypoints", "gps")  # values of the root attribute ``gt_kind``; a file without it is dense
+
+
 @dataclass
 class Reference:
-    """Motion-capture reference on the recording's clock.
+    """The reference of a recording, on the recording's clock.
 
-    ``p_m`` and ``q_wxyz`` (world-from-phone) hold NaN where ``valid`` is false.
+    ``kind`` (the file's root attribute ``gt_kind``):
+
+    - ``"dense"``: motion capture at its own rate (60-100 Hz), position and world-from-phone orientation
+      ``q_wxyz``; ``p_m`` and ``q_wxyz`` hold NaN where ``valid`` is false;
+    - ``"waypoints"``: a few positions a minute (a surveyor's taps on a map, surveyed landmarks), no orientation
+      (``q_wxyz`` None); x and y are finite where ``valid``, z is NaN where unknown;
+    - ``"gps"``: position fixes (as waypoints), with their horizontal accuracy ``accuracy_m``.
+
+    ``floor`` (M,) is the floor number where known (NaN elsewhere), ``accuracy_m`` (M,) the horizontal 1-sigma
+    accuracy (m, NaN where unknown); both optional for every kind.
     """
 
     t_s: np.ndarray  # (M,)
     p_m: np.ndarray  # (M, 3), world frame, z up
-    q_wxyz: np.ndarray  # (M, 4), world-from-phone
+    q_wxyz: np.ndarray | None  # (M, 4), world-from-phone; None unless dense
     valid: np.ndarray  # (M,) bool
+    kind: str = "dense"
+    floor: np.ndarray | None = None  # (M,) floor number, NaN where unknown
+    accuracy_m: np.ndarray | None = None  # (M,) horizontal 1-sigma accuracy, m, NaN where unknown
+
+    @property
+    def is_dense(self) -> bool:
+        """True for a motion-capture reference (position and orientation at its own rate)."""
+        return self.kind == "dense"
 
     @property
     def valid_fraction(self) -> float:
@@ -186,6 +206,66 @@ def check_units(seq: Sequence, path: "str | os.PathLike[str] | None" = None) -> 
         raise InputError(path, f"/imu/acc_lin is not in m/s^2 (median |acc_lin| {m:.3g}; walking stays below 2 m/s^2 and running below 20: mg or cm/s^2?)")
 
 
+def validate_reference(g: Reference, path: "str | os.PathLike[str] | None" = None) -> Reference:
+    """Validate a reference of any kind (:data:`GT_KINDS`); return it with float64 arrays.
+
+    Every kind: ``/gt/t`` finite and strictly increasing, ``/gt/valid`` boolean, ``/gt/p`` (M, 3); the optional
+    ``/gt/floor`` (M,) finite or NaN, ``/gt/accuracy_m`` (M,) positive or NaN. Dense: at least 2 samples,
+    ``/gt/q`` (M, 4), position and a unit orientation where valid. Waypoints and GPS: no ``/gt/q``, x and y
+    finite where valid (z may be NaN), at least one valid sample. Raises :class:`InputError`.
+    """
+    kind = g.kind
+    if not (isinstance(kind, str) and kind in GT_KINDS):
+        raise InputError(path, f"attribute 'gt_kind' must be one of {', '.join(GT_KINDS)}, found {kind!r}")
+    gt_t = _check_array(path, "/gt/t", g.t_s, (), None)
+    m = len(gt_t)
+    need = 2 if kind == "dense" else 1
+    if m < need:
+        raise InputError(path, f"/gt/t has {m} sample(s); a {kind} reference needs at least {need}")
+    dgt = np.diff(gt_t)
+    if not np.all(dgt > 0):
+        i = int(np.argmax(~(dgt > 0)))
+        raise InputError(path, f"/gt/t is not strictly increasing (at row {i + 1}): {gt_t[i + 1]:.6f} s after {gt_t[i]:.6f} s")
+    valid = np.asarray(g.valid)
+    if valid.dtype != bool or valid.shape != (m,):
+        raise InputError(path, f"/gt/valid must be a boolean array of shape ({m},), found {valid.dtype} {valid.shape}")
+    p = _check_array(path, "/gt/p", g.p_m, (3,), m, finite=False)
+    floor = accuracy = None
+    if g.floor is not None:
+        floor = _check_array(path, "/gt/floor", g.floor, (), m, finite=False)
+        if np.any(np.isinf(floor)):
+            raise InputError(path, f"/gt/floor holds an infinite value (row {int(np.argmax(np.isinf(floor)))}); NaN marks an unknown floor")
+    if g.accuracy_m is not None:
+        accuracy = _check_array(path, "/gt/accuracy_m", g.accuracy_m, (), m, finite=False)
+        bad = np.isinf(accuracy) | (accuracy <= 0)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise InputError(path, f"/gt/accuracy_m must be positive metres or NaN (unknown), found {accuracy[i]:g} at row {i}")
+    if kind == "dense":
+        if g.q_wxyz is None:
+            raise InputError(path, "missing dataset /gt/q (a dense reference has orientations; a sparse one says so in attribute 'gt_kind')")
+        q = _check_array(path, "/gt/q", g.q_wxyz, (4,), m, finite=False)
+        ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
+        if np.any(valid & ~ok):
+            i = int(np.argmax(valid & ~ok))
+            raise InputError(path, f"/gt has non-finite values where /gt/valid is true (first at row {i})")
+        if np.any(valid) and np.any(np.abs(np.linalg.norm(q[valid], axis=1) - 1.0) > 1e-3):
+            raise InputError(path, "/gt/q holds quaternions that are not unit length")
+    else:
+        if g.q_wxyz is not None:
+            raise InputError(path, f"/gt/q is present but the reference is of kind {kind!r} (orientations belong to a dense reference)")
+        q = None
+        ok = np.all(np.isfinite(p[:, :2]), axis=1)
+        if np.any(valid & ~ok):
+            i = int(np.argmax(valid & ~ok))
+            raise InputError(path, f"/gt/p has a non-finite x or y where /gt/valid is true (first at row {i})")
+        if np.any(np.isinf(p[:, 2])):
+            raise InputError(path, f"/gt/p has an infinite z (row {int(np.argmax(np.isinf(p[:, 2])))}); NaN marks an unknown height")
+        if not np.any(valid):
+            raise InputError(path, f"the {kind} reference has no valid sample (/gt/valid is false everywhere)")
+    return Reference(gt_t, p, q, valid, kind, floor, accuracy)
+
+
 def validate(seq: Sequence, path: "str | os.PathLike[str] | None" = None, *, units: bool = True) -> Sequence:
     """Validate shapes, dtypes, finiteness, the clock and (``units``) the plausibility of the units of ``seq``;
     return it with float64 arrays. Raises :class:`InputError` naming ``path`` and the problem."""
@@ -215,27 +295,7 @@ def validate(seq: Sequence, path: "str | os.PathLike[str] | None" = None, *, uni
     if units:
         check_units(seq, path)
     if seq.gt is not None:
-        g = seq.gt
-        gt_t = _check_array(path, "/gt/t", g.t_s, (), None)
-        m = len(gt_t)
-        if m < 2:
-            raise InputError(path, f"/gt/t has {m} sample(s); at least 2 are needed")
-        dgt = np.diff(gt_t)
-        if not np.all(dgt > 0):
-            i = int(np.argmax(~(dgt > 0)))
-            raise InputError(path, f"/gt/t is not strictly increasing (at row {i + 1}): {gt_t[i + 1]:.6f} s after {gt_t[i]:.6f} s")
-        valid = np.asarray(g.valid)
-        if valid.dtype != bool or valid.shape != (m,):
-            raise InputError(path, f"/gt/valid must be a boolean array of shape ({m},), found {valid.dtype} {valid.shape}")
-        p = _check_array(path, "/gt/p", g.p_m, (3,), m, finite=False)
-        q = _check_array(path, "/gt/q", g.q_wxyz, (4,), m, finite=False)
-        ok = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1)
-        if np.any(valid & ~ok):
-            i = int(np.argmax(valid & ~ok))
-            raise InputError(path, f"/gt has non-finite values where /gt/valid is true (first at row {i})")
-        if np.any(valid) and np.any(np.abs(np.linalg.norm(q[valid], axis=1) - 1.0) > 1e-3):
-            raise InputError(path, "/gt/q holds quaternions that are not unit length")
-        seq.gt = Reference(gt_t, p, q, valid)
+        seq.gt = validate_reference(seq.gt, path)
     return seq
 
 
@@ -366,8 +426,16 @@ def read_sequence(path: "str | os.PathLike[str]", *, repair_max_s: float = 0.0, 
                 name=str(attrs.get("name") or path.stem),
             )
             if "/gt" in fh:
-                gt_t = get("/gt/t")
-                seq.gt = Reference(gt_t, get("/gt/p"), get("/gt/q"), np.asarray(get("/gt/valid")))
+                kind = attrs.get("gt_kind", "dense")
+                seq.gt = Reference(
+                    get("/gt/t"),
+                    get("/gt/p"),
+                    get("/gt/q", kind == "dense"),
+                    np.asarray(get("/gt/valid")),
+                    kind,
+                    get("/gt/floor", False),
+                    get("/gt/accuracy_m", False),
+                )
     except InputError:
         raise
     except MemoryError:
@@ -467,6 +535,9 @@ def write_sequence(seq: Sequence, path: "str | os.PathLike[str]") -> Path:
     attrs.setdefault("acc_lin_source", "unknown")
     if seq.name:
         attrs["name"] = seq.name
+    attrs.pop("gt_kind", None)
+    if seq.gt is not None:
+        attrs["gt_kind"] = seq.gt.kind
     with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as fh:
             for k, v in attrs.items():
@@ -483,8 +554,12 @@ def write_sequence(seq: Sequence, path: "str | os.PathLike[str]") -> Path:
                 gt = fh.create_group("gt")
                 gt.create_dataset("t", data=seq.gt.t_s)
                 gt.create_dataset("p", data=seq.gt.p_m, compression="gzip", compression_opts=4)
-                gt.create_dataset("q", data=seq.gt.q_wxyz, compression="gzip", compression_opts=4)
+                if seq.gt.q_wxyz is not None:
+                    gt.create_dataset("q", data=seq.gt.q_wxyz, compression="gzip", compression_opts=4)
                 gt.create_dataset("valid", data=np.asarray(seq.gt.valid, dtype=bool))
+                for name, a in (("floor", seq.gt.floor), ("accuracy_m", seq.gt.accuracy_m)):
+                    if a is not None:
+                        gt.create_dataset(name, data=a)
     return Path(path)
 
 

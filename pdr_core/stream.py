@@ -80,10 +80,18 @@ class SequenceReader:
 
     def reference(self) -> Reference | None:
         """The whole reference (``/gt``), or None."""
+        return self._reference(None)
+
+    def _reference(self, t_end_s: float | None) -> Reference | None:
+        """The reference up to ``t_end_s`` (all of it when None, and always all of a sparse one: a few samples a
+        minute), or None when the file has none."""
         if "/gt" not in self.fh:
             return None
         g = self.fh["/gt"]
-        return Reference(g["t"][()], g["p"][()], g["q"][()], np.asarray(g["valid"][()]))
+        kind = self.attrs.get("gt_kind", "dense")
+        m = None if t_end_s is None or kind != "dense" else int(np.searchsorted(g["t"][()], t_end_s, side="right"))
+        part = lambda name: g[name][:m] if name in g else None  # noqa: E731
+        return Reference(part("t"), part("p"), part("q"), np.asarray(part("valid")), kind, part("floor"), part("accuracy_m"))
 
     def piece(self, a: int, b: int, repair_max_s: float = 0.0, units: bool = False, gt: bool = False) -> Sequence:
         """Rows ``a:b`` as a validated :class:`Sequence` (short non-finite runs repaired up to ``repair_max_s``);
@@ -97,10 +105,8 @@ class SequenceReader:
         if kw["t_s"] is None or kw["gyro_rad_s"] is None or kw["acc_lin_m_s2"] is None:
             raise InputError(self.path, "missing dataset /imu/t, /imu/gyro or /imu/acc_lin")
         seq = Sequence(**kw, attrs=dict(self.attrs), name=self.name)
-        if gt and "/gt" in self.fh:
-            g = self.fh["/gt"]
-            m = int(np.searchsorted(g["t"][()], float(seq.t_s[-1]) + 2.0, side="right"))
-            seq.gt = Reference(g["t"][:m], g["p"][:m], g["q"][:m], np.asarray(g["valid"][:m]))
+        if gt:
+            seq.gt = self._reference(float(seq.t_s[-1]) + 2.0)
         try:
             if repair_max_s > 0:
                 _repair_imu(seq, self.path, repair_max_s)

@@ -53,6 +53,8 @@ def prepare(seq: Sequence, cfg: FilterConfig, acc_input: str) -> TrainRecording:
     """Targets and filter inputs of one recording with a reference."""
     if seq.gt is None or not np.any(seq.gt.valid):
         raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
+    if not seq.gt.is_dense:
+        raise InputError(seq.attrs.get("_path", seq.name), f"has a {seq.gt.kind} reference: training needs a dense (motion-capture) one")
     if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
         raise InputError(seq.attrs.get("_path", seq.name), f"is at {seq.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
     need_raw = cfg.acc_mode == "raw" or acc_input == "raw"

@@ -153,6 +153,8 @@ def recording_examples(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 
     """Windows and targets of one recording (valid reference only), at one gait tempo."""
     if seq.gt is None or not np.any(seq.gt.valid):
         raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
+    if not seq.gt.is_dense:
+        raise InputError(seq.attrs.get("_path", seq.name), f"has a {seq.gt.kind} reference: training needs a dense (motion-capture) one")
     if seq.acc_m_s2 is None:
         raise InputError(seq.attrs.get("_path", seq.name), "has no /imu/acc, which the velocity mode needs")
     gyro, acc, grav, t_orig, s = _resampled(seq, tempo)
