@@ -460,9 +460,10 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 @click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True)
 @click.option("--output", "-o", type=click.Path(path_type=Path), default=None, help="Write the report to this file (default: stdout).")
 @click.option("--force", is_flag=True, help="Overwrite an existing report file.")
+@click.option("--pdr-step-length", type=float, default=None, help="PDR's Weinberg step constant on recordings with waypoints (fit it on training recordings: pdr_core.evaluation.baselines.fit_step_length); default the generic 0.5 (pdr_core.evaluation.baselines.WEINBERG_K).")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors and the report.")
 @guarded("pdr-eval")
-def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, quiet) -> None:
+def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, pdr_step_length, quiet) -> None:
     """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
     with a reference; print a table per recording and the averages per dataset."""
     from pdr_core.pipeline.evaluate import evaluate_sequences, format_report
@@ -484,7 +485,9 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force
         else:
             with_ref.append(s)
     usable, bad = select_runnable(with_ref, adapter, cfg, "gt", "pdr-eval")
-    rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating")) if usable else []
+    if pdr_step_length is not None and not (np.isfinite(pdr_step_length) and pdr_step_length > 0):
+        raise InputError(None, f"--pdr-step-length must be a positive number, not {pdr_step_length}")
+    rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating"), pdr_step_length=pdr_step_length) if usable else []
     report = format_report(rows, fmt)
     if output is not None:
         try:

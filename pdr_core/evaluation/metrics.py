@@ -208,7 +208,9 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     -------
     dict with ``ate, rte, ate_aligned, rte_aligned, rte_10s`` (m), ``vel_rmse`` (m/s), ``dist_err``
     (signed, relative), ``dist_ref_m`` (m), ``duration_s`` (s), ``valid_fraction``. Against a sparse reference
-    (waypoints: no motion capture to compare every sample with) every figure but ``duration_s`` is NaN.
+    (waypoints or GPS fixes: no motion capture to compare every sample with) those figures are NaN but
+    ``duration_s``, and the metrics at the reference's positions of :func:`sparse_metrics` are given instead
+    (``dist_err`` is then theirs).
     """
     t_s = np.asarray(t_s, dtype=float)
     p_est = np.asarray(p_est, dtype=float)
@@ -217,7 +219,8 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     if not getattr(gt, "is_dense", True):
         nan = float("nan")
         keys = ("ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse", "dist_err", "dist_ref_m")
-        return {**{k: nan for k in keys}, "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) > 1 else 0.0, "valid_fraction": nan}
+        dense = {**{k: nan for k in keys}, "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) > 1 else 0.0, "valid_fraction": nan}
+        return {**dense, **sparse_metrics(t_s, p_est, gt)}
     p_ref, _, valid = gt_on_clock(gt, t_s, orientations=False)
     valid = valid & _finite_rows(p_est)
     R2, t2 = align_2d(p_est, p_ref, valid)
@@ -431,4 +434,31 @@ def aggregate_waypoint_metrics(results) -> dict:
         errs = np.concatenate([np.asarray(r[key], dtype=float) for r in results] or [np.zeros(0)])
         out[name] = float(np.percentile(errs, WP_PERCENTILE)) if len(errs) else float("nan")
     out["n_wp_errors"] = int(sum(len(r["err_aligned_m"]) for r in results))
+    return out
+
+
+def sparse_weights(gt) -> np.ndarray | None:
+    """Per-fix weights of a sparse reference's valid samples: ``1 / accuracy^2`` for GPS fixes (an unknown accuracy
+    takes the median of the known ones), None (equal weights) for waypoints and landmarks."""
+    if gt.kind != "gps" or gt.accuracy_m is None:
+        return None
+    acc = np.asarray(gt.accuracy_m, dtype=float)[np.asarray(gt.valid)]
+    ok = np.isfinite(acc) & (acc > 0)
+    if not np.any(ok):
+        return None
+    acc = np.where(ok, acc, np.median(acc[ok]))
+    return 1.0 / acc**2
+
+
+def sparse_metrics(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict:
+    """:func:`waypoint_metrics` of an estimate (N, 3) against a sparse reference's valid samples (x, y), with the
+    weights of :func:`sparse_weights` (GPS fixes by their accuracy); JSON-ready: the per-waypoint errors as lists."""
+    v = np.asarray(gt.valid)
+    m = waypoint_metrics(t_s, np.asarray(p_est)[:, :2], np.asarray(gt.t_s)[v], np.asarray(gt.p_m)[v, :2], sparse_weights(gt))
+    out = {k: (float(x) if np.isscalar(x) else x) for k, x in m.items()}
+    out["n_wp"] = int(m["n_wp"])
+    out["wp_duration_s"] = out.pop("duration_s")  # the estimate's duration_s is evaluate()'s
+    for k in ("err_aligned_m", "err_abs_m", "wp_index"):
+        if k in out:
+            out[k] = [float(x) if k != "wp_index" else int(x) for x in np.asarray(out[k]).ravel()]
     return out
