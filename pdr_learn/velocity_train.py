@@ -8,6 +8,15 @@ velocity x s), a random yaw of each window and its target (the network must not 
 held), a small random tilt of the window, a random constant gyro bias and acceleration noise. Loss: the Gaussian negative log-likelihood of the
 target under the predicted mean and variances, so the variances the filter uses are learned. Validation is by
 recording (patterns, for example one person left out), never by window.
+
+Recordings with waypoints (a sparse reference: positions every few seconds, no orientation) train the same
+network (docs/velocity.md, "Training on waypoints"): the target of a window inside the interval between two
+waypoints is the interval's mean velocity ``(w_k - w_{k-1}) / (t_k - t_{k-1})`` (the displacement between them
+spread evenly over the interval), brought from the map's frame into the window's L frame through the phone's own
+orientation and a per-recording yaw between the phone's world frame and the map. That yaw is fitted (closed form,
+:func:`pdr_core.evaluation.metrics.fit_yaw_2d`) between the waypoint displacements and the displacements that a
+network trained first on the dense recordings alone predicts over the same intervals. Windows are cut every
+``wp_train_every`` samples there (the walks are long).
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
 from pdr_core.pipeline.init import significant_device_gyro_bias
 from pdr_core.filter.lie import quat_to_rot, so3_exp
+from pdr_core.evaluation.metrics import fit_yaw_2d
 from pdr_core.evaluation.reference import gt_on_clock, velocity_w
 from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, read_sequence
 from pdr_core.model.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
@@ -83,6 +93,10 @@ class VelocityTrainConfig:
     ft_window_s: float = 10.0
     ft_batch_size: int = 8
     ft_lr: float = 1e-4
+    # recordings with waypoints: windows every wp_train_every samples; the network that fits each recording's map
+    # yaw is first trained wp_bootstrap_epochs epochs on the dense recordings alone
+    wp_train_every: int = 200
+    wp_bootstrap_epochs: int = 4
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -90,7 +104,7 @@ class VelocityTrainConfig:
         object.__setattr__(self, "acc_scale_range", tuple(float(x) for x in self.acc_scale_range))
         if len(self.acc_scale_range) != 2 or not (0 < self.acc_scale_range[0] <= self.acc_scale_range[1]):
             raise ValueError("acc_scale_range must be two positive factors, the smaller first")
-        for name in ("window", "update_every", "train_every", "batch_size", "epochs", "width"):
+        for name in ("window", "update_every", "train_every", "batch_size", "epochs", "width", "wp_train_every", "wp_bootstrap_epochs"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive whole number")
         if int(self.threads) < 0:
@@ -170,14 +184,86 @@ def recording_examples(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 
     return imu[good], v_l[:, :2].astype(np.float32)
 
 
-def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tuple[float, ...]) -> Examples:
+def _waypoint_segments(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
+    """The valid waypoints of a sparse reference: times (K,) and horizontal positions (K, 2), map frame."""
+    g = seq.gt
+    v = np.asarray(g.valid) & np.all(np.isfinite(g.p_m[:, :2]), axis=1)
+    return np.asarray(g.t_s)[v], np.asarray(g.p_m)[v, :2]
+
+
+def waypoint_windows(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 1.0):
+    """Windows of a recording with waypoints inside the interval between two of them, at one gait tempo:
+    ``(imu (E, 6, W), R_wl (E, 3, 3) from the phone's orientation, u_map (E, 2) the interval's mean velocity in the
+    map's frame (m/s, scaled by the tempo), segment (E,) the interval's index)``."""
+    path = seq.attrs.get("_path", seq.name)
+    if seq.acc_m_s2 is None:
+        raise InputError(path, "has no /imu/acc, which the velocity mode needs")
+    if seq.q_device_wxyz is None:
+        raise InputError(path, "has waypoints but no phone orientation (/imu/q_device): its targets cannot be brought into the phone's frame")
+    t_wp, p_wp = _waypoint_segments(seq)
+    gyro, acc, grav, t_orig, s = _resampled(seq, tempo)
+    ends, imu, R_il = recording_windows(gyro, acc, seq.rate_hz, vcfg.window, vcfg.wp_train_every, gravity_i=grav)
+    te = t_orig[ends] if len(ends) else np.zeros(0)
+    seg = np.searchsorted(t_wp, te, side="right") - 1
+    good = (seg >= 0) & (seg < len(t_wp) - 1) & (ends >= vcfg.window - 1)
+    seg = seg[good]
+    dt = t_wp[seg + 1] - t_wp[seg]
+    u_map = (p_wp[seg + 1] - p_wp[seg]) / dt[:, None] * s
+    i = np.clip(np.searchsorted(seq.t_s, te[good]), 0, len(seq.t_s) - 1)
+    R_wl = quat_to_rot(seq.q_device_wxyz[i]) @ R_il[good]
+    return imu[good], R_wl, u_map, seg
+
+
+def _rot2(yaw: float, v: np.ndarray) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], axis=1)
+
+
+def map_yaw(net: VelocityNet, seq: Sequence, vcfg: VelocityTrainConfig) -> float:
+    """The yaw (rad) from the phone's world frame to the map's of a recording with waypoints: ``map = R(yaw)
+    world``, fitted between the waypoint displacements and the displacements the network predicts over the same
+    intervals (its velocities through the phone's orientation, summed over each interval's windows)."""
+    imu, R_wl, u_map, seg = waypoint_windows(seq, vcfg, 1.0)
+    if len(seg) == 0:
+        return 0.0
+    p = _predict(net, imu)
+    v_w = (R_wl[:, :2, :2] @ p[:, :2, None].astype(float))[:, :, 0]
+    K = int(seg.max()) + 1
+    est = np.zeros((K, 2))
+    ref = np.zeros((K, 2))
+    np.add.at(est, seg, v_w)
+    np.add.at(ref, seg, u_map)
+    return fit_yaw_2d(est, ref)
+
+
+def waypoint_examples(seq: Sequence, vcfg: VelocityTrainConfig, yaw_map_rad: float, tempo: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Windows and targets of a recording with waypoints: each window's interval velocity in its L frame."""
+    imu, R_wl, u_map, _ = waypoint_windows(seq, vcfg, tempo)
+    u_w = np.zeros((len(u_map), 3))
+    u_w[:, :2] = _rot2(-yaw_map_rad, u_map)
+    v_l = (R_wl.mT @ u_w[:, :, None])[:, :, 0]
+    return imu, v_l[:, :2].astype(np.float32)
+
+
+def is_sparse(seq: Sequence) -> bool:
+    """True for a recording whose reference is sparse (waypoints, landmarks, GPS fixes)."""
+    return seq.gt is not None and not seq.gt.is_dense
+
+
+def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tuple[float, ...], map_yaws: dict[str, float] | None = None) -> Examples:
+    """Windows of the recordings at each tempo; recordings with waypoints need their map yaw in ``map_yaws``."""
     imus, targets, recs = [], [], []
     for i, s in enumerate(seqs):
         for tempo in tempos:
-            x, y = recording_examples(s, vcfg, tempo)
+            if is_sparse(s):
+                x, y = waypoint_examples(s, vcfg, map_yaws[s.name], tempo)
+            else:
+                x, y = recording_examples(s, vcfg, tempo)
             imus.append(x)
             targets.append(y)
             recs.append(np.full(len(y), i))
+    if not imus:
+        return Examples(np.zeros((0, 6, vcfg.window), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, int), [])
     return Examples(np.concatenate(imus), np.concatenate(targets), np.concatenate(recs), [s.name for s in seqs])
 
 
@@ -381,44 +467,20 @@ def _predict(net: VelocityNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
         return np.concatenate([net(torch.from_numpy(x[k : k + batch])).numpy() for k in range(0, len(x), batch)]) if len(x) else np.zeros((0, 5))
 
 
-def train_velocity(
-    paths: list[Path],
-    out: Path,
-    vcfg: VelocityTrainConfig,
-    cfg: FilterConfig,
-    progress: Callable | None = None,
-    echo: Callable[[str], None] = print,
-) -> VelocityTrainReport:
-    """Train on the recordings ``paths`` (validation: names matching ``vcfg.val_patterns``), export ``out``."""
-    from pdr_learn.export import export_velocity_onnx
-
-    t0 = time.time()
-    if vcfg.threads > 0:
-        torch.set_num_threads(vcfg.threads)
-    rng = np.random.default_rng(vcfg.seed)
-    torch.manual_seed(vcfg.seed)
-    seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in paths]
-    for s in seqs:
-        if abs(s.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
-            raise InputError(s.name, f"is at {s.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
-    seqs = [gyro_bias_removed(s, cfg, echo) for s in seqs]
-    is_val = [any(fnmatch.fnmatch(s.name, p) for p in vcfg.val_patterns) for s in seqs]
-    train_seqs = [s for s, v in zip(seqs, is_val) if not v]
-    val_seqs = [s for s, v in zip(seqs, is_val) if v]
-    if not train_seqs:
-        raise InputError(None, "every recording matches the validation patterns: nothing left to train on")
-    echo(f"velocity training: {len(train_seqs)} training, {len(val_seqs)} validation recordings; cutting windows")
-    tr = build_examples(train_seqs, vcfg, vcfg.tempos)
-    va = build_examples(val_seqs, vcfg, (1.0,)) if val_seqs else None
+def _new_net(vcfg: VelocityTrainConfig, tr: Examples) -> VelocityNet:
     mean, std = normalisation(tr.imu[:: max(1, len(tr) // 5000)])
-    net = VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head, acc_channels=vcfg.acc_channels, gyro_channels=vcfg.gyro_channels, lowpass_samples=vcfg.lowpass_samples)
+    return VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head, acc_channels=vcfg.acc_channels, gyro_channels=vcfg.gyro_channels, lowpass_samples=vcfg.lowpass_samples)
+
+
+def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrainConfig, rng: np.random.Generator, progress, echo, t0: float):
+    """The supervised epochs (AdamW, cosine learning rate, the likelihood loss); returns ``(rows, last epoch,
+    best epoch, best state)``: the log rows, and the state of the epoch with the best validation likelihood
+    (``early_stopping``; else the last)."""
     opt = torch.optim.AdamW(net.parameters(), lr=vcfg.lr, weight_decay=vcfg.weight_decay)
     steps_per_epoch = max(1, len(tr) // vcfg.batch_size)
     total = steps_per_epoch * vcfg.epochs
-    log_path = out.with_suffix(".csv")
     rows = []
     best, best_state, best_epoch, step, epoch = math.inf, None, 0, 0, 0
-    echo(f"{len(tr)} training windows ({len(tr.names)} recordings x {len(vcfg.tempos)} tempos), {0 if va is None else len(va)} validation windows")
     for epoch in range(1, vcfg.epochs + 1):
         net.train()
         order = rng.permutation(len(tr))
@@ -458,12 +520,59 @@ def train_velocity(
         if (time.time() - t0) / 60 > vcfg.max_minutes:
             echo(f"time limit of {vcfg.max_minutes:g} min reached after epoch {epoch}")
             break
+    return rows, epoch, best_epoch, best_state
+
+
+def train_velocity(
+    paths: list[Path],
+    out: Path,
+    vcfg: VelocityTrainConfig,
+    cfg: FilterConfig,
+    progress: Callable | None = None,
+    echo: Callable[[str], None] = print,
+) -> VelocityTrainReport:
+    """Train on the recordings ``paths`` (validation: names matching ``vcfg.val_patterns``), export ``out``."""
+    from pdr_learn.export import export_velocity_onnx
+
+    t0 = time.time()
+    if vcfg.threads > 0:
+        torch.set_num_threads(vcfg.threads)
+    rng = np.random.default_rng(vcfg.seed)
+    torch.manual_seed(vcfg.seed)
+    seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in paths]
+    for s in seqs:
+        if abs(s.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
+            raise InputError(s.name, f"is at {s.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
+    seqs = [gyro_bias_removed(s, cfg, echo) for s in seqs]
+    is_val = [any(fnmatch.fnmatch(s.name, p) for p in vcfg.val_patterns) for s in seqs]
+    train_seqs = [s for s, v in zip(seqs, is_val) if not v]
+    val_seqs = [s for s, v in zip(seqs, is_val) if v]
+    if not train_seqs:
+        raise InputError(None, "every recording matches the validation patterns: nothing left to train on")
+    echo(f"velocity training: {len(train_seqs)} training, {len(val_seqs)} validation recordings; cutting windows")
+    dense_train = [s for s in train_seqs if not is_sparse(s)]
+    map_yaws: dict[str, float] = {}
+    if any(is_sparse(s) for s in seqs):
+        if not dense_train:
+            raise InputError(None, "recordings with waypoints train only beside dense (motion-capture) ones: their map yaw is fitted with a network trained on those first")
+        boot_tr = build_examples(dense_train, vcfg, vcfg.tempos)
+        boot = _new_net(vcfg, boot_tr)
+        echo(f"waypoint recordings: fitting each one's map yaw with a network trained {vcfg.wp_bootstrap_epochs} epochs on the {len(dense_train)} dense recordings")
+        _fit(boot, boot_tr, None, dataclasses.replace(vcfg, epochs=vcfg.wp_bootstrap_epochs, early_stopping=False), rng, progress, lambda m: None, t0)
+        map_yaws = {s.name: map_yaw(boot, s, vcfg) for s in seqs if is_sparse(s)}
+        del boot_tr
+    tr = build_examples(train_seqs, vcfg, vcfg.tempos, map_yaws)
+    va = build_examples(val_seqs, vcfg, (1.0,), map_yaws) if val_seqs else None
+    net = _new_net(vcfg, tr)
+    log_path = out.with_suffix(".csv")
+    echo(f"{len(tr)} training windows ({len(tr.names)} recordings x {len(vcfg.tempos)} tempos), {0 if va is None else len(va)} validation windows")
+    rows, epoch, best_epoch, best_state = _fit(net, tr, va, vcfg, rng, progress, echo, t0)
     if best_state is not None:
         net.load_state_dict(best_state)
-    noise_scale = error_correlation_scale(net, train_seqs, vcfg)
+    noise_scale = error_correlation_scale(net, dense_train, vcfg)
     echo(f"error correlation over successive windows: variances widened {noise_scale:.2f}x in the filter")
     if vcfg.ft_minutes > 0:
-        ft = fine_tune(net, train_seqs, vcfg, cfg, echo, noise_scale=noise_scale)
+        ft = fine_tune(net, dense_train, vcfg, cfg, echo, noise_scale=noise_scale)
         rows.append({"epoch": "fine-tuning", "train_nll": float("nan"), "minutes": (time.time() - t0) / 60,
                      "ft_steps": len(ft), "ft_loss_first": ft[0] if ft else float("nan"), "ft_loss_last": ft[-1] if ft else float("nan")})
         if va is not None and len(va):
@@ -480,6 +589,7 @@ def train_velocity(
         "validation_recordings": [s.name for s in val_seqs],
         "train_config": vcfg.to_dict(),
         "best_epoch": best_epoch,
+        "map_yaw_rad": {k: round(v, 4) for k, v in map_yaws.items()},
     }
     export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary, "noise_scale": repr(noise_scale)})
     last = rows[-1] if vcfg.ft_minutes > 0 else (rows[best_epoch - 1] if best_epoch else {})

@@ -1,0 +1,112 @@
+"""Velocity training on recordings with waypoints: the targets from the intervals between waypoints through the
+phone's orientation and the map yaw, the fitted map yaw, and a training run that mixes dense and waypoint
+recordings (pdr_learn.velocity_train)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from pdr_core.config import mode_defaults
+from pdr_core.io.sequence import Reference, write_sequence
+from pdr_core.sim import SimConfig, simulate_walk
+from pdr_learn import velocity_train as VT
+
+YAW_MAP = 0.7  # rad: the map's frame is the world's turned by this
+
+
+def rot2(yaw, v):
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], axis=1)
+
+
+def sim(seed=1, every_s=1.0, placement="texting", yaw_map=YAW_MAP, exact_device=True):
+    """A simulated walk and the same walk with waypoints every ``every_s`` s in a map turned by ``yaw_map``."""
+    cfg = SimConfig(placement=placement, seed=seed, duration_s=60.0)
+    if exact_device:
+        cfg = dataclasses.replace(cfg, device_tilt_error_rad=0.0, device_yaw_error_rad=0.0, device_yaw_drift_rad_s=0.0)
+    dense, _ = simulate_walk(cfg)
+    g = dense.gt
+    k = np.arange(0, len(g.t_s), int(every_s * dense.rate_hz))
+    p = np.full((len(k), 3), np.nan)
+    p[:, :2] = rot2(yaw_map, g.p_m[k, :2]) + [100.0, -40.0]
+    wp = dataclasses.replace(dense, gt=Reference(g.t_s[k], p, None, np.ones(len(k), bool), kind="waypoints"), name=f"wp{seed}")
+    return dense, wp
+
+
+VCFG = VT.VelocityTrainConfig(wp_train_every=100, train_every=100)
+
+
+def test_waypoint_targets_equal_the_dense_ones_for_close_waypoints():
+    dense, wp = sim(every_s=0.5)
+    x_wp, y_wp = VT.waypoint_examples(wp, VCFG, YAW_MAP)
+    x_d, y_d = VT.recording_examples(dense, VCFG)
+    # the same windows (both every 100 samples from the first full window, the waypoint ones inside the span)
+    n = min(len(y_wp), len(y_d))
+    assert n > 50
+    np.testing.assert_array_equal(x_wp[:n], x_d[:n])
+    # the interval's mean velocity against the reference's at the window end (smoothed over +-0.5 s): the same
+    # direction and speed on average (measured: 0.6 deg, 0.995); per window they differ by the gait's sway
+    a, b = y_wp[:n, 0] + 1j * y_wp[:n, 1], y_d[:n, 0] + 1j * y_d[:n, 1]
+    assert abs(np.degrees(np.angle(np.sum(a * np.conj(b))))) < 1.5
+    assert np.mean(np.abs(a)) / np.mean(np.abs(b)) == pytest.approx(1.0, abs=0.03)
+    fast = np.abs(b) > 0.5
+    assert np.median(np.abs(np.degrees(np.angle(a[fast] / b[fast])))) < 10.0
+    # a wrong map yaw turns every target by the error
+    _, y_bad = VT.waypoint_examples(wp, VCFG, YAW_MAP + 0.5)
+    moving = np.hypot(*y_wp[:n].T) > 0.3
+    ang = np.angle((y_bad[:n, 0] + 1j * y_bad[:n, 1])[moving] / (y_wp[:n, 0] + 1j * y_wp[:n, 1])[moving])
+    np.testing.assert_allclose(ang, -0.5, atol=1e-6)
+
+
+def test_map_yaw_recovered_from_right_velocities(monkeypatch):
+    dense, wp = sim(seed=2, every_s=4.0)
+    # a network that reads the true velocity in each window's L frame (the dense target at the same windows)
+    _, y_true = VT.recording_examples(dense, VCFG)
+
+    def oracle(net, x, batch=2048):
+        out = np.zeros((len(x), 5), np.float32)
+        out[:, :2] = y_true[: len(x)]
+        return out
+
+    monkeypatch.setattr(VT, "_predict", oracle)
+    yaw = VT.map_yaw(None, wp, VCFG)
+    assert abs(yaw - YAW_MAP) < math.radians(2.0), math.degrees(yaw)
+
+
+def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread):
+    paths = []
+    for seed in (1, 2):
+        d, _ = sim(seed=seed, placement="hand", exact_device=False)
+        d.name = f"dense{seed}"
+        paths.append(tmp_path / f"dense{seed}.h5")
+        write_sequence(d, paths[-1])
+    _, wp = sim(seed=3, every_s=4.0, exact_device=False)
+    paths.append(tmp_path / "wp3.h5")
+    write_sequence(wp, paths[-1])
+    vcfg = VT.VelocityTrainConfig(epochs=2, wp_bootstrap_epochs=2, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5)
+    lines = []
+    rep = VT.train_velocity(paths, tmp_path / "m.onnx", vcfg, mode_defaults("velocity"), echo=lines.append)
+    assert "wp3" in rep.train_names
+    assert any("map yaw" in ln for ln in lines)
+    import json
+
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "m.onnx")).metadata_props}
+    yaws = json.loads(meta["training"])["map_yaw_rad"]
+    assert set(yaws) == {"wp3"} and np.isfinite(yaws["wp3"])
+
+
+def test_waypoints_alone_are_refused(tmp_path):
+    from pdr_core.errors import InputError
+
+    _, wp = sim(seed=3, every_s=4.0)
+    write_sequence(wp, tmp_path / "wp3.h5")
+    with pytest.raises(InputError, match="train only beside dense"):
+        VT.train_velocity([tmp_path / "wp3.h5"], tmp_path / "m.onnx", VT.VelocityTrainConfig(epochs=1, threads=1), mode_defaults("velocity"), echo=lambda m: None)
