@@ -144,3 +144,86 @@ def derive_acc_lin(acc_m_s2: np.ndarray, q_wi_wxyz: np.ndarray, g_m_s2: float = 
     R = quat_to_rot(q_wi_wxyz)
     g_i = np.einsum("nji,j->ni", R, np.array([0.0, 0.0, g_m_s2]))
     return np.asarray(acc_m_s2, dtype=float) - g_i
+
+
+def gap_free_span(streams: dict[str, np.ndarray], max_gap_s: float) -> tuple[float, float]:
+    """The longest interval inside the common span of ``streams`` (name -> increasing times, s) in which no
+    stream has a hole longer than ``max_gap_s``: interpolation never bridges a longer hole."""
+    lo = max(float(t[0]) for t in streams.values())
+    hi = min(float(t[-1]) for t in streams.values())
+    holes = []
+    for t in streams.values():
+        big = np.nonzero(np.diff(t) > max_gap_s)[0]
+        holes += [(float(t[i]), float(t[i + 1])) for i in big]
+    edges = [lo]
+    for a, b in sorted(holes):
+        if b <= edges[-1] or a >= hi:
+            continue
+        edges += [max(a, edges[-1]), b]
+    edges.append(hi)
+    pieces = [(edges[k], edges[k + 1]) for k in range(0, len(edges) - 1, 2)]
+    return max(pieces, key=lambda ab: ab[1] - ab[0])
+
+
+
+def held_rows(x: np.ndarray) -> np.ndarray:
+    """(N,) True where a row of ``x`` (N, k) repeats the previous row's values exactly: a value held by the logger
+    while the sensor delivered nothing new."""
+    x = np.asarray(x, dtype=float)
+    return np.concatenate([[False], np.all(x[1:] == x[:-1], axis=1)]) if len(x) else np.zeros(0, bool)
+
+
+def bridge_held_orientation(t_s: np.ndarray, q_wxyz: np.ndarray, held: np.ndarray, gyro_rad_s: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """Replace the held (stale) rows of an orientation stream by the gyro's rotation from the last fresh row,
+    corrected so that it meets the next fresh row.
+
+    Over a hold from fresh row ``a`` to fresh row ``b``: ``R(t) = R_a G(a, t) Exp(u phi)`` with ``G(a, t)`` the
+    gyro's rotation from ``t_a`` to ``t`` (trapezoidal rule over the rows), ``u = (t - t_a) / (t_b - t_a)`` and
+    ``phi = Log((R_a G(a, t_b))^T R_b)``; a hold at the end of the stream is the gyro's rotation alone.
+
+    ``t_s`` (N,) s, ``q_wxyz`` (N, 4) world-from-phone, ``held`` (N,) bool (:func:`held_rows`), ``gyro_rad_s``
+    (N, 3) at the same times. Returns the orientation (N, 4), the number of rows replaced and the longest hold (s).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from pdr_core.lie import quat_mul
+
+    t_s = np.asarray(t_s, dtype=float)
+    q = np.array(q_wxyz, dtype=float, copy=True)
+    held = np.asarray(held, dtype=bool).copy()
+    held[0] = False
+    if not held.any():
+        return q, 0, 0.0
+    n = len(t_s)
+    w = np.asarray(gyro_rad_s, dtype=float)
+    steps = Rotation.from_rotvec(0.5 * (w[1:] + w[:-1]) * np.diff(t_s)[:, None]).as_quat()[:, [3, 0, 1, 2]]
+    # G[k]: the gyro's rotation from row 0 to row k, by a prefix product (log2 N vectorised products)
+    G = np.concatenate([[[1.0, 0.0, 0.0, 0.0]], steps])
+    d = 1
+    while d < n:
+        G[d:] = quat_mul(G[:-d], G[d:])
+        d *= 2
+    fresh = np.flatnonzero(~held)
+    a = fresh[np.searchsorted(fresh, np.arange(n), side="right") - 1]  # the last fresh row at or before each row
+    nxt = np.searchsorted(fresh, np.arange(n), side="left")
+    b = np.where(nxt < len(fresh), fresh[np.minimum(nxt, len(fresh) - 1)], -1)  # the next fresh row (-1: none)
+    rows = np.flatnonzero(held)
+    Rq = lambda x: Rotation.from_quat(np.asarray(x)[..., [1, 2, 3, 0]])  # noqa: E731
+    Ga_inv = Rq(G[a[rows]]).inv()
+    pred = Rq(q[a[rows]]) * Ga_inv * Rq(G[rows])
+    ends = b[rows] >= 0
+    if ends.any():
+        ra, rb = a[rows][ends], b[rows][ends]
+        meet = Rq(q[ra]) * Rq(G[ra]).inv() * Rq(G[rb])
+        phi = (meet.inv() * Rq(q[rb])).as_rotvec()
+        u = (t_s[rows][ends] - t_s[ra]) / (t_s[rb] - t_s[ra])
+        pred_e = pred[np.flatnonzero(ends)] * Rotation.from_rotvec(u[:, None] * phi)
+        out = pred.as_quat()
+        out[ends] = pred_e.as_quat()
+    else:
+        out = pred.as_quat()
+    q[rows] = out[:, [3, 0, 1, 2]]
+    hold_end = np.where(b[rows] >= 0, t_s[np.maximum(b[rows], 0)], t_s[-1])
+    longest = float(np.max(hold_end - t_s[a[rows]]))
+    return q, int(held.sum()), longest
+
