@@ -133,11 +133,44 @@ def default_model(mode: str | None = None) -> Path | None:
     return None
 
 
-def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
-    """Files as given; folders -> the ``*.h5`` files inside, sorted. Missing paths are an InputError."""
+class Inputs(list):
+    """The inputs of a command: sequence files, and raw recordings (``raw[path] = (format, name)``) that an
+    importer recognises, imported in memory when read."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.raw: dict[Path, tuple[str, str]] = {}
+        self.notices: list[str] = []
+
+    def stem(self, f: Path) -> str:
+        """The name the outputs of input ``f`` take."""
+        return self.raw[f][1] if f in self.raw else f.stem
+
+
+def expand_inputs(inputs: tuple[Path, ...]) -> Inputs:
+    """Sequence files as given; folders of them -> the ``*.h5`` files inside, sorted; any other file or folder
+    that an importer recognises (``pdr-import auto``) -> its raw recordings. Missing paths are an InputError."""
+    from pdr_core.io.importing import find_recordings
     from pdr_core.io.sequence import sequence_files
 
-    return sequence_files(inputs)
+    out = Inputs()
+    for p in map(Path, inputs):
+        if not p.exists():
+            raise InputError(p, "no such file or folder")
+        if p.suffix.lower() in (".h5", ".hdf5") or (p.is_dir() and any(x.is_file() for x in p.glob("*.h5"))):
+            out.extend(sequence_files([p]))
+            continue
+        found, notes = find_recordings(p)
+        if not found:
+            if p.is_dir():
+                raise InputError(p, "folder holds no .h5 sequence file and no raw recording of a known format")
+            out.append(p)  # read_sequence says what is wrong with it
+            continue
+        out.notices.extend(n for n in notes if n not in out.notices)
+        for fmt, rec, name in found:
+            out.append(rec)
+            out.raw[rec] = (fmt, name)
+    return out
 
 
 def read_config(reader, config: Path):
@@ -190,17 +223,23 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | No
 
 
 def read_inputs(files: list[Path], prog: str, quiet: bool = False) -> tuple[list, list[str]]:
-    """Read sequence files; bad ones are reported and skipped.
+    """Read sequence files, and import raw recordings in memory (``files`` from :func:`expand_inputs`, with the
+    importers' defaults); bad ones are reported and skipped.
 
     Runs of non-finite IMU samples up to :data:`pdr_core.io.sequence.REPAIR_MAX_S` are interpolated, with a
     notice naming the file, the dataset and the samples (unless ``quiet``).
     """
+    from pdr_core.io.importing import load_recording
     from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 
+    raw = getattr(files, "raw", {})
     seqs, errors = [], []
     for f in files:
         try:
-            s = read_sequence(f, repair_max_s=REPAIR_MAX_S)
+            if f in raw:
+                s = load_recording(raw[f][0], f, raw[f][1])
+            else:
+                s = read_sequence(f, repair_max_s=REPAIR_MAX_S)
             s.attrs["_path"] = str(f)
             seqs.append(s)
         except InputError as e:
@@ -331,7 +370,8 @@ def with_options(options):
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
 @guarded("pdr-run")
 def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, compress, force, quiet) -> None:
-    """Track the walker in each INPUT (sequence files, or folders of them).
+    """Track the walker in each INPUT: sequence files, folders of them, or raw recordings that pdr-import
+    recognises (imported in memory with its defaults).
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
     """
@@ -342,15 +382,20 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
     files = expand_inputs(inputs)
+    if not quiet:
+        for n in files.notices:
+            click.echo(f"pdr-run: notice: {n}", err=True)
     check_output_dir(out_dir)
     failures = 0
-    todo = []
+    todo = Inputs()
+    todo.raw = files.raw
     stems: dict[str, Path] = {}
     for f in files:
-        outs = [out_dir / f"{f.stem}.h5"] + ([out_dir / f"{f.stem}.tum", out_dir / f"{f.stem}.inter.tum"] if tum else []) + ([out_dir / f"{f.stem}.png"] if plot else [])
+        stem = files.stem(f)
+        outs = [out_dir / f"{stem}.h5"] + ([out_dir / f"{stem}.tum", out_dir / f"{stem}.inter.tum"] if tum else []) + ([out_dir / f"{stem}.png"] if plot else [])
         problem = None
-        if f.stem in stems:
-            problem = f"{f}: has the same name as {stems[f.stem]}; their outputs would overwrite each other (skipped)"
+        if stem in stems:
+            problem = f"{f}: has the same name as {stems[stem]}; their outputs would overwrite each other (skipped)"
         elif any(o.resolve() == f.resolve() for o in outs if o.exists()):
             problem = f"{outs[0]}: is the input itself; give another --out-dir"
         else:
@@ -361,13 +406,19 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             click.echo(f"pdr-run: error: {problem}", err=True)
             failures += 1
             continue
-        stems[f.stem] = f
+        stems[stem] = f
         todo.append(f)
     rows = []
     position = {f: i for i, f in enumerate(todo)}  # the table lists the recordings in the order given
-    long = [f for f in todo if (d := stream.recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
-    todo = [f for f in todo if f not in set(long)]
-    groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
+    long = [f for f in todo if f not in files.raw and (d := stream.recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
+    short = [f for f in todo if f not in set(long)]
+    groups = []
+    for k in range(0, len(short), DEFAULT_BATCH):
+        g = Inputs()
+        g.extend(short[k : k + DEFAULT_BATCH])
+        g.raw = files.raw
+        groups.append(g)
+    todo = short
     bar = progress_bar(range(len(todo) + len(long)), "tracking") if len(todo) + len(long) > 1 else None
     for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream)
         r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet, compress)
@@ -388,7 +439,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         for s, r in zip(ok_seqs, results):
             src = Path(s.attrs["_path"])
             r.input_path = src
-            stem = src.stem
+            stem = files.stem(src)
             try:
                 feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, gt=s.gt, compress=compress))
             except OSError as e:
@@ -405,12 +456,13 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         bar.close()
     rows.sort(key=lambda r: position[Path(r.input_path)])
     if not quiet and rows:
-        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | output |")
-        click.echo("|---|---:|---|---:|---:|---:|---|")
+        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | at waypoints: RMSE al. (m) / dist err | output |")
+        click.echo("|---|---:|---|---:|---:|---:|---:|---|")
         for r in rows:
             m, mi = r.metrics or {}, r.metrics_inter or {}
             f = lambda d, k: f"{d[k]:.2f}" if k in d and np.isfinite(d[k]) else "n/a"  # noqa: E731
-            click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {out_dir / (Path(r.input_path).stem + '.h5')} |")
+            wp = f"{f(m, 'wp_rmse_aligned')} / {100 * m['dist_err']:+.0f}%" if np.isfinite(m.get("wp_rmse_aligned", np.nan)) else "n/a"
+            click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {wp} | {out_dir / (files.stem(Path(r.input_path)) + '.h5')} |")
     if failures:
         sys.exit(EXIT_BAD_INPUT)
 

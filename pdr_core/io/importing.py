@@ -118,6 +118,23 @@ def _find_any(src: Path, fmt: str) -> tuple[list[tuple[str, Path, str]], list[st
     return found, notices
 
 
+def find_recordings(src: "str | os.PathLike[str]") -> tuple[list[tuple[str, Path, str]], list[str]]:
+    """The raw recordings that some importer recognises in ``src`` (as ``pdr-import auto``): ``[(format,
+    recording, name)]`` and notices; empty when none does."""
+    src = Path(src)
+    if not src.exists():
+        raise InputError(src, "no such file or folder")
+    return _find_any(src, AUTO)
+
+
+def load_recording(fmt: str, rec: "str | os.PathLike[str]", name: str | None = None, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
+    """One raw recording imported in memory by the importer of ``fmt`` (its defaults), named ``name``."""
+    seq = get_importer(fmt).load(Path(rec), rate_hz=rate_hz)
+    if name:
+        seq.name = name
+    return seq
+
+
 def plan_import(fmt: str, src: "str | os.PathLike[str]", out: "str | os.PathLike[str]") -> tuple[list[tuple[str, Path, str, Path]], list[str]]:
     """Find the recordings under ``src`` and where each goes: ``[(format, recording, name, output path)]`` and
     notices.
