@@ -38,13 +38,26 @@ def _importer_fingerprint() -> str:
     return h.hexdigest()[:12]
 
 
+# the motion-capture datasets that dev_import imports (the waypoint sets, about 1000 walks, have tests of their own
+# that import only a few of their recordings, to keep a cold test run short)
+DENSE_DATASETS = ("inria-attitude", "oxiod")
+
+
 @pytest.fixture(scope="session")
 def dev_import(raw_data_dir):
-    """All development recordings imported by ONE command, ``pdr-import auto RAW OUT``, as a user runs it.
+    """The motion-capture development recordings imported by ONE command, ``pdr-import auto RAW OUT``, as a user
+    runs it (RAW: a folder holding :data:`DENSE_DATASETS`).
 
     Returns ``(out_folder, completed_process)``; cached in the test cache per version of the importers."""
     from cli_helpers import run_cli
 
+    dense_root = CACHE / "raw-dense"
+    dense_root.mkdir(parents=True, exist_ok=True)
+    for name in DENSE_DATASETS:
+        link = dense_root / name
+        if not link.exists():
+            link.symlink_to(raw_data_dir / name, target_is_directory=True)
+    raw_data_dir = dense_root
     out = CACHE / f"seqs-{_importer_fingerprint()}"
     log = out.with_suffix(".log")
     if not (out.is_dir() and log.exists()):
