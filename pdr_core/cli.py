@@ -95,8 +95,8 @@ def progress_bar(items, desc: str):
 def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quiet: bool) -> None:
     """Import raw recordings of FORMAT from SRC into the sequence format.
 
-    FORMAT is inria, oxiod, ridi, ronin, or auto (every dataset of a known layout found in SRC or in the
-    folders directly inside it). SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
+    FORMAT is inria, oxiod, ridi, ronin, xyz10 (indoor-location-competition path files), gsd (GetSensorData
+    logs), or auto (every dataset of a known layout found in SRC or in the folders directly inside it). SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
     file name ending in .h5 when SRC is one recording. Existing outputs are kept unless --force.
     """
     from pdr_core.importing import import_recordings
@@ -325,7 +325,7 @@ def with_options(options):
 @click.option("--out-dir", type=click.Path(path_type=Path), default=Path("out"), show_default=True, help="Folder for the outputs.")
 @click.option("--tum", is_flag=True, help="Also write NAME.tum (IEKF) and NAME.inter.tum (Inter) trajectories.")
 @click.option("--plot", is_flag=True, help="Also write NAME.png (trajectory and speed).")
-@click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt), from the phone alone (device), or gt when a reference exists (auto).")
+@click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt; a waypoint reference gives the position, the phone the orientation), from the phone alone (device), or gt when a reference exists (auto).")
 @click.option("--compress", is_flag=True, help="Compress the result files (HDF5 shuffle + gzip 1: about half the size, about 3 s more per hour of 200 Hz data).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")

@@ -239,3 +239,30 @@ def test_pdr_train_leaves_a_waypoint_recording_out(demo_pair, tmp_path):
     d, _ = demo_pair
     res = run_cli("pdr-train", "--data", d / "waypoints.h5", "--out", tmp_path / "m.onnx", "--epochs", "1")
     assert_clean_error(res, "has a waypoints reference: training needs a dense (motion-capture) one")
+
+
+def test_streamed_run_of_a_waypoint_recording_equals_the_batch_run(demo_pair, tmp_path):
+    """``pdr-run`` streams recordings over 10 minutes: the waypoint initial state and the metrics there too."""
+    from pdr_core.adapter import load_adapter
+    from pdr_core.config import mode_defaults
+    from pdr_core.run import run_sequences
+    from pdr_core.stream import stream_run
+
+    d, pw = demo_pair
+    adapter = load_adapter(REPO / "models" / "velocity.onnx")
+    cfg = mode_defaults("velocity")
+    ref = run_sequences([read_sequence(d / "waypoints.h5")], adapter, cfg)[0]
+    res = stream_run(d / "waypoints.h5", adapter, cfg, tmp_path / "out.h5", piece_s=7.3)
+    assert ref.init.method == res.init.method == "waypoints" and ref.status == res.status == "ok"
+    np.testing.assert_array_equal(res.init.p_w, ref.init.p_w)
+    assert all(np.isnan(v) for k, v in res.metrics.items() if k != "duration_s")
+    with h5py.File(tmp_path / "out.h5") as f:
+        for k in ("p_w", "v_w", "q_wi"):  # the float32 network run in pieces: 1.4e-8 m on the dense recording too
+            np.testing.assert_allclose(f[f"est/{k}"][()], ref.est[k], rtol=0, atol=1e-7, err_msg=k)
+        assert json_init(f)["method"] == "waypoints"
+
+
+def json_init(f) -> dict:
+    import json
+
+    return json.loads(f.attrs["init"])
