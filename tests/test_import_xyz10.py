@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cli_helpers import assert_clean_error, run_cli
+from cli_helpers import run_cli
 from rate_checks import orientation_rate_error
 
 from pdr_core.errors import InputError
