@@ -243,10 +243,10 @@ def test_pdr_train_leaves_a_waypoint_recording_out(demo_pair, tmp_path):
 
 def test_streamed_run_of_a_waypoint_recording_equals_the_batch_run(demo_pair, tmp_path):
     """``pdr-run`` streams recordings over 10 minutes: the waypoint initial state and the metrics there too."""
-    from pdr_core.adapter import load_adapter
+    from pdr_core.model.adapter import load_adapter
     from pdr_core.config import mode_defaults
-    from pdr_core.run import run_sequences
-    from pdr_core.stream import stream_run
+    from pdr_core.pipeline.run import run_sequences
+    from pdr_core.pipeline.stream import stream_run
 
     d, pw = demo_pair
     adapter = load_adapter(REPO / "models" / "velocity.onnx")
