@@ -95,8 +95,8 @@ def progress_bar(items, desc: str):
 def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quiet: bool) -> None:
     """Import raw recordings of FORMAT from SRC into the sequence format.
 
-    FORMAT is inria, oxiod, ridi, ronin, or auto (every dataset of a known layout found in SRC or in the
-    folders directly inside it). SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
+    FORMAT is inria, oxiod, ridi, ronin, sensorlogger (a Sensor Logger export: its folder or its zip), or auto
+    (every dataset of a known layout found in SRC or in the folders directly inside it). SRC is one recording or a dataset root. OUT is a folder that receives one NAME.h5 per recording, or a
     file name ending in .h5 when SRC is one recording. Existing outputs are kept unless --force.
     """
     from pdr_core.io.importing import import_recordings

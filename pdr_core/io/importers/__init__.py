@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-FORMAT_MODULES = {"inria": "inria", "oxiod": "oxiod", "ridi": "ridi", "ronin": "ronin"}
+FORMAT_MODULES = {"inria": "inria", "oxiod": "oxiod", "ridi": "ridi", "ronin": "ronin", "sensorlogger": "sensorlogger"}
 
 
 def get_importer(fmt: str) -> ModuleType:

@@ -1,0 +1,67 @@
+"""Geodetic coordinates (WGS84 latitude, longitude) -> local metres east and north of an origin.
+
+The conversion is the exact one onto the plane tangent to the WGS84 ellipsoid at the origin: both points go to
+Earth-centred Earth-fixed coordinates and their difference is rotated into the origin's east-north-up axes.
+Its accuracy as a map of the ground, for a point at a distance ``d`` from the origin (Earth radius ``R``):
+
+- east and north are the tangent-plane coordinates, shorter than the distance along the ground by about
+  ``d^3 / (6 R^2)``: 0.5 mm at 5 km, 4 mm at 10 km, 0.5 m at 50 km;
+- a height difference ``dh`` between the two points leans them by ``dh * d / R``: 8 cm for 100 m at 5 km, so the
+  heights used here are those of the fixes themselves (set them to 0 to ignore them);
+- the tangent plane's own up coordinate drops by ``d^2 / (2 R)`` (2 m at 5 km): a height is therefore taken as the
+  difference of the altitudes (:func:`enu_from_geodetic` returns that), never as the plane's up.
+
+Over the few kilometres of a walk these errors are far below those of a phone's GPS (metres).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+WGS84_A_M = 6378137.0  # semi-major axis
+WGS84_F = 1.0 / 298.257223563  # flattening
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)  # first eccentricity squared
+MEAN_EARTH_RADIUS_M = 6371008.8  # IUGG mean radius (2a + b) / 3, the usual radius of the haversine formula
+
+
+def geodetic_to_ecef(lat_deg, lon_deg, h_m=0.0) -> np.ndarray:
+    """WGS84 latitude, longitude (degrees) and ellipsoidal height (m) -> ECEF coordinates (..., 3), m."""
+    lat = np.radians(np.asarray(lat_deg, dtype=float))
+    lon = np.radians(np.asarray(lon_deg, dtype=float))
+    h = np.asarray(h_m, dtype=float)
+    s = np.sin(lat)
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s * s)  # prime vertical radius of curvature
+    return np.stack(
+        np.broadcast_arrays((n + h) * np.cos(lat) * np.cos(lon), (n + h) * np.cos(lat) * np.sin(lon), (n * (1.0 - WGS84_E2) + h) * s),
+        axis=-1,
+    )
+
+
+def enu_from_geodetic(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float, h_m=None, h0_m: float = 0.0) -> np.ndarray:
+    """Positions east, north, up (..., 3), m, of WGS84 points relative to the origin ``(lat0_deg, lon0_deg, h0_m)``.
+
+    East and north are the coordinates in the plane tangent to the ellipsoid at the origin (accuracy: the module
+    docstring); up is ``h_m - h0_m``, the difference of the heights (NaN where ``h_m`` is NaN), or 0 when ``h_m``
+    is None (and the heights are then ignored in east and north as well).
+    """
+    lat = np.asarray(lat_deg, dtype=float)
+    lon = np.asarray(lon_deg, dtype=float)
+    shape = np.broadcast(lat, lon).shape
+    if h_m is None:
+        h_plane, h0_plane, up = np.zeros(shape), 0.0, np.zeros(shape)
+    else:
+        h = np.broadcast_to(np.asarray(h_m, dtype=float), shape)
+        h_plane, h0_plane, up = np.where(np.isfinite(h), h, h0_m), float(h0_m), h - h0_m
+    d = geodetic_to_ecef(lat, lon, h_plane) - geodetic_to_ecef(lat0_deg, lon0_deg, h0_plane)
+    phi, lam = np.radians(lat0_deg), np.radians(lon0_deg)
+    east = np.array([-np.sin(lam), np.cos(lam), 0.0])
+    north = np.array([-np.sin(phi) * np.cos(lam), -np.sin(phi) * np.sin(lam), np.cos(phi)])
+    return np.stack([d @ east, d @ north, up], axis=-1)
+
+
+def haversine_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m: float = MEAN_EARTH_RADIUS_M) -> np.ndarray:
+    """Great-circle distance (m) on a sphere of ``radius_m``: within about 0.5 % of the distance on the ellipsoid."""
+    p1, p2 = np.radians(lat1_deg), np.radians(lat2_deg)
+    dp, dl = p2 - p1, np.radians(np.asarray(lon2_deg, dtype=float) - np.asarray(lon1_deg, dtype=float))
+    a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    return 2.0 * radius_m * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
