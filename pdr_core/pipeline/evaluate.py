@@ -34,10 +34,13 @@ METRIC_LABELS = {
 
 
 def baseline_positions(seq: Sequence, init) -> dict[str, np.ndarray]:
-    """Positions of the baselines from the reference initial state, for ``seq.t_s[init.index:]``."""
+    """Positions of the baselines from the reference initial state, for ``seq.t_s[init.index:]``; step-and-heading
+    PDR is NaN (its metrics n/a) on a recording without the phone's own orientation, which it needs."""
     from pdr_core.evaluation.baselines import double_integration, standing_still, step_heading_pdr
 
-    return {"still": standing_still(seq, init), "pdr": step_heading_pdr(seq, init), "ndi": double_integration(seq, init)}
+    still = standing_still(seq, init)
+    pdr = step_heading_pdr(seq, init) if seq.q_device_wxyz is not None else np.full_like(still, np.nan)
+    return {"still": still, "pdr": pdr, "ndi": double_integration(seq, init)}
 
 
 def evaluate_sequences(
