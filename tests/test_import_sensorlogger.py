@@ -318,9 +318,15 @@ def _write(path: Path, header: list[str], rows: np.ndarray, fmt=repr) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def synthetic_export(folder: Path, platform: str = "android", rate_hz: float = 100.0, duration_s: float = 10.0) -> Path:
+def synthetic_export(
+    folder: Path, platform: str = "android", rate_hz: float = 100.0, duration_s: float = 10.0, *, standardised: bool = False, gyro_hole_s=None, fixes=None
+) -> Path:
     """A Sensor Logger export of a phone lying face up, turning about its z axis at 0.3 rad/s and shaken along
-    x (0.5 sin(2 pi t) m/s^2), written with each platform's conventions (column orders, signs, world frame)."""
+    x (0.5 sin(2 pi t) m/s^2), written with each platform's conventions (column orders, signs, world frame).
+
+    ``standardised``: an iOS export with "Standardise Units & Frames" on (Android's signs). ``gyro_hole_s``:
+    ``(a, b)``, gyroscope rows in that span left out. ``fixes``: rows ``(t, lat, lon, horizontalAccuracy)`` of an
+    Android ``Location.csv``."""
     folder.mkdir(parents=True)
     epoch_s = 1.7e9
     t = 0.05 + np.arange(int(duration_s * rate_hz)) / rate_hz
@@ -332,8 +338,9 @@ def synthetic_export(folder: Path, platform: str = "android", rate_hz: float = 1
     xyz = ["time", "seconds_elapsed", "z", "y", "x"]
     zyx = lambda v: np.c_[ns, t, v[:, 2], v[:, 1], v[:, 0]]  # noqa: E731
     ios = platform == "ios"
-    s = -1.0 if ios else 1.0
-    _write(folder / "Gyroscope.csv", xyz, zyx(gyro))
+    s = -1.0 if ios and not standardised else 1.0
+    keep = np.ones(len(t), bool) if gyro_hole_s is None else ~((t > gyro_hole_s[0]) & (t < gyro_hole_s[1]))
+    _write(folder / "Gyroscope.csv", xyz, zyx(gyro)[keep])
     _write(folder / "Accelerometer.csv", xyz, zyx(s * a))
     _write(folder / "Gravity.csv", xyz, zyx(s * up))
     yaw = yaw_enu - np.pi / 2 if ios else yaw_enu  # iOS: x-north world
@@ -341,7 +348,7 @@ def synthetic_export(folder: Path, platform: str = "android", rate_hz: float = 1
     zero = np.zeros_like(t)
     if ios:
         _write(folder / "Orientation.csv", ["time", "seconds_elapsed", "yaw", "qx", "qz", "roll", "qw", "qy", "pitch"], np.c_[ns, t, yaw, zero, qz, zero, qw, zero, zero])
-        meta = "version,device name,recording time,platform,appVersion,device id,sensors,sampleRateMs\n3,iPhone Test,2024-01-01_00-00-00,ios,1.11,x,Accelerometer|Gravity|Gyroscope|Orientation,{ms}|{ms}|{ms}|{ms}"
+        meta = "version,device name,recording time,platform,appVersion,device id,sensors,sampleRateMs,standardisation\n3,iPhone Test,2024-01-01_00-00-00,ios,1.49,x,Accelerometer|Gravity|Gyroscope|Orientation,{ms}|{ms}|{ms}|{ms}," + ("true" if standardised else "false")
     else:
         _write(folder / "Orientation.csv", ["time", "seconds_elapsed", "qz", "qy", "qx", "qw", "roll", "pitch", "yaw"], np.c_[ns, t, qz, zero, zero, qw, zero, zero, -yaw])
         meta = (
@@ -350,6 +357,10 @@ def synthetic_export(folder: Path, platform: str = "android", rate_hz: float = 1
         )
     (folder / "Metadata.csv").write_text(meta.format(ms=int(round(1000 / rate_hz))))  # no trailing newline, as the app
     (folder / "Annotation.csv").write_text("")
+    if fixes is not None:
+        head = "time,seconds_elapsed,bearingAccuracy,speedAccuracy,verticalAccuracy,horizontalAccuracy,speed,bearing,altitude,longitude,latitude"
+        rows = [f"{int((epoch_s + f[0]) * 1e9)},{f[0]!r},0,0,-1,{f[3]!r},0,0,0,{f[2]!r},{f[1]!r}" for f in fixes]
+        (folder / "Location.csv").write_text("\n".join([head] + rows) + "\n")
     return folder
 
 
@@ -365,6 +376,35 @@ def test_synthetic_ios_and_android_exports_import_to_the_same_motion(tmp_path):
     for s in (a, i):
         yaw = 2 * np.arctan2(s.q_device_wxyz[:, 3], s.q_device_wxyz[:, 0])
         np.testing.assert_allclose(np.unwrap(yaw), 0.3 * t, atol=1e-9)
+
+
+def test_synthetic_standardised_ios_export(tmp_path):
+    """"Standardise Units & Frames" on: iOS written with Android's signs; the import is the same motion."""
+    a = sl.load(synthetic_export(tmp_path / "android"))
+    i = sl.load(synthetic_export(tmp_path / "ios", "ios", standardised=True))
+    assert i.attrs["sign_convention"] == "Android (as written)" and "not verified" in i.attrs["q_device_source"]
+    for k in ("acc_lin_m_s2", "acc_m_s2", "q_device_wxyz"):
+        np.testing.assert_allclose(getattr(i, k), getattr(a, k), atol=1e-9, err_msg=k)
+
+
+def test_synthetic_gap_keeps_the_longest_span(tmp_path):
+    s = sl.load(synthetic_export(tmp_path / "e", duration_s=20.0, gyro_hole_s=(4.0, 6.0)))
+    assert abs(s.t_s[0] - 6.0) < 0.011 and abs(s.t_s[-1] - 20.04) < 0.006
+    assert abs(s.attrs["dropped_for_gaps_s"] - 5.95) < 0.02 and "Gyroscope: 1 gap(s), longest 2.0" in s.attrs["sync_report"]
+
+
+def test_synthetic_location_fixes(tmp_path):
+    fixes = [(-50.0, 48.0, 2.0, 5.0), (1.0, 48.0, 2.0, 4.0), (3.0, 48.0001, 2.0, -1.0), (5.0, 48.0002, 2.0001, 6.0), (40.0, 48.1, 2.0, 3.0)]
+    s = sl.load(synthetic_export(tmp_path / "e", fixes=fixes))
+    g = s.gt
+    assert g.kind == "gps" and list(g.t_s) == [1.0, 3.0, 5.0]  # -50 s and 40 s are outside the IMU span
+    assert list(g.valid) == [True, False, True] and np.isnan(g.p_m[1]).all()  # accuracy -1: invalid
+    np.testing.assert_array_equal(g.accuracy_m, [4.0, np.nan, 6.0])
+    assert np.isnan(g.p_m[:, 2]).all()  # verticalAccuracy -1: height unknown
+    np.testing.assert_allclose(g.p_m[2, :2], enu_from_geodetic(48.0002, 2.0001, 48.0, 2.0)[:2], rtol=1e-12)
+    assert s.attrs["gps_fixes_outside_imu_span"] == 2 and s.attrs["gps_fixes_invalid"] == 1
+    header_only = synthetic_export(tmp_path / "h", fixes=[])
+    assert sl.load(header_only).gt is None
 
 
 def test_synthetic_rates_and_one_second_sampling(tmp_path):

@@ -131,8 +131,9 @@ class _Export:
 
 
 def _zip_export_members(names: list[str]) -> dict[str, str]:
-    """Known export files among zip member names: at the zip's root, or else all inside one folder."""
+    """The CSV files of an export among zip member names: at the zip's root, or else all inside one folder."""
     known = set(STREAM_FILES) | {METADATA, ANNOTATION}
+    names = [n for n in names if n.lower().endswith(".csv")]
     root = {n: n for n in names if "/" not in n and n in known}
     if root:
         return {n: n for n in names if "/" not in n}
@@ -252,11 +253,12 @@ def name_for(rec: Path, root: Path) -> str:
 # --- reading files -------------------------------------------------------------------------------------
 
 
-def _read_csv(exp: _Export, name: str, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+def _read_csv(exp: _Export, name: str, columns: tuple[str, ...], min_rows: int = 2) -> dict[str, np.ndarray]:
     """The named numeric ``columns`` of one CSV file of the export, by header name, as float64 arrays.
 
     Every data row must have as many fields as the header (a shorter last row is a truncated file) and the
-    columns read must be numbers; at least 2 rows. Raises :class:`InputError` naming the file and the row.
+    columns read must be numbers; at least ``min_rows`` rows. Raises :class:`InputError` naming the file and the
+    row.
     """
     where = exp.where(name)
     text = exp.text(name)
@@ -268,14 +270,17 @@ def _read_csv(exp: _Export, name: str, columns: tuple[str, ...]) -> dict[str, np
     if missing:
         raise InputError(where, f"missing column {missing[0]!r}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "") + f"; the header is {','.join(header)}")
     idx = [header.index(c) for c in columns]
-    try:
-        data = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2, dtype=float, usecols=idx)
-    except ValueError:
-        data = None
-    if data is None or _row_lengths_differ(body, len(header)):
-        _locate_bad_row(where, body, header, idx)
-    if data.shape[0] < 2:
-        raise InputError(where, f"has {data.shape[0]} data row(s); at least 2 are needed")
+    if not body.strip():
+        data = np.zeros((0, len(idx)))
+    else:
+        try:
+            data = np.loadtxt(io.StringIO(body), delimiter=",", ndmin=2, dtype=float, usecols=idx)
+        except ValueError:
+            data = None
+        if data is None or _row_lengths_differ(body, len(header)):
+            _locate_bad_row(where, body, header, idx)
+    if data.shape[0] < min_rows:
+        raise InputError(where, f"has {data.shape[0]} data row(s); at least {min_rows} are needed")
     return {c: np.ascontiguousarray(data[:, k]) for k, c in enumerate(columns)}
 
 
@@ -405,8 +410,10 @@ def _gps_reference(exp: _Export, t_imu: np.ndarray, report: SyncReport) -> tuple
     name = "Location.csv"
     head = _first_line(exp.text(name)).split(",")
     optional = tuple(c for c in ("horizontalAccuracy", "altitude", "verticalAccuracy") if c in head)
-    d = _read_csv(exp, name, ("seconds_elapsed", "latitude", "longitude") + optional)
+    d = _read_csv(exp, name, ("seconds_elapsed", "latitude", "longitude") + optional, min_rows=0)
     opt = {c: d[c] for c in optional}
+    if len(d["seconds_elapsed"]) == 0:
+        return None, {"gps_fixes_in_file": 0, "gps_note": "Location.csv holds no fix: no reference"}
     t = d["seconds_elapsed"]
     order = np.argsort(t, kind="stable")
     t = t[order]
