@@ -424,6 +424,7 @@ def test_synthetic_rates_and_one_second_sampling(tmp_path):
         ("not a number", "{rec}/Gravity.csv: data row 7: y is not a number ('abc')"),
         ("empty", "{rec}/Orientation.csv: file is empty"),
         ("time backwards", "{rec}/Gyroscope.csv: Gyroscope: time goes backwards at row 500"),
+        ("gravity flipped", "{rec}: Orientation.csv and Gravity.csv disagree on the phone's up axis (median angle 180 deg): an unknown sign convention (platform android, standardisation false)"),
     ],
 )
 def test_broken_exports_give_one_line_and_no_output(tmp_path, how, fragment):
@@ -452,6 +453,10 @@ def test_broken_exports_give_one_line_and_no_output(tmp_path, how, fragment):
         lines = (rec / "Gyroscope.csv").read_text().splitlines()
         lines[500], lines[501] = lines[501], lines[500]
         (rec / "Gyroscope.csv").write_text("\n".join(lines) + "\n")
+    elif how == "gravity flipped":
+        lines = (rec / "Gravity.csv").read_text().splitlines()
+        flip = [",".join(c if k < 2 else repr(-float(c)) for k, c in enumerate(ln.split(","))) for ln in lines[1:]]
+        (rec / "Gravity.csv").write_text("\n".join(lines[:1] + flip) + "\n")
     msg = fragment.format(rec=rec)
     with pytest.raises(InputError) as exc:
         sl.load(rec)
