@@ -407,6 +407,25 @@ def test_synthetic_location_fixes(tmp_path):
     assert sl.load(header_only).gt is None
 
 
+def test_synthetic_export_with_total_acceleration_and_no_accelerometer(tmp_path):
+    """Some Android phones give only TotalAcceleration.csv (with gravity): acc from it, acc_lin derived with
+    Orientation.csv."""
+    rec = synthetic_export(tmp_path / "e")
+    ref = sl.load(rec)
+    text = (rec / "Accelerometer.csv").read_text().splitlines()
+    tot = [text[0]] + [",".join(c if k < 2 else repr(float(c) + (G0 if k == 2 else 0.0)) for k, c in enumerate(ln.split(","))) for ln in text[1:]]
+    (rec / "TotalAcceleration.csv").write_text("\n".join(tot) + "\n")
+    (rec / "Accelerometer.csv").unlink()
+    (rec / "Gravity.csv").unlink()
+    s = sl.load(rec)
+    assert s.attrs["acc_source"] == "TotalAcceleration.csv" and s.attrs["acc_lin_source"] == "derived: acc - R_device^T g"
+    np.testing.assert_allclose(s.acc_m_s2, ref.acc_m_s2, atol=1e-9)
+    np.testing.assert_allclose(s.acc_lin_m_s2, ref.acc_lin_m_s2, atol=1e-9)
+    (rec / "Orientation.csv").unlink()
+    with pytest.raises(InputError, match="without Accelerometer.csv"):
+        sl.load(rec)
+
+
 def test_synthetic_rates_and_one_second_sampling(tmp_path):
     s = sl.load(synthetic_export(tmp_path / "a"), rate_hz=100.0)
     assert s.rate_hz == 100.0 and abs(s.duration_s - 9.99) < 1e-9

@@ -446,7 +446,7 @@ def _gps_reference(exp: _Export, t_imu: np.ndarray, report: SyncReport) -> tuple
             "gt_origin_lon_deg": float(lon[i0]),
             "gt_origin_alt_m": h0 if np.any(alt_ok) else float("nan"),
             "gt_frame": "east-north-up: metres east and north of the first fix (WGS84 tangent plane at it); z: GPS altitude "
-            "(ellipsoidal) minus the first fix's, NaN where its vertical accuracy is unknown",
+            "(ellipsoidal) minus that of the first fix with a known one, NaN where its vertical accuracy is unknown",
             "gt_time_offset_s": 0.0,
         }
     )
@@ -501,6 +501,9 @@ def _load(exp: _Export, rate_hz: float) -> Sequence:
     rates = {"Gyroscope": _median_rate_hz(t_g)}
     if acc_lin_file:
         rates["Accelerometer"] = _median_rate_hz(t_a)
+    else:  # TotalAcceleration and Orientation instead (_check_needs)
+        t_tot, total = _stream(exp, "TotalAcceleration.csv", XYZ, report)
+        rates["TotalAcceleration"] = _median_rate_hz(t_tot)
     slow = {k: r for k, r in rates.items() if r < MIN_RATE_HZ}
     if slow:
         asked = _requested_rates_hz(meta).get("Gyroscope")
@@ -526,7 +529,8 @@ def _load(exp: _Export, rate_hz: float) -> Sequence:
         streams["orientation"] = t_o
     use_total = have_total and not (have_grav and acc_lin_file)
     if use_total:
-        t_tot, total = _stream(exp, "TotalAcceleration.csv", XYZ, report)
+        if acc_lin_file:
+            t_tot, total = _stream(exp, "TotalAcceleration.csv", XYZ, report)
         streams["total acceleration"] = t_tot
     for k, t in streams.items():
         rates.setdefault(k.title().replace(" ", ""), _median_rate_hz(t))
