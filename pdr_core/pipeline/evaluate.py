@@ -58,7 +58,9 @@ def baseline_positions(seq: Sequence, init, pdr_step_length: float | None = None
         except ValueError:
             out["pdr"] = np.full((len(t), 3), np.nan)
         return out
-    return {"still": standing_still(seq, init), "pdr": step_heading_pdr(seq, init), "ndi": double_integration(seq, init)}
+    still = standing_still(seq, init)
+    pdr = step_heading_pdr(seq, init) if seq.q_device_wxyz is not None else np.full_like(still, np.nan)
+    return {"still": still, "pdr": pdr, "ndi": double_integration(seq, init)}
 
 
 def evaluate_sequences(
