@@ -178,6 +178,7 @@ def import_recordings(
             seq = get_importer(f).load(rec, rate_hz=rate_hz)
             seq.name = name
             write_sequence(seq, dest)
+            summary.notices.extend(n for n in seq.attrs.get("import_notices", []) if n not in summary.notices)  # repairs
         except InputError as e:
             summary.rows.append(ImportRow(name, None, error=str(e)))
             continue

@@ -4,8 +4,11 @@
 :func:`pdr_core.reference.reference_initial_state`; the run starts at the first sample where the reference is
 valid.
 
-``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``), or from
-gravity (mean specific force over the first second; yaw 0) when the recording has none; velocity zero (most
+``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``) where the
+importer's judgement finds it good over the samples used (:func:`device_orientation_bad`); where it is judged
+bad there, from the importer's own gyro + accelerometer orientation (``pdr_core.importers._attitude``; heading
+turned to the phone's at the first sample); from gravity (mean specific force over the first second; yaw 0)
+when the recording has no phone orientation; velocity zero (most
 recordings start at rest); position at the origin; the walking direction relative to the phone from the first
 seconds of motion (:func:`pdr_core.heading.walking_direction`), which sets the misalignment R_bi.
 
@@ -33,6 +36,7 @@ MOTION_ACC_STD_M_S2 = 0.6  # std of the acceleration magnitude over 0.5 s above 
 DEVICE_BIAS_SPAN_S = 0.1  # the phone orientation's rate from rotations this far apart
 DEVICE_BIAS_BLOCK_S = 10.0  # the bias is the median of the medians of blocks this long
 DEVICE_BIAS_MIN_BLOCKS = 3
+OWN_MARGIN_S = 10.0  # the own orientation for --init device is computed this far beyond the samples it serves
 
 
 @dataclass(frozen=True)
@@ -139,12 +143,50 @@ def motion_onset(acc_lin_m_s2: np.ndarray, rate_hz: float, threshold: float = MO
     return int(moving[0]) if len(moving) else 0
 
 
+def device_orientation_bad(seq: Sequence, k1: int) -> bool:
+    """Whether the phone's orientation is judged bad anywhere in samples ``0 .. k1 - 1``: from the importer's
+    attribute ``q_device_bad_spans_s`` where the file has it, otherwise by the importer's judgement
+    (``pdr_core.importers._attitude.judge_device``) on those samples and :data:`OWN_MARGIN_S` beyond them.
+    False without a phone orientation, or without the accelerometer to judge it by."""
+    if seq.q_device_wxyz is None:
+        return False
+    k1 = max(1, min(int(k1), len(seq)))
+    spans = seq.attrs.get("q_device_bad_spans_s")
+    if isinstance(spans, list):
+        t_end = float(seq.t_s[k1 - 1])
+        return any(float(a) <= t_end for a, _ in spans)
+    if seq.acc_m_s2 is None or len(seq) < 2:
+        return False
+    from pdr_core.importers._attitude import judge_device
+
+    n = min(len(seq), k1 + int(OWN_MARGIN_S * seq.rate_hz))
+    j = judge_device(seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n])
+    return bool(np.any(j.bad[:k1]))
+
+
+def own_orientation_series(seq: Sequence, k1: int) -> np.ndarray:
+    """The importer's own gyro + accelerometer orientation over samples ``0 .. k1 - 1`` (computed on
+    :data:`OWN_MARGIN_S` more), (k1, 3, 3) world-from-phone, heading turned to the phone's at the first sample."""
+    from pdr_core.importers._attitude import own_orientation, own_up
+
+    n = min(len(seq), max(int(k1), 2) + int(OWN_MARGIN_S * seq.rate_hz))
+    t, w, f, q = seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n]
+    up, b, _, _ = own_up(t, w, f, q)
+    return quat_to_rot(own_orientation(up, t, w, b, q[0]))[: max(int(k1), 1)]
+
+
 def device_initial_state(seq: Sequence) -> InitialState:
     """Initial state from the recording alone (no reference)."""
     from pdr_core.heading import walking_direction
 
     rate = seq.rate_hz
-    if seq.q_device_wxyz is not None:
+    k0 = motion_onset(seq.acc_lin_m_s2, rate)
+    k1 = min(len(seq), k0 + int(MOTION_WINDOW_S * rate))
+    if seq.q_device_wxyz is not None and seq.acc_m_s2 is not None and device_orientation_bad(seq, k1):
+        R_series = own_orientation_series(seq, max(k1, 1))
+        R_wi = R_series[0]
+        src = "the importer's gyro + accelerometer orientation (the phone's is judged bad in tilt there)"
+    elif seq.q_device_wxyz is not None:
         R_wi = quat_to_rot(seq.q_device_wxyz[0])
         R_series = quat_to_rot(seq.q_device_wxyz)
         src = "phone orientation"
@@ -164,8 +206,6 @@ def device_initial_state(seq: Sequence) -> InitialState:
             R_series[k] = R
             R = R @ steps[k]
         src = "gravity (yaw 0)"
-    k0 = motion_onset(seq.acc_lin_m_s2, rate)
-    k1 = min(len(seq), k0 + int(MOTION_WINDOW_S * rate))
     if k1 - k0 < int(1.0 * rate):
         offset, conf = 0.0, 0.0
     else:

@@ -81,6 +81,7 @@ class Sequence:
     """One recording in memory. Arrays are float64; frames: phone (I) for the IMU, world (W) for the reference.
 
     ``repairs`` lists the non-finite samples that :func:`read_sequence` interpolated (empty for a clean file).
+    ``acc_clipped`` (N,) bool, optional: accelerometer samples at the sensor's range (``/imu/acc_clipped``).
     """
 
     t_s: np.ndarray  # (N,) seconds, recording's own sensor clock, uniform
@@ -92,6 +93,7 @@ class Sequence:
     attrs: dict[str, Any] = field(default_factory=dict)
     name: str = ""
     repairs: list[Repair] = field(default_factory=list)
+    acc_clipped: np.ndarray | None = None  # (N,) bool, accelerometer samples at the sensor's range
 
     @property
     def rate_hz(self) -> float:
@@ -211,6 +213,11 @@ def validate(seq: Sequence, path: "str | os.PathLike[str] | None" = None, *, uni
             i = int(np.argmax(np.abs(nrm - 1.0) > 1e-3))
             raise InputError(path, f"/imu/q_device holds quaternions that are not unit length (first at row {i}, norm {nrm[i]:.6g})")
         seq.q_device_wxyz = q
+    if seq.acc_clipped is not None:
+        c = np.asarray(seq.acc_clipped)
+        if c.dtype != bool or c.shape != (n,):
+            raise InputError(path, f"/imu/acc_clipped must be a boolean array of shape ({n},), found {c.dtype} {c.shape}")
+        seq.acc_clipped = c
     seq.attrs.setdefault("rate_hz", rate)
     if units:
         check_units(seq, path)
@@ -362,6 +369,7 @@ def read_sequence(path: "str | os.PathLike[str]", *, repair_max_s: float = 0.0, 
                 acc_lin_m_s2=get("/imu/acc_lin"),
                 acc_m_s2=get("/imu/acc", False),
                 q_device_wxyz=get("/imu/q_device", False),
+                acc_clipped=get("/imu/acc_clipped", False),
                 attrs=attrs,
                 name=str(attrs.get("name") or path.stem),
             )
@@ -479,6 +487,8 @@ def write_sequence(seq: Sequence, path: "str | os.PathLike[str]") -> Path:
                 imu.create_dataset("acc", data=seq.acc_m_s2, compression="gzip", compression_opts=4)
             if seq.q_device_wxyz is not None:
                 imu.create_dataset("q_device", data=seq.q_device_wxyz, compression="gzip", compression_opts=4)
+            if seq.acc_clipped is not None:
+                imu.create_dataset("acc_clipped", data=np.asarray(seq.acc_clipped, dtype=bool), compression="gzip", compression_opts=4)
             if seq.gt is not None:
                 gt = fh.create_group("gt")
                 gt.create_dataset("t", data=seq.gt.t_s)

@@ -19,12 +19,12 @@ def dev(dev_import):
 
 def test_count_and_names(dev):
     seqs, log = dev
-    assert len(seqs) == 47
-    assert sum(s.attrs["source_format"] == "inria" for s in seqs.values()) == 42
+    assert len(seqs) == 89
+    assert sum(s.attrs["source_format"] == "inria" for s in seqs.values()) == 84
     assert sum(s.attrs["source_format"] == "oxiod" for s in seqs.values()) == 5
     assert "Thibaud_Nexus5_NoDist_AR" in seqs and "oxiod_handheld_data1_2" in seqs
     assert "static calibration log" in log  # the calib logs are skipped with a notice
-    assert "47 of 47 recording(s) imported" in log
+    assert "89 of 89 recording(s) imported" in log
 
 
 def test_every_recording_is_sound(dev):
@@ -36,7 +36,7 @@ def test_every_recording_is_sound(dev):
         v, ok = velocity_w(s.gt, s.t_s)
         speed = np.hypot(v[ok, 0], v[ok, 1])
         med = float(np.median(speed))
-        lo = 0.1 if s.attrs.get("placement") == "AR" else 0.3  # in AR the walker mostly stands and turns
+        lo = 0.05 if s.attrs.get("placement") == "AR" else 0.3  # in AR the walker mostly stands and turns (0.09-0.25)
         corr, lag = gyro_vs_reference(s, smooth_s=0.09 if s.attrs["source_format"] == "oxiod" else 0.03)
         checks = {
             "uniform 200 Hz": np.allclose(dt, 1 / 200, rtol=1e-6) and s.rate_hz == 200.0,

@@ -36,9 +36,10 @@ def seqs(root):
 
 def test_find_root_lists_all_recordings_and_skips_calibration(root):
     recs, notices = inria.find(root)
-    assert len(recs) == 42
+    assert len(recs) == 84  # two people, three phones, 14 recordings each
     assert sum(r.parent.name == "android" for r in recs) == 28
-    assert sum(r.parent.name == "ios" for r in recs) == 14
+    assert sum(r.parent.name == "ios" for r in recs) == 56
+    assert sum("iPhone4S" in r.name for r in recs) == 28
     assert recs == sorted(recs)
     assert not any(r.name.startswith("calib_") for r in recs)
     assert "calib_acc_Nexus5_d1: static calibration log, no reference: skipped" in notices
@@ -47,7 +48,8 @@ def test_find_root_lists_all_recordings_and_skips_calibration(root):
 
 def test_find_accepts_platform_folder_and_one_recording(root, tmp_path):
     recs, notices = inria.find(root / "ios")
-    assert len(recs) == 14 and notices == []
+    assert len(recs) == 56
+    assert all(n.startswith("calib_") and "static calibration log" in n for n in notices)
     one = root / "android" / "Thibaud_Nexus5_NoDist_AR"
     assert inria.find(one) == ([one], [])
     assert inria.name_for(one, root) == "Thibaud_Nexus5_NoDist_AR"
@@ -60,7 +62,7 @@ def test_find_accepts_platform_folder_and_one_recording(root, tmp_path):
 
 
 def test_clock_and_imu(seqs):
-    assert len(seqs) == 42
+    assert len(seqs) == 84
     for name, s in seqs.items():
         dt = np.diff(s.t_s)
         assert s.attrs["rate_hz"] == 200.0, name
@@ -73,10 +75,10 @@ def test_clock_and_imu(seqs):
 def test_attributes(seqs, root):
     for name, s in seqs.items():
         a = s.attrs
-        ios = "iPhone5" in name
+        ios = "iPhone" in name
         assert s.name == name
         assert a["source_format"] == "inria"
-        assert a["device"] == ("iPhone 5" if ios else "Nexus 5"), name
+        assert a["device"] == {"Nexus5": "Nexus 5", "iPhone5": "iPhone 5", "iPhone4S": "iPhone 4S"}[name.split("_")[1]], name
         person, _, dist, placement = name.split("_")
         assert (a["person"], a["placement"]) == (person, placement)
         assert a["magnetic_disturbance"] is (dist == "Dist")
@@ -111,8 +113,8 @@ def test_reference_speed_is_human(seqs):
         ok = g.valid[2 * half :] & g.valid[: -2 * half]
         v = np.linalg.norm(p[2 * half :] - p[: -2 * half], axis=1)[ok] / (g.t_s[2 * half :] - g.t_s[: -2 * half])[ok]
         hi = 4.0 if s.attrs["motion"] == "running" else 2.0
-        # in the AR recordings the walker mostly stands and turns, looking at the screen: median 0.12-0.19 m/s
-        lo = 0.1 if s.attrs["placement"] == "AR" else 0.3
+        # in the AR recordings the walker mostly stands and turns, looking at the screen: median 0.09-0.25 m/s
+        lo = 0.05 if s.attrs["placement"] == "AR" else 0.3
         assert lo < np.median(v) < hi, (name, np.median(v))
         assert np.percentile(v, 99) < 6.0, (name, np.percentile(v, 99))
 
@@ -141,34 +143,43 @@ def _gt_on_clock(s):
 
 def test_specific_force_points_up_and_acc_lin_is_gravity_free(seqs):
     """Over two minutes the mean acceleration is about zero: the world-frame mean of the specific
-    force is +g up (catches a sign or unit error), of the gravity-free acceleration about zero."""
+    force is +g up (catches a sign or unit error), of the gravity-free acceleration about zero (at most
+    0.88 m/s^2 on the development walks: Guillaume_iPhone5_Dist_BackPocket, whose phone orientation is 5.6
+    degrees off in tilt, below the 9 degrees at which the importer takes its own, g sin 5.6 deg = 0.96)."""
     for name, s in seqs.items():
         inside, R_wi = _gt_on_clock(s)
         f_w = np.einsum("nij,nj->ni", R_wi, s.acc_m_s2[inside]).mean(axis=0)
         a_w = np.einsum("nij,nj->ni", R_wi, s.acc_lin_m_s2[inside]).mean(axis=0)
         if s.attrs["motion"] == "walking":
             assert 9.2 < f_w[2] < 10.3 and np.hypot(f_w[0], f_w[1]) < 1.0, (name, f_w)
-            assert np.linalg.norm(a_w) < 0.8, (name, a_w)
+            assert np.linalg.norm(a_w) < 1.0, (name, a_w)
         else:  # the Nexus 5 accelerometer clips at 2 g when running
             assert 6.5 < f_w[2] < 10.3, (name, f_w)
 
 
 def test_device_orientation_frames(seqs):
-    """The phone's orientation agrees with the reference in tilt, and, without magnetic disturbance,
-    iOS and Android see the same yaw between east-north-up and the mocap world (catches a wrong
-    direction of the iOS 90-degree yaw)."""
+    """The phone's orientation agrees with the reference in tilt where the importer judges it good, and,
+    without magnetic disturbance, iOS and Android see the same yaw between east-north-up and the mocap world
+    (catches a wrong direction of the iOS 90-degree yaw). Where the importer judges it bad over most of the
+    recording (10 iPhone recordings), the reference says so too (measured 10.5-82.6 deg)."""
     yaw = {"android": [], "ios": []}
+    judged_bad = []
     for name, s in seqs.items():
         inside, R_wi = _gt_on_clock(s)
         R_dev = quat_to_rot(s.q_device_wxyz[inside])
         tilt = np.degrees(np.arccos(np.clip(np.sum(R_wi[:, 2, :] * R_dev[:, 2, :], axis=1), -1, 1)))
-        if s.attrs["motion"] == "walking":
-            assert np.median(tilt) < 6.0, (name, np.median(tilt))
+        if s.attrs["q_device_bad_fraction"] >= 0.5:
+            judged_bad.append(name)
+            assert np.median(tilt) > 9.0, (name, np.median(tilt))
+            continue
+        if s.attrs["motion"] == "walking":  # at most 6.2 deg (Thibaud_iPhone4S_Dist_Swinging), Nexus 5 at most 2.3
+            assert np.median(tilt) < (7.0 if "iPhone" in name else 3.0), (name, np.median(tilt))
         if not s.attrs["magnetic_disturbance"]:
             D = R_wi @ np.swapaxes(R_dev, 1, 2)
             yaw["ios" if "iPhone" in name else "android"].append(np.angle(np.median(D[:, 0, 0]) + 1j * np.median(D[:, 1, 0])))
     diff = np.angle(np.exp(1j * (np.median(yaw["ios"]) - np.median(yaw["android"]))))
     assert abs(np.degrees(diff)) < 20.0
+    assert len(judged_bad) == 10 and all("iPhone" in n for n in judged_bad), judged_bad
 
 
 # --- synthetic recordings ----------------------------------------------------------------------------

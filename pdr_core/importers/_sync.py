@@ -3,6 +3,10 @@
 Asynchronous sensor streams are cleaned (duplicate stamps removed, decreasing time refused), then
 interpolated onto one uniform clock over the span where every needed stream exists: linearly for
 vectors, by slerp for orientations. Gaps longer than :data:`GAP_S` are reported.
+
+Text files are read as published: a UTF-8 byte-order mark, CRLF line ends and empty lines (trailing or
+not) change nothing. Accelerometer samples at the sensor's range are found from the data
+(:func:`clipped_samples`).
 """
 
 from __future__ import annotations
@@ -28,17 +32,23 @@ class SyncReport:
 
     duplicates: dict[str, int] = field(default_factory=dict)
     gaps: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)  # columns not used, and why (one phrase each)
 
     def summary(self) -> str:
         parts = [f"{k}: {n} duplicate stamps removed" for k, n in self.duplicates.items() if n]
         parts += [f"{k}: {len(g)} gap(s), longest {max(b - a for a, b in g):.2f} s" for k, g in self.gaps.items() if g]
+        parts += self.notes
         return "; ".join(parts)
 
 
-def read_table(path: "str | os.PathLike[str]", ncols: int, *, delimiter: str | None = None, min_rows: int = 2) -> np.ndarray:
+def read_table(
+    path: "str | os.PathLike[str]", ncols: int, *, delimiter: str | None = None, min_rows: int = 2, empty_as_nan: bool = False
+) -> np.ndarray:
     """Read a numeric text table with at least ``ncols`` columns; return (rows, ncols) float64.
 
-    Raises :class:`InputError` for a missing or empty file, non-numeric content or too few columns.
+    A UTF-8 byte-order mark, CRLF line ends and empty lines are accepted; ``NaN`` cells read as NaN, and with
+    ``empty_as_nan`` so do empty cells (``1,,3``). Raises :class:`InputError` for a missing or empty file,
+    non-numeric content or too few columns.
     """
     path = Path(path)
     if not path.exists():
@@ -46,7 +56,7 @@ def read_table(path: "str | os.PathLike[str]", ncols: int, *, delimiter: str | N
     if path.is_dir():
         raise InputError(path, "is a folder, not a data file")
     try:
-        with open(path, "r", encoding="utf-8", errors="strict") as fh:
+        with open(path, "r", encoding="utf-8-sig", errors="strict") as fh:
             rows = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
     except UnicodeDecodeError:
         raise InputError(path, "not a text file") from None
@@ -65,7 +75,10 @@ def read_table(path: "str | os.PathLike[str]", ncols: int, *, delimiter: str | N
     if short:
         raise InputError(path, f"expected at least {ncols} columns, found {len(cells[short[0]])} (data row {short[0] + 1})")
     try:
-        data = np.array([[float(v) for v in c[:ncols]] for c in cells], dtype=float)
+        if empty_as_nan:
+            data = np.array([[float(v) if v.strip() else np.nan for v in c[:ncols]] for c in cells], dtype=float)
+        else:
+            data = np.array([[float(v) for v in c[:ncols]] for c in cells], dtype=float)
     except ValueError as e:
         raise InputError(path, f"non-numeric value ({e})") from None
     if len(data) < min_rows:
@@ -144,3 +157,65 @@ def derive_acc_lin(acc_m_s2: np.ndarray, q_wi_wxyz: np.ndarray, g_m_s2: float = 
     R = quat_to_rot(q_wi_wxyz)
     g_i = np.einsum("nji,j->ni", R, np.array([0.0, 0.0, g_m_s2]))
     return np.asarray(acc_m_s2, dtype=float) - g_i
+
+
+# --- clipping ------------------------------------------------------------------------------------------
+
+CLIP_MIN_RAIL_M_S2 = 14.7  # an extreme below 1.5 g is no sensor range (phones measure at least +-2 g)
+CLIP_BIN_M_S2 = 0.2  # histogram bins of the top 1 m/s^2 below each extreme
+CLIP_PILE_FACTOR = 5.0  # a bin is a pile-up when it holds this many times the density 1-3 m/s^2 below the extreme ...
+CLIP_PILE_MIN = 10  # ... and at least this many samples
+
+
+def clipped_samples(acc_m_s2: np.ndarray) -> tuple[np.ndarray, list[dict[str, float]]]:
+    """Accelerometer samples at the sensor's range, found from the data.
+
+    For each axis and sign, the values are histogrammed in bins of :data:`CLIP_BIN_M_S2` over the top 1 m/s^2
+    below their extreme. A sensor that saturates piles its samples up there (the Nexus 5 repeats one value,
+    19.54-19.55 m/s^2 per axis; the iPhone 4S, whose calibration is applied after the saturation, spreads them
+    over 0.1-0.2 g below about 2 g), where an unclipped signal thins out towards its extreme. A bin holding more
+    than :data:`CLIP_PILE_FACTOR` times the mean density of the bins 1-3 m/s^2 below the extreme (and at least
+    :data:`CLIP_PILE_MIN` samples) is a pile-up; every sample from the lowest such bin to the extreme is
+    clipped. Extremes below :data:`CLIP_MIN_RAIL_M_S2` are not a range.
+
+    Parameters
+    ----------
+    acc_m_s2 : (N, 3) the raw accelerometer samples (specific force, m/s^2), before any interpolation.
+
+    Returns
+    -------
+    mask : (N,) bool, samples with at least one clipped axis.
+    rails : one dict per clipped axis and sign: ``axis`` (0-2), ``sign`` (+1/-1), ``from_m_s2`` (the lowest
+        value counted as clipped, in that sign), ``extreme_m_s2``, ``samples``.
+    """
+    a = np.asarray(acc_m_s2, dtype=float)
+    mask = np.zeros(len(a), dtype=bool)
+    rails: list[dict[str, float]] = []
+    nb = int(round(1.0 / CLIP_BIN_M_S2))
+    for j in range(3):
+        for sign in (1.0, -1.0):
+            x = sign * a[:, j]
+            m = float(np.max(x)) if len(x) else -np.inf
+            if not m >= CLIP_MIN_RAIL_M_S2:
+                continue
+            ref = np.sum((x >= m - 3.0) & (x < m - 1.0)) / (2.0 / CLIP_BIN_M_S2)
+            edges = m - CLIP_BIN_M_S2 * np.arange(nb, -1, -1.0)
+            edges[-1] = np.nextafter(m, np.inf)
+            h, _ = np.histogram(x, bins=edges)
+            pile = np.flatnonzero(h > max(CLIP_PILE_FACTOR * ref, CLIP_PILE_MIN))
+            if len(pile):
+                lo = float(edges[pile[0]])
+                hit = x >= lo
+                mask |= hit
+                rails.append({"axis": j, "sign": int(sign), "from_m_s2": round(lo, 4), "extreme_m_s2": round(m, 4), "samples": int(hit.sum())})
+    return mask, rails
+
+
+def mask_on_clock(t_query: np.ndarray, t: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """A per-sample flag of a stream (times ``t``) on another clock: true where either stream sample that a
+    linear interpolation at ``t_query`` uses is flagged."""
+    t = np.asarray(t, dtype=float)
+    mask = np.asarray(mask, dtype=bool)
+    i = np.clip(np.searchsorted(t, t_query, side="right"), 1, len(t) - 1)
+    exact = t[i - 1] == t_query
+    return np.where(exact, mask[i - 1], mask[i - 1] | mask[i])

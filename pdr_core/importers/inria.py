@@ -33,13 +33,16 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.errors import InputError
+from pdr_core.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
 from pdr_core.importers._sync import (
     GRAVITY_M_S2,
     SyncReport,
     clean_stream,
+    clipped_samples,
     derive_acc_lin,
     interp_linear,
     interp_quat,
+    mask_on_clock,
     read_table,
     uniform_clock,
 )
@@ -56,7 +59,10 @@ ANDROID_FILES = (
 )
 IOS_FILES = ("gyroscope.txt", "accelerometer.txt", "attitude.txt", "description.txt", "timeAlignment.txt")
 PLACEMENTS = ("AR", "Texting", "Phoning", "FrontPocket", "BackPocket", "Swinging", "RunningHand", "RunningPocket")
-NAME_RE = re.compile(r"^(?P<person>[A-Za-z]+)_(?P<device>[A-Za-z0-9]+)_(?P<dist>NoDist|Dist)_(?P<placement>[A-Za-z]+)$")
+# folder names read case-insensitively (upstream has e.g. ``..._NoDist_Backpocket``); attributes are canonical
+NAME_RE = re.compile(r"^(?P<person>[A-Za-z]+)_(?P<device>[A-Za-z0-9]+)_(?P<dist>NoDist|Dist)_(?P<placement>[A-Za-z]+)$", re.IGNORECASE)
+DEVICES = {"nexus5": "Nexus 5", "iphone5": "iPhone 5", "iphone4s": "iPhone 4S"}
+UNKNOWN = "unknown"
 
 # the phone's linear acceleration is used as is only at full rate: median interval below this (s) ...
 LIN_ACC_MAX_DT_S = 0.015
@@ -77,6 +83,7 @@ GT_BURST_BREAKS = 3
 
 ACC_LIN_DEVICE = "device"
 ACC_LIN_DERIVED = "derived: acc - R_device^T g"
+ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
 
 
 # --- finding recordings ------------------------------------------------------------------------------
@@ -151,18 +158,32 @@ def name_for(rec: Path, root: Path) -> str:
     return Path(rec).name
 
 
-def _parse_name(rec: Path) -> dict[str, object]:
+def _parse_name(rec: Path) -> tuple[dict[str, object], list[str]]:
+    """Person, placement, motion, magnetic disturbance and device (canonical spellings) from the folder name,
+    read case-insensitively, and notices. A name that does not parse gives ``placement = "unknown"`` and a notice."""
     m = NAME_RE.match(rec.name)
-    if m is None or m["placement"] not in PLACEMENTS:
-        raise InputError(
-            rec, f"folder name does not read as <Person>_<Device>_<NoDist|Dist>_<Placement> (placements: {', '.join(PLACEMENTS)})"
+    canon = {p.lower(): p for p in PLACEMENTS}
+    placement = canon.get(m["placement"].lower()) if m else None
+    if m is None or placement is None:
+        why = (
+            f"placement {m['placement']!r} is not one of {', '.join(PLACEMENTS)}"
+            if m
+            else "it does not read as <Person>_<Device>_<NoDist|Dist>_<Placement>"
         )
+        info: dict[str, object] = {"person": m["person"] if m else UNKNOWN, "placement": UNKNOWN, "motion": UNKNOWN}
+        if m:
+            info["magnetic_disturbance"] = m["dist"].lower() == "dist"
+            info["device"] = DEVICES.get(m["device"].lower(), m["device"])
+        return info, [f"{rec.name}: folder name not understood ({why}): placement 'unknown'"]
+    dist = "Dist" if m["dist"].lower() == "dist" else "NoDist"
+    notices = [] if (m["dist"], m["placement"]) == (dist, placement) else [f"{rec.name}: folder name read case-insensitively ({dist}, {placement})"]
     return {
         "person": m["person"],
-        "placement": m["placement"],
-        "motion": "running" if m["placement"].startswith("Running") else "walking",
-        "magnetic_disturbance": m["dist"] == "Dist",
-    }
+        "placement": placement,
+        "motion": "running" if placement.startswith("Running") else "walking",
+        "magnetic_disturbance": m["dist"].lower() == "dist",
+        "device": DEVICES.get(m["device"].lower(), m["device"]),
+    }, notices
 
 
 # --- reading files -----------------------------------------------------------------------------------
@@ -178,7 +199,7 @@ def _read_numeric(path: Path, ncols: int) -> np.ndarray:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                data = np.loadtxt(path, dtype=float, ndmin=2, comments="#")
+                data = np.loadtxt(path, dtype=float, ndmin=2, comments="#", encoding="utf-8-sig")
         except ValueError:
             data = None
     if data is None or data.shape[0] < 2 or data.shape[1] < ncols:
@@ -193,7 +214,7 @@ def _read_numeric(path: Path, ncols: int) -> np.ndarray:
 def _read_number(path: Path, what: str) -> float:
     if not path.is_file():
         raise InputError(path, "no such file")
-    words = path.read_text(encoding="utf-8", errors="replace").split()
+    words = path.read_text(encoding="utf-8-sig", errors="replace").split()
     if len(words) != 1:
         raise InputError(path, f"expected one number ({what}), found {len(words)} values")
     try:
@@ -210,7 +231,7 @@ def _read_properties(path: Path) -> dict[str, str]:
     if not path.is_file():
         raise InputError(path, "no such file")
     props: dict[str, str] = {}
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+    for line in path.read_text(encoding="utf-8-sig", errors="replace").splitlines():
         if "=" in line and not line.lstrip().startswith(("#", ";", "[")):
             k, v = line.split("=", 1)
             props[k.strip()] = v.strip()
@@ -231,9 +252,10 @@ def _load_struct(mat_path: Path, rec_name: str):
     if not structs:
         raise InputError(mat_path, "holds no struct variable (expected one Qualisys QTM export)")
     if len(structs) > 1:
-        if rec_name not in structs:
+        named = [k for k in structs if k.lower() == rec_name.lower()]
+        if len(named) != 1:
             raise InputError(mat_path, f"holds several struct variables ({', '.join(sorted(structs))}); expected one")
-        structs = {rec_name: structs[rec_name]}
+        structs = {named[0]: structs[named[0]]}
     (v,) = structs.values()
     if v.size != 1:
         raise InputError(mat_path, f"struct variable has shape {v.shape}, expected one element")
@@ -432,6 +454,15 @@ def _require(rec: Path, files: tuple[str, ...]) -> None:
             raise InputError(rec / f, "no such file (required in an Inria recording)")
 
 
+def _mat_path(root: Path, name: str) -> Path:
+    """``ROOT/qualisys/<name>.mat``, or the one file there whose name matches in another capitalisation."""
+    exact = root / "qualisys" / (name + ".mat")
+    if exact.is_file() or not (root / "qualisys").is_dir():
+        return exact
+    same = [p for p in (root / "qualisys").iterdir() if p.name.lower() == exact.name.lower() and p.is_file()]
+    return same[0] if len(same) == 1 else exact
+
+
 def _yaw_quat(angle_rad: float) -> np.ndarray:
     return np.array([np.cos(angle_rad / 2), 0.0, 0.0, np.sin(angle_rad / 2)])
 
@@ -467,9 +498,9 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         raise InputError(rec, "not an Inria recording folder (no sensor files)")
     if _is_calibration(rec):
         raise InputError(rec, "static calibration log, no reference")
-    info = _parse_name(rec)
+    info, notices = _parse_name(rec)
     root = rec.parent.parent
-    mat_path = root / "qualisys" / (rec.name + ".mat")
+    mat_path = _mat_path(root, rec.name)
     report = SyncReport()
     files: list[Path]
 
@@ -483,7 +514,7 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         lin = _read_numeric(p_lin, 4)
         time_diff = _read_number(p_ta, "timeDiff, s")
         props = _read_properties(p_prop)
-        device = props.get("Model") or "unknown Android device"
+        device = props.get("Model") or info.get("device") or "unknown Android device"
         t_g, w = clean_stream(p_gyr, "gyroscope", gyr[:, 0], gyr[:, 1:4], report)
         t_a, f = clean_stream(p_acc, "accelerometer", acc[:, 0], acc[:, 1:4], report)
         t_o, q = clean_stream(p_rv, "rotation-vector", rv[:, 0], rv[:, [4, 1, 2, 3]], report)  # scalar last
@@ -502,13 +533,14 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
             boot_s = float(props["BootTime"])
         except (KeyError, ValueError):
             raise InputError(p_desc, "no numeric BootTime entry") from None
-        device = "iPhone 5"
+        device = info.get("device") or "iPhone"
         t_g, w = clean_stream(p_gyr, "gyroscope", gyr[:, 0], gyr[:, 1:4], report)
         t_a, f = clean_stream(p_acc, "accelerometer", acc[:, 0], -GRAVITY_M_S2 * acc[:, 1:4], report)
         t_o, q_nwu = clean_stream(p_att, "attitude", att[:, 0], att[:, 1:5], report)
         q = quat_mul(_yaw_quat(np.pi / 2), quat_normalize(q_nwu))  # x-north z-up -> east-north-up
         t_l = la = None
         gt_offset = boot_s - time_diff
+    info.pop("device", None)
     q = quat_normalize(q)
 
     span = _gap_free_span({"gyroscope": t_g, "accelerometer": t_a, "orientation": t_o})
@@ -521,6 +553,8 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
     gyro = interp_linear(t, t_g, w)
     acc_m_s2 = interp_linear(t, t_a, f)
     q_dev = interp_quat(t, t_o, q)
+    clip_raw, clip_rails = clipped_samples(f)
+    acc_clipped = mask_on_clock(t, t_a, clip_raw)
     full_rate = (
         t_l is not None
         and float(np.median(np.diff(t_l))) < LIN_ACC_MAX_DT_S
@@ -536,6 +570,11 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         acc_lin_source = ACC_LIN_DERIVED
         if platform == "android":
             report.gaps.pop("linear-acceleration", None)  # not used
+    judged = judge_device(t, gyro, acc_m_s2, q_dev)
+    acc_lin = blend_acc_lin(acc_lin, acc_m_s2, judged, rate_hz)
+    acc_lin_source, note = acc_lin_source_with_own(acc_lin_source, ACC_LIN_OWN, judged, len(t), rate_hz)
+    if note:
+        notices.append(f"{rec.name}: {note}")
 
     # reference
     t_mocap, p_m, R_wb = read_qualisys(mat_path, rec.name)
@@ -546,6 +585,9 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
             mat_path, f"reference ({t_ref[0]:.2f}-{t_ref[-1]:.2f} s on the phone clock) does not overlap the IMU ({t[0]:.2f}-{t[-1]:.2f} s)"
         )
     t_ref, p_m, R_wb = t_ref[crop], p_m[crop], R_wb[crop]
+    finite = np.all(np.isfinite(p_m), axis=1) & np.all(np.isfinite(R_wb.reshape(len(t_ref), 9)), axis=1)
+    if not np.any(finite):
+        raise InputError(mat_path, "reference has no finite frame over the recording (every position or rotation is NaN)")
     valid = reference_glitches(t_ref, p_m, R_wb, t, gyro)
     q_ref = np.full((len(t_ref), 4), np.nan)
     q_ref[valid] = rot_to_quat(R_wb[valid])
@@ -563,6 +605,10 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         "sync_report": report.summary(),
         "imu_span_s": [float(t[0]), float(t[-1])],
         "dropped_for_gaps_s": float(dropped_s),
+        "acc_clipped_fraction": round(float(np.mean(acc_clipped)), 6),
+        "acc_clip_rails": clip_rails,
+        **judged.attrs(t),
+        "import_notices": notices,
     }
     seq = Sequence(
         t_s=t,
@@ -573,5 +619,6 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         gt=Reference(t_ref, p_ref, q_ref, valid),
         attrs=attrs,
         name=name_for(rec, root),
+        acc_clipped=acc_clipped,
     )
     return validate(seq, rec)

@@ -55,13 +55,16 @@ from pdr_core.importers._reference_fix import (
     flag_glitches,
     relative_rates,
 )
+from pdr_core.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
 from pdr_core.importers._sync import (
     DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
     SyncReport,
     clean_stream,
+    clipped_samples,
     interp_linear,
     interp_quat,
+    mask_on_clock,
     read_table,
     uniform_clock,
 )
@@ -72,7 +75,10 @@ RATE_RAW_HZ = 100.0
 IMU_COLUMNS = 16
 VI_COLUMNS = 9
 # top-level folders of the published dataset (spaces as on the download, underscores as unpacked here)
+ACC_LIN_DEVICE = "device: CoreMotion userAcceleration"
+ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
 PLACEMENTS = ("handheld", "pocket", "handbag", "trolley", "slow_walking", "running", "multi_devices", "multi_users", "large_scale")
+COUNTER_MIN_STEPS = 0.9  # a column counts rows when this fraction of its steps increase
 _IMU_RE = re.compile(r"^imu(\d+)\.csv$")
 _USER_RE = re.compile(r"^user\d+$")
 
@@ -155,14 +161,31 @@ def name_for(rec: Path, root: Path) -> str:
     return "_".join(["oxiod"] + [_norm(b) for b in between] + [str(_number(Path(rec)))])
 
 
-def _read(path: Path, ncols: int) -> np.ndarray:
-    data = read_table(path, ncols, delimiter=",")
-    with open(path, "r", encoding="utf-8") as fh:
+def _read(path: Path, ncols: int, *, empty_as_nan: bool = False) -> np.ndarray:
+    data = read_table(path, ncols, delimiter=",", empty_as_nan=empty_as_nan)
+    with open(path, "r", encoding="utf-8-sig") as fh:
         first = next(ln for ln in fh if ln.strip())
     n = len(first.split(","))
     if n != ncols:
         raise InputError(path, f"expected {ncols} comma-separated columns, found {n}")
     return data
+
+
+def _column_order(x: np.ndarray) -> str:
+    """How an informational column (the files' time, the Vicon header) reads: ``"counter"`` when at least
+    :data:`COUNTER_MIN_STEPS` of its steps are positive (repeats at stale frames and dropped frames allowed),
+    otherwise a phrase saying why it carries no order (constant, rounded, non-increasing)."""
+    x = np.asarray(x, dtype=float)
+    finite = x[np.isfinite(x)]
+    distinct = len(np.unique(finite))
+    if distinct <= 1:
+        return "constant"
+    up = float(np.mean(np.diff(x) > 0)) if len(x) > 1 else 0.0
+    if up >= COUNTER_MIN_STEPS:
+        return "counter"
+    if distinct < 0.5 * len(x):
+        return f"rounded ({distinct} distinct values in {len(x)} rows)"
+    return f"not increasing ({100 * up:.0f}% of its steps increase)"
 
 
 def attitude_to_quat(roll_rad: np.ndarray, pitch_rad: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
@@ -192,7 +215,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
     if not vi_path.exists():
         raise InputError(vi_path, "no such file (the reference viN.csv beside imuN.csv)")
     imu = _read(rec, IMU_COLUMNS)
-    vi = _read(vi_path, VI_COLUMNS)
+    vi = _read(vi_path, VI_COLUMNS, empty_as_nan=True)
     if len(imu) != len(vi):
         raise InputError(vi_path, f"has {len(vi)} rows but {rec.name} has {len(imu)}; the rows must correspond one to one")
     if not np.all(np.isfinite(imu[:, 1:13])):
@@ -201,6 +224,11 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
     n = len(imu)
     t_raw = np.arange(n) / RATE_RAW_HZ
     report = SyncReport()
+    # the time and header columns are informational (module docstring): never used; said when they carry no order
+    for label, col in ((f"{rec.name} time", imu[:, 0]), (f"{vi_path.name} time", vi[:, 0]), (f"{vi_path.name} header", vi[:, 1])):
+        how = _column_order(col)
+        if how != "counter":
+            report.notes.append(f"{label} column {how}: row order used (100 Hz)")
     t_imu, cols = clean_stream(rec, "imu", t_raw, imu, report)
     gyro = cols[:, 4:7]
     grav_g, user_g = cols[:, 7:10], cols[:, 10:13]
@@ -216,8 +244,10 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
     q_wb = vi[:, [8, 5, 6, 7]]
     finite = np.all(np.isfinite(vi[:, 2:9]), axis=1) & (np.linalg.norm(np.nan_to_num(q_wb), axis=1) > 0.5)
     q_wb = np.where(finite[:, None], quat_normalize(np.where(finite[:, None], q_wb, 1.0)), np.nan)
+    if not np.any(finite):
+        raise InputError(vi_path, "reference has no finite row (every position or quaternion is NaN or missing)")
     stale = np.zeros(n, dtype=bool)
-    stale[1:] = (np.diff(vi[:, 1]) <= 0) | np.all(vi[1:, 2:9] == vi[:-1, 2:9], axis=1)
+    stale[1:] = np.all(vi[1:, 2:9] == vi[:-1, 2:9], axis=1)  # a row equal to the previous one: the values decide
     usable = finite & ~stale
     w_ref = relative_rates(t_raw, q_wb)  # (n-1, 3) body frame
     t_mid = 0.5 * (t_raw[:-1] + t_raw[1:])
@@ -253,7 +283,19 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
         valid=valid[inside],
     )
 
+    clip_raw, clip_rails = clipped_samples(acc)
+    acc_clipped = mask_on_clock(t, t_imu, clip_raw)
+    acc_u = interp_linear(t, t_imu, acc)
+    q_dev_u = interp_quat(t, t_imu, q_dev)
+    acc_lin_u = interp_linear(t, t_imu, acc_lin)
+    judged = judge_device(t, gyro_u, acc_u, q_dev_u)
+    acc_lin_u = blend_acc_lin(acc_lin_u, acc_u, judged, rate_hz)
+    acc_lin_source, note = acc_lin_source_with_own(ACC_LIN_DEVICE, ACC_LIN_OWN, judged, len(t), rate_hz)
+
     root, between = _layout(rec, None)
+    name = name_for(rec, root)
+    notices = [f"{name}: {note}"] if note else []
+    notices += [f"{name}: {msg}; stale frames found from the values" for msg in report.notes if " header " in msg]
     rel = [str(rec.absolute().relative_to(root)), str(vi_path.absolute().relative_to(root))]
     person = next((b for b in between if _USER_RE.match(_norm(b))), "user1")
     summary = report.summary()
@@ -264,7 +306,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
         "person": _norm(person),
         "motion": "walking",
         "original_files": rel,
-        "acc_lin_source": "device: CoreMotion userAcceleration",
+        "acc_lin_source": acc_lin_source,
         "rate_hz": float(rate_hz),
         "sync_report": summary if summary else "no duplicate stamps or gaps",
         "gt_time_offset_s": offset_s,
@@ -273,15 +315,20 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
         "gt_R_body_phone_angle_deg": fit.angle_deg,
         "gt_R_body_phone_residual_rad_s": fit.residual_rad_s,
         "gt_glitches": glitches,
+        "acc_clipped_fraction": round(float(np.mean(acc_clipped)), 6),
+        "acc_clip_rails": clip_rails,
+        **judged.attrs(t),
+        "import_notices": notices,
     }
     seq = Sequence(
         t_s=t,
         gyro_rad_s=gyro_u,
-        acc_lin_m_s2=interp_linear(t, t_imu, acc_lin),
-        acc_m_s2=interp_linear(t, t_imu, acc),
-        q_device_wxyz=interp_quat(t, t_imu, q_dev),
+        acc_lin_m_s2=acc_lin_u,
+        acc_m_s2=acc_u,
+        q_device_wxyz=q_dev_u,
         gt=gt,
         attrs=attrs,
-        name=name_for(rec, root),
+        name=name,
+        acc_clipped=acc_clipped,
     )
     return validate(seq, rec)

@@ -1,0 +1,268 @@
+"""The importer's own tilt from the gyro and the accelerometer, and its judgement of the phone's own orientation.
+
+A phone's own orientation (``/imu/q_device``) is the output of its operating system's fusion, and it can be
+wrong: on the Inria iPhone 4S recordings it starts tens of degrees off and converges only slowly, or not at
+all, while following its gyro (``docs/format.md``, "The phone's orientation"). The gravity-free acceleration
+derived from it, ``acc - R_device^T g``, is then wrong by ``g sin(tilt error)``: metres per second squared.
+
+The importer's own estimate of the gravity direction is a two-sided complementary filter, computed offline
+and vectorised: the specific force of every sample ``j`` within +-:data:`HALF_WINDOW_S` of sample ``k``,
+carried into the phone frame at ``k`` by the bias-corrected gyro (``R_kj = G_k^T G_j``, ``G`` the gyro's
+integrated orientation), averaged with triangular weights::
+
+    up_k = normalise( sum_j w(t_j - t_k) G_k^T G_j acc_j )
+
+Linear accelerations average out over a window of several steps and turns; gravity does not; the gyro carries
+the samples exactly up to its bias times the window, first-order symmetric and so cancelled. ``G`` is one
+prefix product of the gyro's increments (a Hillis-Steele scan of vectorised quaternion products, no Python
+loop over samples; rotations applied with ``scipy.spatial.transform.Rotation``), and the windowed sums are cumulative sums. The gyro bias is the one the phone's
+orientation implies (:func:`pdr_core.init.device_gyro_bias`: every development phone's orientation follows its
+gyro, even where its tilt is wrong: 0.1-1.2 deg/s of tilt-rate disagreement walking, up to 4 running), unless
+the phone's orientation then disagrees with the gyro by more than :data:`RATE_TRUST_DEG_S` (one that drifts away
+from its gyro corrupts the bias it implies): zero bias then.
+
+The judgement (:func:`judge_device`): the angle between the phone's own up direction ``R_device^T e_z`` and
+the importer's, averaged over 1 s. Where it exceeds :data:`TILT_MAX_DEG` for at least :data:`MIN_SPAN_S`, the
+phone's orientation is judged bad there and the importer's own is used for ``acc_lin``
+(:func:`blend_acc_lin`). The rate agreement (the phone's orientation against the bias-corrected gyro) is
+measured and recorded too, :func:`tilt_rate_disagreement`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pdr_core.importers._sync import GRAVITY_M_S2
+from pdr_core.lie import quat_mul, quat_normalize, rotvec_to_quat
+
+HALF_WINDOW_S = 5.0  # half-width of the triangular window of the own gravity estimate
+TILT_MAX_DEG = 9.0  # disagreement above which the phone's orientation is judged bad (twice the own estimate's worst error)
+SMOOTH_S = 1.0  # the disagreement is averaged over this long before the threshold
+MIN_SPAN_S = 1.0  # a bad span must last this long
+FADE_S = 0.25  # linear crossfade between the phone's acc_lin and the own one at the ends of a span
+RATE_SPAN_S = 2.0  # span of the tilt-rate agreement
+RATE_TRUST_DEG_S = 3.0  # the bias the phone orientation implies is used when it then follows the gyro this well
+
+
+def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
+    return np.asarray(q_wxyz, dtype=float)[..., [1, 2, 3, 0]]
+
+
+def gyro_attitude(t_s: np.ndarray, gyro_rad_s: np.ndarray) -> Rotation:
+    """The gyro's integrated world-from-phone orientation ``G_k`` (N rotations), ``G_0 = I``.
+
+    ``G_{k+1} = G_k exp((w_k + w_{k+1}) / 2 dt_k)``, computed as one prefix product: log2 N vectorised
+    quaternion products (:func:`pdr_core.lie.quat_mul`, about 30 times faster than ``Rotation.__mul__`` here),
+    renormalised. Only relative rotations ``G_k^T G_j`` are meaningful (the start is arbitrary).
+    """
+    t = np.asarray(t_s, dtype=float)
+    w = np.asarray(gyro_rad_s, dtype=float)
+    inc = 0.5 * (w[1:] + w[:-1]) * np.diff(t)[:, None]
+    P = np.concatenate([[[1.0, 0.0, 0.0, 0.0]], rotvec_to_quat(inc)])
+    s = 1
+    while s < len(P):
+        P = np.concatenate([P[:s], quat_normalize(quat_mul(P[:-s], P[s:]))])
+        s *= 2
+    return Rotation.from_quat(P[:, [1, 2, 3, 0]])
+
+
+def _box_sum(x: np.ndarray, h: int) -> np.ndarray:
+    """Sums of ``x`` (N, k) over rows ``k - h .. k + h`` (clipped at the ends)."""
+    n = len(x)
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    k = np.arange(n)
+    return c[np.minimum(k + h + 1, n)] - c[np.maximum(k - h, 0)]
+
+
+def _window_sums(G: Rotation, acc_m_s2: np.ndarray, half: int) -> np.ndarray:
+    """Triangular-window sums (two boxes of half-width ``half / 2``) of the specific force, in the phone frame at k."""
+    h = max(1, half // 2)
+    s = _box_sum(_box_sum(G.apply(acc_m_s2), h), h)
+    return G.inv().apply(s)
+
+
+def gravity_up(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, bias_rad_s: np.ndarray, half_window_s: float = HALF_WINDOW_S) -> np.ndarray:
+    """The world's up direction in the phone frame (N, 3), unit: the gyro-aligned triangular-window mean of the
+    specific force ``acc_m_s2`` (N, 3) m/s^2 (module docstring); ``gyro_rad_s`` (N, 3) minus ``bias_rad_s`` (3,)."""
+    rate = 1.0 / float(np.median(np.diff(t_s)))
+    half = max(2, int(round(half_window_s * rate)))
+    G = gyro_attitude(t_s, np.asarray(gyro_rad_s) - bias_rad_s)
+    s = _window_sums(G, np.asarray(acc_m_s2, dtype=float), half)
+    return s / np.maximum(np.linalg.norm(s, axis=1, keepdims=True), 1e-12)
+
+
+def own_orientation(up_i: np.ndarray, t_s: np.ndarray, gyro_rad_s: np.ndarray, bias_rad_s: np.ndarray, q_yaw_ref_wxyz: np.ndarray | None = None) -> np.ndarray:
+    """A world-from-phone orientation (N, 4) w x y z whose up direction is ``up_i`` (N, 3) and whose heading
+    follows the bias-corrected gyro: ``R_k = T_k G_k`` with ``T_k`` the smallest rotation taking ``G_k up_k`` to
+    the world's +z. With ``q_yaw_ref_wxyz`` (4,), the whole is turned about z so that the phone's x axis at the
+    first sample has that orientation's heading."""
+    G = gyro_attitude(t_s, np.asarray(gyro_rad_s) - bias_rad_s)
+    z_w = G.apply(up_i)
+    ez = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(z_w, ez)
+    sin = np.linalg.norm(axis, axis=1)
+    cos = np.clip(z_w @ ez, -1.0, 1.0)
+    ang = np.arctan2(sin, cos)
+    rv = np.where(sin[:, None] > 1e-12, axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None], 0.0)
+    R = Rotation.from_rotvec(rv) * G
+    if q_yaw_ref_wxyz is not None:
+        x_ref = Rotation.from_quat(_xyzw(q_yaw_ref_wxyz)).apply([1.0, 0.0, 0.0])
+        x_own = R[0].apply([1.0, 0.0, 0.0])
+        dyaw = np.arctan2(x_ref[1], x_ref[0]) - np.arctan2(x_own[1], x_own[0])
+        R = Rotation.from_rotvec([0.0, 0.0, dyaw]) * R
+    q = R.as_quat()[:, [3, 0, 1, 2]]
+    return np.where(q[:, :1] < 0, -q, q)
+
+
+def device_up(q_device_wxyz: np.ndarray) -> np.ndarray:
+    """The world's up direction in the phone frame from the phone's orientation (N, 4): ``R_device^T e_z``."""
+    return Rotation.from_quat(_xyzw(q_device_wxyz)).inv().apply([0.0, 0.0, 1.0])
+
+
+def tilt_rate_disagreement(t_s: np.ndarray, gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, bias_rad_s: np.ndarray, span_s: float = RATE_SPAN_S) -> float:
+    """How fast the phone's orientation leaves its gyro, in tilt: the median over spans of ``span_s`` of the angle
+    between the phone's up direction at the end of the span and its up direction at the start carried by the
+    bias-corrected gyro, over the span (deg/s). Headings do not count (a magnetometer may correct them)."""
+    rate = 1.0 / float(np.median(np.diff(t_s)))
+    n = int(round(span_s * rate))
+    if len(t_s) <= n:
+        return float("nan")
+    G = gyro_attitude(t_s, np.asarray(gyro_rad_s) - bias_rad_s)
+    u = device_up(q_device_wxyz)
+    rel = G[:-n].inv() * G[n:]  # phone at k from phone at k + n
+    u_pred = rel.inv().apply(u[:-n])
+    ang = np.degrees(np.arccos(np.clip(np.sum(u_pred * u[n:], axis=1), -1.0, 1.0)))
+    return float(np.median(ang) / span_s)
+
+
+def _gyro_bias_from_device(t_s, gyro_rad_s, q_device_wxyz) -> np.ndarray | None:
+    from pdr_core.init import device_gyro_bias
+
+    rate = 1.0 / float(np.median(np.diff(t_s)))
+    est = device_gyro_bias(gyro_rad_s, q_device_wxyz, t_s, rate)
+    return None if est is None else np.asarray(est.bg_rad_s, dtype=float)
+
+
+@dataclass(frozen=True)
+class DeviceJudgement:
+    """What :func:`judge_device` found (angles in degrees, rates in deg/s, the bias in rad/s)."""
+
+    tilt_median_deg: float  # median over the recording of the phone's up direction against the importer's
+    tilt_p90_deg: float
+    rate_deg_s: float  # :func:`tilt_rate_disagreement`
+    bias_rad_s: np.ndarray  # (3,) gyro bias used by the own estimate
+    bias_source: str  # "phone orientation" or "zero"
+    bad: np.ndarray  # (N,) bool, samples where the phone's orientation is judged bad
+    spans: list[tuple[int, int]]  # [start, stop) rows of the bad spans
+    up_own: np.ndarray  # (N, 3) the importer's up direction in the phone frame
+
+    @property
+    def bad_fraction(self) -> float:
+        return float(np.mean(self.bad)) if len(self.bad) else 0.0
+
+    def attrs(self, t_s: np.ndarray) -> dict:
+        """The attributes a sequence file records (``docs/format.md``); spans as ``[start, end]`` on ``t_s`` (s)."""
+        t = np.asarray(t_s, dtype=float)
+        return {
+            "q_device_tilt_vs_own_deg": round(self.tilt_median_deg, 3),
+            "q_device_tilt_vs_own_p90_deg": round(self.tilt_p90_deg, 3),
+            "q_device_gyro_tilt_rate_deg_s": round(self.rate_deg_s, 3),
+            "q_device_bad_fraction": round(self.bad_fraction, 5),
+            "q_device_bad_spans_s": [[round(float(t[a]), 3), round(float(t[b - 1]), 3)] for a, b in self.spans],
+            "q_device_good": not self.spans,
+            "own_gyro_bias_rad_s": [float(v) for v in self.bias_rad_s],
+            "own_gyro_bias_source": self.bias_source,
+        }
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
+
+
+def own_up(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, q_device_wxyz: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str, float]:
+    """The importer's up direction (N, 3) in the phone frame, the gyro bias (3,) rad/s it used, where that bias
+    came from (``"phone orientation"`` or ``"zero"``), and the phone orientation's tilt-rate disagreement with
+    the gyro after that bias (deg/s, NaN without a phone orientation).
+
+    The bias is the one the phone's orientation implies when the phone's orientation follows the gyro after it
+    (disagreement at most :data:`RATE_TRUST_DEG_S`), otherwise zero.
+    """
+    b = None
+    rate = float("nan")
+    if q_device_wxyz is not None:
+        b = _gyro_bias_from_device(t_s, gyro_rad_s, q_device_wxyz)
+        rate = tilt_rate_disagreement(t_s, gyro_rad_s, q_device_wxyz, np.zeros(3) if b is None else b)
+    if b is not None and rate <= RATE_TRUST_DEG_S:
+        src = "phone orientation"
+    else:
+        b, src = np.zeros(3), "zero"
+    return gravity_up(t_s, gyro_rad_s, acc_m_s2, b), b, src, rate
+
+
+def judge_device(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, q_device_wxyz: np.ndarray) -> DeviceJudgement:
+    """Compare the phone's orientation with the importer's own tilt (module docstring).
+
+    Parameters
+    ----------
+    t_s : (N,) s, uniform; gyro_rad_s : (N, 3) rad/s; acc_m_s2 : (N, 3) m/s^2 specific force, phone frame;
+    q_device_wxyz : (N, 4) the phone's world-from-phone orientation (z up).
+    """
+    t = np.asarray(t_s, dtype=float)
+    rate = 1.0 / float(np.median(np.diff(t)))
+    up, b, src, rate_deg_s = own_up(t, gyro_rad_s, acc_m_s2, q_device_wxyz)
+    ud = device_up(q_device_wxyz)
+    ang = np.degrees(np.arccos(np.clip(np.sum(up * ud, axis=1), -1.0, 1.0)))
+    k = max(1, int(round(SMOOTH_S * rate)))
+    smooth = _box_sum(ang[:, None], k // 2)[:, 0] / _box_sum(np.ones((len(ang), 1)), k // 2)[:, 0]
+    spans = [(a, z) for a, z in _runs(smooth > TILT_MAX_DEG) if z - a >= MIN_SPAN_S * rate]
+    bad = np.zeros(len(t), dtype=bool)
+    for a, z in spans:
+        bad[a:z] = True
+    return DeviceJudgement(
+        tilt_median_deg=float(np.median(ang)),
+        tilt_p90_deg=float(np.percentile(ang, 90)),
+        rate_deg_s=rate_deg_s,
+        bias_rad_s=b,
+        bias_source=src,
+        bad=bad,
+        spans=spans,
+        up_own=up,
+    )
+
+
+def blend_weight(n: int, spans: list[tuple[int, int]], fade: int) -> np.ndarray:
+    """(n,) weight of the own estimate: 1 inside the spans, ramping linearly to 0 over ``fade`` rows outside them."""
+    w = np.zeros(n)
+    k = np.arange(n)
+    for a, z in spans:
+        d = np.maximum(a - k, k - (z - 1))  # rows outside the span, 0 inside
+        w = np.maximum(w, np.clip(1.0 - d / max(fade, 1), 0.0, 1.0))
+    return w
+
+
+def blend_acc_lin(acc_lin_device_m_s2: np.ndarray, acc_m_s2: np.ndarray, judgement: DeviceJudgement, rate_hz: float, g_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+    """``acc_lin`` (N, 3): the phone's where its orientation is good, ``acc - g up_own`` in the bad spans, a linear
+    crossfade of :data:`FADE_S` at their ends. Unchanged (the same array) when there is no bad span."""
+    if not judgement.spans:
+        return acc_lin_device_m_s2
+    w = blend_weight(len(acc_m_s2), judgement.spans, int(round(FADE_S * rate_hz)))[:, None]
+    own = np.asarray(acc_m_s2, dtype=float) - g_m_s2 * judgement.up_own
+    return (1.0 - w) * acc_lin_device_m_s2 + w * own
+
+
+def acc_lin_source_with_own(source: str, own: str, judgement: DeviceJudgement, n: int, rate_hz: float) -> tuple[str, str]:
+    """The ``acc_lin_source`` attribute after :func:`blend_acc_lin` and a notice ("" when nothing changed):
+    ``source`` unchanged without a bad span, ``own`` when the spans cover the whole recording, else
+    ``"<source>; <own> in K span(s), S s"``."""
+    if not judgement.spans:
+        return source, ""
+    secs = sum(z - a for a, z in judgement.spans) / rate_hz
+    why = f"the phone's orientation is off in tilt from the gyro and accelerometer (median {judgement.tilt_median_deg:.1f} deg; over {TILT_MAX_DEG:g} deg"
+    if sum(z - a for a, z in judgement.spans) >= n:
+        return own, f"{why} throughout): acc_lin from the importer's own orientation"
+    k = len(judgement.spans)
+    return f"{source}; {own} in {k} span(s), {secs:.1f} s", f"{why} in {k} span(s), {secs:.1f} s): acc_lin from the importer's own orientation there"
