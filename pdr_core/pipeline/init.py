@@ -10,8 +10,11 @@ walking direction from the first seconds of motion), at the reference's position
 linearly interpolated between the waypoints around it, or the first waypoint when the recording starts before it
 (:func:`pdr_core.evaluation.reference.waypoint_position_at`); method ``"waypoints"``.
 
-``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``), or from
-gravity (mean specific force over the first second; yaw 0) when the recording has none; velocity zero (most
+``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``) where the
+importer's judgement finds it good over the samples used (:func:`device_orientation_bad`); where it is judged
+bad there, from the importer's own gyro + accelerometer orientation (``pdr_core.io.importers._attitude``; heading
+turned to the phone's at the first sample); from gravity (mean specific force over the first second; yaw 0)
+when the recording has no phone orientation; velocity zero (most
 recordings start at rest); position at the origin; the walking direction relative to the phone from the first
 seconds of motion (:func:`pdr_core.evaluation.heading.walking_direction`), which sets the misalignment R_bi.
 
@@ -28,6 +31,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pdr_core.errors import InputError
+from pdr_core.io.importers._attitude import device_gyro_bias
 from pdr_core.filter.lie import quat_to_rot
 from pdr_core.evaluation.reference import reference_initial_state, rot_z, waypoint_position_at
 from pdr_core.io.sequence import Sequence
@@ -36,9 +40,7 @@ INIT_MODES = ("auto", "gt", "device")
 STILL_WINDOW_S = 1.0  # the first second is used for the gravity direction when there is no q_device
 MOTION_WINDOW_S = 5.0  # seconds of walking used to find the walking direction relative to the phone
 MOTION_ACC_STD_M_S2 = 0.6  # std of the acceleration magnitude over 0.5 s above which the walker moves
-DEVICE_BIAS_SPAN_S = 0.1  # the phone orientation's rate from rotations this far apart
-DEVICE_BIAS_BLOCK_S = 10.0  # the bias is the median of the medians of blocks this long
-DEVICE_BIAS_MIN_BLOCKS = 3
+OWN_MARGIN_S = 10.0  # the own orientation for --init device is computed this far beyond the samples it serves
 
 
 @dataclass(frozen=True)
@@ -54,36 +56,6 @@ class InitialState:
     method: str  # "gt", "device" or "waypoints"
     note: str = ""
     bg_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))  # gyro bias at the start, IMU frame
-
-
-@dataclass(frozen=True)
-class GyroBiasEstimate:
-    """The gyro bias implied by the phone's own orientation (:func:`device_gyro_bias`)."""
-
-    bg_rad_s: np.ndarray  # (3,) median over blocks of (logged rate - rate of the orientation), IMU frame
-    z: np.ndarray  # (3,) |bg| over its standard error (1.4826 MAD of the block medians / sqrt(blocks))
-    n_blocks: int
-
-
-def device_gyro_bias(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, t_s: np.ndarray, rate_hz: float) -> GyroBiasEstimate | None:
-    """The gyro bias that the phone's orientation implies: over spans of 0.1 s, the mean logged rate minus the
-    rotation rate of ``q_device`` (``log(R_k^T R_{k+n}) / (t_{k+n} - t_k)``), its median in each 10-s block, the
-    median of those, and its significance per axis. None when the recording holds fewer than three blocks."""
-    n = len(t_s)
-    k = max(1, int(round(DEVICE_BIAS_SPAN_S * rate_hz)))
-    L = int(round(DEVICE_BIAS_BLOCK_S * rate_hz))
-    if n - k < DEVICE_BIAS_MIN_BLOCKS * L:
-        return None
-    from pdr_core.filter.lie import so3_log
-
-    R = quat_to_rot(q_device_wxyz)
-    w_dev = so3_log(np.einsum("nji,njk->nik", R[:-k], R[k:])) / (t_s[k:] - t_s[:-k])[:, None]
-    c = np.concatenate([np.zeros((1, 3)), np.cumsum(gyro_rad_s, axis=0)])
-    d = (c[k:n] - c[: n - k]) / k - w_dev  # (n - k, 3)
-    blocks = np.array([np.median(d[a : a + L], axis=0) for a in range(0, len(d) - L + 1, L)])
-    b = np.median(blocks, axis=0)
-    se = 1.4826 * np.median(np.abs(blocks - b), axis=0) / np.sqrt(len(blocks))
-    return GyroBiasEstimate(b, np.abs(b) / np.maximum(se, 1e-12), len(blocks))
 
 
 def significant_device_gyro_bias(seq: Sequence, min_z: float) -> np.ndarray | None:
@@ -145,12 +117,50 @@ def motion_onset(acc_lin_m_s2: np.ndarray, rate_hz: float, threshold: float = MO
     return int(moving[0]) if len(moving) else 0
 
 
+def device_orientation_bad(seq: Sequence, k1: int) -> bool:
+    """Whether the phone's orientation is judged bad anywhere in samples ``0 .. k1 - 1``: from the importer's
+    attribute ``q_device_bad_spans_s`` where the file has it, otherwise by the importer's judgement
+    (``pdr_core.io.importers._attitude.judge_device``) on those samples and :data:`OWN_MARGIN_S` beyond them.
+    False without a phone orientation, or without the accelerometer to judge it by."""
+    if seq.q_device_wxyz is None:
+        return False
+    k1 = max(1, min(int(k1), len(seq)))
+    spans = seq.attrs.get("q_device_bad_spans_s")
+    if isinstance(spans, list):
+        t_end = float(seq.t_s[k1 - 1])
+        return any(float(a) <= t_end for a, _ in spans)
+    if seq.acc_m_s2 is None or len(seq) < 2:
+        return False
+    from pdr_core.io.importers._attitude import judge_device
+
+    n = min(len(seq), k1 + int(OWN_MARGIN_S * seq.rate_hz))
+    j = judge_device(seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n])
+    return bool(np.any(j.bad[:k1]))
+
+
+def own_orientation_series(seq: Sequence, k1: int) -> np.ndarray:
+    """The importer's own gyro + accelerometer orientation over samples ``0 .. k1 - 1`` (computed on
+    :data:`OWN_MARGIN_S` more), (k1, 3, 3) world-from-phone, heading turned to the phone's at the first sample."""
+    from pdr_core.io.importers._attitude import own_orientation, own_up
+
+    n = min(len(seq), max(int(k1), 2) + int(OWN_MARGIN_S * seq.rate_hz))
+    t, w, f, q = seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n]
+    up, b, _, _ = own_up(t, w, f, q)
+    return quat_to_rot(own_orientation(up, t, w, b, q[0]))[: max(int(k1), 1)]
+
+
 def device_initial_state(seq: Sequence) -> InitialState:
     """Initial state from the recording alone (no reference)."""
     from pdr_core.evaluation.heading import walking_direction
 
     rate = seq.rate_hz
-    if seq.q_device_wxyz is not None:
+    k0 = motion_onset(seq.acc_lin_m_s2, rate)
+    k1 = min(len(seq), k0 + int(MOTION_WINDOW_S * rate))
+    if seq.q_device_wxyz is not None and seq.acc_m_s2 is not None and device_orientation_bad(seq, k1):
+        R_series = own_orientation_series(seq, max(k1, 1))
+        R_wi = R_series[0]
+        src = "the importer's gyro + accelerometer orientation (the phone's is judged bad in tilt there)"
+    elif seq.q_device_wxyz is not None:
         R_wi = quat_to_rot(seq.q_device_wxyz[0])
         R_series = quat_to_rot(seq.q_device_wxyz)
         src = "phone orientation"
@@ -170,8 +180,6 @@ def device_initial_state(seq: Sequence) -> InitialState:
             R_series[k] = R
             R = R @ steps[k]
         src = "gravity (yaw 0)"
-    k0 = motion_onset(seq.acc_lin_m_s2, rate)
-    k1 = min(len(seq), k0 + int(MOTION_WINDOW_S * rate))
     if k1 - k0 < int(1.0 * rate):
         offset, conf = 0.0, 0.0
     else:
