@@ -107,6 +107,8 @@ def evaluate_sequences(
                 row.update({k: float(got.get(k, np.nan)) for k in WP_KEYS})
                 row.update({k: list(got.get(k, [])) for k in ("err_aligned_m", "err_abs_m")})
             row["status"] = run.status if (run is not None and m in ("iekf", "inter")) else "ok"
+            if run is not None and m in ("iekf", "inter"):
+                row["gated_updates"] = int(run.n_gated)  # updates the gates refused (the yaw aiding's among them)
             rows.append(row)
     return rows
 
