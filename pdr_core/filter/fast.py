@@ -45,6 +45,7 @@ from pdr_core.filter.fast_kernels import (
     _HAT, _I3, _INF, _SCALAR_MAX_B, _cholesky_inverse_checked, _hat_pair_transposed, _so3_exp, _so3_exp_jacobian,
 )
 from pdr_core.filter.measurements import speed_window_samples
+from pdr_core.filter.preintegration import PreintWork, block_constants, inner_diagonals, propagate_to_end
 
 E = ErrorState
 _VP = slice(E.V.start, E.P.stop)  # velocity and position, contiguous in the layout
@@ -96,7 +97,7 @@ class _Work:
         g_w = cfg.gravity_w
         self.g_w = g_w if np.any(g_w != 0) else None  # None: gravity-free input, no gravity terms
         self.skew_g_T = (g_w @ _HAT).reshape(3, 3).T
-        self.blocks: dict[int, _BlockWork] = {}  # work arrays of _propagate_block, by block length
+        self.blocks: dict[int, _BlockWork] = {}  # work arrays of _propagate_block_checked, by block length
 
     def block(self, n: int) -> "_BlockWork":
         """The work arrays for a block of n steps (made once per length)."""
@@ -107,7 +108,7 @@ class _Work:
 
 
 class _BlockWork:
-    """Work arrays of :func:`_propagate_block` for blocks of n steps of B recordings; their constant entries (zeros,
+    """Work arrays of :func:`_propagate_block_checked` for blocks of n steps of B recordings; their constant entries (zeros,
     identities, gravity) are set once, every other entry is overwritten by each block."""
 
     def __init__(self, n: int, B: int, g_w: np.ndarray | None) -> None:
@@ -180,7 +181,13 @@ def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.
     w.walk_diag += w.q_walk * dt_s
 
 
-def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out, symmetrise: bool) -> None:
+def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cst: tuple, work: PreintWork) -> tuple[np.ndarray, np.ndarray]:
+    """One velocity-mode block from the state of ``w`` by preintegration (:func:`pdr_core.filter.preintegration.propagate_to_end`):
+    the states ``Z`` (n + 1, B, 3, 6) and the covariance after the last step (not symmetrised); ``w`` unchanged."""
+    return propagate_to_end(w.X, w.bias, w.P, gyro_rad_s, acc_m_s2, cst, work)
+
+
+def _propagate_block_checked(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out, symmetrise: bool) -> None:
     """:func:`_propagate` over n steps without a measurement between them, in place, recording the state and the
     diagonal of P after each step into the (n, B, ...) outputs.
 
@@ -314,6 +321,15 @@ def _retract(w: _Work, dx: np.ndarray) -> None:
     w.bias += dx[:, _BIAS]
 
 
+class _OpenBlock:
+    """A velocity-mode block not closed by an update at the end of a piece: its start (state, biases, R_bi, P) and
+    the inputs of its steps so far (gyro, acc (m, B, 3), dt (m, B, 1))."""
+
+    def __init__(self, X, bias, R_bi, P, gyro, acc, dt) -> None:
+        self.X, self.bias, self.R_bi, self.P = X, bias, R_bi, P
+        self.gyro, self.acc, self.dt = np.array(gyro), np.array(acc), np.array(dt)
+
+
 class FastFilter:
     """The fast loop over consecutive pieces of the same B recordings (:meth:`advance` piece after piece, the
     first holding sample 0): the outputs of the pieces, put end to end, are those of one call on the whole
@@ -342,11 +358,35 @@ class FastFilter:
         self._p_hist = np.zeros((self.K, B, 3))  # the last K recorded positions (time-major)
         self._t_hist = np.zeros((self.K, B))  # and their times
         self._last = None  # t (B,), gyro (B, 3), acc (B, 3), v_w (B, 3), p_inter_w (B, 3) of the last sample
+        # velocity mode, preintegrated blocks: the block still open at the end of the last piece (its start state and
+        # covariance, the inputs of its steps so far), recomputed whole in the next piece; _stepwise: the blocks are
+        # propagated with their inner steps checked one by one instead (after a check failed inside a block)
+        self._open: _OpenBlock | None = None
+        self._stepwise = False
+        self._preint: dict[int, PreintWork] = {}
 
     @property
     def health(self) -> FilterHealth:
         """Where and why recordings stopped so far, and the counts of the safety measures."""
         return self.log.freeze()
+
+    # --- the preintegrated path's bookkeeping -------------------------------------------------------------------
+    def _snapshot(self) -> tuple:
+        w, log = self._w, self.log
+        return (w.X.copy(), w.P.copy(), w.bias.copy(), w.R_bi.copy(), log.stop.copy(), log.stop_t.copy(), list(log.reason),
+                log.n_gated.copy(), log.n_floored.copy(), self._all_stopped, self._open)
+
+    def _restore(self, snap: tuple) -> None:
+        w, log = self._w, self.log
+        X, P, bias, R_bi, log.stop, log.stop_t, log.reason, log.n_gated, log.n_floored, self._all_stopped, self._open = snap
+        w.X, w.bias, w.R_bi = X, bias, R_bi
+        w.P[:] = P
+
+    def _work(self, n: int) -> PreintWork:
+        pw = self._preint.get(n)
+        if pw is None:
+            pw = self._preint[n] = PreintWork(n, self.B, self._w.g_w)
+        return pw
 
     # --- failures and the covariance check ----------------------------------------------------------------------
     def _fail(self, b: int, n: int, t_s: float, code: int) -> None:
@@ -493,7 +533,90 @@ class FastFilter:
                     check(i)
                     record(i)
 
-                i = i0
+                def preintegrated() -> bool:
+                    """The piece by preintegrated blocks (pdr_core.filter.preintegration); False (and nothing kept)
+                    where a check fails inside a block."""
+                    op = self._open
+                    m = 0 if op is None else op.gyro.shape[0]  # the open block's steps of earlier pieces
+                    if op is None:
+                        gE, aE, dE, k0 = gyro_T, acc_T, dt_T, i0
+                    else:  # the open block from its start: its earlier steps in front (ext index k = piece index + m)
+                        gE, aE, dE, k0 = np.concatenate([op.gyro, gyro_T]), np.concatenate([op.acc, acc_T]), np.concatenate([op.dt, dt_T]), 0
+                        w.X, w.bias, w.R_bi = op.X.copy(), op.bias.copy(), op.R_bi.copy()
+                        w.P[:] = op.P
+                    E_ = m + L
+                    blocks, s = [], k0  # (first step, steps, closed by an update), ext indices
+                    for end in ends:
+                        blocks.append((s, end + m - s + 1, True))
+                        s = end + m + 1
+                    if s < E_:
+                        blocks.append((s, E_ - s, False))
+                    groups: dict[int, list[int]] = {}
+                    for b_i, (s, n_b, _) in enumerate(blocks):
+                        groups.setdefault(n_b, []).append(b_i)
+                    consts, pos = {}, {}
+                    for n_b, ids in groups.items():
+                        idx = np.array([blocks[b_i][0] for b_i in ids])[:, None] + np.arange(n_b)
+                        consts[n_b] = block_constants(dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel())
+                        pos.update((b_i, k) for k, b_i in enumerate(ids))
+                    X_prior = np.empty((E_, B, 3, 5))  # the state before each step
+                    P_start = np.empty((len(blocks), B, STATE_DIM, STATE_DIM))
+                    n_done = 0
+                    for b_i, (s, n_b, closed) in enumerate(blocks):
+                        if self._all_stopped:
+                            break
+                        if not closed:  # kept for the next piece: the block's start and its steps
+                            self._open = _OpenBlock(w.X.copy(), w.bias.copy(), w.R_bi.copy(), w.P.copy(), gE[s:], aE[s:], dE[s:])
+                        P_start[b_i] = w.P
+                        Z, P_end = _propagate_block(w, gE[s : s + n_b], aE[s : s + n_b], consts[n_b].at(pos[b_i]), self._work(n_b))
+                        X_prior[s : s + n_b] = Z[:n_b, :, :, :5]
+                        lo = max(s, m)  # the first step of this piece
+                        a, b_ = lo - m, s + n_b - m  # piece indices of the block's steps from there
+                        Zo = Z[1 + lo - s :]
+                        R_out[a:b_], v_out[a:b_], p_ext[K + a : K + b_] = Zo[:, :, :, :3], Zo[:, :, :, 3], Zo[:, :, :, 4]
+                        R_bi_out[a:b_], bias_out[a:b_] = w.R_bi, w.bias
+                        w.X = Z[n_b, :, :, :5].copy()
+                        P = w.P
+                        if closed:
+                            np.add(P_end, P_end.mT, out=P)
+                            P *= 0.5
+                            finish(b_ - 1)
+                        else:
+                            P[:] = P_end
+                        n_done = b_i + 1
+                    if blocks and not blocks[-1][2] and n_done < len(blocks):
+                        self._open = None  # stopped before it
+                    elif not blocks or blocks[-1][2]:
+                        self._open = None
+                    # the covariance inside the blocks, all blocks of a length at once, and its checks
+                    for n_b, ids in groups.items():
+                        ids = [b_i for b_i in ids if b_i < n_done]
+                        if not ids:
+                            continue
+                        first_steps = np.array([blocks[b_i][0] for b_i in ids])
+                        idx = first_steps[:, None] + np.arange(n_b)
+                        d = inner_diagonals(P_start[ids], X_prior[idx], dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel())
+                        keep = idx >= m  # this piece's steps
+                        keep[[k for k, b_i in enumerate(ids) if blocks[b_i][2]], -1] = False  # recorded after the update
+                        rows = d[keep]
+                        if rows.size and not (rows.min() >= floor and rows.sum() < _INF):
+                            return False
+                        P_diag[idx[keep] - m] = rows
+                    return True
+
+                if B <= _BLOCK_MAX_B and not self._stepwise:
+                    snap = self._snapshot()
+                    if preintegrated():
+                        i = L  # done
+                    else:  # a check failed inside a block: the piece again, its blocks' inner steps checked one by one
+                        self._restore(snap)
+                        self._stepwise = True
+                        self._open = None
+                        e, next_end = 0, (ends[0] if ends else L)
+                        i = i0
+                else:
+                    self._open = None
+                    i = i0
                 while i < L and not self._all_stopped:
                     # the steps up to the next update (or the piece's end) at once; step by step where a check
                     # fails inside the block (a floor or a stop changes P there)
@@ -501,7 +624,7 @@ class FastFilter:
                     if B <= _BLOCK_MAX_B:
                         X0, P0 = w.X.copy(), w.P.copy()
                         sl = slice(i, j + 1)
-                        _propagate_block(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
+                        _propagate_block_checked(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
                         R_bi_out[sl], bias_out[sl] = w.R_bi, w.bias
                         inner = P_diag[i:j]  # the steps before j: checked right after their propagation
                         if j == i or (inner.min() >= floor and inner.sum() < _INF):
