@@ -259,8 +259,12 @@ def _update(
     w.H6[:, :, :3] = R_wb.mT
     w.H6[:, :, 3:] = 0.0 if R_il is not None else (h @ _HAT).reshape(B, 3, 3)
     # 2. S = H P H^T + N = L L^T; with HP = H P = (P H^T)^T and Wt = L^-1 HP: K = Wt^T L^-1, K S K^T = Wt^T Wt
-    HP = w.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
-    L_inv, codes = _cholesky_inverse_checked(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
+    if R_il is None:
+        HP = w.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
+        L_inv, codes = _cholesky_inverse_checked(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
+    else:  # H[RBI] = 0: H P and S from the velocity rows and columns alone (the same sums, without the zero terms)
+        HP = R_wb.mT @ P[:, E.V]
+        L_inv, codes = _cholesky_inverse_checked(HP[:, :, E.V] @ R_wb, noise_diag)
     z = L_inv @ (y - h)[:, :, None]
     gated = None
     if gate_chi2 < _INF:  # 3. the gate on the Mahalanobis distance squared z^T z
@@ -559,7 +563,7 @@ class FastFilter:
                         idx = np.array([blocks[b_i][0] for b_i in ids])[:, None] + np.arange(n_b)
                         consts[n_b] = block_constants(dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel())
                         pos.update((b_i, k) for k, b_i in enumerate(ids))
-                    X_prior = np.empty((E_, B, 3, 5))  # the state before each step
+                    X_prior = np.empty((E_ + 1, B, 3, 5))  # the state before each step (after the update at a block's end)
                     P_start = np.empty((len(blocks), B, STATE_DIM, STATE_DIM))
                     n_done = 0
                     for b_i, (s, n_b, closed) in enumerate(blocks):
@@ -569,11 +573,8 @@ class FastFilter:
                             self._open = _OpenBlock(w.X.copy(), w.bias.copy(), w.R_bi.copy(), w.P.copy(), gE[s:], aE[s:], dE[s:])
                         P_start[b_i] = w.P
                         Z, P_end = _propagate_block(w, gE[s : s + n_b], aE[s : s + n_b], consts[n_b].at(pos[b_i]), self._work(n_b))
-                        X_prior[s : s + n_b] = Z[:n_b, :, :, :5]
-                        lo = max(s, m)  # the first step of this piece
-                        a, b_ = lo - m, s + n_b - m  # piece indices of the block's steps from there
-                        Zo = Z[1 + lo - s :]
-                        R_out[a:b_], v_out[a:b_], p_ext[K + a : K + b_] = Zo[:, :, :, :3], Zo[:, :, :, 3], Zo[:, :, :, 4]
+                        X_prior[s : s + n_b + 1] = Z[:, :, :, :5]
+                        a, b_ = max(s, m) - m, s + n_b - m  # piece indices of the block's steps in this piece
                         R_bi_out[a:b_], bias_out[a:b_] = w.R_bi, w.bias
                         w.X = Z[n_b, :, :, :5].copy()
                         P = w.P
@@ -584,6 +585,11 @@ class FastFilter:
                         else:
                             P[:] = P_end
                         n_done = b_i + 1
+                    if n_done:  # the state after each step: X_prior one step on (after its update at a block's end)
+                        X_prior[blocks[n_done - 1][0] + blocks[n_done - 1][1]] = w.X
+                        a, b_ = max(k0, m) - m, blocks[n_done - 1][0] + blocks[n_done - 1][1] - m
+                        Xo = X_prior[a + m + 1 : b_ + m + 1]
+                        R_out[a:b_], v_out[a:b_], p_ext[K + a : K + b_] = Xo[:, :, :, :3], Xo[:, :, :, 3], Xo[:, :, :, 4]
                     if blocks and not blocks[-1][2] and n_done < len(blocks):
                         self._open = None  # stopped before it
                     elif not blocks or blocks[-1][2]:

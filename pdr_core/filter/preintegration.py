@@ -189,49 +189,87 @@ def propagate_to_end(X: np.ndarray, bias: np.ndarray, P: np.ndarray, gyro_rad_s:
     return Z, U @ work.V
 
 
+_CHUNK_BLOCKS = 128  # blocks of inner_diagonals at once (its work arrays stay in the cache)
+
+
 def inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w: np.ndarray | None, q6: np.ndarray, q_walk: np.ndarray) -> np.ndarray:
+    """The diagonal of P after each step of ``nb`` blocks of n steps of B recordings: :func:`_inner_diagonals` in
+    chunks of :data:`_CHUNK_BLOCKS` blocks. Returns (nb, n, B, 18)."""
+    nb = dt_s.shape[0]
+    if nb <= _CHUNK_BLOCKS:
+        return _inner_diagonals(P0, X_prior, dt_s, g_w, q6, q_walk)
+    out = np.empty(dt_s.shape + (D,))
+    for a in range(0, nb, _CHUNK_BLOCKS):
+        sl = slice(a, a + _CHUNK_BLOCKS)
+        out[sl] = _inner_diagonals(P0[sl], X_prior[sl], dt_s[sl], g_w, q6, q_walk)
+    return out
+
+
+_BUFFERS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _buffers(n: int, M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """G (n, M, 9, 15), G9 (n, M, 9, 6) and [0 | C q / dt] (n, M, 9, 15) of :func:`_inner_diagonals`, kept by size
+    (a few sizes per run: the blocks of a chunk). Their entries that are written are written at every call."""
+    key = (n, M)
+    bufs = _BUFFERS.get(key)
+    if bufs is None:
+        if len(_BUFFERS) > 8:
+            _BUFFERS.clear()
+        bufs = _BUFFERS[key] = (np.zeros((n, M, 9, 15)), np.zeros((n, M, 9, 6)), np.zeros((n, M, 9, 15)))
+    return bufs
+
+
+def _inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w: np.ndarray | None, q6: np.ndarray, q_walk: np.ndarray) -> np.ndarray:
     """The diagonal of P after each step of ``nb`` blocks of n steps of B recordings, all blocks at once.
 
     P0 (nb, B, 18, 18): the covariance at each block's start; X_prior (nb, n, B, 3, 5): the state before each step;
-    dt_s (nb, n, B). Returns (nb, n, B, 18). The recursion ``P+ = F P F^T + Q`` on the first nine rows (F differs
-    from I there only), as :func:`pdr_core.filter.fast._propagate` without its per-step symmetrisation.
+    dt_s (nb, n, B). Returns (nb, n, B, 18). The recursion ``P+ = F P F^T + Q`` (as
+    :func:`pdr_core.filter.fast._propagate`, without its per-step symmetrisation) on the rows that change: F's
+    top rows are ``[I + G | 0]`` with ``G = [A_nav dt | -G9 dt]`` (9 x 15), so the first 15 rows W of P become
+    ``FT = W[:9] + G W`` (rows 0:9 of F P) and ``P9 = FT[:, :9] + (FT[:, :15] + [0 | C q / dt]) G^T`` (with the
+    noise ``G9 Q6 G9^T dt = C (q / dt) C^T``, ``C = -G9 dt``); the bias rows take FT's bias columns and their walks.
     """
-    from pdr_core.filter.fast_kernels import _I3 as I3
-
     nb, n, B = dt_s.shape
     M = nb * B
     Xp = np.moveaxis(X_prior, 1, 0).reshape(n, M, 3, 5)  # step-major
     dt = np.moveaxis(dt_s, 1, 0).reshape(n, M)
-    R = Xp[..., :3]
-    # G^T (n, M, 6, 9) and the top rows of F^T (n, M, 18, 9), as fast._noise_jacobian_T / fast._transition_T
-    XsT = np.zeros((n, M, 3, 9))
-    XsT[..., :3] = I3
-    XsT[..., 3:] = (Xp[..., 3:].reshape(n * M, 6) @ _HAT_PAIR_T).reshape(n, M, 3, 6)
-    G9t = np.zeros((n, M, 6, 9))
-    np.matmul(R.mT, XsT, out=G9t[:, :, :3])
-    G9t[:, :, 3:, 3:6] = R.mT
     dt3 = dt[..., None, None]
-    F9t = np.zeros((n, M, D, 9))
-    F9t[:, :, :9] = np.eye(9)
-    np.multiply(G9t, -dt3, out=F9t[:, :, 9:15])
-    F9t[:, :, 3:6, 6:9] = I3 * dt3
-    if g_w is not None:
-        F9t[:, :, 0:3, 3:6] = (g_w @ _HAT).reshape(3, 3).T * dt3
-    F9 = np.ascontiguousarray(F9t.mT)  # (n, M, 9, 18): rows 0:9 of F
-    q6 = np.asarray(q6, dtype=float).reshape(1, 1, 6, 1)
-    Qn = (G9t * (q6 * dt3)).mT @ G9t  # (n, M, 9, 9)
-    walk = np.asarray(q_walk, dtype=float).reshape(1, 1, 9) * dt[..., None]  # (n, M, 9)
+    R = Xp[..., :3]
+    # G (n, M, 9, 15): [A_nav dt | C], C = -dt G9, G9 = [[R, 0], [skew(v) R, R], [skew(p) R, 0]] (buffers kept
+    # between calls: their zero entries stay zero, and fresh pages cost more than the arithmetic here)
+    G, G9, Cq = _buffers(n, M)
+    G9[..., 0:3, 0:3] = R
+    G9[..., 3:6, 3:6] = R
+    vp_hat = (Xp[..., 3:].reshape(n * M, 3, 2).transpose(0, 2, 1).reshape(n * M * 2, 3) @ _HAT).reshape(n, M, 2, 3, 3)
+    np.matmul(vp_hat[:, :, 0], R, out=G9[..., 3:6, 0:3])
+    np.matmul(vp_hat[:, :, 1], R, out=G9[..., 6:9, 0:3])
+    np.multiply(G9, -dt3, out=G[..., 9:15])
+    flat = G.reshape(n, M, 135)
+    for i in range(3):  # A_nav dt: P row += V dt, V row += skew(g) R dt
+        flat[:, :, (6 + i) * 15 + 3 + i] = dt
+    S = np.zeros((3, 3)) if g_w is None else (g_w @ _HAT).reshape(3, 3)
+    for i in range(3):
+        for j in range(3):  # all nine: the buffer may hold another gravity's
+            flat[:, :, (3 + i) * 15 + j] = S[i, j] * dt
+    Gt = G.mT
+    # [0 | C q / dt] = [0 | -G9 q]: one product of the stacked rows of G9 with diag(-q)
+    Cq[..., 9:15] = (G9.reshape(n * M * 9, 6) @ np.diag(-np.asarray(q6, dtype=float).reshape(6))).reshape(n, M, 9, 6)
     P = np.array(P0, dtype=float).reshape(M, D, D)
-    st = P.strides
-    P_diag = np.lib.stride_tricks.as_strided(P, (M, D), (st[0], st[1] + st[2]))
+    W = P[:, :15].copy()  # rows R V P and the biases
+    bias_diag = np.lib.stride_tricks.as_strided(W[:, 9:, 9:], (M, 6), (W.strides[0], W.strides[1] + W.strides[2]))
+    walk = np.cumsum(np.asarray(q_walk, dtype=float) * dt[..., None], axis=0)  # (n, M, 9)
+    diag0 = np.diagonal(P, axis1=1, axis2=2)[:, 9:15]
     out = np.empty((n, M, D))
+    out[:, :, 9:] = np.diagonal(P, axis1=1, axis2=2)[:, 9:] + walk
     for k in range(n):
-        top = F9[k] @ P  # rows 0:9 of F P
-        P9 = top @ F9t[k]
-        P9 += Qn[k]
-        P[:, :9, :9] = P9
-        P[:, :9, 9:] = top[:, :, 9:]
-        P[:, 9:, :9] = top[:, :, 9:].mT
-        P_diag[:, 9:] += walk[k]
-        out[k] = P_diag
+        FT = G[k] @ W
+        FT += W[:, :9]
+        P9 = (FT[:, :, :15] + Cq[k]) @ Gt[k]
+        P9 += FT[:, :, :9]
+        W[:, :9, :9] = P9
+        W[:, :9, 9:] = FT[:, :, 9:]
+        W[:, 9:15, :9] = FT[:, :, 9:15].mT
+        bias_diag[:] = diag0 + walk[k, :, :6]
+        out[k, :, :9] = np.diagonal(P9, axis1=1, axis2=2)
     return np.moveaxis(out.reshape(n, nb, B, D), 0, 1)
