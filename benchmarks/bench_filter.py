@@ -55,10 +55,14 @@ def timed(fn, repeats: int) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps and repeats (a smoke run)")
+    ap.add_argument("--velocity-only", action="store_true", help="only the velocity mode's table")
     args = ap.parse_args()
     cfg = FilterConfig()
     repeats = 3 if args.quick else 5
     n_single = 2000 if args.quick else 8000
+    if args.velocity_only:
+        velocity_mode(repeats, n_single, args.quick)
+        return
 
     # one recording
     gyro, acc, t, noise, state0 = make_batch(1, n_single, cfg)
@@ -92,8 +96,8 @@ def main() -> None:
 
 
 def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
-    """The velocity mode (an update every 20 samples): the fast path with its block propagation, the same path step
-    by step (as before the blocks), the reference loop; the unit is the velocity mode's own dense yardstick (the
+    """The velocity mode (an update every 20 samples): the fast path with its preintegrated blocks, the previous block
+    path (inner steps checked as computed), the same path step by step (as before the blocks), the reference loop; the unit is the velocity mode's own dense yardstick (the
     same updates, checked against the reference loop first), the paper-mode yardstick is printed beside it."""
     from pdr_core.filter import fast as fastfilter
     from pdr_core.config import mode_defaults
@@ -101,7 +105,7 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
 
     cfg = mode_defaults("velocity")
     print("velocity mode (update every 20 samples), cost per recording-step (us), speed-up over its yardstick")
-    print(f"  {'B':>4s} {'steps':>6s} {'paper yardstick':>16s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'fast, blocks':>16s}")
+    print(f"  {'B':>4s} {'steps':>6s} {'paper yardstick':>16s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'checked blocks':>16s} {'preintegrated':>16s}")
     for B, n in ((1, n_single), (64, 1200)) if not quick else ((1, 2000), (64, 300)):
         gyro, acc, t, _, state0 = make_batch(B, n, cfg, seed0=200, raw=True)
         rng = np.random.default_rng(0)
@@ -127,8 +131,14 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
             t_s = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
         finally:
             fastfilter._BLOCK_MAX_B = max_b
+        fastfilter._PREINTEGRATE = False  # the previous block path (each inner step checked as it is computed)
+        try:
+            t_c = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
+        finally:
+            fastfilter._PREINTEGRATE = True
         per = 1e6 / (n - 1)
-        print(f"  {B:4d} {n:6d} {t_p * per:16.2f} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_s * per:9.2f} ({t_y / t_s:4.1f}x) {t_b * per:9.2f} ({t_y / t_b:4.1f}x)")
+        cols = " ".join(f"{x * per:9.2f} ({t_y / x:4.1f}x)" for x in (t_r, t_s, t_c, t_b))
+        print(f"  {B:4d} {n:6d} {t_p * per:16.2f} {t_y * per:10.2f} {cols}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """``pdr-run`` end to end on a one-hour 200 Hz simulated recording: wall time and peak memory.
 
-Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--stages]``.
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--rate HZ] [--runs no-model,paper,velocity] [--stages]``.
 Writes the recording with :func:`pdr_core.io.sequence.write_sequence` into a temporary folder, then runs the
 ``pdr-run`` console script in a subprocess with ``--no-model``, with an (untrained) paper-mode ONNX model and with
 the shipped default ``models/velocity.onnx`` (velocity mode), under
@@ -19,11 +19,27 @@ from pdr_core.io.sequence import write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
 
-def make_recording(folder: Path, hours: float) -> Path:
-    seq, _ = simulate_walk(SimConfig(duration_s=3600.0 * hours, n_turns=int(60 * hours), n_stops=int(10 * hours), seed=2))
+def make_recording(folder: Path, hours: float, rate_hz: float = 200.0) -> Path:
+    seq, _ = simulate_walk(SimConfig(duration_s=3600.0 * hours, n_turns=int(60 * hours), n_stops=int(10 * hours), seed=2, rate_hz=rate_hz))
     path = folder / "walk.h5"
     write_sequence(seq, path)
     return path
+
+
+def velocity_model_at(folder: Path, rate_hz: float) -> tuple[Path, Path]:
+    """An untrained velocity network for ``rate_hz`` (the shipped one is for 200 Hz): a 2-s window, an update every
+    0.1 s, as the shipped model's contract; and the filter configuration for that rate (velocity mode)."""
+    import torch
+
+    from pdr_learn.export import export_velocity_onnx
+    from pdr_learn.velocity_net import VelocityNet
+
+    torch.manual_seed(0)
+    net = VelocityNet(window=int(round(2.0 * rate_hz)), acc_channels="shape")
+    model = export_velocity_onnx(net, folder / f"velocity_{rate_hz:g}hz.onnx", rate_hz=rate_hz, update_every=int(round(0.1 * rate_hz)))
+    cfg = folder / f"rate_{rate_hz:g}.toml"
+    cfg.write_text(f"rate_hz = {rate_hz!r}\n")
+    return model, cfg
 
 
 def stage_memory(rec: Path, out: Path) -> None:
@@ -55,6 +71,9 @@ def stage_memory(rec: Path, out: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=1.0)
+    ap.add_argument("--rate", type=float, default=200.0, help="sample rate of the recording, Hz; at other rates than 200 the velocity mode runs an untrained network made for that rate")
+    ap.add_argument("--runs", default="no-model,paper,velocity", help="which of no-model, paper, velocity to run (comma-separated)")
+    ap.add_argument("--repeat", type=int, default=1, help="run each this many times")
     ap.add_argument("--stages", action="store_true", help="also the peak memory after each stage, in a fresh process")
     ap.add_argument("--stages-of", type=Path, default=None, help=argparse.SUPPRESS)  # the fresh process
     args = ap.parse_args()
@@ -63,19 +82,31 @@ def main() -> None:
         return
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        rec = make_recording(tmp, args.hours)
-        print(f"pdr-run on {rec.stat().st_size / 2**20:.0f} MB of sequence file ({args.hours:g} h at 200 Hz)")
+        rec = make_recording(tmp, args.hours, args.rate)
+        print(f"pdr-run on {rec.stat().st_size / 2**20:.0f} MB of sequence file ({args.hours:g} h at {args.rate:g} Hz)")
         from benchmarks.bench_adapter import build_model
 
-        model = build_model(tmp / "adapter.onnx", 200.0)
-        shipped = Path(__file__).resolve().parents[1] / "models" / "velocity.onnx"
-        runs = [("--no-model", ["--no-model"]), ("paper model", ["--model", str(model)])]
-        if shipped.exists():  # the shipped default, velocity mode
-            runs.append(("velocity.onnx", ["--model", str(shipped)]))
+        wanted = set(args.runs.split(","))
+        rate_cfg = []
+        if args.rate != 200.0:
+            vel_model, cfg_path = velocity_model_at(tmp, args.rate)
+            rate_cfg = ["--config", str(cfg_path)]
+            vel_label = f"velocity {args.rate:g} Hz"
+        else:
+            vel_model = Path(__file__).resolve().parents[1] / "models" / "velocity.onnx"
+            vel_label = "velocity.onnx"
+        runs = []
+        if "no-model" in wanted:
+            runs.append(("--no-model", ["--no-model"]))
+        if "paper" in wanted:
+            runs.append(("paper model", ["--model", str(build_model(tmp / "adapter.onnx", args.rate))]))
+        if "velocity" in wanted and vel_model.exists():  # the shipped default (velocity mode), or its like at this rate
+            runs.append((vel_label, ["--model", str(vel_model)]))
         for label, opts in runs:
-            cmd = console_script("pdr-run") + [str(rec), *opts, "--out-dir", str(tmp / "out"), "--force", "-q"]
-            wall, peak, _ = run_measured(cmd)
-            print(f"  {label:13s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB")
+            cmd = console_script("pdr-run") + [str(rec), *opts, *rate_cfg, "--out-dir", str(tmp / "out"), "--force", "-q"]
+            for _ in range(args.repeat):
+                wall, peak, _ = run_measured(cmd)
+                print(f"  {label:16s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB", flush=True)
         if args.stages:
             import subprocess
             import sys

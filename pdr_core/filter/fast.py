@@ -16,13 +16,18 @@ matrices instead of dense products (equations of ``docs/method.md``):
 - H has only the V and RBI blocks (3 x 6; RBI zero for the velocity measurement), so ``P H^T`` and ``S`` are products of column slices; S (3 x 3)
   is inverted by its adjugate; the Joseph form reduces to ``P - K (P H^T)^T`` for the optimal gain;
 - the forward-speed measurement reads the recorded positions a window back (no ring buffer);
-- velocity mode: the steps between two updates are one block (:func:`_propagate_block`): their exponentials,
-  noise Jacobians, F and noise factors are computed at once, the state and the covariance take one product a step
-  each, and P is symmetrised before the update (to ~1e-12 of the step-by-step recursion);
+- velocity mode: the steps between two updates are one block, taken by preintegration
+  (:mod:`pdr_core.filter.preintegration`, :func:`_propagate_block`): the states of its steps as prefix products
+  of 6 x 6 step matrices (a Hillis-Steele scan), the covariance at its end in closed form (one product with the
+  stacked noise factors), then the update; the covariance inside the blocks is recovered after the piece's loop,
+  for all its blocks at once; a check that fails inside a block (a floor, a stop) redoes the piece with the
+  previous block path (:func:`_propagate_block_checked`: each inner step checked as it is computed, step by step
+  from where one fails), and the run stays on it; within 1e-12 of the step-by-step recursion;
 - the small kernels (exponentials, the 3 x 3 Cholesky inverse) are in :mod:`pdr_core.filter.fast_kernels`;
 - all B recordings advance in lockstep; work arrays are allocated once and updated in place;
 - :class:`FastFilter` runs the recordings piece after piece (the last K positions of the speed window, the last
-  sample's inputs, the velocity and Inter position cross the boundary), with the same numbers as one piece.
+  sample's inputs, the velocity and Inter position cross the boundary; in the velocity mode the block still open
+  at a piece's end, recomputed whole from its start in the next piece), with the same numbers as one piece.
 
 Numerical safety (``docs/errors.md``, "Divergence"), the checks of :func:`pdr_core.filter.loop.filter_step`
 without extra products: a pivot of the closed-form Cholesky factor of S that is not a positive finite number
@@ -64,6 +69,9 @@ _CHUNK = 65536
 # larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43 us; B = 4:
 # 12 against 16; B = 8: 10 against 9; B = 16: 9.5 against 7.7)
 _BLOCK_MAX_B = 4
+# the blocks by preintegration (pdr_core.filter.preintegration; False: the previous block path, each inner step
+# checked as it is computed, which is also the fallback; benchmarks compare the two)
+_PREINTEGRATE = True
 
 
 # --- the filter step ---------------------------------------------------------------------------------------------
@@ -610,7 +618,7 @@ class FastFilter:
                         P_diag[idx[keep] - m] = rows
                     return True
 
-                if B <= _BLOCK_MAX_B and not self._stepwise:
+                if B <= _BLOCK_MAX_B and _PREINTEGRATE and not self._stepwise:
                     snap = self._snapshot()
                     if preintegrated():
                         i = L  # done
