@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from pdr_core.filter import fast as fastfilter
+from pdr_core.filter import fast_kernels
 from pdr_core.config import FilterConfig
 from pdr_core.filter.fast import run_filter_fast
 from pdr_core.filter.loop import FilterOutput, run_filter
@@ -154,8 +155,8 @@ def test_rotation_algebra_matches_lie(scale, monkeypatch):
     phi = np.random.default_rng(1).normal(size=(4, 2, 3)) * scale
     Exp_ref, J_ref = so3_exp_left_jacobian(phi)
     for scalar_max_b in (0, 10):
-        monkeypatch.setattr(fastfilter, "_SCALAR_MAX_B", scalar_max_b)
-        Exp, J = fastfilter._so3_exp_jacobian(phi)
+        monkeypatch.setattr(fast_kernels, "_SCALAR_MAX_B", scalar_max_b)
+        Exp, J = fast_kernels._so3_exp_jacobian(phi)
         np.testing.assert_allclose(Exp, Exp_ref, rtol=0, atol=4e-16)
         np.testing.assert_allclose(J, J_ref[:, 0], rtol=0, atol=4e-16)
 
@@ -167,8 +168,8 @@ def test_cholesky_inverse(monkeypatch):
     noise = rng.uniform(0.01, 3.0, size=(6, 3))
     S = HPHt + noise[:, :, None] * np.eye(3)
     for scalar_max_b in (0, 10):
-        monkeypatch.setattr(fastfilter, "_SCALAR_MAX_B", scalar_max_b)
-        L_inv = fastfilter._cholesky_inverse(HPHt, noise)
+        monkeypatch.setattr(fast_kernels, "_SCALAR_MAX_B", scalar_max_b)
+        L_inv = fast_kernels._cholesky_inverse(HPHt, noise)
         assert np.all(np.triu(L_inv, 1) == 0.0)
         np.testing.assert_allclose(L_inv.mT @ L_inv, np.linalg.inv(S), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(L_inv @ S @ L_inv.mT, np.broadcast_to(np.eye(3), S.shape), rtol=0, atol=1e-12)
