@@ -325,12 +325,13 @@ def with_options(options):
 @click.option("--out-dir", type=click.Path(path_type=Path), default=Path("out"), show_default=True, help="Folder for the outputs.")
 @click.option("--tum", is_flag=True, help="Also write NAME.tum (IEKF) and NAME.inter.tum (Inter) trajectories.")
 @click.option("--plot", is_flag=True, help="Also write NAME.png (trajectory and speed).")
+@click.option("--report", is_flag=True, help="Also write NAME.html: an interactive page (trajectory, speed, heading, uncertainty, metrics), self-contained and offline (needs plotly: the report extra).")
 @click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt), from the phone alone (device), or gt when a reference exists (auto).")
 @click.option("--compress", is_flag=True, help="Compress the result files (HDF5 shuffle + gzip 1: about half the size, about 3 s more per hour of 200 Hz data).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
 @guarded("pdr-run")
-def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, compress, force, quiet) -> None:
+def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, report, init_mode, compress, force, quiet) -> None:
     """Track the walker in each INPUT (sequence files, or folders of them).
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
@@ -339,6 +340,10 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     from pdr_core.pipeline import stream
     from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 
+    if report:
+        from pdr_core.io.report import require_plotly
+
+        require_plotly()
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
     files = expand_inputs(inputs)
@@ -347,7 +352,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     todo = []
     stems: dict[str, Path] = {}
     for f in files:
-        outs = [out_dir / f"{f.stem}.h5"] + ([out_dir / f"{f.stem}.tum", out_dir / f"{f.stem}.inter.tum"] if tum else []) + ([out_dir / f"{f.stem}.png"] if plot else [])
+        outs = [out_dir / f"{f.stem}.h5"] + ([out_dir / f"{f.stem}.tum", out_dir / f"{f.stem}.inter.tum"] if tum else []) + ([out_dir / f"{f.stem}.png"] if plot else []) + ([out_dir / f"{f.stem}.html"] if report else [])
         problem = None
         if f.stem in stems:
             problem = f"{f}: has the same name as {stems[f.stem]}; their outputs would overwrite each other (skipped)"
@@ -370,7 +375,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     groups = [todo[k : k + DEFAULT_BATCH] for k in range(0, len(todo), DEFAULT_BATCH)]
     bar = progress_bar(range(len(todo) + len(long)), "tracking") if len(todo) + len(long) > 1 else None
     for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream)
-        r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet, compress)
+        r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet, compress, report)
         failures += failed
         if r is not None:
             rows.append(r)
@@ -390,7 +395,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             r.input_path = src
             stem = src.stem
             try:
-                feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, gt=s.gt, compress=compress))
+                feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, report=report, gt=s.gt, attrs=s.attrs, notes=[rep.describe() for rep in s.repairs], compress=compress))
             except OSError as e:
                 click.echo(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})", err=True)
                 failures += 1
@@ -415,7 +420,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         sys.exit(EXIT_BAD_INPUT)
 
 
-def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False):
+def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False):
     """``pdr-run`` on one long recording by :func:`pdr_core.pipeline.stream.stream_run`, its pieces fed to every
     output as they are produced; its error and notice lines as for the others. Returns the RunResult (None when
     it could not run) and the number of failures (0, 1)."""
@@ -424,11 +429,11 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 
     notices: list = []
     try:
-        gt, rate_hz, n = None, None, None
-        if plot:
+        gt, rate_hz, n, attrs = None, None, None, None
+        if plot or report:
             with SequenceReader(f) as rd:
-                gt, rate_hz, n = rd.reference(), rd.rate_hz, rd.n
-        sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, gt=gt, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress)
+                gt, rate_hz, n, attrs = rd.reference(), rd.rate_hz, rd.n, rd.attrs
+        sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, report=report, gt=gt, attrs=attrs, notes=notices, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress)
         r = stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress)
     except InputError as e:
         model = getattr(adapter, "path", None)
@@ -459,18 +464,26 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 @with_options(model_options)
 @click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True)
 @click.option("--output", "-o", type=click.Path(path_type=Path), default=None, help="Write the report to this file (default: stdout).")
-@click.option("--force", is_flag=True, help="Overwrite an existing report file.")
+@click.option("--report", "report_dir", type=click.Path(path_type=Path), default=None, help="Also write an HTML report into this folder: index.html (a sortable row per recording, the means per dataset) and a page per recording (needs plotly: the report extra).")
+@click.option("--force", is_flag=True, help="Overwrite an existing report file (and report pages).")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors and the report.")
 @guarded("pdr-eval")
-def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, quiet) -> None:
+def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, report_dir, force, quiet) -> None:
     """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
     with a reference; print a table per recording and the averages per dataset."""
     from pdr_core.pipeline.evaluate import evaluate_sequences, format_report
     from pdr_core.io.sequence import atomic_output
 
+    pages = None
+    if report_dir is not None:
+        from pdr_core.pipeline.evaluate import EvalReport
+
+        pages = EvalReport(report_dir, force)
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
     files = expand_inputs(inputs)
+    if report_dir is not None:
+        check_output_dir(report_dir)
     if output is not None:
         check_output_file(output, force)
         if any(output.resolve() == f.resolve() for f in files):
@@ -484,7 +497,13 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force
         else:
             with_ref.append(s)
     usable, bad = select_runnable(with_ref, adapter, cfg, "gt", "pdr-eval")
-    rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating")) if usable else []
+    if pages is not None:
+        pages.check(usable)
+    rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating"), on_recording=pages) if usable else []
+    if pages is not None and rows:
+        index = pages.write_index(rows)
+        if not quiet:
+            click.echo(f"HTML report written to {index}", err=True)
     report = format_report(rows, fmt)
     if output is not None:
         try:

@@ -168,7 +168,11 @@ class TrajectorySink:
 
 class PlotSink(TrajectorySink):
     """The PNG plot (:func:`pdr_core.io.plot.write_plot`), drawn at ``close`` from the trajectory it kept (at most
-    about ``max_points`` samples: decimated for display only). ``gt`` is the recording's reference (or None)."""
+    about ``max_points`` samples: decimated for display only). ``gt`` is the recording's reference (or None).
+
+    The speeds shown are smoothed at the full rate before the decimation (:mod:`pdr_core.io.display`): the
+    horizontal speed and the body-frame forward velocity, kept as ``est["speed_smooth"]`` and ``est["v_fw_smooth"]``.
+    """
 
     def __init__(self, path: "str | os.PathLike[str]", gt=None, rate_hz: float | None = None, duration_s: float | None = None, max_points: int = 200_000) -> None:
         every = 1
@@ -178,12 +182,33 @@ class PlotSink(TrajectorySink):
         self.path = Path(path)
         self.gt = gt
 
+    def open(self, res) -> None:
+        from pdr_core.io.display import CentredMean, window_samples
+
+        super().open(res)
+        rate = float(getattr(res.config, "rate_hz", 0.0) or 0.0)
+        self._smooth = CentredMean(window_samples(rate) if rate > 0 else 1)
+        self._smoothed: list[np.ndarray] = []
+
+    def _keep_smoothed(self, piece) -> None:
+        i0, s = piece
+        self._smoothed.append(s[(-i0) % self.every :: self.every])  # the samples TrajectorySink keeps
+
+    def append(self, t_s, est) -> None:
+        from pdr_core.io.display import speed_h
+
+        super().append(t_s, est)
+        self._keep_smoothed(self._smooth.push(np.column_stack([speed_h(est["v_w"]), np.asarray(est["v_body"])[:, 0]])))
+
     def close(self, res) -> None:
         from types import SimpleNamespace
 
         from pdr_core.io.plot import write_plot
 
+        self._keep_smoothed(self._smooth.finish())
         super().close(res)
+        s = np.concatenate(self._smoothed) if self._smoothed else np.empty((0, 2))
+        self.est["speed_smooth"], self.est["v_fw_smooth"] = s[:, 0], s[:, 1]
         view = SimpleNamespace(t_s=self.t_s, est=self.est, name=res.name, metrics=res.metrics, adapter=res.adapter)
         write_plot(self.path, view, SimpleNamespace(gt=self.gt))
 
@@ -232,14 +257,19 @@ def feed(res, sinks) -> None:
     group.close(res)
 
 
-def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, gt=None, rate_hz=None, duration_s=None, compress: bool = False) -> list:
+def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False, gt=None, attrs=None, notes=None, rate_hz=None, duration_s=None, compress: bool = False) -> list:
     """The sinks of ``pdr-run``'s outputs for one recording: ``OUT_DIR/STEM.h5``, and with ``tum`` ``STEM.tum`` /
-    ``STEM.inter.tum``, with ``plot`` ``STEM.png``."""
+    ``STEM.inter.tum``, with ``plot`` ``STEM.png``, with ``report`` ``STEM.html`` (:class:`pdr_core.io.report.ReportSink`,
+    self-contained: Plotly's script inlined; ``attrs`` the recording's attributes, ``notes`` its warnings)."""
     sinks: list = [ResultSink(out_dir / f"{stem}.h5", compress)]
     if tum:
         sinks += [TumSink(out_dir / f"{stem}.tum", "p_w"), TumSink(out_dir / f"{stem}.inter.tum", "p_inter_w")]
     if plot:
         sinks.append(PlotSink(out_dir / f"{stem}.png", gt, rate_hz, duration_s))
+    if report:
+        from pdr_core.io.report import ReportSink
+
+        sinks.append(ReportSink(out_dir / f"{stem}.html", gt=gt, attrs=attrs, notes=notes, plotlyjs="inline"))
     return sinks
 
 

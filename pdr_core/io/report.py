@@ -1,0 +1,553 @@
+"""The HTML report of a run: one page per recording with interactive plots (Plotly, the ``report`` extra), and the
+index page of an evaluation (``docs/outputs.md``, "The HTML report").
+
+A page shows the horizontal trajectory (IEKF, Inter, the baselines when given) over the reference (motion capture,
+waypoints, or GPS fixes with their accuracy circles) and the floor plan when given, the 1-sigma position uncertainty
+as ellipses every few seconds, the speed smoothed over a stride (:mod:`pdr_core.io.display`; the raw speed a legend
+toggle), the walking direction and the phone's yaw, the 1-sigma position and heading uncertainty over time, the
+metrics against the baselines, the recording's attributes and the run's status and warnings.
+
+The page is a sink (:class:`ReportSink`) fed by the run's estimate stream; what it keeps is decimated for display
+(at most :data:`MAX_POINTS` samples per series, whatever the length of the recording), never the numbers: the
+speed is smoothed at the full rate before it is decimated, the metrics are the run's own. Plotly's JavaScript is
+inlined (one file that works offline and can be moved alone) or written once beside the pages
+(``plotly-VERSION.min.js``) and referred to by its name (``plotlyjs="directory"``); never fetched from a network.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pdr_core.config import ErrorState as E
+from pdr_core.errors import InputError
+from pdr_core.io.sequence import atomic_output
+from pdr_core.io.display import MIN_WALK_SPEED_M_S, SPEED_WINDOW_S, CentredMean, Decimator, reference_display, speed_h, window_samples, yaw_deg_of_q
+
+MAX_POINTS = 12_000  # samples per series on a page (trajectories, time series), for any length of recording
+MAX_REFERENCE_POINTS = 12_000  # samples of a dense reference drawn; waypoints / GPS fixes drawn
+MAX_FIXES = 3_000  # waypoints or GPS fixes drawn (every k-th beyond)
+MAX_CIRCLES = 600  # GPS accuracy circles drawn (every k-th fix beyond)
+MAX_ELLIPSES = 150  # uncertainty ellipses on the map
+ELLIPSE_EVERY_S = 5.0  # an ellipse every this many seconds, or sparser to stay within MAX_ELLIPSES
+PAGE_DATA_MAX_BYTES = 3_000_000  # a page without Plotly's JavaScript and without a floor plan image stays below this
+TRAJECTORY_HEIGHT_PX = 640
+TIMESERIES_HEIGHT_PX = 720
+METRIC_LABELS = {
+    "ate": "ATE (m)",
+    "rte": "RTE (m)",
+    "ate_aligned": "ATE al. (m)",
+    "rte_aligned": "RTE al. (m)",
+    "rte_10s": "RTE 10s (m)",
+    "vel_rmse": "vel RMSE (m/s)",
+    "dist_err": "|dist err|",
+    "wp_rmse_aligned": "WP RMSE al. (m)",
+    "wp_rmse_abs": "WP RMSE (m)",
+    "seg_vel_rmse": "seg. vel RMSE (m/s)",
+    "dist_ref_m": "ref. distance (m)",
+    "duration_s": "duration (s)",
+    "valid_fraction": "ref. valid",
+}
+# attributes listed first on a page (the others follow by name)
+ATTR_ORDER = ("name", "source_format", "device", "platform", "app_version", "person", "placement", "motion", "rate_hz", "acc_lin_source", "gt_kind", "gt_frame", "gt_time_offset_s", "sync_report")
+COLORS = {"iekf": "#1f77b4", "inter": "#ff7f0e", "ref": "#111111", "sigma": "#1f77b4", "yaw": "#9467bd", "gps": "#2ca02c"}
+
+
+def require_plotly():
+    """The ``plotly`` module, or an :class:`InputError` naming the extra that installs it."""
+    try:
+        import plotly  # noqa: F401
+        import plotly.graph_objects  # noqa: F401
+    except ImportError:
+        raise InputError(None, "--report needs plotly (pip install 'pdr[report]')") from None
+    return plotly
+
+
+def plotlyjs_asset_name() -> str:
+    """File name of the shared Plotly script beside the pages: ``plotly-VERSION.min.js``."""
+    from plotly.offline import get_plotlyjs_version
+
+    return f"plotly-{get_plotlyjs_version()}.min.js"
+
+
+def write_plotlyjs_asset(folder: "str | os.PathLike[str]") -> Path:
+    """Plotly's script into ``folder`` (atomically), unless a file of that name and size is already there."""
+    from plotly.offline import get_plotlyjs
+
+    path = Path(folder) / plotlyjs_asset_name()
+    js = get_plotlyjs().encode()
+    if not (path.is_file() and path.stat().st_size == len(js)):
+        with atomic_output(path) as tmp:
+            tmp.write_bytes(js)
+    return path
+
+
+def _wrap_gaps(deg: np.ndarray) -> np.ndarray:
+    """Angles (deg) in (-180, 180] with the sample after each wrap set to NaN, so no line crosses the plot."""
+    a = (np.asarray(deg, dtype=float) + 180.0) % 360.0 - 180.0
+    out = a.copy()
+    jump = np.abs(np.diff(a)) > 180.0
+    out[1:][jump] = np.nan
+    return out
+
+
+def _f32(a) -> np.ndarray:
+    return np.asarray(a, dtype=np.float32)
+
+
+def _every(n: int, at_most: int) -> int:
+    return max(1, int(np.ceil(n / max(1, at_most))))
+
+
+def _polygons(cx: np.ndarray, cy: np.ndarray, rx: np.ndarray, ry: np.ndarray, n_vertices: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Closed axis-aligned ellipses (centres, semi-axes; m) as one NaN-separated polyline (x, y)."""
+    a = np.linspace(0.0, 2.0 * np.pi, n_vertices + 1)
+    xs = cx[:, None] + rx[:, None] * np.cos(a)[None]
+    ys = cy[:, None] + ry[:, None] * np.sin(a)[None]
+    sep = np.full((len(cx), 1), np.nan)
+    return np.hstack([xs, sep]).ravel(), np.hstack([ys, sep]).ravel()
+
+
+class ReportSink:
+    """The HTML page of one run (a sink: ``open``, ``append``, ``close``, ``abort``; ``docs/outputs.md``).
+
+    Parameters
+    ----------
+    path : the page, ``NAME.html`` (written under a temporary name, renamed by ``close``).
+    gt : the recording's :class:`~pdr_core.io.sequence.Reference`, or None.
+    attrs : the recording's attributes (device, rates, ``acc_lin_source``, ``sync_report``, ...), shown in a table.
+    floor_plan : ``(png_path, width_m, height_m)``: an image drawn under the map, spanning x in [0, width_m] and
+        y in [0, height_m] of the reference's frame (its top edge at y = height_m), or None.
+    baselines : ``{label: metrics}`` of other methods on this recording (pdr-eval's baselines), shown beside the
+        run's own IEKF and Inter metrics.
+    baseline_tracks : ``{label: (t_s (K,), p (K, 2|3))}`` positions of those methods, drawn (hidden until clicked
+        in the legend); decimated like the rest.
+    notes : warnings about the recording (repairs made while reading, ...); read at ``close`` (a list that the
+        run fills works).
+    plotlyjs : ``"inline"`` (Plotly's script in the page) or ``"directory"`` (``plotly-VERSION.min.js`` written
+        once beside the page and referred to).
+    max_points : samples per series kept for display (:class:`pdr_core.io.display.Decimator`).
+    """
+
+    def __init__(self, path, gt=None, attrs: dict | None = None, floor_plan=None, baselines: dict | None = None, baseline_tracks: dict | None = None, notes=None, plotlyjs: str = "inline", max_points: int = MAX_POINTS) -> None:
+        require_plotly()
+        if plotlyjs not in ("inline", "directory"):
+            raise ValueError("plotlyjs must be 'inline' or 'directory'")
+        self.path = Path(path)
+        self.gt = gt
+        self.attrs = dict(attrs or {})
+        self.floor_plan = None if floor_plan is None else _read_floor_plan(floor_plan)
+        self.baselines = dict(baselines or {})
+        self.baseline_tracks = dict(baseline_tracks or {})
+        self.notes = notes if notes is not None else []
+        self.plotlyjs = plotlyjs
+        self.max_points = int(max_points)
+        self._open = False
+
+    # --- the stream ------------------------------------------------------------------------------------
+
+    def open(self, res) -> None:
+        rate = float(getattr(res.config, "rate_hz", 0.0) or 0.0)
+        self.n_window = window_samples(rate) if rate > 0 else 1
+        self._smooth = CentredMean(self.n_window)
+        self._dec = Decimator(self.max_points)  # the samples as they are
+        self._dec_smooth = Decimator(self.max_points)  # the smoothed speed and velocity, which lag the stream
+        self._n_in = 0
+        self._t0: float | None = None
+        self._open = True
+
+    def append(self, t_s, est) -> None:
+        t = np.asarray(t_s, dtype=float)
+        if not len(t):
+            return
+        if self._t0 is None:
+            self._t0 = float(t[0])
+        v = np.asarray(est["v_w"], dtype=float)
+        P = np.asarray(est["P_diag"], dtype=float)
+        fields = {
+            "t": t - self._t0,
+            "p": np.asarray(est["p_w"], dtype=float)[:, :2],
+            "pi": np.asarray(est["p_inter_w"], dtype=float)[:, :2],
+            "speed_raw": speed_h(v),
+            "yaw_deg": yaw_deg_of_q(np.asarray(est["q_wi"], dtype=float)),
+            "sig_xy": np.sqrt(np.maximum(P[:, E.P][:, :2], 0.0)),
+            "sig_yaw_deg": np.degrees(np.sqrt(np.maximum(P[:, E.R][:, 2], 0.0))),
+        }
+        self._dec.add(self._n_in, fields)
+        self._n_in += len(t)
+        self._take(self._smooth.push(np.column_stack([speed_h(v), v[:, 0], v[:, 1]])))
+
+    def _take(self, piece) -> None:
+        i0, s = piece
+        if len(s):
+            self._dec_smooth.add(i0, {"s": s})
+
+    def close(self, res) -> None:
+        self._take(self._smooth.finish())
+        idx, d = self._dec.result()
+        idx_s, ds = self._dec_smooth.result()
+        if not np.array_equal(idx, idx_s):  # both saw every sample: the same indices (Decimator)
+            raise AssertionError("report: smoothed and raw samples out of step")
+        s = ds.get("s", np.empty((0, 3)))
+        d["speed"] = s[:, 0] if len(s) else np.empty(0)
+        walk = np.degrees(np.arctan2(s[:, 2], s[:, 1])) if len(s) else np.empty(0)
+        walk[~(d["speed"] >= MIN_WALK_SPEED_M_S)] = np.nan
+        d["walk_deg"] = walk
+        self.display = d
+        self.stride = self._dec.stride
+        page = self.render(res)
+        if self.plotlyjs == "directory":
+            write_plotlyjs_asset(self.path.parent)
+        with atomic_output(self.path) as tmp:  # the page appears complete or not at all
+            tmp.write_text(page, encoding="utf-8")
+        self._open = False
+
+    def abort(self) -> None:
+        """Nothing was written yet (the page is written by ``close`` only): drop what was kept."""
+        self._dec = self._dec_smooth = self._smooth = None
+        self._open = False
+
+    # --- the page --------------------------------------------------------------------------------------
+
+    def figures(self, res) -> tuple:
+        """The two Plotly figures of the page: the map, and the time series (speed, heading, uncertainty)."""
+        import plotly.graph_objects as go
+        from plotly.subplots import make_subplots
+
+        d, t0 = self.display, (self._t0 or 0.0)
+        gt = self.gt
+        fmap = go.Figure()
+        hover_t = "t = %{customdata:.1f} s<br>x = %{x:.2f} m<br>y = %{y:.2f} m"
+        ref = None
+        if gt is not None and gt.kind == "dense" and np.any(gt.valid):
+            ref = reference_display(gt, t0, MAX_REFERENCE_POINTS)
+            fmap.add_trace(go.Scatter(x=_f32(ref["x"]), y=_f32(ref["y"]), customdata=_f32(ref["t"]), mode="lines", name="reference (motion capture)", line=dict(color=COLORS["ref"], width=2), hovertemplate="reference<br>" + hover_t + "<extra></extra>"))
+        elif gt is not None and np.any(gt.valid):
+            ok = np.asarray(gt.valid, bool)
+            t_w, p_w = gt.t_s[ok] - t0, gt.p_m[ok]
+            acc = None if gt.accuracy_m is None else np.asarray(gt.accuracy_m, float)[ok]
+            if gt.kind == "gps" and acc is not None and np.any(np.isfinite(acc)):
+                k = _every(len(t_w), MAX_CIRCLES)
+                m = np.isfinite(acc[::k])
+                cx, cy = _polygons(p_w[::k, 0][m], p_w[::k, 1][m], acc[::k][m], acc[::k][m], 32)
+                fmap.add_trace(go.Scatter(x=_f32(cx), y=_f32(cy), mode="lines", fill="toself", name="GPS accuracy (1 sigma)", line=dict(color=COLORS["gps"], width=0.5), fillcolor="rgba(44,160,44,0.10)", hoverinfo="skip"))
+            k = _every(len(t_w), MAX_FIXES)
+            label = {"gps": "GPS fixes", "waypoints": "waypoints"}.get(gt.kind, gt.kind) + " (the reference's frame)"
+            extra = [t_w[::k]]
+            tmpl = "t = %{customdata[0]:.1f} s<br>x = %{x:.2f} m<br>y = %{y:.2f} m"
+            if acc is not None:
+                extra.append(acc[::k])
+                tmpl += "<br>accuracy %{customdata[1]:.1f} m"
+            if gt.floor is not None:
+                extra.append(np.asarray(gt.floor, float)[ok][::k])
+                tmpl += f"<br>floor %{{customdata[{len(extra) - 1}]}}"
+            mode = "markers" if gt.kind == "gps" else "lines+markers"
+            fmap.add_trace(go.Scatter(x=_f32(p_w[::k, 0]), y=_f32(p_w[::k, 1]), customdata=np.column_stack(extra).astype(np.float32), mode=mode, name=label, marker=dict(color=COLORS["gps"] if gt.kind == "gps" else COLORS["ref"], size=6, symbol="square" if gt.kind == "waypoints" else "circle"), line=dict(color=COLORS["ref"], width=1, dash="dash"), hovertemplate=f"{gt.kind}<br>" + tmpl + "<extra></extra>"))
+        # the uncertainty ellipses: at most MAX_ELLIPSES, every ELLIPSE_EVERY_S or sparser
+        t = d["t"]
+        if len(t):
+            span = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+            every_s = max(ELLIPSE_EVERY_S, span / MAX_ELLIPSES)
+            picks = np.unique(np.searchsorted(t, np.arange(t[0], t[-1] + 1e-9, every_s)))
+            picks = picks[picks < len(t)]
+            ok = np.all(np.isfinite(d["sig_xy"][picks]), axis=1) & np.all(np.isfinite(d["p"][picks]), axis=1)
+            picks = picks[ok]
+            ex, ey = _polygons(d["p"][picks, 0], d["p"][picks, 1], d["sig_xy"][picks, 0], d["sig_xy"][picks, 1])
+            fmap.add_trace(go.Scatter(x=_f32(ex), y=_f32(ey), mode="lines", fill="toself", name=f"1-sigma position (every {every_s:.0f} s)", line=dict(color=COLORS["sigma"], width=0.5), fillcolor="rgba(31,119,180,0.07)", opacity=0.6, hoverinfo="skip"))
+        for label, (tb, pb) in self.baseline_tracks.items():
+            tb, pb = np.asarray(tb, float), np.asarray(pb, float)
+            k = _every(len(tb), self.max_points)
+            fmap.add_trace(go.Scatter(x=_f32(pb[::k, 0]), y=_f32(pb[::k, 1]), mode="lines", name=label, line=dict(width=1, dash="dot"), visible="legendonly", hoverinfo="skip"))
+        fmap.add_trace(go.Scatter(x=_f32(d["pi"][:, 0]), y=_f32(d["pi"][:, 1]), customdata=_f32(t), mode="lines", name="Inter (integral of v)", line=dict(color=COLORS["inter"], width=1, dash="dash"), hovertemplate="Inter<br>" + hover_t + "<extra></extra>"))
+        fmap.add_trace(go.Scatter(x=_f32(d["p"][:, 0]), y=_f32(d["p"][:, 1]), customdata=_f32(t), mode="lines", name="IEKF", line=dict(color=COLORS["iekf"], width=2), hovertemplate="IEKF<br>" + hover_t + "<extra></extra>"))
+        if len(t):
+            fmap.add_trace(go.Scatter(x=_f32(d["p"][:1, 0]), y=_f32(d["p"][:1, 1]), mode="markers", name="start", marker=dict(color="black", size=9, symbol="circle-open", line=dict(width=2)), hovertemplate="start<extra></extra>"))
+        images = []
+        if self.floor_plan is not None:
+            uri, w_m, h_m = self.floor_plan
+            images.append(dict(source=uri, xref="x", yref="y", x=0.0, y=h_m, sizex=w_m, sizey=h_m, xanchor="left", yanchor="top", sizing="stretch", layer="below", opacity=0.9))
+        fmap.update_layout(
+            template="plotly_white", height=TRAJECTORY_HEIGHT_PX, margin=dict(l=60, r=20, t=40, b=50), title=dict(text="Horizontal trajectory", x=0.01),
+            xaxis=dict(title="x (m)", zeroline=False), yaxis=dict(title="y (m)", scaleanchor="x", scaleratio=1, zeroline=False),
+            legend=dict(orientation="h", y=-0.12), images=images, hovermode="closest",
+        )
+        # --- the time series
+        fts = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.06, specs=[[{}], [{}], [{"secondary_y": True}]],
+                            subplot_titles=(f"Horizontal speed (smoothed over {SPEED_WINDOW_S:g} s)", "Heading (deg, from x towards y)", "1-sigma uncertainty"))
+        tt = _f32(t)
+        ts = "t = %{x:.1f} s<br>"
+        fts.add_trace(go.Scatter(x=tt, y=_f32(d["speed"]), name="IEKF speed", line=dict(color=COLORS["iekf"], width=1.5), hovertemplate=ts + "%{y:.2f} m/s<extra>IEKF</extra>"), row=1, col=1)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(d["speed_raw"]), name="IEKF speed, raw", line=dict(color=COLORS["iekf"], width=0.6), opacity=0.5, visible="legendonly", hovertemplate=ts + "%{y:.2f} m/s<extra>raw</extra>"), row=1, col=1)
+        if ref is not None:
+            fts.add_trace(go.Scatter(x=_f32(ref["t"]), y=_f32(ref["speed"]), name="reference speed", line=dict(color=COLORS["ref"], width=1.2), hovertemplate=ts + "%{y:.2f} m/s<extra>reference</extra>"), row=1, col=1)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(_wrap_gaps(d["walk_deg"])), name="IEKF walking direction", line=dict(color=COLORS["iekf"], width=1.5), hovertemplate=ts + "%{y:.0f} deg<extra>walking</extra>"), row=2, col=1)
+        if ref is not None:
+            fts.add_trace(go.Scatter(x=_f32(ref["t"]), y=_f32(_wrap_gaps(ref["walk_deg"])), name="reference walking direction", line=dict(color=COLORS["ref"], width=1.2), hovertemplate=ts + "%{y:.0f} deg<extra>reference</extra>"), row=2, col=1)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(_wrap_gaps(d["yaw_deg"])), name="IEKF phone yaw (x axis)", line=dict(color=COLORS["yaw"], width=1), visible="legendonly", hovertemplate=ts + "%{y:.0f} deg<extra>phone yaw</extra>"), row=2, col=1)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(np.hypot(d["sig_xy"][:, 0], d["sig_xy"][:, 1])), name="position (m)", line=dict(color=COLORS["sigma"], width=1.5), hovertemplate=ts + "%{y:.2f} m<extra>position</extra>"), row=3, col=1, secondary_y=False)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(d["sig_yaw_deg"]), name="heading (deg)", line=dict(color=COLORS["yaw"], width=1.5, dash="dot"), hovertemplate=ts + "%{y:.1f} deg<extra>heading</extra>"), row=3, col=1, secondary_y=True)
+        fts.update_yaxes(title_text="m/s", row=1, col=1, rangemode="tozero")
+        fts.update_yaxes(title_text="deg", row=2, col=1, range=[-180, 180], tickvals=[-180, -90, 0, 90, 180])
+        fts.update_yaxes(title_text="position (m)", row=3, col=1, secondary_y=False, rangemode="tozero")
+        fts.update_yaxes(title_text="heading (deg)", row=3, col=1, secondary_y=True, rangemode="tozero", showgrid=False, tickmode="auto", nticks=6)
+        fts.update_xaxes(title_text="time since start (s)", row=3, col=1)
+        fts.update_layout(template="plotly_white", height=TIMESERIES_HEIGHT_PX, margin=dict(l=60, r=60, t=40, b=50), hovermode="x", legend=dict(orientation="h", y=-0.08))
+        return fmap, fts
+
+    def render(self, res) -> str:
+        """The page's HTML (needs :meth:`close`'s display data)."""
+        import plotly.io as pio
+
+        fmap, fts = self.figures(res)
+        cfg = {"displaylogo": False, "responsive": True, "scrollZoom": True}
+        div_map = pio.to_html(fmap, full_html=False, include_plotlyjs=False, div_id="trajectory", config=cfg, default_width="100%", default_height=f"{TRAJECTORY_HEIGHT_PX}px")
+        div_ts = pio.to_html(fts, full_html=False, include_plotlyjs=False, div_id="timeseries", config=cfg, default_width="100%", default_height=f"{TIMESERIES_HEIGHT_PX}px")
+        title = html.escape(str(res.name))
+        warnings = self._warnings(res)
+        status_ok = res.status == "ok"
+        parts = [
+            f"<h1>{title}</h1>",
+            f'<p class="status {"ok" if status_ok else "bad"}">status: {html.escape(res.status)}</p>',
+        ]
+        if warnings:
+            parts.append('<div class="warnings"><b>Warnings</b><ul>' + "".join(f"<li>{html.escape(w)}</li>" for w in warnings) + "</ul></div>")
+        parts += [div_map, _NOTE_MAP.format(window=SPEED_WINDOW_S), div_ts, _NOTE_TS.format(window=SPEED_WINDOW_S, stride=self._stride_note())]
+        parts.append("<h2>Metrics</h2>" + self._metrics_table(res))
+        parts.append("<h2>Recording</h2>" + _kv_table(self._attr_rows()))
+        parts.append("<h2>Run</h2>" + _kv_table(self._run_rows(res)))
+        return _page(f"pdr report: {title}", "\n".join(parts), self._script_tag())
+
+    def _script_tag(self) -> str:
+        if self.plotlyjs == "directory":
+            return f'<script src="{html.escape(plotlyjs_asset_name())}" charset="utf-8"></script>'
+        from plotly.offline import get_plotlyjs
+
+        return f'<script type="text/javascript">{get_plotlyjs()}</script>'
+
+    def _stride_note(self) -> str:
+        n = self._dec.n_seen
+        if self.stride <= 1:
+            return f"every sample shown ({n})"
+        return f"every {self.stride}-th of {n} samples shown (display only; the metrics use every sample)"
+
+    def _warnings(self, res) -> list[str]:
+        w = []
+        if res.status != "ok":
+            w.append(f"the run stopped: {res.status}; the estimates after sample {res.stop_sample} are missing")
+        if res.n_gated:
+            w.append(f"{res.n_gated} update(s) skipped by the gate (gate_chi2 / yaw_aid_gate_sigmas)")
+        if res.n_floored:
+            w.append(f"{res.n_floored} step(s) after which a covariance entry was raised to p_floor")
+        for n in self.notes:
+            w.append(n.describe() if hasattr(n, "describe") else str(n))
+        return w
+
+    def _metrics_table(self, res) -> str:
+        rows = {}
+        if res.metrics:
+            rows["IEKF"] = res.metrics
+        if res.metrics_inter:
+            rows["Inter"] = res.metrics_inter
+        rows.update(self.baselines)
+        if not rows:
+            return "<p>No reference: no metrics.</p>"
+        keys = [k for k in METRIC_LABELS if any(_scalar(m.get(k)) is not None for m in rows.values())]
+        keys += sorted({k for m in rows.values() for k, v in m.items() if k not in METRIC_LABELS and _scalar(v) is not None})
+        if not any(np.isfinite(_scalar(m.get(k)) if _scalar(m.get(k)) is not None else np.nan) for m in rows.values() for k in keys):
+            return "<p>No metric could be computed against this reference.</p>"
+        head = "<tr><th>method</th>" + "".join(f"<th>{html.escape(METRIC_LABELS.get(k, k))}</th>" for k in keys) + "</tr>"
+        body = "".join("<tr><td>" + html.escape(str(name)) + "</td>" + "".join(f'<td class="num">{_fmt_metric(_scalar(m.get(k)), k)}</td>' for k in keys) + "</tr>" for name, m in rows.items())
+        return f'<table class="metrics">{head}{body}</table>'
+
+    def _attr_rows(self) -> list[tuple[str, str]]:
+        a = {k: v for k, v in self.attrs.items() if not str(k).startswith("_") and k not in ("format", "format_version")}
+        order = [k for k in ATTR_ORDER if k in a] + sorted(k for k in a if k not in ATTR_ORDER)
+        rows = [(k, _attr_text(a[k])) for k in order]
+        if self.gt is not None:
+            rows.append(("reference", f"{self.gt.kind}, {len(self.gt.t_s)} samples, {int(np.sum(self.gt.valid))} valid"))
+        if self.floor_plan is not None:
+            rows.append(("floor plan", f"{self.floor_plan[1]:g} m x {self.floor_plan[2]:g} m"))
+        return rows
+
+    def _run_rows(self, res) -> list[tuple[str, str]]:
+        d = self.display
+        dur = float(d["t"][-1] - d["t"][0]) if len(d["t"]) > 1 else 0.0
+        ini = res.init
+        rows = [("status", res.status), ("duration", f"{dur:.1f} s ({self._dec.n_seen} samples)"), ("initial state", f"{ini.method}" + (f": {ini.note}" if ini.note else "")),
+                ("adapter", json.dumps(res.adapter)), ("gated updates", str(res.n_gated)), ("covariance floor events", str(res.n_floored))]
+        if res.input_path is not None:
+            rows.insert(0, ("input", str(res.input_path)))
+        cfg = res.config.to_dict() if hasattr(res.config, "to_dict") else {}
+        rows.append(("configuration", json.dumps(cfg, default=str)))
+        return rows
+
+
+def _scalar(v):
+    if isinstance(v, (bool, np.bool_)):
+        return None
+    if isinstance(v, (int, float, np.integer, np.floating)):
+        return float(v)
+    return None
+
+
+def _fmt_metric(v: float | None, k: str) -> str:
+    if v is None or not np.isfinite(v):
+        return "n/a"
+    if k == "dist_err":
+        return f"{100 * abs(v):.0f}%"
+    return f"{v:.2f}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+def _attr_text(v) -> str:
+    if isinstance(v, (list, dict)):
+        return json.dumps(v)
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _read_floor_plan(fp) -> tuple[str, float, float]:
+    """``(png_path, width_m, height_m)`` -> (data URI, width, height); an :class:`InputError` for a bad one."""
+    try:
+        path, w_m, h_m = fp
+        w_m, h_m = float(w_m), float(h_m)
+    except (TypeError, ValueError):
+        raise InputError(None, "floor_plan must be (image path, width_m, height_m)") from None
+    if not (np.isfinite(w_m) and np.isfinite(h_m) and w_m > 0 and h_m > 0):
+        raise InputError(path, f"floor plan size must be positive metres, found {w_m!r} x {h_m!r}")
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise InputError(path, f"cannot read the floor plan ({e.strerror or e})") from None
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        mime = "image/png"
+    elif data[:3] == b"\xff\xd8\xff":
+        mime = "image/jpeg"
+    else:
+        raise InputError(path, "floor plan is not a PNG or JPEG image")
+    return f"data:{mime};base64,{base64.b64encode(data).decode()}", w_m, h_m
+
+
+def _kv_table(rows) -> str:
+    body = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{_long(v)}</td></tr>" for k, v in rows)
+    return f'<table class="kv">{body}</table>'
+
+
+def _long(text: str, limit: int = 300) -> str:
+    """Text for a cell; a long one folded in a <details>."""
+    s = str(text)
+    if len(s) <= limit:
+        return html.escape(s)
+    return f"<details><summary>{html.escape(s[:120])} ...</summary><pre>{html.escape(s)}</pre></details>"
+
+
+_NOTE_MAP = (
+    '<p class="note">Drag to zoom, double-click to reset, click a legend entry to show or hide it. The ellipses have '
+    "the filter's 1-sigma of x and y for semi-axes (the diagonal of P, docs/outputs.md: the result keeps no "
+    "correlation, so they are drawn axis-aligned, inside the same box as the 1-sigma ellipse). They are the spread "
+    "of the filter's invariant position error: the position error once the orientation error has been undone as a "
+    "rotation about the world origin, which is the position's own spread near the origin and differs from it far "
+    "from it (docs/outputs.md). A sparse reference is drawn in its own frame, which may differ from the run's by a "
+    "rotation.</p>"
+)
+_NOTE_TS = (
+    '<p class="note">Speed: the centred moving average of the horizontal speed over {window:g} s (one stride); the '
+    "raw speed is a legend entry. Walking direction: the direction of the velocity averaged likewise, shown while "
+    "the averaged speed is above 0.2 m/s. Heading uncertainty: the filter's 1-sigma of the orientation error about "
+    "the vertical. Samples: {stride}.</p>"
+)
+
+_CSS = """
+body { font-family: system-ui, -apple-system, Segoe UI, Roboto, sans-serif; margin: 1.2em auto; max-width: 1300px; padding: 0 1em; color: #222; }
+h1 { font-size: 1.5em; margin-bottom: 0.2em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
+.status { font-weight: bold; } .status.ok { color: #2a7a2a; } .status.bad { color: #b00020; }
+.warnings { background: #fff4e5; border: 1px solid #f0b060; padding: 0.4em 1em; margin: 0.6em 0; }
+.note { color: #555; font-size: 0.88em; max-width: 1100px; }
+table { border-collapse: collapse; font-size: 0.9em; margin: 0.4em 0; }
+th, td { border: 1px solid #ddd; padding: 0.25em 0.6em; text-align: left; vertical-align: top; }
+table.kv th { background: #f6f6f6; font-weight: 600; white-space: nowrap; }
+table.metrics th, table.index th { background: #f0f3f7; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; }
+table.index th { cursor: pointer; user-select: none; } table.index th:hover { background: #dde6f0; }
+div.wide { overflow-x: auto; } table.index { font-size: 0.82em; }
+pre { white-space: pre-wrap; word-break: break-all; max-width: 1100px; }
+"""
+
+
+def _page(title: str, body: str, script_tag: str) -> str:
+    return (
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+        f"<title>{title}</title>\n<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
+        f"<style>{_CSS}</style>\n{script_tag}\n</head>\n<body>\n{body}\n</body>\n</html>\n"
+    )
+
+
+# --- the index page of an evaluation ---------------------------------------------------------------------
+
+_SORT_JS = """
+<script>
+// click a header to sort its table by that column (again: the other way); n/a sorts last
+document.querySelectorAll("table.index").forEach(function (table) {
+  table.querySelectorAll("th").forEach(function (th, col) {
+    th.addEventListener("click", function () {
+      var asc = th.dataset.order !== "asc";
+      table.querySelectorAll("th").forEach(function (h) { delete h.dataset.order; });
+      th.dataset.order = asc ? "asc" : "desc";
+      var body = table.tBodies[0], rows = Array.prototype.slice.call(body.rows);
+      var key = function (r) { var c = r.cells[col]; return c.dataset.v !== undefined ? c.dataset.v : c.textContent; };
+      rows.sort(function (a, b) {
+        var x = key(a), y = key(b), nx = x === "" ? NaN : Number(x), ny = y === "" ? NaN : Number(y);
+        if (!isNaN(nx) || !isNaN(ny)) {
+          if (isNaN(nx)) return 1; if (isNaN(ny)) return -1;
+          return asc ? nx - ny : ny - nx;
+        }
+        return asc ? x.localeCompare(y) : y.localeCompare(x);
+      });
+      rows.forEach(function (r) { body.appendChild(r); });
+    });
+  });
+});
+</script>
+"""
+
+
+def _index_table(rows: list[dict], columns: list[tuple[str, str]], link_key: str | None) -> str:
+    """A sortable table: ``columns`` (key, label); numeric cells carry their value in ``data-v``."""
+    head = "<thead><tr>" + "".join(f"<th>{html.escape(lab)}</th>" for _, lab in columns) + "</tr></thead>"
+    out = []
+    for r in rows:
+        cells = []
+        for k, _ in columns:
+            v = r.get(k, "")
+            sv = _scalar(v)
+            if sv is not None:
+                metric = k.split(":")[-1]
+                dv = "" if not np.isfinite(sv) else repr(abs(sv) if metric == "dist_err" else sv)
+                text = str(int(v)) if isinstance(v, (int, np.integer)) else f"{sv:.1f}" if metric == "duration_s" and np.isfinite(sv) else _fmt_metric(sv, metric)
+                cells.append(f'<td class="num" data-v="{dv}">{text}</td>')
+            elif k == link_key and r.get("page"):
+                cells.append(f'<td><a href="{html.escape(r["page"])}">{html.escape(str(v))}</a></td>')
+            else:
+                cells.append(f"<td>{html.escape(str(v))}</td>")
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    return f'<div class="wide"><table class="index">{head}<tbody>{"".join(out)}</tbody></table></div>'
+
+
+def write_index(path: "str | os.PathLike[str]", recordings: list[dict], means: list[dict], columns: list[tuple[str, str]], mean_columns: list[tuple[str, str]], title: str = "pdr evaluation") -> Path:
+    """The index page of an evaluation (atomically): one row per recording (``recordings``, each with a ``page``
+    to link from its ``recording`` cell) and the per-dataset means (``means``), both sortable by clicking a header.
+    Plain HTML and a few lines of inline script: no Plotly."""
+    body = (
+        f"<h1>{html.escape(title)}</h1>"
+        f"<p class=\"note\">{len(recordings)} recording(s). Click a header to sort; click a recording for its page. "
+        "|dist err| is the distance error in percent of the distance walked.</p>"
+        "<h2>Per recording</h2>" + _index_table(recordings, columns, "recording") + "<h2>Mean per dataset</h2>" + _index_table(means, mean_columns, None) + _SORT_JS
+    )
+    with atomic_output(path) as tmp:
+        tmp.write_text(_page(html.escape(title), body, ""), encoding="utf-8")
+    return Path(path)
