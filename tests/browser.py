@@ -47,7 +47,9 @@ window.addEventListener("load", function () { setTimeout(function () {
         id: gd.id, n_traces: gd.data.length, names: gd.data.map(function (t) { return t.name; }),
         visible: gd.data.map(function (t) { return t.visible === undefined ? true : t.visible; }),
         n_trace_groups: gd.querySelectorAll("g.trace").length, n_drawn_paths: lines.length,
-        n_images: gd.querySelectorAll("g.layer-below image").length,
+        n_images: gd.querySelectorAll("g.imagelayer image").length,
+        image_px: Array.prototype.map.call(gd.querySelectorAll("g.imagelayer image"), function (im) {
+          var b = im.getBoundingClientRect(); return [b.width, b.height]; }),
         svg_width: box.width, svg_height: box.height, div_width: gd.clientWidth,
         layout_width: gd._fullLayout.width, layout_height: gd._fullLayout.height});
     });

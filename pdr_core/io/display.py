@@ -6,8 +6,8 @@ The speed smoother (``docs/outputs.md``, "The speed shown")
 The horizontal speed of a phone carried by a walker swings within every stride: a phone in a pocket or a swinging
 hand moves once per stride (about 0.85 Hz on the demo walk), a held one once per step (twice as fast). What is shown
 is the centred moving average of the horizontal speed ``|v_xy|`` over :data:`SPEED_WINDOW_S` (1.2 s, one stride,
-two steps, at a usual cadence of 1.7 steps/s): it nulls a swing whose period is the window and divides the demo
-walk's stride and step swings by about 40. Near the ends of the run and around non-finite samples the window holds
+two steps, at a usual cadence of 1.7 steps/s): it nulls a swing whose period is the window and divides the gait band
+(0.6-3 Hz) of the demo walk's speed by 14 (``scripts/report_figures.py``). Near the ends of the run and around non-finite samples the window holds
 fewer samples (the mean of the finite ones in it). A one-step window would leave the stride swing of a phone in a
 pocket. :func:`centred_mean` does it on a whole array, :class:`CentredMean` on a stream of pieces (the same numbers).
 """
@@ -26,16 +26,19 @@ def window_samples(rate_hz: float, window_s: float = SPEED_WINDOW_S) -> int:
     return 2 * max(0, h) + 1
 
 
-def _window_sums(x: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray]:
+def _window_sums(x: np.ndarray, h: int, rows: slice | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sums and counts of the finite values of ``x`` (N, ...) in the windows ``[i - h, i + h]`` clipped to the
-    array, for every i."""
+    array, for the ``rows`` i (all by default)."""
     ok = np.isfinite(x)
-    c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(np.where(ok, x, 0.0), axis=0)])
-    k = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(ok, axis=0)])
-    n = len(x)
-    i = np.arange(n)
-    hi, lo = np.minimum(i + h + 1, n), np.maximum(i - h, 0)
-    return c[hi] - c[lo], k[hi] - k[lo]
+    pad = ((h + 1, h),) + ((0, 0),) * (x.ndim - 1)
+    # cumulative sums with h (+1) copies of the first (zero) and last values around them: window i is
+    # c[i + 2h + 1] - c[i], the window clipped at the ends
+    c = np.pad(np.cumsum(np.where(ok, x, 0.0), axis=0), pad, mode="edge")
+    k = np.pad(np.cumsum(ok, axis=0, dtype=np.int64), pad, mode="edge")
+    c[: h + 1] = 0.0
+    k[: h + 1] = 0
+    a, b, _ = (rows or slice(0, len(x))).indices(len(x))
+    return c[a + 2 * h + 1 : b + 2 * h + 1] - c[a:b], k[a + 2 * h + 1 : b + 2 * h + 1] - k[a:b]
 
 
 def centred_mean(x: np.ndarray, n_window: int) -> np.ndarray:
@@ -65,12 +68,12 @@ class CentredMean:
         """The outputs ``_next .. upto - 1`` from the buffer; keeps what later outputs need."""
         buf, b0, h = self._buf, self._buf0, self.h
         n_seen = b0 + len(buf)
-        s, k = _window_sums(buf, h)  # windows clipped at the buffer's ends ...
         first = self._next
-        rows = np.arange(first, upto) - b0
-        # ... which are the stream's windows for the outputs whose window lies in the buffer (or past its end)
+        # windows clipped at the buffer's ends: the stream's windows for the outputs whose window lies in the
+        # buffer (or past its end)
+        s, k = _window_sums(buf, h, slice(first - b0, upto - b0))
         with np.errstate(invalid="ignore", divide="ignore"):
-            out = np.where(k[rows] > 0, s[rows] / np.maximum(k[rows], 1), np.nan)
+            out = np.where(k > 0, s / np.maximum(k, 1), np.nan)
         self._next = upto
         keep_from = max(b0, min(upto, n_seen) - h)  # the next output's window starts at upto - h
         self._buf = buf[keep_from - b0 :]
@@ -90,9 +93,9 @@ class CentredMean:
 
 
 def speed_h(v_w: np.ndarray) -> np.ndarray:
-    """Horizontal speed ``|v_xy|`` (N,) m/s of world velocities (N, 3)."""
+    """Horizontal speed ``|v_xy|`` (N,) m/s of world velocities (N, 2|3)."""
     v = np.asarray(v_w, dtype=float)
-    return np.hypot(v[:, 0], v[:, 1])
+    return np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
 
 
 class Decimator:
@@ -115,7 +118,7 @@ class Decimator:
             raise ValueError(f"piece starts at sample {first_index}, expected {self.n_seen}")
         sl = slice((-first_index) % self.stride, None, self.stride)
         for k, a in fields.items():
-            self._parts.setdefault(k, []).append(np.asarray(a)[sl])
+            self._parts.setdefault(k, []).append(np.array(np.asarray(a)[sl]))  # a copy: no view keeps the piece alive
         self._n_kept += len(range(L)[sl])
         self.n_seen += L
         while self._n_kept > 2 * self.max_points:
@@ -133,6 +136,7 @@ class Decimator:
         joined = {k: np.concatenate(v) for k, v in self._parts.items()}
         idx = np.arange(0, self.n_seen, self.stride)
         f = max(1, int(np.ceil(len(idx) / self.max_points)))
+        self.final_stride = self.stride * f  # the samples returned are every final_stride-th
         return idx[::f], {k: v[::f] for k, v in joined.items()}
 
 

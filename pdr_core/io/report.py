@@ -168,19 +168,12 @@ class ReportSink:
         if self._t0 is None:
             self._t0 = float(t[0])
         v = np.asarray(est["v_w"], dtype=float)
-        P = np.asarray(est["P_diag"], dtype=float)
-        fields = {
-            "t": t - self._t0,
-            "p": np.asarray(est["p_w"], dtype=float)[:, :2],
-            "pi": np.asarray(est["p_inter_w"], dtype=float)[:, :2],
-            "speed_raw": speed_h(v),
-            "yaw_deg": yaw_deg_of_q(np.asarray(est["q_wi"], dtype=float)),
-            "sig_xy": np.sqrt(np.maximum(P[:, E.P][:, :2], 0.0)),
-            "sig_yaw_deg": np.degrees(np.sqrt(np.maximum(P[:, E.R][:, 2], 0.0))),
-        }
+        speed = speed_h(v)
+        # kept as they are (decimated); what is derived from them is computed at close, on the kept samples only
+        fields = {"t": t - self._t0, "p": np.asarray(est["p_w"])[:, :2], "pi": np.asarray(est["p_inter_w"])[:, :2], "speed_raw": speed, "q": est["q_wi"], "P": est["P_diag"]}
         self._dec.add(self._n_in, fields)
         self._n_in += len(t)
-        self._take(self._smooth.push(np.column_stack([speed_h(v), v[:, 0], v[:, 1]])))
+        self._take(self._smooth.push(np.column_stack([speed, v[:, 0], v[:, 1]])))
 
     def _take(self, piece) -> None:
         i0, s = piece
@@ -193,13 +186,17 @@ class ReportSink:
         idx_s, ds = self._dec_smooth.result()
         if not np.array_equal(idx, idx_s):  # both saw every sample: the same indices (Decimator)
             raise AssertionError("report: smoothed and raw samples out of step")
+        P = np.asarray(d.pop("P"), dtype=float).reshape(-1, 18)
+        d["sig_xy"] = np.sqrt(np.maximum(P[:, E.P][:, :2], 0.0))
+        d["sig_yaw_deg"] = np.degrees(np.sqrt(np.maximum(P[:, E.R][:, 2], 0.0)))
+        d["yaw_deg"] = yaw_deg_of_q(np.asarray(d.pop("q"), dtype=float).reshape(-1, 4))
         s = ds.get("s", np.empty((0, 3)))
         d["speed"] = s[:, 0] if len(s) else np.empty(0)
         walk = np.degrees(np.arctan2(s[:, 2], s[:, 1])) if len(s) else np.empty(0)
         walk[~(d["speed"] >= MIN_WALK_SPEED_M_S)] = np.nan
         d["walk_deg"] = walk
         self.display = d
-        self.stride = self._dec.stride
+        self.stride = self._dec.final_stride
         page = self.render(res)
         if self.plotlyjs == "directory":
             write_plotlyjs_asset(self.path.parent)
@@ -355,11 +352,17 @@ class ReportSink:
             rows["Inter"] = res.metrics_inter
         rows.update(self.baselines)
         if not rows:
-            return "<p>No reference: no metrics.</p>"
-        keys = [k for k in METRIC_LABELS if any(_scalar(m.get(k)) is not None for m in rows.values())]
-        keys += sorted({k for m in rows.values() for k, v in m.items() if k not in METRIC_LABELS and _scalar(v) is not None})
-        if not any(np.isfinite(_scalar(m.get(k)) if _scalar(m.get(k)) is not None else np.nan) for m in rows.values() for k in keys):
-            return "<p>No metric could be computed against this reference.</p>"
+            return "<p>No metrics: the recording has no reference, or none were computed.</p>"
+        def finite(m, k):
+            v = _scalar(m.get(k))
+            return v is not None and bool(np.isfinite(v))
+
+        # the figures that are known for at least one method, in the usual order, then any others by name
+        keys = [k for k in METRIC_LABELS if any(finite(m, k) for m in rows.values())]
+        keys += sorted({k for m in rows.values() for k in m if k not in METRIC_LABELS and finite(m, k)})
+        if not keys:
+            kind = "" if self.gt is None else f" (the metrics of a dense reference are not defined against {self.gt.kind})"
+            return f"<p>No metric could be computed against this reference{kind}.</p>"
         head = "<tr><th>method</th>" + "".join(f"<th>{html.escape(METRIC_LABELS.get(k, k))}</th>" for k in keys) + "</tr>"
         body = "".join("<tr><td>" + html.escape(str(name)) + "</td>" + "".join(f'<td class="num">{_fmt_metric(_scalar(m.get(k)), k)}</td>' for k in keys) + "</tr>" for name, m in rows.items())
         return f'<table class="metrics">{head}{body}</table>'

@@ -1,0 +1,353 @@
+"""The HTML report and what it shares with the PNG (docs/outputs.md, "The HTML report"): the speed smoother, the
+display decimation, the page's contents, its size on a 24-hour recording, and pdr-run / pdr-eval --report. No
+browser here (tests/test_report_browser.py opens the pages in Chromium)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cli_helpers import REPO, assert_clean_error, run_cli
+from report_helpers import feed_pieces, run_header, walk_piece
+
+from pdr_core.config import ErrorState as E
+from pdr_core.io.display import SPEED_WINDOW_S, CentredMean, Decimator, centred_mean, speed_h, window_samples
+from pdr_core.io.sequence import Reference, write_sequence
+from pdr_core.sim import SimConfig, simulate_walk
+
+plotly = pytest.importorskip("plotly", reason="plotly not installed (pip install 'pdr[report]')")
+
+from pdr_core.io import report as rp  # noqa: E402
+from pdr_core.io.report import PAGE_DATA_MAX_BYTES, MAX_POINTS, ReportSink  # noqa: E402
+
+
+# --- the smoother and the decimation (pdr_core.io.display) ----------------------------------------------------
+
+
+def _direct_mean(x, n_window):
+    h = (n_window - 1) // 2
+    out = np.full(x.shape, np.nan)
+    for i in range(len(x)):
+        w = x[max(0, i - h) : i + h + 1]
+        ok = np.isfinite(w)
+        if np.any(ok, axis=0).all() if w.ndim > 1 else ok.any():
+            out[i] = np.nanmean(w, axis=0)
+    return out
+
+
+def test_centred_mean_is_the_mean_of_the_finite_samples_in_the_clipped_window():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=200)
+    x[[0, 50, 51, 52, 120]] = np.nan
+    x[60:75] = np.nan  # a hole longer than the window: NaN in its middle
+    for n in (1, 3, 7, 31):
+        np.testing.assert_allclose(centred_mean(x, n), _direct_mean(x, n), rtol=0, atol=1e-12, equal_nan=True)
+    assert np.isnan(centred_mean(x, 7)[67]) and np.isfinite(centred_mean(x, 7)[62])
+    assert window_samples(200.0) == 241 and window_samples(100.0, 1.2) in (119, 121) and window_samples(1.0, 0.1) == 1
+
+
+def test_the_streamed_smoother_gives_the_whole_array_numbers_for_any_pieces():
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.normal(size=1000), rng.normal(size=1000)])
+    x[300:305, 0] = np.nan
+    whole = centred_mean(x, 41)
+    for sizes in ([1000], [1] * 50 + [950], [7, 13, 19, 500, 461], list(rng.integers(1, 60, size=80))):
+        sm, got, pos = CentredMean(41), [], 0
+        for L in sizes:
+            if pos >= len(x):
+                break
+            i0, s = sm.push(x[pos : pos + L])
+            assert i0 == sum(len(g) for g in got)
+            got.append(s)
+            pos += L
+        if pos < len(x):
+            got.append(sm.push(x[pos:])[1])
+        got.append(sm.finish()[1])
+        np.testing.assert_allclose(np.concatenate(got), whole, rtol=0, atol=1e-12, equal_nan=True)
+
+
+def test_the_smoother_removes_a_swing_once_per_stride():
+    rate = 200.0
+    t = np.arange(0, 60, 1 / rate)
+    speed = 1.3 + 0.4 * np.sin(2 * np.pi * t / SPEED_WINDOW_S) + 0.2 * np.sin(2 * np.pi * t * 2 / SPEED_WINDOW_S)
+    sm = centred_mean(speed, window_samples(rate))
+    inner = slice(int(rate), -int(rate))
+    # a boxcar of 241 samples (1.205 s) passes sin(pi f L) / (pi f L) of a swing at f: 0.4 % at the stride
+    assert np.max(np.abs(sm[inner] - 1.3)) < 0.004
+    assert np.ptp(speed) > 1.0
+
+
+def test_decimator_keeps_every_stride_th_sample_in_bounded_memory():
+    rng = np.random.default_rng(2)
+    n, m = 100_003, 1000
+    x = np.arange(n, dtype=float)
+    d, pos = Decimator(m), 0
+    while pos < n:
+        L = int(rng.integers(1, 3000))
+        d.add(pos, {"x": x[pos : pos + L], "y": np.column_stack([x[pos : pos + L], -x[pos : pos + L]])})
+        pos += L
+        assert d._n_kept <= 2 * m  # the memory bound while it runs
+    idx, f = d.result()
+    assert len(idx) <= m and len(idx) > m // 2
+    np.testing.assert_array_equal(f["x"], x[idx])
+    np.testing.assert_array_equal(f["y"][:, 1], -x[idx])
+    assert idx[0] == 0 and np.all(np.diff(idx) == idx[1] - idx[0])
+    with pytest.raises(ValueError, match="expected"):
+        d.add(5, {"x": x[:3], "y": np.zeros((3, 2))})
+
+
+# --- the sink -----------------------------------------------------------------------------------------------
+
+
+def _sink(tmp_path, name="walk.html", **kw):
+    kw.setdefault("plotlyjs", "directory")
+    return ReportSink(tmp_path / name, **kw)
+
+
+def _figure_json(page: str, div_id: str) -> tuple[list, dict]:
+    """The traces and layout that a page hands to Plotly.newPlot for the graph ``div_id``."""
+    m = re.search(r'Plotly\.newPlot\(\s*"' + div_id + r'",\s*(\[.*?\]),\s*(\{.*?\}),\s*\{"displaylogo"', page, re.S)
+    assert m, f"no Plotly graph {div_id}"
+    return json.loads(m.group(1)), json.loads(m.group(2))
+
+
+def _arr(v) -> np.ndarray:
+    """A Plotly array as written in a page: a list or a typed array ({dtype, bdata} base64)."""
+    if isinstance(v, dict):
+        import base64
+
+        return np.frombuffer(base64.b64decode(v["bdata"]), dtype=np.dtype(v["dtype"])).astype(float)
+    return np.asarray(v, dtype=float)
+
+
+def test_report_in_pieces_equals_report_at_once_and_smooths_at_full_rate(tmp_path):
+    n = 30_000  # 150 s at 200 Hz: decimated to stride 4 with max_points 10 000
+    res = run_header()
+    whole = _sink(tmp_path, "a.html", max_points=10_000)
+    feed_pieces([whole], res, n, n)
+    pieces = _sink(tmp_path, "b.html", max_points=10_000)
+    feed_pieces([pieces], res, n, 777)
+    for k in whole.display:
+        np.testing.assert_allclose(whole.display[k], pieces.display[k], rtol=0, atol=1e-9, equal_nan=True, err_msg=k)  # cumulative sums: rounding
+    t, est = walk_piece(0, n)
+    idx = np.arange(0, n, whole.stride)[:: max(1, int(np.ceil(len(range(0, n, whole.stride)) / 10_000)))]
+    assert whole.stride == 4 and len(whole.display["t"]) == len(idx) <= 10_000
+    # the speed shown is the full-rate speed smoothed, then decimated (not smoothed after decimation)
+    np.testing.assert_allclose(whole.display["speed"], centred_mean(speed_h(est["v_w"]), window_samples(200.0))[idx], atol=1e-12)
+    np.testing.assert_allclose(whole.display["speed_raw"], speed_h(est["v_w"])[idx], atol=1e-12)
+    np.testing.assert_allclose(whole.display["sig_xy"][:, 1], np.sqrt(est["P_diag"][idx, E.P.start + 1]), atol=1e-12)
+    np.testing.assert_allclose(whole.display["sig_yaw_deg"], np.degrees(np.sqrt(est["P_diag"][idx, E.R.start + 2])), atol=1e-9)
+
+
+def test_the_png_speed_panel_is_smoothed_the_same_way(tmp_path):
+    from pdr_core.io.sinks import PlotSink
+
+    n = 20_000
+    res = run_header()
+    png = PlotSink(tmp_path / "w.png", rate_hz=200.0, duration_s=n / 200.0, max_points=3000)  # every 7th sample
+    page = _sink(tmp_path)
+    feed_pieces([png, page], res, n, 1234)
+    t, est = walk_piece(0, n)
+    assert png.every == 7
+    full = centred_mean(speed_h(est["v_w"]), window_samples(200.0))
+    np.testing.assert_allclose(png.est["speed_smooth"], full[::7], atol=1e-12)
+    np.testing.assert_allclose(png.est["v_fw_smooth"], centred_mean(est["v_body"][:, 0], window_samples(200.0))[::7], atol=1e-12)
+    assert (tmp_path / "w.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the walk's speed swings by 0.8 m/s once per stride; shown, it stays within 1 cm/s of its mean 1.3
+    inner = slice(50, -50)
+    assert np.max(np.abs(png.est["speed_smooth"][inner] - 1.3)) < 0.01 and np.max(np.abs(page.display["speed"][100:-100] - 1.3)) < 0.01
+
+
+def test_a_24_hour_recording_gives_a_page_of_bounded_size(tmp_path):
+    """A day at 200 Hz (17.3 million samples) fed in pieces of 60 s to two pages at once: one against a dense
+    reference (5 Hz here), one against GPS fixes (1 Hz, with accuracy circles) with two baseline tracks."""
+    from pdr_core.io.sinks import Sinks
+
+    rate, day = 200.0, 86_400.0
+    n = int(day * rate)
+    tg = np.arange(0, day, 0.2)
+    pg = np.column_stack([1.3 * tg * np.cos(0.3 * np.sin(tg / 300.0)) / 10, 50 * np.sin(tg / 500.0), np.zeros(len(tg))])
+    dense = Reference(tg, pg, np.tile([1.0, 0, 0, 0], (len(tg), 1)), np.ones(len(tg), bool))
+    tf = np.arange(0, day, 1.0)
+    gps = Reference(tf, pg[::5] + 3.0, None, np.ones(len(tf), bool), kind="gps", accuracy_m=np.full(len(tf), 4.0))
+    tracks = {"PDR": (tf, pg[::5] * 1.1), "standing still": (tf, np.zeros((len(tf), 3)))}
+    res = run_header("day", rate)
+    a = _sink(tmp_path, "dense.html", gt=dense)
+    b = _sink(tmp_path, "gps.html", gt=gps, baseline_tracks=tracks, baselines={"PDR": {"ate": 12.0}})
+    group = Sinks([a, b])
+    group.open(res)
+    L = int(60 * rate)
+    t_base, base = walk_piece(0, L, rate)  # one minute of walk, repeated (moved on) for the whole day
+    for i0 in range(0, n, L):
+        est = dict(base, p_w=base["p_w"] + [i0 / 1000.0, 0.0, 0.0])
+        group.append(t_base + i0 / rate, est)
+        assert a._dec._n_kept <= 2 * MAX_POINTS  # memory bound while streaming
+    group.close(res)
+    for s in (a, b):
+        size = s.path.stat().st_size  # directory mode: the page without Plotly's script
+        assert size < PAGE_DATA_MAX_BYTES, (s.path.name, size)
+        assert MAX_POINTS // 2 < len(s.display["t"]) <= MAX_POINTS
+        assert s.display["t"][-1] > day - 2 * s.stride / rate  # the whole day is shown
+        traces, _ = _figure_json(s.path.read_text(), "trajectory")
+        assert all(len(_arr(tr["x"])) <= 2 * MAX_POINTS for tr in traces)
+    from plotly.offline import get_plotlyjs
+
+    b.plotlyjs = "inline"
+    assert len(b.render(res).encode()) < PAGE_DATA_MAX_BYTES + len(get_plotlyjs().encode()) + 1000
+
+
+def _small_run(tmp_path, gt, **kw):
+    res = run_header("small")
+    s = _sink(tmp_path, gt=gt, **kw)
+    feed_pieces([s], res, 6000, 1000)  # 30 s
+    return s, res
+
+
+def test_dense_reference_page(tmp_path):
+    t = np.arange(0, 30, 0.01)
+    p = np.column_stack([1.3 * t, np.zeros_like(t), np.zeros_like(t)])
+    gt = Reference(t, p, np.tile([1.0, 0, 0, 0], (len(t), 1)), np.ones(len(t), bool))
+    s, res = _small_run(tmp_path, gt, attrs={"device": "Nexus 5", "rate_hz": 200.0, "acc_lin_source": "device", "sync_report": "3 duplicate stamps removed <b>", "_path": "/x"})
+    page = s.path.read_text()
+    traces, layout = _figure_json(page, "trajectory")
+    names = [tr["name"] for tr in traces]
+    assert names[0] == "reference (motion capture)" and "IEKF" in names and "Inter (integral of v)" in names
+    ts, _ = _figure_json(page, "timeseries")
+    ref_speed = next(tr for tr in ts if tr["name"] == "reference speed")
+    assert np.nanmax(np.abs(_arr(ref_speed["y"])[5:-5] - 1.3)) < 1e-4  # a walk at 1.3 m/s straight along x
+    raw = next(tr for tr in ts if tr["name"] == "IEKF speed, raw")
+    assert raw["visible"] == "legendonly"
+    assert layout["yaxis"]["scaleanchor"] == "x"  # metres are metres on both axes
+    # the ellipses: semi-axes sqrt(P) of x and y at the chosen samples, every 5 s
+    ell = next(tr for tr in traces if tr["name"].startswith("1-sigma position"))
+    x, y = _arr(ell["x"]), _arr(ell["y"])
+    rings = np.split(np.column_stack([x, y]), np.flatnonzero(np.isnan(x)) + 1)
+    rings = [r for r in rings if len(r) and np.isfinite(r[0, 0])]
+    assert len(rings) == 6  # t = 0, 5, ..., 25 s of a 30-s run
+    ring = rings[3][:-2]  # t = 15 s, less the NaN after it and the closing vertex
+    c = ring.mean(axis=0)
+    t15, est = walk_piece(3000, 1)
+    np.testing.assert_allclose(c, est["p_w"][0, :2], atol=1e-3)
+    np.testing.assert_allclose(np.ptp(ring, axis=0) / 2, np.sqrt(est["P_diag"][0, [E.P.start, E.P.start + 1]]), rtol=2e-2)
+    assert "Nexus 5" in page and "3 duplicate stamps removed &lt;b&gt;" in page and "/x" not in page.split("<h2>Recording</h2>")[1].split("<h2>Run</h2>")[0]
+    assert plotly_asset(tmp_path).is_file() and f'<script src="{rp.plotlyjs_asset_name()}"' in page
+    assert not re.search(r'<script[^>]+src="(https?:)?//', page)  # nothing fetched from a network
+
+
+def plotly_asset(folder):
+    return folder / rp.plotlyjs_asset_name()
+
+
+def test_gps_page_has_accuracy_circles_and_the_floor_plan(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    img = tmp_path / "plan.png"
+    plt.imsave(img, np.tile(np.linspace(0, 1, 40), (20, 1)), cmap="gray")
+    tf = np.arange(0, 30, 1.0)
+    pf = np.column_stack([tf, 2 * tf, np.full(len(tf), np.nan)])
+    acc = np.where(tf < 10, 3.0, 8.0)
+    gt = Reference(tf, pf, None, np.ones(len(tf), bool), kind="gps", accuracy_m=acc)
+    s, res = _small_run(tmp_path, gt, floor_plan=(img, 40.0, 20.0))
+    traces, layout = _figure_json(s.path.read_text(), "trajectory")
+    names = [tr["name"] for tr in traces]
+    assert names[:2] == ["GPS accuracy (1 sigma)", "GPS fixes (the reference's frame)"]
+    circ = traces[0]
+    x, y = _arr(circ["x"]), _arr(circ["y"])
+    ok = np.isfinite(x)
+    k = np.cumsum(~ok)[ok]  # which circle each vertex belongs to
+    r = np.hypot(x[ok] - pf[k, 0], y[ok] - pf[k, 1])
+    np.testing.assert_allclose(r, acc[k], rtol=1e-5)  # radius = the fix's 1-sigma accuracy
+    im = layout["images"][0]
+    assert (im["x"], im["y"], im["sizex"], im["sizey"], im["layer"]) == (0.0, 20.0, 40.0, 20.0, "below")
+    assert im["source"].startswith("data:image/png;base64,")
+    (tmp_path / "plan.txt").write_text("not an image")
+    with pytest.raises(rp.InputError, match="plan.txt: floor plan is not a PNG or JPEG image"):
+        ReportSink(tmp_path / "x.html", floor_plan=(tmp_path / "plan.txt", 1, 1))
+    with pytest.raises(rp.InputError, match="positive metres"):
+        ReportSink(tmp_path / "x.html", floor_plan=(img, 0, 1))
+
+
+def test_waypoint_page_metrics_warnings_and_abort(tmp_path):
+    tw = np.arange(0, 30, 5.0)
+    gt = Reference(tw, np.column_stack([tw, tw, np.full(len(tw), np.nan)]), None, np.ones(len(tw), bool), kind="waypoints", floor=np.full(len(tw), 2.0))
+    res = run_header("wp", status="diverged at sample 4000 (t = 20 s): non-finite state", stop_sample=4000, n_gated=3)
+    res.metrics, res.metrics_inter = {"ate": float("nan"), "wp_rmse_aligned": 1.234, "per_waypoint": [1, 2]}, {"wp_rmse_aligned": 2.0}
+    s = _sink(tmp_path, gt=gt, baselines={"PDR": {"wp_rmse_aligned": 3.5, "dist_err": -0.25}}, notes=["/imu/gyro: 2 non-finite sample(s) repaired"])
+    feed_pieces([s], res, 6000, 1000)
+    page = s.path.read_text()
+    traces, _ = _figure_json(page, "trajectory")
+    wp = next(tr for tr in traces if tr["name"] == "waypoints (the reference's frame)")
+    assert wp["mode"] == "lines+markers" and "floor" in wp["hovertemplate"]
+    assert 'class="status bad"' in page and "the run stopped: diverged at sample 4000" in page
+    assert "3 update(s) skipped by the gate" in page and "2 non-finite sample(s) repaired" in page
+    table = page.split('<table class="metrics">')[1].split("</table>")[0]
+    assert "<td>IEKF</td>" in table and "<td>PDR</td>" in table and "1.23" in table and "3.50" in table and "25%" in table
+    assert "per_waypoint" not in table  # only scalar figures
+    assert "ATE (m)" not in table and "<td class=\"num\">n/a</td>" in table  # no column of n/a only; a missing figure
+    # a sink that is aborted leaves nothing
+    s2 = _sink(tmp_path, "gone.html")
+    s2.open(res)
+    s2.append(*walk_piece(0, 100))
+    s2.abort()
+    assert not (tmp_path / "gone.html").exists() and not list(tmp_path.glob("*.part"))
+
+
+# --- the commands -------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def walks(tmp_path_factory):
+    d = tmp_path_factory.mktemp("walks")
+    for i, (dur, pl) in enumerate([(30.0, "hand"), (30.0, "pocket")]):
+        s, _ = simulate_walk(SimConfig(duration_s=dur, placement=pl, n_turns=2, n_stops=1, seed=10 + i))
+        s.name = f"walk{i}"
+        s.attrs["device"] = f"simulated phone {i}"
+        write_sequence(s, d / f"walk{i}.h5")
+    return d
+
+
+def test_pdr_run_report(walks, tmp_path):
+    from plotly.offline import get_plotlyjs
+
+    res = run_cli("pdr-run", walks / "walk0.h5", "--no-model", "--out-dir", tmp_path, "--report")
+    assert res.returncode == 0, res.stderr
+    page = (tmp_path / "walk0.html").read_text()
+    assert get_plotlyjs()[:2000] in page  # self-contained: Plotly's script inlined
+    assert not list(tmp_path.glob("plotly-*.js")) and "simulated phone 0" in page and "<h1>walk0</h1>" in page
+    assert_clean_error(run_cli("pdr-run", walks / "walk0.h5", "--no-model", "--out-dir", tmp_path, "--report"), "exists (use --force to overwrite)")
+    # without plotly: one line naming the extra, nothing written
+    code = "import sys; sys.modules['plotly'] = None; from pdr_core.cli import run_cmd; run_cmd()"
+    out = tmp_path / "noplotly"
+    p = subprocess.run([sys.executable, "-c", code, str(walks / "walk0.h5"), "--no-model", "--out-dir", str(out), "--report"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert_clean_error(p, "--report needs plotly (pip install 'pdr[report]')")
+    assert not out.exists() or not list(out.iterdir())
+
+
+def test_pdr_eval_report(walks, tmp_path):
+    rep = tmp_path / "rep"
+    res = run_cli("pdr-eval", walks, "--no-model", "--format", "json", "-o", tmp_path / "eval.json", "--report", rep)
+    assert res.returncode == 0, res.stderr
+    rows = json.loads((tmp_path / "eval.json").read_text())
+    index = (rep / "index.html").read_text()
+    assert sorted(p.name for p in rep.iterdir()) == sorted(["index.html", "walk0.html", "walk1.html", rp.plotlyjs_asset_name()])
+    assert '<a href="walk0.html">walk0</a>' in index and '<a href="walk1.html">walk1</a>' in index
+    for r in rows["recordings"]:  # the index holds the figures of the evaluation, value for value
+        if r["method"] in ("iekf", "pdr"):
+            assert f'data-v="{r["ate"]!r}"' in index, r
+    mean = next(a for a in rows["averages"] if a["method"] == "iekf")
+    assert f'data-v="{mean["ate"]!r}"' in index.split("Mean per dataset")[1]
+    page = (rep / "walk1.html").read_text()
+    traces, _ = _figure_json(page, "trajectory")
+    assert {"standing still", "PDR", "double integration"} <= {tr["name"] for tr in traces}
+    assert "<td>PDR</td>" in page.split('<table class="metrics">')[1]
+    # an existing report is kept unless --force
+    assert_clean_error(run_cli("pdr-eval", walks, "--no-model", "--report", rep), "index.html: exists (use --force to overwrite)")
+    assert run_cli("pdr-eval", walks / "walk0.h5", "--no-model", "--report", rep, "--force").returncode == 0
