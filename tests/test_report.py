@@ -298,6 +298,11 @@ def test_waypoint_page_metrics_warnings_and_abort(tmp_path):
     s2.append(*walk_piece(0, 100))
     s2.abort()
     assert not (tmp_path / "gone.html").exists() and not list(tmp_path.glob("*.part"))
+    # a run that produced no sample still gets its page (its status, no curve)
+    s3 = _sink(tmp_path, "empty.html")
+    s3.open(res)
+    s3.close(res)
+    assert "the run stopped" in (tmp_path / "empty.html").read_text()
 
 
 # --- the commands -------------------------------------------------------------------------------------------
@@ -351,3 +356,21 @@ def test_pdr_eval_report(walks, tmp_path):
     # an existing report is kept unless --force
     assert_clean_error(run_cli("pdr-eval", walks, "--no-model", "--report", rep), "index.html: exists (use --force to overwrite)")
     assert run_cli("pdr-eval", walks / "walk0.h5", "--no-model", "--report", rep, "--force").returncode == 0
+
+
+def test_a_streamed_run_writes_the_same_page(walks, tmp_path):
+    """pdr-run streams a recording longer than STREAM_MIN_S from its file (lowered here to 10 s): its page, fed
+    piece by piece, shows the trajectory of the page of the same recording run whole."""
+    whole = run_cli("pdr-run", walks / "walk1.h5", "--no-model", "--out-dir", tmp_path / "whole", "--report")
+    assert whole.returncode == 0, whole.stderr
+    code = ("import functools, pdr_core.pipeline.stream as s; s.STREAM_MIN_S = 10.0; "
+            "s.stream_run = functools.partial(s.stream_run, piece_s=7.0); from pdr_core.cli import run_cmd; run_cmd()")  # pieces of 7 s
+    p = subprocess.run([sys.executable, "-c", code, str(walks / "walk1.h5"), "--no-model", "--out-dir", str(tmp_path / "streamed"), "--report"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert p.returncode == 0, p.stderr
+    a, b = ((tmp_path / d / "walk1.html").read_text() for d in ("whole", "streamed"))
+    ta, _ = _figure_json(a, "trajectory")
+    tb, _ = _figure_json(b, "trajectory")
+    assert [t["name"] for t in ta] == [t["name"] for t in tb]
+    for x, y in zip(ta, tb):
+        np.testing.assert_allclose(_arr(x["x"]), _arr(y["x"]), atol=1e-5, err_msg=x["name"])
+    assert "simulated phone 1" in b  # the attributes, read from the file for a streamed run

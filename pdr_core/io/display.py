@@ -107,6 +107,7 @@ class Decimator:
     def __init__(self, max_points: int) -> None:
         self.max_points = max(2, int(max_points))
         self.stride = 1
+        self.final_stride = 1  # set by result()
         self.n_seen = 0
         self._parts: dict[str, list[np.ndarray]] = {}
         self._n_kept = 0

@@ -147,7 +147,6 @@ class ReportSink:
         self.notes = notes if notes is not None else []
         self.plotlyjs = plotlyjs
         self.max_points = int(max_points)
-        self._open = False
 
     # --- the stream ------------------------------------------------------------------------------------
 
@@ -159,7 +158,6 @@ class ReportSink:
         self._dec_smooth = Decimator(self.max_points)  # the smoothed speed and velocity, which lag the stream
         self._n_in = 0
         self._t0: float | None = None
-        self._open = True
 
     def append(self, t_s, est) -> None:
         t = np.asarray(t_s, dtype=float)
@@ -184,6 +182,8 @@ class ReportSink:
         self._take(self._smooth.finish())
         idx, d = self._dec.result()
         idx_s, ds = self._dec_smooth.result()
+        if not d:  # nothing was appended
+            d = {"t": np.empty(0), "p": np.empty((0, 2)), "pi": np.empty((0, 2)), "speed_raw": np.empty(0), "q": np.empty((0, 4)), "P": np.empty((0, 18))}
         if not np.array_equal(idx, idx_s):  # both saw every sample: the same indices (Decimator)
             raise AssertionError("report: smoothed and raw samples out of step")
         P = np.asarray(d.pop("P"), dtype=float).reshape(-1, 18)
@@ -202,12 +202,10 @@ class ReportSink:
             write_plotlyjs_asset(self.path.parent)
         with atomic_output(self.path) as tmp:  # the page appears complete or not at all
             tmp.write_text(page, encoding="utf-8")
-        self._open = False
 
     def abort(self) -> None:
         """Nothing was written yet (the page is written by ``close`` only): drop what was kept."""
         self._dec = self._dec_smooth = self._smooth = None
-        self._open = False
 
     # --- the page --------------------------------------------------------------------------------------
 
