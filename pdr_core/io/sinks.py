@@ -257,10 +257,11 @@ def feed(res, sinks) -> None:
     group.close(res)
 
 
-def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False, gt=None, attrs=None, notes=None, rate_hz=None, duration_s=None, compress: bool = False) -> list:
+def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False, gt=None, attrs=None, notes=None, floor_plan=None, rate_hz=None, duration_s=None, compress: bool = False) -> list:
     """The sinks of ``pdr-run``'s outputs for one recording: ``OUT_DIR/STEM.h5``, and with ``tum`` ``STEM.tum`` /
     ``STEM.inter.tum``, with ``plot`` ``STEM.png``, with ``report`` ``STEM.html`` (:class:`pdr_core.io.report.ReportSink`,
-    self-contained: Plotly's script inlined; ``attrs`` the recording's attributes, ``notes`` its warnings)."""
+    self-contained: Plotly's script inlined; ``attrs`` the recording's attributes, ``notes`` its warnings,
+    ``floor_plan`` ``(png_path, width_m, height_m)`` or None)."""
     sinks: list = [ResultSink(out_dir / f"{stem}.h5", compress)]
     if tum:
         sinks += [TumSink(out_dir / f"{stem}.tum", "p_w"), TumSink(out_dir / f"{stem}.inter.tum", "p_inter_w")]
@@ -269,7 +270,7 @@ def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = Fal
     if report:
         from pdr_core.io.report import ReportSink
 
-        sinks.append(ReportSink(out_dir / f"{stem}.html", gt=gt, attrs=attrs, notes=notes, plotlyjs="inline"))
+        sinks.append(ReportSink(out_dir / f"{stem}.html", gt=gt, attrs=attrs, notes=notes, floor_plan=floor_plan, plotlyjs="inline"))
     return sinks
 
 
