@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pdr_core.filter import fast as fastfilter
 from pdr_core.filter import fast_kernels
 from pdr_core.config import FilterConfig
 from pdr_core.filter.fast import run_filter_fast
