@@ -99,3 +99,19 @@ def test_pdr_eval_on_a_folder_mixing_dense_and_waypoint_recordings(tmp_path):
     assert np.isfinite(dense_iekf["ate"])
     bad = run_cli("pdr-eval", tmp_path / "in", "--no-model", "--pdr-step-length", "-1")
     assert bad.returncode == 2 and "--pdr-step-length must be a positive number" in bad.stderr
+
+
+def test_eval_report_on_a_mixed_folder_shows_the_waypoint_figures(tmp_path):
+    pytest.importorskip("plotly")
+    wp, _ = waypoint_walk(5)
+    dense, _ = simulate_walk(SimConfig(placement="hand", seed=6, duration_s=60.0))
+    dense.name = "dense6"
+    write_sequence(wp, tmp_path / "in" / "wp5.h5")
+    write_sequence(dense, tmp_path / "in" / "dense6.h5")
+    res = run_cli("pdr-eval", tmp_path / "in", "--no-model", "--format", "json", "-q", "--report", tmp_path / "rep")
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    iekf = next(r for r in rep["recordings"] if r["recording"] == "wp5" and r["method"] == "iekf")
+    index = (tmp_path / "rep" / "index.html").read_text()
+    assert f'data-v="{iekf["wp_rmse_aligned"]!r}"' in index  # the index holds the waypoint figure, value for value
+    assert (tmp_path / "rep" / "wp5.html").exists() and (tmp_path / "rep" / "dense6.html").exists()

@@ -203,7 +203,15 @@ def format_report(rows: list[dict], fmt: str = "markdown") -> str:
 
 # --- the HTML report of an evaluation (pdr-eval --report DIR) ------------------------------------------------
 
-INDEX_METRICS = {"iekf": METRIC_KEYS, "inter": ("ate",), "still": ("ate",), "pdr": ("ate",), "ndi": ("ate",)}
+# the index's columns per method: the dense figures, and those at the waypoints for recordings that have them
+INDEX_METRICS = {
+    "iekf": (*METRIC_KEYS, "wp_rmse_aligned", "wp_rmse_abs", "seg_vel_rmse"),
+    "inter": ("ate", "wp_rmse_aligned"),
+    "still": ("ate", "wp_rmse_aligned"),
+    "pdr": ("ate", "wp_rmse_aligned"),
+    "ndi": ("ate",),
+}
+INDEX_LABELS = {**METRIC_LABELS, **WP_LABELS}
 
 
 def _page_name(name: str, used: set[str]) -> str:
@@ -275,12 +283,12 @@ class EvalReport:
                 per_rec.append({"recording": r["recording"], "dataset": r["dataset"], "placement": r["placement"]})
             cur = per_rec[-1]
             for k in INDEX_METRICS.get(r["method"], ()):
-                cur[f"{r['method']}:{k}"] = r[k]
+                cur[f"{r['method']}:{k}"] = r.get(k, float("nan"))
             if r["method"] == "iekf":
                 cur["status"] = r["status"]
         for cur, pg in zip(per_rec, self.pages):
             cur["page"], cur["duration_s"] = pg["page"], pg["duration_s"]
-        metric_cols = [(f"{m}:{k}", f"{METHOD_LABELS[m]} {METRIC_LABELS[k]}") for m, ks in INDEX_METRICS.items() for k in ks]
+        metric_cols = [(f"{m}:{k}", f"{METHOD_LABELS[m]} {INDEX_LABELS[k]}") for m, ks in INDEX_METRICS.items() for k in ks]
         cols = [("recording", "recording"), ("dataset", "dataset"), ("placement", "placement"), ("duration_s", "duration (s)"), ("status", "status"), *metric_cols]
         means = []
         for a in averages(rows):
@@ -289,6 +297,6 @@ class EvalReport:
                 row = {"dataset": a["dataset"], "n": a["n"]}
                 means.append(row)
             for k in INDEX_METRICS.get(a["method"], ()):
-                row[f"{a['method']}:{k}"] = a[k]
+                row[f"{a['method']}:{k}"] = a.get(k, float("nan"))
         return write_index(self.out_dir / "index.html", per_rec, means, cols, [("dataset", "dataset"), ("n", "recordings"), *metric_cols])
 
