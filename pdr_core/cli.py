@@ -174,6 +174,28 @@ def expand_inputs(inputs: tuple[Path, ...]) -> Inputs:
     return out
 
 
+def floor_plan_for(seq, src: Path, plan_root: Path | None = None):
+    """``(png_path, width_m, height_m)`` of the recording's floor plan, or None: the importer's attributes
+    ``floor_image`` (relative to the dataset root) and ``floor_plan_size_m``; the root is ``plan_root`` when
+    given, else found from the raw recording ``src`` and its ``original_files`` entry (a sequence file does not
+    know where its dataset lies: give ``--floor-plans DATASET_ROOT``)."""
+    image, size = seq.attrs.get("floor_image"), seq.attrs.get("floor_plan_size_m")
+    if not image or size is None or len(size) != 2:
+        return None
+    roots = [plan_root] if plan_root is not None else []
+    orig = seq.attrs.get("original_files") or []
+    if orig:
+        parts = len(Path(orig[0]).parts)
+        src = Path(src).resolve()
+        if src.suffix.lower() not in (".h5", ".hdf5") and len(src.parents) >= parts:
+            roots.append(src.parents[parts - 1])
+    for root in roots:
+        png = Path(root) / image
+        if png.is_file():
+            return (png, float(size[0]), float(size[1]))
+    return None
+
+
 def read_config(reader, config: Path):
     """``reader(config)`` (a ``from_toml``), with a file that is not UTF-8 text reported as bad input."""
     try:
@@ -366,12 +388,13 @@ def with_options(options):
 @click.option("--tum", is_flag=True, help="Also write NAME.tum (IEKF) and NAME.inter.tum (Inter) trajectories.")
 @click.option("--plot", is_flag=True, help="Also write NAME.png (trajectory and speed).")
 @click.option("--report", is_flag=True, help="Also write NAME.html: an interactive page (trajectory, speed, heading, uncertainty, metrics), self-contained and offline (needs plotly: the report extra).")
+@click.option("--floor-plans", type=click.Path(path_type=Path, file_okay=False), default=None, help="Dataset root where the recordings' floor plans lie (indoor-location files: data/SITE/FLOOR/floor_image.png), for --report on sequence files; raw recordings find theirs.")
 @click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt; a waypoint reference gives the position, the phone the orientation), from the phone alone (device), or gt when a reference exists (auto).")
 @click.option("--compress", is_flag=True, help="Compress the result files (HDF5 shuffle + gzip 1: about half the size, about 3 s more per hour of 200 Hz data).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
 @guarded("pdr-run")
-def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, report, init_mode, compress, force, quiet) -> None:
+def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, report, floor_plans, init_mode, compress, force, quiet) -> None:
     """Track the walker in each INPUT: sequence files, folders of them, or raw recordings that pdr-import
     recognises (imported in memory with its defaults).
 
@@ -447,7 +470,8 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             r.input_path = src
             stem = files.stem(src)
             try:
-                feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, report=report, gt=s.gt, attrs=s.attrs, notes=[rep.describe() for rep in s.repairs], compress=compress))
+                plan = floor_plan_for(s, src, floor_plans) if report else None
+                feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, report=report, gt=s.gt, attrs=s.attrs, notes=[rep.describe() for rep in s.repairs], floor_plan=plan, compress=compress))
             except OSError as e:
                 click.echo(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})", err=True)
                 failures += 1
