@@ -15,17 +15,16 @@ integrated orientation), averaged with triangular weights::
 Linear accelerations average out over a window of several steps and turns; gravity does not; the gyro carries
 the samples exactly up to its bias times the window, first-order symmetric and so cancelled. ``G`` is one
 prefix product of the gyro's increments (a Hillis-Steele scan of vectorised quaternion products, no Python
-loop over samples; rotations applied with ``scipy.spatial.transform.Rotation``), and the windowed sums are cumulative sums. The gyro bias is the one the phone's
-orientation implies (:func:`pdr_core.init.device_gyro_bias`: every development phone's orientation follows its
-gyro, even where its tilt is wrong: 0.1-1.2 deg/s of tilt-rate disagreement walking, up to 4 running), unless
-the phone's orientation then disagrees with the gyro by more than :data:`RATE_TRUST_DEG_S` (one that drifts away
-from its gyro corrupts the bias it implies): zero bias then.
+loop over samples; rotations applied with ``scipy.spatial.transform.Rotation``), and the windowed sums are
+cumulative sums. The gyro bias comes from the phone's orientation, fitted jointly with a drift of the phone's
+world frame away from the gyro's (:func:`gyro_agreement`), so that an orientation whose tilt runs away from its
+gyro does not corrupt it; without a phone orientation it is zero.
 
 The judgement (:func:`judge_device`): the angle between the phone's own up direction ``R_device^T e_z`` and
 the importer's, averaged over 1 s. Where it exceeds :data:`TILT_MAX_DEG` for at least :data:`MIN_SPAN_S`, the
 phone's orientation is judged bad there and the importer's own is used for ``acc_lin``
-(:func:`blend_acc_lin`). The rate agreement (the phone's orientation against the bias-corrected gyro) is
-measured and recorded too, :func:`tilt_rate_disagreement`.
+(:func:`blend_acc_lin`). The rate agreement (the drift of :func:`gyro_agreement`) is recorded too; it does not
+decide, because the phones of the development data that are wrong are wrong by an offset that follows the gyro.
 """
 
 from __future__ import annotations
@@ -43,8 +42,9 @@ TILT_MAX_DEG = 9.0  # disagreement above which the phone's orientation is judged
 SMOOTH_S = 1.0  # the disagreement is averaged over this long before the threshold
 MIN_SPAN_S = 1.0  # a bad span must last this long
 FADE_S = 0.25  # linear crossfade between the phone's acc_lin and the own one at the ends of a span
-RATE_SPAN_S = 2.0  # span of the tilt-rate agreement
-RATE_TRUST_DEG_S = 3.0  # the bias the phone orientation implies is used when it then follows the gyro this well
+AGREE_SPAN_S = 0.1  # the phone's rotation rate against the gyro's mean rate over spans this long
+AGREE_MIN_SPANS = 30
+AGREE_RIDGE = 0.05  # on the drift, relative to the weight of the bias: a drift must explain clearly more than a bias
 
 
 def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
@@ -122,28 +122,50 @@ def device_up(q_device_wxyz: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(_xyzw(q_device_wxyz)).inv().apply([0.0, 0.0, 1.0])
 
 
-def tilt_rate_disagreement(t_s: np.ndarray, gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, bias_rad_s: np.ndarray, span_s: float = RATE_SPAN_S) -> float:
-    """How fast the phone's orientation leaves its gyro, in tilt: the median over spans of ``span_s`` of the angle
-    between the phone's up direction at the end of the span and its up direction at the start carried by the
-    bias-corrected gyro, over the span (deg/s). Headings do not count (a magnetometer may correct them)."""
-    rate = 1.0 / float(np.median(np.diff(t_s)))
-    n = int(round(span_s * rate))
-    if len(t_s) <= n:
-        return float("nan")
-    G = gyro_attitude(t_s, np.asarray(gyro_rad_s) - bias_rad_s)
-    u = device_up(q_device_wxyz)
-    rel = G[:-n].inv() * G[n:]  # phone at k from phone at k + n
-    u_pred = rel.inv().apply(u[:-n])
-    ang = np.degrees(np.arccos(np.clip(np.sum(u_pred * u[n:], axis=1), -1.0, 1.0)))
-    return float(np.median(ang) / span_s)
+@dataclass(frozen=True)
+class GyroAgreement:
+    """The phone's orientation against its gyro (:func:`gyro_agreement`): ``gyro - rate(q_device) = bias - R_device^T drift``."""
+
+    bias_rad_s: np.ndarray  # (3,) gyro bias, phone frame
+    drift_rad_s: np.ndarray  # (3,) rate at which the phone's world frame turns away from the gyro's, world frame
+    residual_rad_s: float  # RMS of what neither explains, over the spans kept
 
 
-def _gyro_bias_from_device(t_s, gyro_rad_s, q_device_wxyz) -> np.ndarray | None:
-    from pdr_core.init import device_gyro_bias
+def gyro_agreement(t_s: np.ndarray, gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray) -> GyroAgreement | None:
+    """How the phone's orientation follows its gyro: a constant gyro bias (phone frame) and a constant drift of
+    the phone's world frame away from the gyro's (world frame), fitted jointly.
 
-    rate = 1.0 / float(np.median(np.diff(t_s)))
-    est = device_gyro_bias(gyro_rad_s, q_device_wxyz, t_s, rate)
-    return None if est is None else np.asarray(est.bg_rad_s, dtype=float)
+    Over consecutive spans of :data:`AGREE_SPAN_S`, the mean logged rate minus the rotation rate of
+    ``q_device`` (``log(R_k^T R_{k+n}) / (t_{k+n} - t_k)``) is ``b - R_k^T w`` with ``b`` the bias and ``w`` the
+    drift: six unknowns, linear least squares over every span (a phone that turns separates them; a ridge of
+    :data:`AGREE_RIDGE` on ``w`` gives everything to ``b`` where it does not), refitted twice without the spans
+    whose residual exceeds three times the median (and 5 deg/s). A phone orientation that follows its gyro reads
+    ``w`` about 0 (0.0-0.4 deg/s in tilt on the development recordings walking); one whose tilt runs away reads the
+    rate it runs away at, without corrupting ``b``. None for a recording shorter than :data:`AGREE_MIN_SPANS` spans.
+    """
+    t = np.asarray(t_s, dtype=float)
+    rate = 1.0 / float(np.median(np.diff(t)))
+    k = max(1, int(round(AGREE_SPAN_S * rate)))
+    idx = np.arange(0, len(t) - k, k)
+    if len(idx) < AGREE_MIN_SPANS:
+        return None
+    R = Rotation.from_quat(_xyzw(q_device_wxyz))
+    w_dev = (R[idx].inv() * R[idx + k]).as_rotvec() / (t[idx + k] - t[idx])[:, None]
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(np.asarray(gyro_rad_s, dtype=float), axis=0)])
+    d = (c[idx + k] - c[idx]) / k - w_dev  # (m, 3)
+    m = len(idx)
+    A = np.zeros((m, 3, 6))
+    A[:, :, :3] = np.eye(3)
+    A[:, :, 3:] = -np.swapaxes(R[idx].as_matrix(), 1, 2)
+    ridge = AGREE_RIDGE * np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    use = np.ones(m, dtype=bool)
+    for it in range(3):
+        Au, du = A[use].reshape(-1, 6), d[use].reshape(-1)
+        x = np.linalg.solve(Au.T @ Au + ridge * np.sum(use), Au.T @ du)
+        r = np.linalg.norm(d - np.einsum("mij,j->mi", A, x), axis=1)
+        if it < 2:
+            use = r < max(3.0 * float(np.median(r)), np.radians(5.0))
+    return GyroAgreement(x[:3], x[3:], float(np.sqrt(np.mean(r[use] ** 2))))
 
 
 @dataclass(frozen=True)
@@ -152,9 +174,9 @@ class DeviceJudgement:
 
     tilt_median_deg: float  # median over the recording of the phone's up direction against the importer's
     tilt_p90_deg: float
-    rate_deg_s: float  # :func:`tilt_rate_disagreement`
+    drift_deg_s: np.ndarray  # (3,) :attr:`GyroAgreement.drift_rad_s` in deg/s (NaN without a fit)
     bias_rad_s: np.ndarray  # (3,) gyro bias used by the own estimate
-    bias_source: str  # "phone orientation" or "zero"
+    bias_source: str  # "phone orientation and gyro" (:func:`gyro_agreement`) or "zero"
     bad: np.ndarray  # (N,) bool, samples where the phone's orientation is judged bad
     spans: list[tuple[int, int]]  # [start, stop) rows of the bad spans
     up_own: np.ndarray  # (N, 3) the importer's up direction in the phone frame
@@ -169,7 +191,8 @@ class DeviceJudgement:
         return {
             "q_device_tilt_vs_own_deg": round(self.tilt_median_deg, 3),
             "q_device_tilt_vs_own_p90_deg": round(self.tilt_p90_deg, 3),
-            "q_device_gyro_tilt_rate_deg_s": round(self.rate_deg_s, 3),
+            "q_device_tilt_drift_deg_s": round(float(np.hypot(self.drift_deg_s[0], self.drift_deg_s[1])), 3),
+            "q_device_yaw_drift_deg_s": round(float(self.drift_deg_s[2]), 3),
             "q_device_bad_fraction": round(self.bad_fraction, 5),
             "q_device_bad_spans_s": [[round(float(t[a]), 3), round(float(t[b - 1]), 3)] for a, b in self.spans],
             "q_device_good": not self.spans,
@@ -183,24 +206,15 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist()))
 
 
-def own_up(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, q_device_wxyz: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str, float]:
+def own_up(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, q_device_wxyz: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str, GyroAgreement | None]:
     """The importer's up direction (N, 3) in the phone frame, the gyro bias (3,) rad/s it used, where that bias
-    came from (``"phone orientation"`` or ``"zero"``), and the phone orientation's tilt-rate disagreement with
-    the gyro after that bias (deg/s, NaN without a phone orientation).
+    came from, and the fit :func:`gyro_agreement` (None without a phone orientation or when too short).
 
-    The bias is the one the phone's orientation implies when the phone's orientation follows the gyro after it
-    (disagreement at most :data:`RATE_TRUST_DEG_S`), otherwise zero.
+    The bias is that of :func:`gyro_agreement` where the recording has a phone orientation, otherwise zero.
     """
-    b = None
-    rate = float("nan")
-    if q_device_wxyz is not None:
-        b = _gyro_bias_from_device(t_s, gyro_rad_s, q_device_wxyz)
-        rate = tilt_rate_disagreement(t_s, gyro_rad_s, q_device_wxyz, np.zeros(3) if b is None else b)
-    if b is not None and rate <= RATE_TRUST_DEG_S:
-        src = "phone orientation"
-    else:
-        b, src = np.zeros(3), "zero"
-    return gravity_up(t_s, gyro_rad_s, acc_m_s2, b), b, src, rate
+    fit = gyro_agreement(t_s, gyro_rad_s, q_device_wxyz) if q_device_wxyz is not None else None
+    b, src = (fit.bias_rad_s, "phone orientation and gyro") if fit is not None else (np.zeros(3), "zero")
+    return gravity_up(t_s, gyro_rad_s, acc_m_s2, b), b, src, fit
 
 
 def judge_device(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, q_device_wxyz: np.ndarray) -> DeviceJudgement:
@@ -213,7 +227,7 @@ def judge_device(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, 
     """
     t = np.asarray(t_s, dtype=float)
     rate = 1.0 / float(np.median(np.diff(t)))
-    up, b, src, rate_deg_s = own_up(t, gyro_rad_s, acc_m_s2, q_device_wxyz)
+    up, b, src, fit = own_up(t, gyro_rad_s, acc_m_s2, q_device_wxyz)
     ud = device_up(q_device_wxyz)
     ang = np.degrees(np.arccos(np.clip(np.sum(up * ud, axis=1), -1.0, 1.0)))
     k = max(1, int(round(SMOOTH_S * rate)))
@@ -225,7 +239,7 @@ def judge_device(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, 
     return DeviceJudgement(
         tilt_median_deg=float(np.median(ang)),
         tilt_p90_deg=float(np.percentile(ang, 90)),
-        rate_deg_s=rate_deg_s,
+        drift_deg_s=np.degrees(fit.drift_rad_s) if fit is not None else np.full(3, np.nan),
         bias_rad_s=b,
         bias_source=src,
         bad=bad,
