@@ -206,7 +206,7 @@ def test_wrong_units_on_the_command_line(walks, tmp_path):
 def test_development_recordings_pass_the_unit_checks(dev_import):
     out, _ = dev_import
     files = sorted(out.glob("*.h5"))
-    assert len(files) == 47
+    assert len(files) == 89  # 84 Inria (both people with the Nexus 5, the iPhone 5 and the iPhone 4S), 5 OxIOD
     for f in files:
         s = read_sequence(f)
         assert s.repairs == [] and len(s) > 1000

@@ -36,7 +36,8 @@ def test_every_recording_is_sound(dev):
         v, ok = velocity_w(s.gt, s.t_s)
         speed = np.hypot(v[ok, 0], v[ok, 1])
         med = float(np.median(speed))
-        lo = 0.05 if s.attrs.get("placement") == "AR" else 0.3  # in AR the walker mostly stands and turns (0.09-0.25)
+        # in AR the walker mostly stands and turns (0.09-0.25 m/s); the slowest other walk: Guillaume_iPhone5_Dist_Texting, 0.30
+        lo = 0.05 if s.attrs.get("placement") == "AR" else 0.25
         corr, lag = gyro_vs_reference(s, smooth_s=0.09 if s.attrs["source_format"] == "oxiod" else 0.03)
         checks = {
             "uniform 200 Hz": np.allclose(dt, 1 / 200, rtol=1e-6) and s.rate_hz == 200.0,

@@ -5,9 +5,13 @@ Layout (``ROOT`` is the dataset root)::
     ROOT/android/<Person>_Nexus5_<NoDist|Dist>_<Placement>/   gyroscope-calibrated.txt, accelerometer.txt,
                                                               rotation-vector.txt, linear-acceleration.txt,
                                                               timeAlignment.txt, record.properties
-    ROOT/ios/<Person>_iPhone5_<NoDist|Dist>_<Placement>/      gyroscope.txt, accelerometer.txt, attitude.txt,
-                                                              description.txt, timeAlignment.txt
+    ROOT/ios/<Person>_<iPhone5|iPhone4S>_<NoDist|Dist>_<Placement>/   gyroscope.txt, accelerometer.txt,
+                                                              attitude.txt, description.txt, timeAlignment.txt
     ROOT/qualisys/<same name>.mat                             Qualisys QTM export, 60 Hz
+
+Folder names are read case-insensitively (upstream has ``..._NoDist_Backpocket``); the attributes get the
+canonical spellings, the sequence keeps the folder's own; a name that does not parse gives
+``placement = "unknown"`` and a notice. The ``.mat`` is found in either spelling.
 
 Conventions applied here (see ``shared/data/README.md``, section "inria-attitude"):
 

@@ -2,7 +2,8 @@
 
 A recording is ``.../<placement>/<folder>/syn/imuN.csv`` with ``viN.csv`` beside it; rows of the two
 files correspond one to one and the time is the row index / 100 (the stored time column has too few
-digits to be used). The rows are not quite simultaneous: the gyro against the Vicon angular rate shows
+digits to be used). The time and header columns are never used; where they carry no order (constant,
+rounded, not increasing) ``sync_report`` says so, and a header that is not a counter gets a notice. The rows are not quite simultaneous: the gyro against the Vicon angular rate shows
 a constant lag of -50 to +29 ms on the development recordings (-50 ms on handheld/data1 #4). By
 default that lag, measured per recording (:func:`~pdr_core.importers._reference_fix.estimate_lag`),
 is added to the reference times and recorded in ``attrs["gt_time_offset_s"]``; ``align_clock=False``
@@ -31,7 +32,8 @@ measured lag in ``attrs["gt_lag_estimate_s"]``.
 
 Vicon glitch rules (``valid = False``; the reference stays at its own 100 Hz, NaN where invalid):
 
-1. stale frames: a sequence number that does not increase, or a row equal to the previous one;
+1. stale frames: a row equal to the previous one (the values decide: the header column, a sequence number,
+   is informational and in published files may be rounded to three digits or constant);
 2. jumps: a position more than 5 cm from the median of its 5 usable neighbours each side;
 3. a gate that walks forward from the last accepted sample: a sample is rejected when the implied
    speed exceeds 5 m/s (+3 cm jitter), or when its orientation differs from the last accepted one
