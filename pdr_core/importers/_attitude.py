@@ -38,7 +38,7 @@ from pdr_core.importers._sync import GRAVITY_M_S2
 from pdr_core.lie import quat_mul, quat_normalize, rotvec_to_quat
 
 HALF_WINDOW_S = 5.0  # half-width of the triangular window of the own gravity estimate
-TILT_MAX_DEG = 9.0  # disagreement above which the phone's orientation is judged bad (twice the own estimate's worst error)
+TILT_MAX_DEG = 9.0  # disagreement above which the phone's orientation is judged bad (the own estimate: at most 5.0 deg off the mocap)
 SMOOTH_S = 1.0  # the disagreement is averaged over this long before the threshold
 MIN_SPAN_S = 1.0  # a bad span must last this long
 FADE_S = 0.25  # linear crossfade between the phone's acc_lin and the own one at the ends of a span
