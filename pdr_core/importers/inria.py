@@ -180,7 +180,9 @@ def _parse_name(rec: Path) -> tuple[dict[str, object], list[str]]:
             info["device"] = DEVICES.get(m["device"].lower(), m["device"])
         return info, [f"{rec.name}: folder name not understood ({why}): placement 'unknown'"]
     dist = "Dist" if m["dist"].lower() == "dist" else "NoDist"
-    notices = [] if (m["dist"], m["placement"]) == (dist, placement) else [f"{rec.name}: folder name read case-insensitively ({dist}, {placement})"]
+    notices = []
+    if (m["dist"], m["placement"]) != (dist, placement):
+        notices.append(f"{rec.name}: folder name read case-insensitively ({dist}, {placement})")
     return {
         "person": m["person"],
         "placement": placement,

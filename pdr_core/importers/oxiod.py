@@ -3,11 +3,12 @@
 A recording is ``.../<placement>/<folder>/syn/imuN.csv`` with ``viN.csv`` beside it; rows of the two
 files correspond one to one and the time is the row index / 100 (the stored time column has too few
 digits to be used). The time and header columns are never used; where they carry no order (constant,
-rounded, not increasing) ``sync_report`` says so, and a header that is not a counter gets a notice. The rows are not quite simultaneous: the gyro against the Vicon angular rate shows
-a constant lag of -50 to +29 ms on the development recordings (-50 ms on handheld/data1 #4). By
-default that lag, measured per recording (:func:`~pdr_core.importers._reference_fix.estimate_lag`),
-is added to the reference times and recorded in ``attrs["gt_time_offset_s"]``; ``align_clock=False``
-keeps ``row / 100`` (``gt_time_offset_s = 0.0``) and records the lag only in ``gt_lag_estimate_s``.
+rounded, not increasing) ``sync_report`` says so, and a header that is not a counter gets a notice. The
+rows are not quite simultaneous: the gyro against the Vicon angular rate shows a constant lag of -50 to
++29 ms on the development recordings (-50 ms on handheld/data1 #4). By default that lag, measured per
+recording (:func:`~pdr_core.importers._reference_fix.estimate_lag`), is added to the reference times and
+recorded in ``attrs["gt_time_offset_s"]``; ``align_clock=False`` keeps ``row / 100``
+(``gt_time_offset_s = 0.0``) and records the lag only in ``gt_lag_estimate_s``.
 
 ``imuN.csv`` (16 columns, no header): time, roll pitch yaw (rad), rotation rate x y z (rad/s),
 gravity x y z (g), user acceleration x y z (g), magnetic field x y z (uT). CoreMotion signs:
@@ -76,9 +77,9 @@ from pdr_core.sequence import Reference, Sequence, validate
 RATE_RAW_HZ = 100.0
 IMU_COLUMNS = 16
 VI_COLUMNS = 9
-# top-level folders of the published dataset (spaces as on the download, underscores as unpacked here)
 ACC_LIN_DEVICE = "device: CoreMotion userAcceleration"
 ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
+# top-level folders of the published dataset (spaces as on the download, underscores as unpacked here)
 PLACEMENTS = ("handheld", "pocket", "handbag", "trolley", "slow_walking", "running", "multi_devices", "multi_users", "large_scale")
 COUNTER_MIN_STEPS = 0.9  # a column counts rows when this fraction of its steps increase
 _IMU_RE = re.compile(r"^imu(\d+)\.csv$")
