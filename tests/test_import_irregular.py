@@ -406,9 +406,11 @@ def test_unrepairable_input_is_one_line_and_exit_2(raw, tmp_path):
     (var,) = [k for k in m if not k.startswith("__")]
     m[var]["RigidBodies"][0, 0]["Positions"][0, 0][:] = np.nan
     scipy.io.savemat(mat, {var: m[var]})
+    assert_clean_error(run_cli("pdr-import", "inria", rec, tmp_path / "o3"), f"{IOS}.mat: reference has no finite frame over the recording")
     with pytest.raises(InputError, match="reference has no finite frame"):
         inria.load(rec)
-    assert not (tmp_path / "o1").exists() or not any((tmp_path / "o1").iterdir())
+    for out in ("o1", "o2", "o3"):
+        assert not (tmp_path / out).exists() or not any((tmp_path / out).iterdir())
 
 
 # --- the importer's own orientation on known motion --------------------------------------------------------
