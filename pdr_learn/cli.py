@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 import click
+import numpy as np
 
 from pdr_core.cli import Command, check_output_file, guarded, load_config, read_config, read_inputs
 from pdr_core.errors import EXIT_BAD_INPUT, InputError
@@ -100,7 +101,7 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
     cfg = load_config(config, acc_mode, "velocity")
     _make_parent(out)
     with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
-        paths, refused = training_files(data, cfg, "raw", Path(tmp))
+        paths, refused = training_files(data, cfg, "raw", Path(tmp), waypoints_ok=True)
         report = train_velocity(paths, out, vcfg, cfg, progress=_bar, echo=lambda m: click.echo(m, err=True))
         if report.val_names:
             from pdr_core.model.adapter import load_adapter
@@ -125,8 +126,10 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
         sys.exit(EXIT_BAD_INPUT)
 
 
-def training_files(data, cfg, acc_input: str, tmp: Path) -> tuple[list[Path], int]:
+def training_files(data, cfg, acc_input: str, tmp: Path, waypoints_ok: bool = False) -> tuple[list[Path], int]:
     """The sequence files of ``data`` that training can use, and how many were refused (each reported).
+    ``waypoints_ok`` (the velocity mode): recordings with a sparse reference are used too (they need the phone's
+    orientation, :func:`pdr_learn.velocity_train.waypoint_windows`).
 
     Every file is read as the other commands read it: short runs of non-finite samples are repaired (with a
     notice) and such a file is handed to training as a repaired copy under ``tmp``; a file that cannot be
@@ -143,7 +146,10 @@ def training_files(data, cfg, acc_input: str, tmp: Path) -> tuple[list[Path], in
     for i, s in enumerate(seqs):
         src = Path(s.attrs["_path"])
         try:
-            prepare(s, cfg, acc_input)
+            if waypoints_ok and s.gt is not None and not s.gt.is_dense:
+                check_waypoint_recording(s, cfg)
+            else:
+                prepare(s, cfg, acc_input)
         except InputError as e:
             click.echo(f"pdr-train: error: {src}: {e.problem}", err=True)
             refused += 1
@@ -158,6 +164,20 @@ def training_files(data, cfg, acc_input: str, tmp: Path) -> tuple[list[Path], in
     if not paths:
         raise InputError(None, f"no usable training recording ({refused} refused)")
     return paths, refused
+
+
+def check_waypoint_recording(seq, cfg) -> None:
+    """What velocity training needs of a recording with waypoints: the rate, the accelerometer with gravity, the
+    phone's orientation and two valid waypoints (:class:`InputError` otherwise)."""
+    path = seq.attrs.get("_path", seq.name)
+    if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
+        raise InputError(path, f"is at {seq.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
+    if seq.acc_m_s2 is None:
+        raise InputError(path, "has no /imu/acc, which the velocity mode needs")
+    if seq.q_device_wxyz is None:
+        raise InputError(path, f"has a {seq.gt.kind} reference but no phone orientation (/imu/q_device): its targets cannot be brought into the phone's frame")
+    if int(np.sum(seq.gt.valid)) < 2:
+        raise InputError(path, f"has fewer than 2 valid {seq.gt.kind} positions: no interval to learn from")
 
 
 CHECKPOINT_KEYS = ("net", "opt", "epoch", "rng", "torch_rng", "best", "best_epoch", "skipped", "history", "best_state")

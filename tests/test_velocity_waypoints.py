@@ -110,3 +110,18 @@ def test_waypoints_alone_are_refused(tmp_path):
     write_sequence(wp, tmp_path / "wp3.h5")
     with pytest.raises(InputError, match="train only beside dense"):
         VT.train_velocity([tmp_path / "wp3.h5"], tmp_path / "m.onnx", VT.VelocityTrainConfig(epochs=1, threads=1), mode_defaults("velocity"), echo=lambda m: None)
+
+
+def test_pdr_train_takes_waypoint_recordings_in_the_velocity_mode_only(tmp_path):
+    from pdr_core.config import FilterConfig
+    from pdr_learn.cli import training_files
+
+    d, wp = sim(seed=4, every_s=4.0)
+    write_sequence(d, tmp_path / "in" / "dense4.h5")
+    write_sequence(wp, tmp_path / "in" / "wp4.h5")
+    no_q = dataclasses.replace(wp, q_device_wxyz=None, name="noq")
+    write_sequence(no_q, tmp_path / "in" / "noq.h5")
+    paths, refused = training_files([tmp_path / "in"], mode_defaults("velocity"), "raw", tmp_path / "t", waypoints_ok=True)
+    assert sorted(p.name for p in paths) == ["dense4.h5", "wp4.h5"] and refused == 1
+    paths, refused = training_files([tmp_path / "in"], FilterConfig(), "raw", tmp_path / "t")
+    assert [p.name for p in paths] == ["dense4.h5"] and refused == 2
