@@ -1,4 +1,7 @@
-"""Write the report screenshots of the documentation: ``docs/report-mocap.png`` and ``docs/report-waypoints.png``.
+"""Write the report screenshots of the documentation: ``docs/report-mocap.png``, ``docs/report-waypoints.png``
+and, given the unpacked development data (``python examples/make_report_screenshots.py RAW``, RAW from
+``../shared/data/unpack RAW``), ``docs/report-xyz10.png`` (a real indoor-location walk on its floor plan) and
+``docs/report-sensorlogger.png`` (the Sensor Logger walk against its GPS fixes), both by ``pdr-run RAW_FILE --report``.
 
 - report-mocap: ``pdr-run --report`` on ``examples/inria_Thibaud_Nexus5_NoDist_FrontPocket.h5`` (a real walk with
   its motion-capture reference), with the shipped model.
@@ -66,6 +69,19 @@ def _screenshot(page: Path, png: Path) -> None:
     print(f"wrote {png} ({png.stat().st_size / 1e3:.0f} kB)")
 
 
+XYZ10_WALK = "xyz10-indoor/data/site2/F7/path_data_files/5dd4c96927889b0006b7799f.txt"
+SENSORLOGGER_WALK = "sensorlogger/parabiomech__25.GPS-TRACKING__data2"
+
+
+def raw_pages(raw: Path, docs: Path, tmp: Path) -> None:
+    """The real recordings' pages, straight from their raw files."""
+    for rel, png in ((XYZ10_WALK, "report-xyz10.png"), (SENSORLOGGER_WALK, "report-sensorlogger.png")):
+        out = tmp / png.removesuffix(".png")
+        subprocess.run([sys.executable, "-c", "from pdr_core.cli import run_cmd; run_cmd()", str(raw / rel), "--out-dir", str(out), "--report", "-q"], check=True, cwd=REPO)
+        [page] = out.glob("*.html")
+        _screenshot(page, docs / png)
+
+
 def main() -> None:
     from dataclasses import replace
 
@@ -98,6 +114,8 @@ def main() -> None:
         _made_up_plan(tmp / "plan.png")
         feed(run, [ReportSink(tmp / "waypoints.html", gt=wp.gt, attrs=wp.attrs, floor_plan=(tmp / "plan.png", *PLAN_M))])
         _screenshot(tmp / "waypoints.html", docs / "report-waypoints.png")
+        if len(sys.argv) > 1:
+            raw_pages(Path(sys.argv[1]), docs, tmp)
 
 
 if __name__ == "__main__":
