@@ -297,7 +297,7 @@ def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):
 
 def test_shipped_velocity_model_tracks_the_demo_walk():
     """The shipped default model on the bundled real walk (one of its training recordings): it loads as a velocity
-    model and tracks far better than standing still (measured: ATE 1.01 m against 2.84 m; 0.52 and 0.79 with
+    model and tracks far better than standing still (measured: ATE 0.67 m against 2.84 m; 1.01, 0.52 and 0.79 with
     earlier trainings: one recording's figure moves with the draw, so the bound is relative)."""
     from pathlib import Path
 
