@@ -486,13 +486,13 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         bar.close()
     rows.sort(key=lambda r: position[Path(r.input_path)])
     if not quiet and rows:
-        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | at waypoints: RMSE al. (m) / dist err | output |")
-        click.echo("|---|---:|---|---:|---:|---:|---:|---|")
+        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | output | at waypoints: RMSE al. (m) / dist err |")
+        click.echo("|---|---:|---|---:|---:|---:|---|---:|")
         for r in rows:
             m, mi = r.metrics or {}, r.metrics_inter or {}
             f = lambda d, k: f"{d[k]:.2f}" if k in d and np.isfinite(d[k]) else "n/a"  # noqa: E731
             wp = f"{f(m, 'wp_rmse_aligned')} / {100 * m['dist_err']:+.0f}%" if np.isfinite(m.get("wp_rmse_aligned", np.nan)) else "n/a"
-            click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {wp} | {out_dir / (files.stem(Path(r.input_path)) + '.h5')} |")
+            click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {out_dir / (files.stem(Path(r.input_path)) + '.h5')} | {wp} |")
     if failures:
         sys.exit(EXIT_BAD_INPUT)
 

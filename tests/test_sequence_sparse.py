@@ -42,7 +42,8 @@ def make_seq(gt: Reference | None = None, n: int = 3000, rate: float = 200.0) ->
         acc_m_s2=rng.normal(size=(n, 3)) + [0, 0, 9.81],
         q_device_wxyz=q,
         gt=waypoints_ref() if gt is None else gt,
-        attrs={"rate_hz": rate, "source_format": "test", "acc_lin_source": "device"},
+        # the importer's judgement of the phone's orientation (random here): no bad span, so the runs take it
+        attrs={"rate_hz": rate, "source_format": "test", "acc_lin_source": "device", "q_device_bad_spans_s": []},
         name="wp",
     )
 
@@ -165,8 +166,12 @@ def test_dense_only_functions_refuse_and_metrics_are_nan():
             f()
     m = eval_metrics(s.t_s, np.zeros((len(s), 3)), s.gt)
     assert set(m) >= {"ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse", "dist_err"}
-    assert all(np.isnan(v) for k, v in m.items() if k != "duration_s")
+    dense = ("ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse", "valid_fraction")  # dist_ref_m: along the waypoints
+    assert all(np.isnan(m[k]) for k in dense)
     assert m["duration_s"] == pytest.approx(s.duration_s)
+    # the metrics at the waypoints instead (docs/metrics.md): standing at the origin, the first waypoint
+    assert m["n_wp"] == 3 and m["dist_err"] == pytest.approx(-1.0)
+    assert m["wp_rmse_abs"] == pytest.approx(np.sqrt((5.0**2 + (3.0**2 + 10.0**2)) / 2))  # |w_k - w_0|, k = 1, 2
 
 
 def test_import_summary_of_a_waypoint_recording():
@@ -255,7 +260,8 @@ def test_streamed_run_of_a_waypoint_recording_equals_the_batch_run(demo_pair, tm
     res = stream_run(d / "waypoints.h5", adapter, cfg, tmp_path / "out.h5", piece_s=7.3)
     assert ref.init.method == res.init.method == "waypoints" and ref.status == res.status == "ok"
     np.testing.assert_array_equal(res.init.p_w, ref.init.p_w)
-    assert all(np.isnan(v) for k, v in res.metrics.items() if k != "duration_s")
+    assert np.isnan(res.metrics["ate"]) and res.metrics["n_wp"] == ref.metrics["n_wp"] > 1
+    assert res.metrics["wp_rmse_aligned"] == pytest.approx(ref.metrics["wp_rmse_aligned"], abs=1e-6)
     with h5py.File(tmp_path / "out.h5") as f:
         for k in ("p_w", "v_w", "q_wi"):  # the float32 network run in pieces: 1.4e-8 m on the dense recording too
             np.testing.assert_allclose(f[f"est/{k}"][()], ref.est[k], rtol=0, atol=1e-7, err_msg=k)
