@@ -32,20 +32,10 @@ from pdr_core.io.sequence import read_sequence, sequence_files
 from pdr_core.model.adapter import load_adapter
 from pdr_core.pipeline.evaluate import averages, evaluate_sequences
 from pdr_learn.velocity_train import VelocityTrainConfig, train_velocity
+from velocity_lopo import _overrides  # the same KEY=VALUE overrides (scripts/ is on the path when run)
 
 FOLDS = {"site1": "xyz10_site1_*", "site2": "xyz10_site2_*", "museum": "IPIN2023_*"}
 KEYS = ("wp_rmse_aligned", "wp_rmse_abs", "dist_err", "seg_vel_rmse", "wp_p75_aligned", "wp_p75_abs")
-
-
-def _overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"expected KEY=VALUE, not {item!r}")
-        v = json.loads(value)
-        out[key] = tuple(v) if isinstance(v, list) else v
-    return out
 
 
 def _sparse_training(paths: list[Path]):

@@ -44,6 +44,7 @@ from pdr_core.io.importers._sync import (
     clean_stream,
     clipped_samples,
     derive_acc_lin,
+    gap_free_span,
     interp_linear,
     interp_quat,
     mask_on_clock,
@@ -435,25 +436,6 @@ def reference_glitches(t_s: np.ndarray, p_m: np.ndarray, R_wb: np.ndarray, t_gyr
 # --- loading one recording ---------------------------------------------------------------------------
 
 
-def _gap_free_span(streams: dict[str, np.ndarray]) -> tuple[float, float]:
-    """The longest interval inside the common span of ``streams`` (name -> times, s) in which no
-    stream has a hole longer than :data:`MAX_GAP_S`."""
-    lo = max(float(t[0]) for t in streams.values())
-    hi = min(float(t[-1]) for t in streams.values())
-    holes = []
-    for t in streams.values():
-        big = np.nonzero(np.diff(t) > MAX_GAP_S)[0]
-        holes += [(float(t[i]), float(t[i + 1])) for i in big]
-    edges = [lo]
-    for a, b in sorted(holes):
-        if b <= edges[-1] or a >= hi:
-            continue
-        edges += [max(a, edges[-1]), b]
-    edges.append(hi)
-    pieces = [(edges[k], edges[k + 1]) for k in range(0, len(edges) - 1, 2)]
-    return max(pieces, key=lambda ab: ab[1] - ab[0])
-
-
 def _require(rec: Path, files: tuple[str, ...]) -> None:
     for f in files:
         if not (rec / f).is_file():
@@ -549,7 +531,7 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
     info.pop("device", None)
     q = quat_normalize(q)
 
-    span = _gap_free_span({"gyroscope": t_g, "accelerometer": t_a, "orientation": t_o})
+    span = gap_free_span({"gyroscope": t_g, "accelerometer": t_a, "orientation": t_o}, MAX_GAP_S)
     t = uniform_clock(
         rec,
         {"gyroscope": (t_g[0], t_g[-1]), "accelerometer": (t_a[0], t_a[-1]), "orientation": (t_o[0], t_o[-1]), "gap-free span": span},
