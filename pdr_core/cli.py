@@ -10,6 +10,7 @@ import contextlib
 import functools
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -77,8 +78,24 @@ def progress_bar(items, desc: str):
     """A progress bar on stderr (hidden when stderr is not a terminal)."""
     from tqdm import tqdm
 
-    items = list(items)
+    items = items if hasattr(items, "__len__") else list(items)
     return tqdm(items, desc=desc, unit="file", file=sys.stderr, disable=None if len(items) > 1 else True, leave=False)
+
+
+def with_options(options):
+    def deco(fn):
+        for o in reversed(options):
+            fn = o(fn)
+        return fn
+
+    return deco
+
+
+# the options that run a command's tasks on a Dask cluster (pdr_core.pipeline.cluster, docs/cluster.md)
+CLUSTER_OPTIONS = [
+    click.option("--workers", type=click.IntRange(min=0), default=None, metavar="N", help="Run on a local Dask cluster of N single-threaded worker processes (pip install 'pdr[dask]'); 0: in this process. Same results as without."),
+    click.option("--scheduler", metavar="ADDRESS", default=None, help="Run on an existing Dask cluster (e.g. tcp://host:8786; default $DASK_SCHEDULER_ADDRESS, unless --workers is given). Its workers must see the inputs, the outputs and the model at the same paths."),
+]
 
 
 # --- pdr-import ------------------------------------------------------------------------------------------
@@ -91,8 +108,9 @@ def progress_bar(items, desc: str):
 @click.option("--rate", "rate_hz", type=float, default=200.0, show_default=True, help="Output IMU rate (Hz).")
 @click.option("--force", is_flag=True, help="Overwrite existing output files.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
+@with_options(CLUSTER_OPTIONS)
 @guarded("pdr-import")
-def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quiet: bool) -> None:
+def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quiet: bool, workers: int | None, scheduler: str | None) -> None:
     """Import raw recordings of FORMAT from SRC into the sequence format.
 
     FORMAT is inria, oxiod, ridi, ronin, xyz10 (indoor-location-competition path files), gsd (GetSensorData
@@ -100,8 +118,10 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
     file name ending in .h5 when SRC is one recording. Existing outputs are kept unless --force.
     """
     from pdr_core.io.importing import import_recordings
+    from pdr_core.pipeline.cluster import InProcess, open_executor
 
-    summary = import_recordings(fmt, src, out, rate_hz=rate_hz, force=force, progress=lambda it: progress_bar(it, "importing"))
+    with open_executor(workers, scheduler) as ex:
+        summary = import_recordings(fmt, src, out, rate_hz=rate_hz, force=force, progress=lambda it: progress_bar(it, "importing"), executor=None if isinstance(ex, InProcess) else ex)
     if not quiet:
         for n in summary.notices:
             click.echo(f"notice: {n}", err=True)
@@ -222,9 +242,13 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | No
     return adapter
 
 
-def read_inputs(files: list[Path], prog: str, quiet: bool = False) -> tuple[list, list[str]]:
+def _stderr(line: str) -> None:
+    click.echo(line, err=True)
+
+
+def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr) -> tuple[list, list[str]]:
     """Read sequence files, and import raw recordings in memory (``files`` from :func:`expand_inputs`, with the
-    importers' defaults); bad ones are reported and skipped.
+    importers' defaults); bad ones are reported (a line to ``echo``, stderr by default) and skipped.
 
     Runs of non-finite IMU samples up to :data:`pdr_core.io.sequence.REPAIR_MAX_S` are interpolated, with a
     notice naming the file, the dataset and the samples (unless ``quiet``).
@@ -244,11 +268,11 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False) -> tuple[list
             seqs.append(s)
         except InputError as e:
             errors.append(str(e))
-            click.echo(f"{prog}: error: {e}", err=True)
+            echo(f"{prog}: error: {e}")
             continue
         if not quiet:
             for rep in s.repairs:
-                click.echo(f"{prog}: notice: {f}: {rep.describe()}", err=True)
+                echo(f"{prog}: notice: {f}: {rep.describe()}")
     return seqs, errors
 
 
@@ -290,8 +314,9 @@ def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
         raise InputError(getattr(adapter, "path", None), f"model fails on this recording's input ({first[:200]})") from None
 
 
-def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str) -> tuple[list, int]:
-    """The sequences that pass :func:`check_runnable`; the others are reported (one line each) and counted."""
+def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str, echo=_stderr) -> tuple[list, int]:
+    """The sequences that pass :func:`check_runnable`; the others are reported (one line each to ``echo``) and
+    counted."""
     ok, failed = [], 0
     for s in seqs:
         try:
@@ -300,9 +325,9 @@ def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str) -> tupl
         except InputError as e:
             model = getattr(adapter, "path", None)
             if model is not None and e.path == str(model):
-                click.echo(f"{prog}: error: {e} (input {s.attrs['_path']})", err=True)
+                echo(f"{prog}: error: {e} (input {s.attrs['_path']})")
             else:
-                click.echo(f"{prog}: error: {s.attrs['_path']}: {_problem(e, s)}", err=True)
+                echo(f"{prog}: error: {s.attrs['_path']}: {_problem(e, s)}")
             failed += 1
     return ok, failed
 
@@ -346,13 +371,150 @@ model_options = [
 ]
 
 
-def with_options(options):
-    def deco(fn):
-        for o in reversed(options):
-            fn = o(fn)
-        return fn
+# --- tasks: what runs in this process or on a cluster's worker (pdr_core.pipeline.cluster) ---------------------
 
-    return deco
+BATCH_OPTION = click.option(
+    "--batch",
+    type=click.IntRange(min=1),
+    default=64,
+    show_default=True,
+    help="Short recordings run together in lockstep, sorted by length (the unit of work on a cluster). The same --batch gives the same numbers bit for bit, in this process or on a cluster; another changes them by rounding only.",
+)
+
+
+@dataclass
+class TaskReport:
+    """What a task sends back: never estimates, only what the command prints and counts.
+
+    ``rows``: the table's RunResults without their estimates (pdr-run), or ``(input path, metrics rows)`` per
+    recording (pdr-eval); ``lines``: its error and notice lines as printed; ``failures``: recordings reported and
+    skipped; ``n``: its recordings (the progress bar)."""
+
+    rows: list
+    lines: list[str]
+    failures: int
+    n: int
+
+
+class Job:
+    """The settings every task of a command shares (small: it travels with each task). ``adapter`` is the loaded
+    adapter when the tasks run in this process; a worker loads ``model`` itself, once (``cached_adapter``)."""
+
+    def __init__(self, adapter, executor, **settings) -> None:
+        from pdr_core.pipeline.cluster import InProcess, model_of
+
+        model = model_of(adapter)
+        self.model = None if model is None else str(executor.where(model))
+        self.threads = None if isinstance(executor, InProcess) else 1  # onnxruntime's, on a single-threaded worker
+        self._adapter = adapter if isinstance(executor, InProcess) else None
+        self.__dict__.update(settings)
+
+    def adapter(self):
+        from pdr_core.pipeline.cluster import cached_adapter
+
+        return self._adapter if self._adapter is not None else cached_adapter(self.model, self.threads)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_adapter": None}
+
+
+def plan_batches(files: list[Path], raw: dict, batch: int) -> list[list[Path]]:
+    """Short inputs in batches of up to ``batch``: sequence files sorted by duration (little padding in the
+    lockstep run), raw recordings (length unknown until imported) after them in the order given. The batches depend
+    on the inputs only, never on where they run."""
+    from pdr_core.pipeline import stream
+
+    dur = {f: (stream.recording_duration_s(f) if f not in raw else None) for f in files}
+    order = sorted(range(len(files)), key=lambda i: (dur[files[i]] is None, dur[files[i]] or 0.0, i))
+    ranked = [files[i] for i in order]
+    return [ranked[k : k + batch] for k in range(0, len(ranked), batch)]
+
+
+def _task_inputs(files: list[Path], raw: dict) -> Inputs:
+    g = Inputs()
+    g.extend(files)
+    g.raw = {f: raw[f] for f in files if f in raw}
+    return g
+
+
+def run_task(job: Job, kind: str, files: list[Path], raw: dict) -> TaskReport:
+    """pdr-run on one long recording (``kind`` "stream") or one batch of short ones ("batch"): read, check, run,
+    write the outputs; the table's rows (without estimates) and the error lines come back."""
+    from pdr_core.io.sinks import feed, run_outputs
+    from pdr_core.pipeline.run import run_sequences
+
+    lines: list[str] = []
+    adapter, cfg, out_dir = job.adapter(), job.cfg, Path(job.out_dir)
+    if kind == "stream":
+        r, failed = _run_streamed(files[0], adapter, cfg, job.init_mode, out_dir, job.tum, job.plot, job.quiet, job.compress, echo=lines.append)
+        return TaskReport([] if r is None else [r], lines, failed, 1)
+    g = _task_inputs(files, raw)
+    seqs, errs = read_inputs(g, "pdr-run", job.quiet, echo=lines.append)
+    failures = len(errs)
+    ok_seqs, bad = select_runnable(seqs, adapter, cfg, job.init_mode, "pdr-run", echo=lines.append)
+    failures += bad
+    del seqs
+    try:
+        results = run_sequences(ok_seqs, adapter, cfg, init_mode=job.init_mode, batch_size=job.batch) if ok_seqs else []
+    except InputError as e:
+        raise InputError(e.path, e.problem) from None
+    rows = []
+    for s, r in zip(ok_seqs, results):
+        src = Path(s.attrs["_path"])
+        r.input_path = src
+        stem = g.stem(src)
+        try:
+            feed(r, run_outputs(out_dir, stem, tum=job.tum, plot=job.plot, gt=s.gt, compress=job.compress))
+        except OSError as e:
+            lines.append(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})")
+            failures += 1
+            continue
+        if r.status != "ok":
+            lines.append(f"pdr-run: error: {src}: {r.status}")
+            failures += 1
+        r.t_s, r.est = r.t_s[[0, -1]], {}  # the table needs the duration only; the estimates are in the files
+        rows.append(r)
+    return TaskReport(rows, lines, failures, len(files))
+
+
+def eval_task(job: Job, files: list[Path], raw: dict) -> TaskReport:
+    """pdr-eval on one batch: read, check the reference and the model, run every method; the metrics rows per
+    recording and the error lines come back."""
+    from pdr_core.pipeline.evaluate import evaluate_sequences
+
+    lines: list[str] = []
+    adapter, cfg = job.adapter(), job.cfg
+    seqs, errors = read_inputs(_task_inputs(files, raw), job.prog, job.quiet, echo=lines.append)
+    failures = len(errors)
+    with_ref = []
+    for s in seqs:
+        if s.gt is None or not np.any(s.gt.valid):
+            lines.append(f"{job.prog}: error: {s.attrs['_path']}: no reference to evaluate against")
+            failures += 1
+        else:
+            with_ref.append(s)
+    del seqs
+    usable, bad = select_runnable(with_ref, adapter, cfg, "gt", job.prog, echo=lines.append)
+    failures += bad
+    rows = evaluate_sequences(usable, adapter, cfg, methods=job.methods, pdr_step_length=job.pdr_step_length, batch_size=job.batch) if usable else []
+    m = len(job.methods)
+    return TaskReport([(s.attrs["_path"], rows[k * m : (k + 1) * m]) for k, s in enumerate(usable)], lines, failures, len(files))
+
+
+def _run_tasks(ex, fn, tasks: list[tuple], files_of, bar, prog: str):
+    """Run ``tasks`` on the executor ``ex``; echo each task's lines as it completes, advance ``bar`` by its
+    recordings. Yields the TaskReports (a task lost with its workers: one error line per recording, counted)."""
+    from pdr_core.pipeline.cluster import Lost
+
+    for i, rep in ex.map(fn, tasks):
+        if isinstance(rep, Lost):
+            files = files_of(tasks[i])
+            rep = TaskReport([], [f"{prog}: error: {f}: {rep.reason}; skipped" for f in files], len(files), len(files))
+        for line in rep.lines:
+            click.echo(line, err=True)
+        if bar is not None:
+            bar.update(rep.n)
+        yield rep
 
 
 # --- pdr-run --------------------------------------------------------------------------------------------
@@ -368,16 +530,18 @@ def with_options(options):
 @click.option("--compress", is_flag=True, help="Compress the result files (HDF5 shuffle + gzip 1: about half the size, about 3 s more per hour of 200 Hz data).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors.")
+@BATCH_OPTION
+@with_options(CLUSTER_OPTIONS)
 @guarded("pdr-run")
-def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, compress, force, quiet) -> None:
+def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, init_mode, compress, force, quiet, batch, workers, scheduler) -> None:
     """Track the walker in each INPUT: sequence files, folders of them, or raw recordings that pdr-import
     recognises (imported in memory with its defaults).
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
     """
-    from pdr_core.io.sinks import feed, run_outputs
+    from pdr_core.io.sinks import output_paths
     from pdr_core.pipeline import stream
-    from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
+    from pdr_core.pipeline.cluster import open_executor
 
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
@@ -387,12 +551,11 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             click.echo(f"pdr-run: notice: {n}", err=True)
     check_output_dir(out_dir)
     failures = 0
-    todo = Inputs()
-    todo.raw = files.raw
+    todo: list[Path] = []
     stems: dict[str, Path] = {}
     for f in files:
         stem = files.stem(f)
-        outs = [out_dir / f"{stem}.h5"] + ([out_dir / f"{stem}.tum", out_dir / f"{stem}.inter.tum"] if tum else []) + ([out_dir / f"{stem}.png"] if plot else [])
+        outs = output_paths(out_dir, stem, tum=tum, plot=plot)
         problem = None
         if stem in stems:
             problem = f"{f}: has the same name as {stems[stem]}; their outputs would overwrite each other (skipped)"
@@ -408,52 +571,27 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             continue
         stems[stem] = f
         todo.append(f)
-    rows = []
     position = {f: i for i, f in enumerate(todo)}  # the table lists the recordings in the order given
+    # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream), one task each
     long = [f for f in todo if f not in files.raw and (d := stream.recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
     short = [f for f in todo if f not in set(long)]
-    groups = []
-    for k in range(0, len(short), DEFAULT_BATCH):
-        g = Inputs()
-        g.extend(short[k : k + DEFAULT_BATCH])
-        g.raw = files.raw
-        groups.append(g)
-    todo = short
-    bar = progress_bar(range(len(todo) + len(long)), "tracking") if len(todo) + len(long) > 1 else None
-    for f in long:  # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream)
-        r, failed = _run_streamed(f, adapter, cfg, init_mode, out_dir, tum, plot, quiet, compress)
-        failures += failed
-        if r is not None:
-            rows.append(r)
-        if bar is not None:
-            bar.update(1)
-    for g in groups:
-        seqs, errs = read_inputs(g, "pdr-run", quiet)
-        failures += len(errs)
-        ok_seqs, bad = select_runnable(seqs, adapter, cfg, init_mode, "pdr-run")
-        failures += bad
+    rows = []
+    with open_executor(workers, scheduler) as ex:
+        job = Job(adapter, ex, cfg=cfg, init_mode=init_mode, out_dir=str(ex.where(out_dir)), tum=tum, plot=plot, compress=compress, quiet=quiet, batch=batch)
+        back = {ex.where(f): f for f in todo}  # a task's paths as the workers see them -> as given
+        tasks = [(job, "stream", [ex.where(f)], {}) for f in long]
+        tasks += [(job, "batch", [ex.where(f) for f in g], {ex.where(f): files.raw[f] for f in g if f in files.raw}) for g in plan_batches(short, files.raw, batch)]
+        ex.expect_outputs(o for f in todo for o in output_paths(out_dir, files.stem(f), tum=tum, plot=plot))
+        bar = progress_bar(range(len(todo)), "tracking") if len(todo) > 1 else None
         try:
-            results = run_sequences(ok_seqs, adapter, cfg, init_mode=init_mode) if ok_seqs else []
-        except InputError as e:
-            raise InputError(e.path, e.problem) from None
-        for s, r in zip(ok_seqs, results):
-            src = Path(s.attrs["_path"])
-            r.input_path = src
-            stem = files.stem(src)
-            try:
-                feed(r, run_outputs(out_dir, stem, tum=tum, plot=plot, gt=s.gt, compress=compress))
-            except OSError as e:
-                click.echo(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})", err=True)
-                failures += 1
-                continue
-            if r.status != "ok":
-                click.echo(f"pdr-run: error: {src}: {r.status}", err=True)
-                failures += 1
-            rows.append(r)
-        if bar is not None:
-            bar.update(len(g))
-    if bar is not None:
-        bar.close()
+            for rep in _run_tasks(ex, run_task, tasks, lambda t: [back[p] for p in t[2]], bar, "pdr-run"):
+                failures += rep.failures
+                rows.extend(rep.rows)
+        finally:
+            if bar is not None:
+                bar.close()
+    for r in rows:
+        r.input_path = back.get(Path(r.input_path), Path(r.input_path))
     rows.sort(key=lambda r: position[Path(r.input_path)])
     if not quiet and rows:
         click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | at waypoints: RMSE al. (m) / dist err | output |")
@@ -467,10 +605,10 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         sys.exit(EXIT_BAD_INPUT)
 
 
-def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False):
+def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, echo=_stderr):
     """``pdr-run`` on one long recording by :func:`pdr_core.pipeline.stream.stream_run`, its pieces fed to every
-    output as they are produced; its error and notice lines as for the others. Returns the RunResult (None when
-    it could not run) and the number of failures (0, 1)."""
+    output as they are produced; its error and notice lines as for the others (to ``echo``). Returns the RunResult
+    (None when it could not run) and the number of failures (0, 1)."""
     from pdr_core.io.sinks import run_outputs
     from pdr_core.pipeline.stream import SequenceReader, stream_run
 
@@ -485,20 +623,20 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
     except InputError as e:
         model = getattr(adapter, "path", None)
         if model is not None and e.path == str(model):
-            click.echo(f"pdr-run: error: {e} (input {f})", err=True)
+            echo(f"pdr-run: error: {e} (input {f})")
         elif e.path is None or e.path == f.stem or not os.path.exists(e.path):
-            click.echo(f"pdr-run: error: {f}: {e.problem}", err=True)
+            echo(f"pdr-run: error: {f}: {e.problem}")
         else:
-            click.echo(f"pdr-run: error: {e}", err=True)
+            echo(f"pdr-run: error: {e}")
         return None, 1
     except OSError as e:
-        click.echo(f"pdr-run: error: {out_dir / f.stem}.*: cannot write ({e.strerror or e})", err=True)
+        echo(f"pdr-run: error: {out_dir / f.stem}.*: cannot write ({e.strerror or e})")
         return None, 1
     if not quiet:
         for rep in notices:
-            click.echo(f"pdr-run: notice: {f}: {rep.describe()}", err=True)
+            echo(f"pdr-run: notice: {f}: {rep.describe()}")
     if r.status != "ok":
-        click.echo(f"pdr-run: error: {f}: {r.status}", err=True)
+        echo(f"pdr-run: error: {f}: {r.status}")
         return r, 1
     return r, 0
 
@@ -514,12 +652,15 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 @click.option("--force", is_flag=True, help="Overwrite an existing report file.")
 @click.option("--pdr-step-length", type=float, default=None, help="PDR's Weinberg step constant on recordings with waypoints (fit it on training recordings: pdr_core.evaluation.baselines.fit_step_length); default the generic 0.5 (pdr_core.evaluation.baselines.WEINBERG_K).")
 @click.option("--quiet", "-q", is_flag=True, help="Print only errors and the report.")
+@BATCH_OPTION
+@with_options(CLUSTER_OPTIONS)
 @guarded("pdr-eval")
-def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, pdr_step_length, quiet) -> None:
+def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force, pdr_step_length, quiet, batch, workers, scheduler) -> None:
     """Evaluate the filter and the baselines (standing still, PDR, double integration) on each INPUT
     with a reference; print a table per recording and the averages per dataset."""
-    from pdr_core.pipeline.evaluate import evaluate_sequences, format_report
     from pdr_core.io.sequence import atomic_output
+    from pdr_core.pipeline.cluster import open_executor
+    from pdr_core.pipeline.evaluate import METHODS, format_report
 
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
@@ -528,19 +669,11 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force
         check_output_file(output, force)
         if any(output.resolve() == f.resolve() for f in files):
             raise InputError(output, "is one of the inputs; give another report file")
-    seqs, errors = read_inputs(files, "pdr-eval", quiet)
-    with_ref = []
-    for s in seqs:
-        if s.gt is None or not np.any(s.gt.valid):
-            click.echo(f"pdr-eval: error: {s.attrs['_path']}: no reference to evaluate against", err=True)
-            errors.append(s.name)
-        else:
-            with_ref.append(s)
-    usable, bad = select_runnable(with_ref, adapter, cfg, "gt", "pdr-eval")
     if pdr_step_length is not None and not (np.isfinite(pdr_step_length) and pdr_step_length > 0):
         raise InputError(None, f"--pdr-step-length must be a positive number, not {pdr_step_length}")
-    rows = evaluate_sequences(usable, adapter, cfg, progress=lambda it: progress_bar(it, "evaluating"), pdr_step_length=pdr_step_length) if usable else []
-    report = format_report(rows, fmt)
+    with open_executor(workers, scheduler) as ex:
+        done = evaluate_files(files, adapter, cfg, ex, batch=batch, pdr_step_length=pdr_step_length, quiet=quiet, methods=METHODS)
+    report = format_report(done.rows, fmt)
     if output is not None:
         try:
             with atomic_output(output) as tmp:
@@ -551,5 +684,31 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, force
             click.echo(f"report written to {output}", err=True)
     else:
         click.echo(report)
-    if errors or bad:
+    if done.failures:
         sys.exit(EXIT_BAD_INPUT)
+
+
+def evaluate_files(files: list[Path], adapter, cfg, executor, *, batch: int = 64, pdr_step_length: float | None = None, quiet: bool = False, methods=None, prog: str = "pdr-eval") -> TaskReport:
+    """pdr-eval's work on ``files`` (from :func:`expand_inputs`) by ``executor`` (this process or a cluster,
+    :func:`pdr_core.pipeline.cluster.open_executor`): a TaskReport whose ``rows`` are the metrics rows of
+    :func:`pdr_core.pipeline.evaluate.evaluate_sequences`, recordings in the order given, and ``failures`` the
+    recordings reported and skipped (their lines already on stderr)."""
+    from pdr_core.pipeline.evaluate import METHODS
+
+    raw = getattr(files, "raw", {})
+    position = {f: i for i, f in enumerate(files)}
+    got, failures = [], 0
+    ex = executor
+    job = Job(adapter, ex, cfg=cfg, quiet=quiet, batch=batch, pdr_step_length=pdr_step_length, methods=tuple(methods or METHODS), prog=prog)
+    back = {ex.where(f): f for f in files}
+    tasks = [(job, [ex.where(f) for f in g], {ex.where(f): raw[f] for f in g if f in raw}) for g in plan_batches(list(files), raw, batch)]
+    bar = progress_bar(range(len(files)), "evaluating") if len(files) > 1 else None
+    try:
+        for rep in _run_tasks(ex, eval_task, tasks, lambda t: [back[p] for p in t[1]], bar, prog):
+            failures += rep.failures
+            got.extend((back.get(Path(p), Path(p)), r) for p, r in rep.rows)
+    finally:
+        if bar is not None:
+            bar.close()
+    got.sort(key=lambda pr: position[pr[0]])
+    return TaskReport([r for _, rs in got for r in rs], [], failures, len(files))

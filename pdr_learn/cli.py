@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from pdr_core.cli import Command, check_output_file, guarded, load_config, read_config, read_inputs
+from pdr_core.cli import CLUSTER_OPTIONS, Command, check_output_file, guarded, load_config, read_config, read_inputs, with_options
 from pdr_core.errors import EXIT_BAD_INPUT, InputError
 
 
@@ -31,25 +31,28 @@ def _bar(items, desc):
 @click.option("--resume", type=click.Path(path_type=Path), default=None, help="Continue from a checkpoint (OUT.ckpt of an earlier run).")
 @click.option("--force", is_flag=True, help="Overwrite an existing model file.")
 @click.option("--mode", type=click.Choice(["paper", "velocity"]), default="paper", show_default=True, help="paper: the noise adapter through the differentiable filter; velocity: the velocity-measurement network ([velocity] table of --config).")
+@with_options(CLUSTER_OPTIONS)
 @guarded("pdr-train")
-def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, mode) -> None:
+def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, mode, workers, scheduler) -> None:
     """Train the noise adapter (or, with --mode velocity, the velocity network) on recordings with a reference
-    and write an ONNX model."""
+    and write an ONNX model. Training runs in this process; --workers / --scheduler send the NumPy filter's runs on
+    the whole validation recordings (the table at the end) to a Dask cluster."""
+    from pdr_core.pipeline.cluster import InProcess, open_executor
     from pdr_learn.train import TrainConfig, train
 
     if out.suffix.lower() != ".onnx":
         raise InputError(out, "the model file name must end in .onnx")
     if mode == "velocity":
-        return _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force)
+        return _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, workers, scheduler)
     check_output_file(out, force or resume is not None)
     tcfg = _settings(TrainConfig, config, epochs, max_minutes, seed, val)
     cfg = load_config(config, acc_mode)
     if resume is not None:
         check_checkpoint(resume, tcfg, cfg)
     _make_parent(out)
-    with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp, open_executor(workers, scheduler) as ex:
         paths, refused = training_files(data, cfg, tcfg.acc_input, Path(tmp))
-        report = train(paths, out, tcfg, cfg, resume=resume, progress=_bar, echo=lambda m: click.echo(m, err=True))
+        report = train(paths, out, tcfg, cfg, resume=resume, progress=_bar, echo=lambda m: click.echo(m, err=True), executor=None if isinstance(ex, InProcess) else ex)
     click.echo(f"\nValidation recordings, learned adapter against the constant adapter (N = N0), {cfg.acc_mode} mode:\n")
     click.echo("| recording | ATE learned (m) | ATE constant (m) | RTE learned (m) | RTE constant (m) | vel RMSE learned (m/s) | vel RMSE constant (m/s) |")
     click.echo("|---|---:|---:|---:|---:|---:|---:|")
@@ -87,10 +90,13 @@ def _settings(cls, config, epochs, max_minutes, seed, val):
         raise InputError(None, str(e)) from None
 
 
-def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force) -> None:
-    """``pdr-train --mode velocity``: supervised training of the velocity network, then a validation table."""
+def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, workers=None, scheduler=None) -> None:
+    """``pdr-train --mode velocity``: supervised training of the velocity network, then a validation table (the
+    NumPy filter's runs on the validation recordings by :func:`pdr_core.cli.evaluate_files`, on a cluster with
+    ``workers`` / ``scheduler``)."""
     import numpy as np
 
+    from pdr_core.pipeline.cluster import open_executor
     from pdr_learn.velocity_train import VelocityTrainConfig, train_velocity
 
     if resume is not None:
@@ -99,16 +105,17 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
     vcfg = _settings(VelocityTrainConfig, config, epochs, max_minutes, seed, val)
     cfg = load_config(config, acc_mode, "velocity")
     _make_parent(out)
-    with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp, open_executor(workers, scheduler) as ex:
         paths, refused = training_files(data, cfg, "raw", Path(tmp))
         report = train_velocity(paths, out, vcfg, cfg, progress=_bar, echo=lambda m: click.echo(m, err=True))
         if report.val_names:
+            from pdr_core.cli import Inputs, evaluate_files
             from pdr_core.model.adapter import load_adapter
-            from pdr_core.pipeline.evaluate import evaluate_sequences
-            from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 
-            seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in report.val_paths]
-            rows = evaluate_sequences(seqs, load_adapter(out), cfg, methods=("iekf", "still", "pdr"))
+            files = Inputs()
+            files.extend(Path(p) for p in report.val_paths)
+            done = evaluate_files(files, load_adapter(out), cfg, ex, quiet=True, methods=("iekf", "still", "pdr"), prog="pdr-train")
+            rows = done.rows
             click.echo("\nValidation recordings, velocity mode against standing still and PDR (ATE m / horizontal velocity RMSE m/s):\n")
             click.echo("| recording | velocity mode | standing still | PDR |")
             click.echo("|---|---:|---:|---:|")

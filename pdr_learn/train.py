@@ -164,16 +164,38 @@ def _lr_at(step: int, total: int, tcfg: TrainConfig) -> float:
     return tcfg.lr_min + 0.5 * (tcfg.lr - tcfg.lr_min) * (1.0 + math.cos(math.pi * min(step, total) / max(1, total)))
 
 
-def compare_on_validation(model_path: Path, val: list[D.TrainRecording], cfg: FilterConfig) -> list[dict]:
-    """ATE / RTE / velocity RMSE of the learned and the constant adapter on whole validation recordings."""
+def compare_on_validation(model_path: Path, val: list[D.TrainRecording], cfg: FilterConfig, executor=None) -> list[dict]:
+    """ATE / RTE / velocity RMSE of the learned and the constant adapter on whole validation recordings.
+
+    ``executor`` (:func:`pdr_core.pipeline.cluster.open_executor`; None: this process, as before) runs the NumPy
+    filter's validation runs as tasks: the batches of one :func:`run_sequences` call, each reading its recordings
+    from their files (``attrs["_path"]``) on a worker, so the numbers are the same bit for bit."""
     seqs = [r.seq for r in val]
     if not seqs:
         return []
-    learned = run_sequences(seqs, OnnxAdapter(model_path), cfg, init_mode="gt")
-    const = run_sequences(seqs, ConstantAdapter(), cfg, init_mode="gt")
+    if executor is None:
+        learned = [(r.metrics, r.metrics_inter, r.status) for r in run_sequences(seqs, OnnxAdapter(model_path), cfg, init_mode="gt")]
+        const = [(r.metrics, r.metrics_inter, r.status) for r in run_sequences(seqs, ConstantAdapter(), cfg, init_mode="gt")]
+    else:
+        from pdr_core.pipeline.run import length_batches, metrics_task
+
+        groups = length_batches([len(s) for s in seqs])
+        paths = [executor.where(s.attrs["_path"]) for s in seqs]
+        model = str(executor.where(model_path))
+        tasks = [(m, 1, cfg, [paths[i] for i in g]) for m in (model, None) for g in groups]
+        got: dict[int, list] = {}
+        for k, res in executor.map(metrics_task, tasks):
+            if not isinstance(res, list):  # lost with its workers
+                raise InputError(None, f"validation run lost: {getattr(res, 'reason', res)}")
+            got[k] = res
+        learned, const = [None] * len(seqs), [None] * len(seqs)
+        for k, (m, _, _, _) in enumerate(tasks):
+            dest = learned if m is not None else const
+            for i, r in zip(groups[k % len(groups)], got[k]):
+                dest[i] = r
     rows = []
     for s, a, c in zip(seqs, learned, const):
-        ma, mc = a.metrics or {}, c.metrics or {}
+        ma, mc = a[0] or {}, c[0] or {}
         rows.append({"recording": s.name, **{f"learned_{k}": ma.get(k, float("nan")) for k in ("ate", "rte", "vel_rmse")}, **{f"constant_{k}": mc.get(k, float("nan")) for k in ("ate", "rte", "vel_rmse")}})
     return rows
 
@@ -192,10 +214,13 @@ def train(
     resume: "str | os.PathLike[str] | None" = None,
     progress: Callable | None = None,
     echo: Callable[[str], None] = print,
+    executor=None,
 ) -> TrainReport:
     """Train the adapter on the sequence files ``data_paths`` and export the best model to ``out_path`` (ONNX).
 
     Writes ``OUT.ckpt`` (checkpoint after every epoch, for ``resume``) and ``OUT.csv`` (the log) beside it.
+    ``executor``: where the final validation runs of the NumPy filter go (:func:`compare_on_validation`); the
+    training and the per-epoch validation loss (one lockstep batch of windows) stay in this process.
     """
     t_start = time.monotonic()
     torch.set_num_threads(tcfg.threads)
@@ -283,5 +308,5 @@ def train(
     }
     export_onnx(net, out_path, rate_hz=cfg.rate_hz, acc_input=tcfg.acc_input, mode="paper", extra=extra)
     echo(f"{stopped}; best epoch {best_epoch + 1}; model written to {out_path}")
-    table = compare_on_validation(out_path, val_recs, cfg)
+    table = compare_on_validation(out_path, val_recs, cfg, executor)
     return TrainReport(out_path, best_epoch + 1, best, epoch + 1, skipped, minutes, table, log_path)

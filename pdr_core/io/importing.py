@@ -180,6 +180,34 @@ def _input_files(rec: Path) -> set[Path]:
     return {rec.resolve()}
 
 
+def import_one(fmt: str, rec: "str | os.PathLike[str]", name: str, dest: "str | os.PathLike[str]", rate_hz: float = DEFAULT_RATE_HZ) -> ImportRow:
+    """Import one recording and write ``dest`` atomically (overwriting it): its summary row, or a row with the error
+    (a bad recording, an output that cannot be written). The task of ``pdr-import``, on a cluster's worker too."""
+    dest = Path(dest)
+    try:
+        seq = get_importer(fmt).load(Path(rec), rate_hz=rate_hz)
+        seq.name = name
+        write_sequence(seq, dest)
+    except InputError as e:
+        return ImportRow(name, None, error=str(e))
+    except OSError as e:
+        return ImportRow(name, None, error=f"{dest}: cannot write ({e.strerror or e})")
+    return summarise(seq, dest)
+
+
+class _Counted:
+    """An iterator with a length (for a progress bar over results that arrive in any order)."""
+
+    def __init__(self, it, n: int) -> None:
+        self.it, self.n = it, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        return iter(self.it)
+
+
 def import_recordings(
     fmt: str,
     src: "str | os.PathLike[str]",
@@ -187,30 +215,37 @@ def import_recordings(
     rate_hz: float = DEFAULT_RATE_HZ,
     force: bool = False,
     progress: Callable[[Iterable], Iterable] | None = None,
+    executor=None,
 ) -> ImportSummary:
     """Import every recording of format ``fmt`` under ``src`` into ``out``.
 
     A recording that fails (bad file, existing output without ``force``) is reported in its summary row and
-    skipped; the others are imported. Outputs are written atomically; inputs are never modified.
+    skipped; the others are imported. Outputs are written atomically; inputs are never modified. ``executor``
+    (:mod:`pdr_core.pipeline.cluster`; default this process) runs :func:`import_one` per recording; ``progress`` wraps
+    the iteration over the recordings as they complete. The rows are in the order of the plan whatever the executor.
     """
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise InputError(None, f"--rate must be a positive number of Hz, not {rate_hz}")
     plan, notices = plan_import(fmt, src, out)
     summary = ImportSummary(notices=list(notices))
-    items = progress(plan) if progress is not None else plan
-    for f, rec, name, dest in items:
-        if dest.exists() and not force:
-            summary.rows.append(ImportRow(name, dest, error=f"{dest} exists (use --force to overwrite)"))
+    rows: list[ImportRow | None] = [None] * len(plan)
+    tasks, where = [], []
+    for k, (f, rec, name, dest) in enumerate(plan):
+        if dest.exists() and not force:  # decided here, before any task: a task run again after its worker died overwrites
+            rows[k] = ImportRow(name, dest, error=f"{dest} exists (use --force to overwrite)")
             continue
-        try:
-            seq = get_importer(f).load(rec, rate_hz=rate_hz)
-            seq.name = name
-            write_sequence(seq, dest)
-        except InputError as e:
-            summary.rows.append(ImportRow(name, None, error=str(e)))
-            continue
-        except OSError as e:
-            summary.rows.append(ImportRow(name, None, error=f"{dest}: cannot write ({e.strerror or e})"))
-            continue
-        summary.rows.append(summarise(seq, dest))
+        put = getattr(executor, "where", Path)
+        tasks.append((f, put(rec), name, put(dest), rate_hz))
+        where.append(k)
+    if executor is None:
+        done = ((i, import_one(*t)) for i, t in enumerate(progress(tasks) if progress is not None else tasks))
+    else:
+        executor.expect_outputs(plan[k][3] for k in where)
+        done = executor.map(import_one, tasks)
+        done = progress(_Counted(done, len(tasks))) if progress is not None else done
+    for i, row in done:
+        if not isinstance(row, ImportRow):  # a task lost with its workers (pdr_core.pipeline.cluster.Lost)
+            row = ImportRow(tasks[i][2], None, error=f"{plan[where[i]][1]}: {getattr(row, 'reason', row)}")
+        rows[where[i]] = row
+    summary.rows = [r for r in rows if r is not None]
     return summary

@@ -248,3 +248,28 @@ def write_result(res, path: "str | os.PathLike[str]", compress: bool = False) ->
     the estimates): the file a streamed run writes through :class:`ResultSink`."""
     feed(res, [ResultSink(path, compress)])
     return Path(path)
+
+
+def output_paths(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False) -> list[Path]:
+    """The files :func:`run_outputs` writes for one recording."""
+    return [Path(out_dir) / f"{stem}.h5"] + ([Path(out_dir) / f"{stem}.tum", Path(out_dir) / f"{stem}.inter.tum"] if tum else []) + ([Path(out_dir) / f"{stem}.png"] if plot else [])
+
+
+def remove_partial_outputs(paths) -> int:
+    """Remove the temporary files (``.NAME.*.part`` beside each of ``paths``, :func:`pdr_core.io.sequence.atomic_output`)
+    that a writer killed before renaming left behind; a run calls it when its writers are done (none of them may
+    still be writing). Returns how many were removed."""
+    n = 0
+    for p in map(Path, paths):
+        with contextlib.suppress(OSError):
+            for tmp in p.parent.glob(f".{_glob_escape(p.name)}.*.part"):
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+                    n += 1
+    return n
+
+
+def _glob_escape(name: str) -> str:
+    import glob
+
+    return glob.escape(name)

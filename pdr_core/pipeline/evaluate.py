@@ -22,7 +22,7 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.evaluation.metrics import evaluate as eval_metrics
-from pdr_core.pipeline.run import run_sequences
+from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 from pdr_core.io.sequence import Sequence
 
 METHODS = ("iekf", "inter", "still", "pdr", "ndi")
@@ -68,14 +68,16 @@ def evaluate_sequences(
     methods: Iterable[str] = METHODS,
     progress: Callable[[Iterable], Iterable] | None = None,
     pdr_step_length: float | None = None,
+    batch_size: int = DEFAULT_BATCH,
 ) -> list[dict]:
     """One row per (recording, method): name, dataset, placement, reference kind (``gt_kind``), method and the
     metrics of :func:`pdr_core.evaluation.metrics.evaluate` (on a sparse reference: those at its positions, with
     the per-waypoint errors ``err_aligned_m``, ``err_abs_m`` for the dataset percentiles). Recordings without a
-    reference are skipped by the caller. ``pdr_step_length``: PDR's Weinberg constant on sparse references."""
+    reference are skipped by the caller. ``pdr_step_length``: PDR's Weinberg constant on sparse references.
+    ``batch_size``: recordings run in lockstep (:func:`pdr_core.pipeline.run.run_sequences`)."""
     methods = list(methods)
     rows: list[dict] = []
-    runs = run_sequences(seqs, adapter, cfg, init_mode="gt", evaluate=True, progress=progress) if {"iekf", "inter"} & set(methods) else [None] * len(seqs)
+    runs = run_sequences(seqs, adapter, cfg, init_mode="gt", evaluate=True, batch_size=batch_size, progress=progress) if {"iekf", "inter"} & set(methods) else [None] * len(seqs)
     for seq, run in zip(seqs, runs):
         base = {
             "recording": seq.name,

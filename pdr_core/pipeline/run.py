@@ -179,8 +179,7 @@ def run_sequences(
         inits.append(with_device_gyro_bias(initial_state(s, init_mode), s, cfg.device_gyro_bias_min_z))
         if getattr(adapter, "mode", "paper") == "paper":
             noises.append(adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0])
-    order = np.argsort([len(s) for s in seqs])  # similar lengths share a batch: little padding
-    groups = [order[k : k + batch_size] for k in range(0, len(seqs), max(1, batch_size))]
+    groups = length_batches([len(s) for s in seqs], batch_size)  # similar lengths share a batch: little padding
     results: list[RunResult | None] = [None] * len(seqs)
     for g in progress(groups) if progress is not None else groups:
         ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], [noises[i] for i in g] if noises else None, cfg, adapter)
@@ -197,3 +196,22 @@ def run_sequences(
                 r.metrics_inter = eval_metrics(t, est["p_inter_w"], s.gt)
             results[i] = r
     return results  # type: ignore[return-value]
+
+
+def metrics_task(model: "str | os.PathLike[str] | None", threads: int | None, cfg: FilterConfig, paths: list, init_mode: str = "gt", batch_size: int = DEFAULT_BATCH) -> list[tuple[dict | None, dict | None, str]]:
+    """The metrics of :func:`run_sequences` on sequence files, as a task of :mod:`pdr_core.pipeline.cluster`: it reads
+    its own files (:func:`pdr_core.io.sequence.read_sequence`), loads the model once per process (``model`` None:
+    the constant adapter) and returns per file only ``(metrics, metrics_inter, status)``."""
+    from pdr_core.io.sequence import read_sequence
+    from pdr_core.pipeline.cluster import cached_adapter
+
+    seqs = [read_sequence(p) for p in paths]
+    runs = run_sequences(seqs, cached_adapter(model, threads), cfg, init_mode=init_mode, batch_size=batch_size)
+    return [(r.metrics, r.metrics_inter, r.status) for r in runs]
+
+
+def length_batches(lengths: list[int], batch_size: int = DEFAULT_BATCH) -> list[list[int]]:
+    """The batches (indices into ``lengths``) that :func:`run_sequences` forms of recordings of these lengths: the
+    tasks that give a cluster's run the numbers of one :func:`run_sequences` call, bit for bit."""
+    order = np.argsort(lengths)
+    return [[int(i) for i in order[k : k + batch_size]] for k in range(0, len(lengths), max(1, batch_size))]
