@@ -30,3 +30,7 @@ class InputError(ValueError):
         self.path = None if path is None else os.fspath(path)
         self.problem = " ".join(str(problem).split())
         super().__init__(self.problem if self.path is None else f"{self.path}: {self.problem}")
+
+    def __reduce__(self):
+        # picklable with its two arguments (a cluster's worker sends it back to the command)
+        return (type(self), (self.path, self.problem))

@@ -313,3 +313,14 @@ def test_train_validation_runs_on_the_cluster(walks, cluster):
     assert [r["recording"] for r in serial] == ["walk0", "walk1"]
     assert on_cluster == serial
     assert all(np.isfinite(r["learned_ate"]) and np.isfinite(r["constant_ate"]) for r in serial)
+
+
+def test_a_task_bad_input_error_reaches_the_command(cluster):
+    """An InputError raised on a worker (a model the workers do not see) comes back as itself: one line, exit 2."""
+    from pdr_core.errors import InputError
+    from pdr_core.pipeline.cluster import DaskExecutor, cached_adapter
+
+    _, client = cluster
+    with pytest.raises(InputError) as e:
+        list(DaskExecutor(client).map(cached_adapter, [("/nonexistent/model.onnx",)]))
+    assert e.value.path == "/nonexistent/model.onnx" and e.value.problem.startswith("no such model file")
