@@ -32,13 +32,15 @@ def command(prog: str, *args) -> list[str]:
 
 
 def run_sampled(cmd: list[str]) -> dict:
-    """Run ``cmd``; its wall time, exit code, stderr, and the peak resident memory (MB) of its own process and of
-    each worker process below it (``multiprocessing.spawn`` children), sampled every 0.1 s."""
+    """Run ``cmd``; its wall time, exit code, stderr, the CPU time of its process and the processes below it, and the
+    peak resident memory (MB) of its own process and of each worker process (``multiprocessing.spawn`` children),
+    sampled every 0.1 s."""
     import psutil
 
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     peaks: dict[int, float] = {}
+    cpu: dict[int, float] = {}
     kinds: dict[int, str] = {}
     done = threading.Event()
 
@@ -52,6 +54,8 @@ def run_sampled(cmd: list[str]) -> dict:
             for p in procs:
                 try:
                     rss = p.memory_info().rss / 2**20
+                    ct = p.cpu_times()
+                    cpu[p.pid] = ct.user + ct.system
                     if p.pid not in kinds:
                         line = " ".join(p.cmdline())
                         kinds[p.pid] = "main" if p.pid == proc.pid else ("worker" if "spawn_main" in line else "other")
@@ -67,6 +71,8 @@ def run_sampled(cmd: list[str]) -> dict:
     done.set()
     th.join()
     return {
+        "cpu": sum(cpu.values()),  # CPU seconds of the command and its workers (as last sampled)
+        "cpu_main": sum(v for k, v in cpu.items() if kinds.get(k) == "main"),
         "wall": wall,
         "rc": proc.returncode,
         "stdout": out,
@@ -108,15 +114,16 @@ def errors(res: dict) -> list[str]:
 
 def pipeline(raw: Path, tmp: Path, workers: int) -> float:
     print(f"\n## pdr-import auto + pdr-run + pdr-eval on {raw} ({', '.join(sorted(p.name for p in raw.iterdir()))})\n")
-    print(f"| command | one process: wall (s) | peak MB | --workers {workers}: wall (s) | speed-up | command MB | worker peaks MB | identical |")
-    print("|---|---:|---:|---:|---:|---:|---|---|")
+    print(f"| command | one process: wall (s) | CPU (s) | peak MB | --workers {workers}: wall (s) | CPU (s) | speed-up | command MB | worker peaks MB | identical |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---|---|")
     total = [0.0, 0.0]
     walls: dict[str, float] = {}
     flags = {"serial": [], "dask": ["--workers", str(workers)]}
     steps = [
         ("pdr-import", lambda m: ("auto", raw, tmp / m / "seqs", "-q")),
-        ("pdr-run", lambda m: (tmp / m / "seqs", "--out-dir", tmp / m / "run", "-q")),
-        ("pdr-eval", lambda m: (tmp / m / "seqs", "-q", "--format", "json", "-o", tmp / m / "eval.json")),
+        # both read the sequences of the serial import (identical to the cluster's, checked): the same input paths
+        ("pdr-run", lambda m: (tmp / "serial" / "seqs", "--out-dir", tmp / m / "run", "-q")),
+        ("pdr-eval", lambda m: (tmp / "serial" / "seqs", "-q", "--format", "json", "-o", tmp / m / "eval.json")),
     ]
     for prog, args in steps:
         got = {}
@@ -139,8 +146,8 @@ def pipeline(raw: Path, tmp: Path, workers: int) -> float:
         total[1] += d["wall"]
         walls[prog] = s["wall"]
         w = ", ".join(f"{x:.0f}" for x in d["worker_mb"])
-        print(f"| {prog} | {s['wall']:.1f} | {s['main_mb']:.0f} | {d['wall']:.1f} | {s['wall'] / d['wall']:.2f}x | {d['main_mb']:.0f} | {w} | {ident} |")
-    print(f"| **all three** | **{total[0]:.1f}** | | **{total[1]:.1f}** | **{total[0] / total[1]:.2f}x** | | | |")
+        print(f"| {prog} | {s['wall']:.1f} | {s['cpu']:.0f} | {s['main_mb']:.0f} | {d['wall']:.1f} | {d['cpu']:.0f} | {s['wall'] / d['wall']:.2f}x | {d['main_mb']:.0f} | {w} | {ident} |")
+    print(f"| **all three** | **{total[0]:.1f}** | | | **{total[1]:.1f}** | | **{total[0] / total[1]:.2f}x** | | | |")
     n = len(list((tmp / "serial" / "seqs").glob("*.h5")))
     print(f"\n{n} sequences imported")
     return walls["pdr-run"] / max(1, n)
@@ -180,19 +187,23 @@ def overhead(tmp: Path, workers: int, n_noop: int, n_trivial: int) -> tuple[floa
     t1 = (wall["serial", n_trivial] - wall["serial", 1]) / (n_trivial - 1)  # a trivial recording, one process
     tc = (wall["dask", n_trivial] - wall["dask", 1]) / (n_trivial - 1)  # the same on the cluster
     start = wall["dask", 1] - wall["serial", 1]
-    per_task = tc - t1 / workers
+    per_task = workers * tc - t1  # a worker's time per task beyond the work (workers in parallel: tc = (t1 + o) / N)
     print(f"- `pdr-run --batch 1 --no-model` on trivial recordings (8 s, simulated; one task each): one process "
           f"{wall['serial', 1]:.1f} s for one, {wall['serial', n_trivial]:.1f} s for {n_trivial} ({1e3 * t1:.0f} ms each); "
           f"--workers {workers} {wall['dask', 1]:.1f} s for one, {wall['dask', n_trivial]:.1f} s for {n_trivial} ({1e3 * tc:.0f} ms each)")
-    print(f"- so the cluster costs {start:.1f} s once (start, workers' imports, close) and {1e3 * per_task:.0f} ms per task "
-          f"beyond the divided work (scheduling, the worker's own read and write)")
+    print(f"- so the cluster costs {start:.1f} s once (start, the workers' imports, close) and {1e3 * per_task:.0f} ms of a "
+          f"worker's time per task beyond the work itself (scheduling, results; on this machine the command and the "
+          f"scheduler share the 2 cores with the workers)")
     return start, per_task
 
 
 def payoff(start: float, per_task: float, workers: int, w_s: float) -> str:
-    """From how many recordings of ``w_s`` seconds of work each (in one process) the cluster is faster."""
-    gain = w_s * (1 - 1 / workers) - per_task
-    return "never" if gain <= 0 else f"{start / gain:.0f}"
+    """The fewest recordings of ``w_s`` seconds of work each (in one process) that the cluster runs faster, one task
+    each: ``start + ceil(K / N) (w_s + per_task) < K w_s``."""
+    for k in range(1, 100_001):
+        if start + -(-k // workers) * (w_s + per_task) < k * w_s:
+            return f"{k}"
+    return "never"
 
 
 def main() -> None:

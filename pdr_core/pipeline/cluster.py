@@ -44,7 +44,6 @@ class Lost:
 class InProcess:
     """The tasks run in this process, one after another, in the order given."""
 
-    n_workers = 1
     remote = False
 
     def map(self, fn: Callable, tasks: Sequence[tuple]) -> Iterator[tuple[int, Any]]:
@@ -79,10 +78,6 @@ class DaskExecutor:
         self.address = address
         self.remote = cluster is None
         self._outputs: list[Path] = []
-
-    @property
-    def n_workers(self) -> int:
-        return max(1, len(self.client.scheduler_info(n_workers=-1).get("workers", {})))
 
     def where(self, path: "str | os.PathLike[str]") -> Path:
         """A path as the workers see it: as given for a local cluster (its workers share this process's working
@@ -188,20 +183,28 @@ def _quiet_dask_logs() -> None:
             logging.getLogger(name).setLevel(logging.ERROR)
 
 
+# the environment of a local cluster's worker processes: one thread for NumPy's BLAS (as Dask's default), but not Dask's
+# default MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's adaptive mmap threshold: every large temporary array
+# is then mapped and unmapped, and pdr-import took twice its CPU time (half of it in the kernel) on the workers
+WORKER_ENVIRON = {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1}
+
+
 def _local_cluster(n: int) -> DaskExecutor:
     import signal
     import warnings
 
+    import dask
     from distributed import Client, LocalCluster
 
     _quiet_dask_logs()
-    # Ctrl-C is the client's to handle: the workers ignore SIGINT (set while they start, inherited; and by the
-    # preload on every worker started later, e.g. after one died), so a terminal's Ctrl-C reaches only this process
+    # Ctrl-C is the command's to handle: the workers ignore SIGINT (set here while they start, inherited; and by the
+    # preload on every worker started later, e.g. after one died), so a terminal's Ctrl-C reaches only this process.
+    # (A Ctrl-C during these first seconds is therefore not seen; one after them is.)
     old = signal.getsignal(signal.SIGINT)
     with contextlib.suppress(ValueError):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_ENVIRON}):
             # the scheduler's small HTTP server (health checks; no dashboard) moves off a port in use, with a warning
             warnings.filterwarnings("ignore", message="Port .* is already in use")
             cluster = LocalCluster(
@@ -325,16 +328,6 @@ def cached_adapter(model: "str | os.PathLike[str] | None", threads: int | None =
             _ADAPTERS.pop(next(iter(_ADAPTERS)))
         _ADAPTERS[key] = ad
     return ad
-
-
-def keep_adapter(adapter, threads: int | None = None) -> None:
-    """Put an adapter this process has already loaded into the cache of :func:`cached_adapter` (no second load)."""
-    p = getattr(adapter, "path", None)
-    if p is None:
-        return
-    with contextlib.suppress(OSError):
-        st = Path(p).stat()
-        _ADAPTERS[(str(Path(p).resolve()), st.st_size, st.st_mtime_ns, threads)] = adapter
 
 
 def model_of(adapter) -> str | None:
