@@ -82,6 +82,30 @@ def run_sampled(cmd: list[str]) -> dict:
     }
 
 
+def _burn(n: int) -> int:
+    s = 0
+    for i in range(n):
+        s += i * i
+    return s
+
+
+def capacity(workers: int, n: int = 4_000_000) -> float:
+    """The speed-up that ``workers`` plain processes get on this machine now (a pure-Python loop, 2 x workers
+    pieces, against one process): what the other load leaves of the cores."""
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    for _ in range(2 * workers):
+        _burn(n)
+    one = time.perf_counter() - t0
+    with mp.get_context("spawn").Pool(workers) as pool:
+        pool.map(_burn, [1000] * workers)
+        t0 = time.perf_counter()
+        pool.map(_burn, [n] * (2 * workers), chunksize=1)
+        par = time.perf_counter() - t0
+    return one / par
+
+
 def same_files(a: Path, b: Path) -> tuple[int, int]:
     """(files compared, files that differ): every HDF5 dataset and attribute bit for bit, other files byte for byte."""
     import h5py
@@ -113,9 +137,9 @@ def errors(res: dict) -> list[str]:
 
 
 def pipeline(raw: Path, tmp: Path, workers: int) -> float:
-    print(f"\n## pdr-import auto + pdr-run + pdr-eval on {raw} ({', '.join(sorted(p.name for p in raw.iterdir()))})\n")
-    print(f"| command | one process: wall (s) | CPU (s) | peak MB | --workers {workers}: wall (s) | CPU (s) | speed-up | command MB | worker peaks MB | identical |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---|---|")
+    print(f"\n## pdr-import auto + pdr-run + pdr-eval on {raw} ({', '.join(sorted(p.name for p in raw.iterdir() if not p.name.startswith('.')))})\n")
+    print(f"| command | one process: wall (s) | CPU (s) | peak MB | --workers {workers}: wall (s) | CPU (s) | speed-up | {workers} plain processes | command MB | worker peaks MB | identical |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     total = [0.0, 0.0]
     walls: dict[str, float] = {}
     flags = {"serial": [], "dask": ["--workers", str(workers)]}
@@ -126,6 +150,7 @@ def pipeline(raw: Path, tmp: Path, workers: int) -> float:
         ("pdr-eval", lambda m: (tmp / "serial" / "seqs", "-q", "--format", "json", "-o", tmp / m / "eval.json")),
     ]
     for prog, args in steps:
+        cap = capacity(workers)  # what the machine's other load leaves now
         got = {}
         for m in ("serial", "dask"):
             got[m] = r = run_sampled(command(prog, *args(m), *flags[m]))
@@ -146,62 +171,78 @@ def pipeline(raw: Path, tmp: Path, workers: int) -> float:
         total[1] += d["wall"]
         walls[prog] = s["wall"]
         w = ", ".join(f"{x:.0f}" for x in d["worker_mb"])
-        print(f"| {prog} | {s['wall']:.1f} | {s['cpu']:.0f} | {s['main_mb']:.0f} | {d['wall']:.1f} | {d['cpu']:.0f} | {s['wall'] / d['wall']:.2f}x | {d['main_mb']:.0f} | {w} | {ident} |")
-    print(f"| **all three** | **{total[0]:.1f}** | | | **{total[1]:.1f}** | | **{total[0] / total[1]:.2f}x** | | | |")
+        print(f"| {prog} | {s['wall']:.1f} | {s['cpu']:.0f} | {s['main_mb']:.0f} | {d['wall']:.1f} | {d['cpu']:.0f} | {s['wall'] / d['wall']:.2f}x | {cap:.2f}x | {d['main_mb']:.0f} | {w} | {ident} |")
+    print(f"| **all three** | **{total[0]:.1f}** | | | **{total[1]:.1f}** | | **{total[0] / total[1]:.2f}x** | | | | |")
     n = len(list((tmp / "serial" / "seqs").glob("*.h5")))
     print(f"\n{n} sequences imported")
     return walls["pdr-run"] / max(1, n)
 
 
 def overhead(tmp: Path, workers: int, n_noop: int, n_trivial: int) -> tuple[float, float]:
+    """The cluster's own costs, measured with warm workers through the executor the commands use: its start-up
+    (start, the workers' first task: their imports, close), a no-op task, and ``pdr-run``'s task on a trivial
+    recording (8 s, one per task) against the same tasks in this process. Returns (one-off s, per task s)."""
+    from pdr_core.cli import Job, run_task
+    from pdr_core.config import mode_defaults
     from pdr_core.io.sequence import write_sequence
-    from pdr_core.pipeline.cluster import open_executor
+    from pdr_core.model.adapter import ConstantAdapter
+    from pdr_core.pipeline.cluster import InProcess, open_executor
     from pdr_core.sim import SimConfig, simulate_walk
 
     print(f"\n## The cluster's own cost (--workers {workers})\n")
+    seqs = tmp / "trivial"
+    seqs.mkdir()
+    files = []
+    for i in range(n_trivial + 2 * workers):
+        s, _ = simulate_walk(SimConfig(duration_s=8.0, n_turns=0, n_stops=0, seed=i))
+        s.name = f"t{i:03d}"
+        files.append(write_sequence(s, seqs / f"t{i:03d}.h5"))
+    cfg = mode_defaults("paper")
+
+    def tasks(ex, out, fs):
+        job = Job(ConstantAdapter(), ex, cfg=cfg, init_mode="auto", out_dir=str(tmp / out), tum=False, plot=False, compress=False, quiet=True, batch=1)
+        return [(job, "batch", [f], {}) for f in fs]
+
+    warm, timed = files[: 2 * workers], files[2 * workers :]
+    here = InProcess()
+    list(here.map(run_task, tasks(here, "here", warm[:1])))
+    t0 = time.perf_counter()
+    list(here.map(run_task, tasks(here, "here", timed)))
+    t1 = (time.perf_counter() - t0) / len(timed)
+
     t0 = time.perf_counter()
     ex = open_executor(workers=workers)
     t_start = time.perf_counter() - t0
-    list(ex.map(divmod, [(i, 3) for i in range(2 * workers)]))  # warm
+    t0 = time.perf_counter()
+    list(ex.map(run_task, tasks(ex, "warm", warm)))  # every worker's first task: its imports
+    t_warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    list(ex.map(run_task, tasks(ex, "dask", timed)))
+    tc = (time.perf_counter() - t0) / len(timed)
     t0 = time.perf_counter()
     list(ex.map(divmod, [(i, 3) for i in range(n_noop)]))
     t_noop = (time.perf_counter() - t0) / n_noop
     t0 = time.perf_counter()
     ex.close()
     t_close = time.perf_counter() - t0
-    print(f"- LocalCluster start {t_start:.2f} s, close {t_close:.2f} s (in this process)")
-    print(f"- {n_noop} no-op tasks: {1e3 * t_noop:.2f} ms a task (wall / tasks, {workers} workers)")
-
-    seqs = tmp / "trivial"
-    seqs.mkdir()
-    for i in range(n_trivial):
-        s, _ = simulate_walk(SimConfig(duration_s=8.0, n_turns=0, n_stops=0, seed=i))
-        s.name = f"t{i:03d}"
-        write_sequence(s, seqs / f"t{i:03d}.h5")
-    wall = {}
-    for m, fl in (("serial", []), ("dask", ["--workers", str(workers)])):
-        for k, src in ((n_trivial, seqs), (1, seqs / "t000.h5")):
-            r = run_sampled(command("pdr-run", src, "--no-model", "--batch", "1", "-q", "--force", "--out-dir", tmp / f"triv_{m}_{k}", *fl))
-            assert r["rc"] == 0, r["stderr"][-2000:]
-            wall[m, k] = r["wall"]
-    t1 = (wall["serial", n_trivial] - wall["serial", 1]) / (n_trivial - 1)  # a trivial recording, one process
-    tc = (wall["dask", n_trivial] - wall["dask", 1]) / (n_trivial - 1)  # the same on the cluster
-    start = wall["dask", 1] - wall["serial", 1]
-    per_task = workers * tc - t1  # a worker's time per task beyond the work (workers in parallel: tc = (t1 + o) / N)
-    print(f"- `pdr-run --batch 1 --no-model` on trivial recordings (8 s, simulated; one task each): one process "
-          f"{wall['serial', 1]:.1f} s for one, {wall['serial', n_trivial]:.1f} s for {n_trivial} ({1e3 * t1:.0f} ms each); "
-          f"--workers {workers} {wall['dask', 1]:.1f} s for one, {wall['dask', n_trivial]:.1f} s for {n_trivial} ({1e3 * tc:.0f} ms each)")
-    print(f"- so the cluster costs {start:.1f} s once (start, the workers' imports, close) and {1e3 * per_task:.0f} ms of a "
-          f"worker's time per task beyond the work itself (scheduling, results; on this machine the command and the "
-          f"scheduler share the 2 cores with the workers)")
-    return start, per_task
+    per_task = workers * tc - t1  # a worker's time per task beyond the work (N workers in parallel: tc = (t1 + o) / N)
+    once = t_start + max(0.0, t_warm - 2 * t1) + t_close
+    print(f"- LocalCluster of {workers} workers: start {t_start:.2f} s, the workers' first tasks (imports) {t_warm:.2f} s for "
+          f"{len(warm)} trivial recordings, close {t_close:.2f} s: about **{once:.1f} s once**")
+    print(f"- a no-op task: **{1e3 * t_noop:.1f} ms** (wall / {n_noop} tasks)")
+    print(f"- `pdr-run`'s task on a trivial recording (8 s simulated, paper mode, constant noise; read, run, write; warm): "
+          f"{1e3 * t1:.0f} ms in this process, {1e3 * tc:.0f} ms per task on the cluster ({len(timed)} tasks): "
+          f"**{1e3 * per_task:.0f} ms** of a worker's time per task beyond the work (scheduling and results; here the "
+          f"command and the scheduler share the 2 cores with the workers)")
+    return once, per_task
 
 
-def payoff(start: float, per_task: float, workers: int, w_s: float) -> str:
-    """The fewest recordings of ``w_s`` seconds of work each (in one process) that the cluster runs faster, one task
-    each: ``start + ceil(K / N) (w_s + per_task) < K w_s``."""
+def payoff(start: float, per_task: float, workers: int, w_s: float, batch: int = 1) -> str:
+    """The fewest recordings of ``w_s`` seconds of work each (in one process) that the cluster runs faster, in tasks of
+    ``batch`` recordings: ``start + ceil(ceil(K / batch) / N) (batch w_s + per_task) < K w_s``."""
     for k in range(1, 100_001):
-        if start + -(-k // workers) * (w_s + per_task) < k * w_s:
+        n_tasks = -(-k // batch)
+        if start + -(-n_tasks // workers) * (min(k, batch) * w_s + per_task) < k * w_s:
             return f"{k}"
     return "never"
 
@@ -216,7 +257,8 @@ def main() -> None:
     ap.add_argument("--trivial", type=int, default=40)
     args = ap.parse_args()
     raw = args.raw or next((p for p in DEFAULT_RAW if p.is_dir()), None)
-    print(f"machine: {os.cpu_count()} cores; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} at the start")
+    print(f"machine: {os.cpu_count()} cores; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} at the start; "
+          f"{args.workers} plain processes get {capacity(args.workers):.2f}x")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if not args.no_pipeline:
@@ -232,10 +274,10 @@ def main() -> None:
         else:
             w_run = None
         start, per_task = overhead(tmp, args.workers, args.noop, args.trivial)
-        ws = ([w_run] if w_run else []) + [0.05, 0.2, 1.0, 5.0]
-        print("- the cluster pays off from about " + ", ".join(f"{payoff(start, per_task, args.workers, w)} recordings of {w:.2f} s of work each" for w in ws)
-              + (" (the first: the development recordings' mean in pdr-run above)" if w_run else ""))
-    print(f"\nload average {' '.join(f'{x:.1f}' for x in os.getloadavg())} at the end")
+        print("- so, one task per recording, the cluster is faster from about " + ", ".join(f"{payoff(start, per_task, args.workers, w)} recordings of {w:g} s each" for w in (0.05, 0.2, 1.0, 5.0)))
+        if w_run:
+            print(f"- in batches of 64 (pdr-run's default; the development recordings' {w_run:.2f} s each above): from about {payoff(start, per_task, args.workers, w_run, 64)} recordings")
+    print(f"\nload average {' '.join(f'{x:.1f}' for x in os.getloadavg())} at the end; {args.workers} plain processes get {capacity(args.workers):.2f}x")
 
 
 if __name__ == "__main__":
