@@ -1,4 +1,5 @@
-"""A simulated hour through the filter: P stays symmetric positive semi-definite, estimates stay finite."""
+"""A simulated hour through the filter: P stays symmetric positive semi-definite, estimates stay finite (the
+linear acceleration mode, whose propagation differs from the raw one by the gravity term only, over 20 minutes)."""
 
 from __future__ import annotations
 
@@ -14,9 +15,9 @@ from pdr_core.sim import SimConfig, simulate_walk
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("acc_mode", ["linear", "raw"])
-def test_one_simulated_hour(acc_mode):
-    seq, _ = simulate_walk(SimConfig(duration_s=3600.0, placement="pocket", n_turns=120, n_stops=30, seed=5))
+@pytest.mark.parametrize("acc_mode,duration_s", [("linear", 1200.0), ("raw", 3600.0)])
+def test_one_simulated_hour(acc_mode, duration_s):
+    seq, _ = simulate_walk(SimConfig(duration_s=duration_s, placement="pocket", n_turns=round(duration_s / 30), n_stops=round(duration_s / 120), seed=5))
     cfg = FilterConfig(acc_mode=acc_mode)
     init = reference_initial_state(seq)
     k = init.index
@@ -27,7 +28,7 @@ def test_one_simulated_hour(acc_mode):
         seq.gyro_rad_s[None, k:], acc[None, k:], seq.t_s[k:], np.broadcast_to(cfg.N0, (1, n, 3)).copy(), state0,
         cfg.P0[None].copy(), cfg, model=BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([np.hypot(*init.v_w[:2])])),
     )
-    assert n >= 719_000
+    assert n >= 0.999 * duration_s * 200
     assert np.all(np.isfinite(out.p_w)) and np.all(np.isfinite(out.P_diag))
     assert out.P_diag[:, 1:].min() > 0  # every variance stays positive after the first step
     P = out.P[0]

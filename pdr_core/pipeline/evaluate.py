@@ -22,7 +22,7 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.evaluation.metrics import evaluate as eval_metrics
-from pdr_core.pipeline.run import run_sequences
+from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 from pdr_core.io.sequence import Sequence
 
 METHODS = ("iekf", "inter", "still", "pdr", "ndi")
@@ -71,6 +71,7 @@ def evaluate_sequences(
     progress: Callable[[Iterable], Iterable] | None = None,
     pdr_step_length: float | None = None,
     on_recording: Callable | None = None,
+    batch_size: int = DEFAULT_BATCH,
 ) -> list[dict]:
     """One row per (recording, method): name, dataset, placement, reference kind (``gt_kind``), method and the
     metrics of :func:`pdr_core.evaluation.metrics.evaluate` (on a sparse reference: those at its positions, with
@@ -79,10 +80,11 @@ def evaluate_sequences(
 
     ``on_recording(seq, run, per, positions)``, when given, is called for each recording with its run (a
     :class:`~pdr_core.pipeline.run.RunResult`, None without ``iekf``), the metrics per method and the baselines'
-    positions (``{method: (N, 3)}`` on ``seq.t_s[run.init.index:]``): :class:`EvalReport` writes its page."""
+    positions (``{method: (N, 3)}`` on ``seq.t_s[run.init.index:]``): :class:`EvalReport` writes its page.
+    ``batch_size``: recordings run in lockstep (:func:`pdr_core.pipeline.run.run_sequences`)."""
     methods = list(methods)
     rows: list[dict] = []
-    runs = run_sequences(seqs, adapter, cfg, init_mode="gt", evaluate=True, progress=progress) if {"iekf", "inter"} & set(methods) else [None] * len(seqs)
+    runs = run_sequences(seqs, adapter, cfg, init_mode="gt", evaluate=True, batch_size=batch_size, progress=progress) if {"iekf", "inter"} & set(methods) else [None] * len(seqs)
     for seq, run in zip(seqs, runs):
         base = {
             "recording": seq.name,
@@ -228,8 +230,10 @@ def _page_name(name: str, used: set[str]) -> str:
 
 class EvalReport:
     """``pdr-eval --report DIR``: one page per recording (:class:`pdr_core.io.report.ReportSink`, Plotly's script
-    shared beside them) as the evaluation goes (pass it as ``on_recording`` to :func:`evaluate_sequences`), then
-    :meth:`write_index`, the index page. :meth:`check` first: an existing page is kept unless ``force``."""
+    shared beside them) as the evaluation goes (pass it as ``on_recording`` to :func:`evaluate_sequences`, in this
+    process or on a cluster's worker: it pickles), then :meth:`write_index`, the index page. :meth:`check` first,
+    in the command's process: it names the pages, and an existing page is kept unless ``force``. Recordings are
+    known by their input path (``seq.attrs["_path"]``)."""
 
     def __init__(self, out_dir, force: bool = False) -> None:
         from pathlib import Path
@@ -240,27 +244,40 @@ class EvalReport:
         self.out_dir = Path(out_dir)
         self.force = force
         self._used: set[str] = set()
-        self._planned: dict[int, str] = {}
-        self.pages: list[dict] = []  # per recording in order: recording, page, status, duration_s
+        self._planned: dict[str, str] = {}  # input path -> page file name
+        self.pages: dict[str, dict] = {}  # input path -> recording, page, status, duration_s (the pages written)
 
-    def check(self, seqs: list[Sequence]) -> None:
-        """Plan each recording's page; :class:`InputError` when a page or the index exists (unless ``force``)."""
+    def check(self, recordings: "Iterable[tuple[object, str]]") -> None:
+        """Name the page of each ``(input path, name)``; :class:`InputError` when a page or the index exists
+        (unless ``force``)."""
         from pdr_core.errors import InputError
 
-        for s in seqs:
-            self._planned[id(s)] = _page_name(s.name, self._used)
+        for key, name in recordings:
+            self._planned[str(key)] = _page_name(name, self._used)
         if not self.force:
             for name in ["index.html", *self._planned.values()]:
                 if (self.out_dir / name).exists():
                     raise InputError(self.out_dir / name, "exists (use --force to overwrite)")
 
+    def moved(self, out_dir, where: Callable) -> "EvalReport":
+        """A copy that writes into ``out_dir`` and knows the recordings by ``where(input path)`` (the paths as a
+        cluster's workers see them, :meth:`pdr_core.pipeline.cluster.DaskExecutor.where`)."""
+        import copy
+        from pathlib import Path
+
+        other = copy.copy(self)
+        other.out_dir, other.pages = Path(out_dir), {}
+        other._planned = {str(where(k)): v for k, v in self._planned.items()}
+        return other
+
     def __call__(self, seq: Sequence, run, per: dict, positions: dict) -> None:
         from pdr_core.io.report import ReportSink
         from pdr_core.io.sinks import feed
 
-        page = self._planned.get(id(seq)) or _page_name(seq.name, self._used)
+        key = str(seq.attrs.get("_path", seq.name))
+        page = self._planned.get(key) or _page_name(seq.name, self._used)
         if run is None:  # no filter run (methods without iekf): no page
-            self.pages.append({"recording": seq.name, "page": None, "status": "", "duration_s": float("nan")})
+            self.pages[key] = {"recording": seq.name, "page": None, "status": "", "duration_s": float("nan")}
             return
         t = seq.t_s[run.init.index :]
         sink = ReportSink(
@@ -269,11 +286,12 @@ class EvalReport:
             baseline_tracks={METHOD_LABELS[m]: (t, p) for m, p in positions.items()},
         )
         feed(run, [sink])
-        self.pages.append({"recording": seq.name, "page": page, "status": run.status, "duration_s": float(t[-1] - t[0]) if len(t) > 1 else 0.0})
+        self.pages[key] = {"recording": seq.name, "page": page, "status": run.status, "duration_s": float(t[-1] - t[0]) if len(t) > 1 else 0.0}
 
-    def write_index(self, rows: list[dict]):
+    def write_index(self, rows: list[dict], pages: "list[dict] | None" = None):
         """The index page, ``DIR/index.html``: a row per recording (its metrics, a link to its page) and the means
-        per dataset, from :func:`evaluate_sequences`' rows."""
+        per dataset, from :func:`evaluate_sequences`' rows; ``pages``: the pages of those recordings in the same
+        order (default: those this object wrote, in the order written)."""
         from pdr_core.io.report import write_index
 
         per_rec: list[dict] = []
@@ -286,7 +304,7 @@ class EvalReport:
                 cur[f"{r['method']}:{k}"] = r.get(k, float("nan"))
             if r["method"] == "iekf":
                 cur["status"] = r["status"]
-        for cur, pg in zip(per_rec, self.pages):
+        for cur, pg in zip(per_rec, list(self.pages.values()) if pages is None else pages):
             cur["page"], cur["duration_s"] = pg["page"], pg["duration_s"]
         metric_cols = [(f"{m}:{k}", f"{METHOD_LABELS[m]} {INDEX_LABELS[k]}") for m, ks in INDEX_METRICS.items() for k in ks]
         cols = [("recording", "recording"), ("dataset", "dataset"), ("placement", "placement"), ("duration_s", "duration (s)"), ("status", "status"), *metric_cols]
