@@ -97,6 +97,10 @@ class VelocityTrainConfig:
     # yaw is first trained wp_bootstrap_epochs epochs on the dense recordings alone
     wp_train_every: int = 200
     wp_bootstrap_epochs: int = 4
+    # what a window of a recording with waypoints learns from its interval's mean velocity: "vector" (both
+    # components in its L frame, through the phone's orientation and the fitted map yaw) or "speed" (its length
+    # only: unaffected by an error of the phone's heading or of the map yaw, which shrink a vector target)
+    wp_loss: str = "vector"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -117,6 +121,8 @@ class VelocityTrainConfig:
             raise ValueError(f"acc_channels and gyro_channels must be one of {', '.join(CHANNEL_SCALINGS)}")
         if int(self.lowpass_samples) < 0:
             raise ValueError("lowpass_samples must be 0 (off) or a positive whole number")
+        if self.wp_loss not in ("vector", "speed"):
+            raise ValueError(f"wp_loss must be 'vector' or 'speed', not {self.wp_loss!r}")
         if not (0 <= self.nll_beta <= 1):
             raise ValueError("nll_beta must be in [0, 1]")
         if not (0 <= self.dropout < 1):
@@ -136,12 +142,14 @@ class VelocityTrainConfig:
 
 @dataclass
 class Examples:
-    """Training windows of some recordings: inputs (M, 6, W) float32, targets (M, 2) float32, recording index (M,)."""
+    """Training windows of some recordings: inputs (M, 6, W) float32, targets (M, 2) float32, recording index (M,);
+    ``speed_only`` (M,) bool: windows whose target's length only is learned (``wp_loss = "speed"``), or None."""
 
     imu: np.ndarray
     target: np.ndarray
     rec: np.ndarray
     names: list[str]
+    speed_only: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.target)
@@ -252,19 +260,21 @@ def is_sparse(seq: Sequence) -> bool:
 
 def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tuple[float, ...], map_yaws: dict[str, float] | None = None) -> Examples:
     """Windows of the recordings at each tempo; recordings with waypoints need their map yaw in ``map_yaws``."""
-    imus, targets, recs = [], [], []
+    imus, targets, recs, speed = [], [], [], []
     for i, s in enumerate(seqs):
         for tempo in tempos:
             if is_sparse(s):
-                x, y = waypoint_examples(s, vcfg, map_yaws[s.name], tempo)
+                x, y = waypoint_examples(s, vcfg, map_yaws.get(s.name, 0.0) if vcfg.wp_loss == "speed" else map_yaws[s.name], tempo)
             else:
                 x, y = recording_examples(s, vcfg, tempo)
             imus.append(x)
             targets.append(y)
             recs.append(np.full(len(y), i))
+            speed.append(np.full(len(y), is_sparse(s) and vcfg.wp_loss == "speed"))
     if not imus:
         return Examples(np.zeros((0, 6, vcfg.window), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, int), [])
-    return Examples(np.concatenate(imus), np.concatenate(targets), np.concatenate(recs), [s.name for s in seqs])
+    only = np.concatenate(speed)
+    return Examples(np.concatenate(imus), np.concatenate(targets), np.concatenate(recs), [s.name for s in seqs], only if only.any() else None)
 
 
 def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -292,14 +302,24 @@ def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.ra
     return x, y
 
 
-def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_only: torch.Tensor | None = None) -> torch.Tensor:
     """Mean Gaussian negative log-likelihood of the horizontal target under ``out`` = [v, var, z_up]; with
-    ``beta > 0`` each term is weighted by ``var ** beta`` taken as a constant (beta-NLL)."""
+    ``beta > 0`` each term is weighted by ``var ** beta`` taken as a constant (beta-NLL). Windows flagged in
+    ``speed_only`` (bool) are scored on the length of the velocity alone (variance: the mean of the two, counted
+    twice so that such a window weighs as much as another)."""
     var = out[:, 2:4]
     nll = 0.5 * ((out[:, :2] - target) ** 2 / var + torch.log(var))
     if beta > 0:
         nll = nll * var.detach() ** beta
-    return nll.sum(-1).mean()
+    nll = nll.sum(-1)
+    if speed_only is not None and bool(speed_only.any()):
+        v = var.mean(-1)
+        speed = torch.sqrt((out[:, :2] ** 2).sum(-1) + 1e-12)
+        s_nll = ((speed - torch.linalg.vector_norm(target, dim=-1)) ** 2 / v + torch.log(v))
+        if beta > 0:
+            s_nll = s_nll * v.detach() ** beta
+        nll = torch.where(speed_only, s_nll, nll)
+    return nll.mean()
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -492,7 +512,7 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
             lr = vcfg.lr_min + 0.5 * (vcfg.lr - vcfg.lr_min) * (1 + math.cos(math.pi * min(step, total) / total))
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y), vcfg.nll_beta)
+            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y), vcfg.nll_beta, None if tr.speed_only is None else torch.from_numpy(tr.speed_only[idx]))
             if not torch.isfinite(loss):
                 continue
             opt.zero_grad()
@@ -507,7 +527,7 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
         if va is not None and len(va):
             p = _predict(net, va.imu)
             row["val_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((p[:, :2] - va.target) ** 2, axis=1))))
-            row["val_nll"] = float(nll_loss(torch.from_numpy(p), torch.from_numpy(va.target)))
+            row["val_nll"] = float(nll_loss(torch.from_numpy(p), torch.from_numpy(va.target), speed_only=None if va.speed_only is None else torch.from_numpy(va.speed_only)))
             if vcfg.early_stopping:
                 score = row["val_nll"]
         if not vcfg.early_stopping:
@@ -555,12 +575,13 @@ def train_velocity(
     if any(is_sparse(s) for s in seqs):
         if not dense_train:
             raise InputError(None, "recordings with waypoints train only beside dense (motion-capture) ones: their map yaw is fitted with a network trained on those first")
-        boot_tr = build_examples(dense_train, vcfg, vcfg.tempos)
-        boot = _new_net(vcfg, boot_tr)
-        echo(f"waypoint recordings: fitting each one's map yaw with a network trained {vcfg.wp_bootstrap_epochs} epochs on the {len(dense_train)} dense recordings")
-        _fit(boot, boot_tr, None, dataclasses.replace(vcfg, epochs=vcfg.wp_bootstrap_epochs, early_stopping=False), rng, progress, lambda m: None, t0)
-        map_yaws = {s.name: map_yaw(boot, s, vcfg) for s in seqs if is_sparse(s)}
-        del boot_tr
+        if vcfg.wp_loss == "vector":  # the speed-only loss needs no map yaw
+            boot_tr = build_examples(dense_train, vcfg, vcfg.tempos)
+            boot = _new_net(vcfg, boot_tr)
+            echo(f"waypoint recordings: fitting each one's map yaw with a network trained {vcfg.wp_bootstrap_epochs} epochs on the {len(dense_train)} dense recordings")
+            _fit(boot, boot_tr, None, dataclasses.replace(vcfg, epochs=vcfg.wp_bootstrap_epochs, early_stopping=False), rng, progress, lambda m: None, t0)
+            map_yaws = {s.name: map_yaw(boot, s, vcfg) for s in seqs if is_sparse(s)}
+            del boot_tr
     tr = build_examples(train_seqs, vcfg, vcfg.tempos, map_yaws)
     va = build_examples(val_seqs, vcfg, (1.0,), map_yaws) if val_seqs else None
     net = _new_net(vcfg, tr)

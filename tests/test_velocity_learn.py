@@ -278,3 +278,34 @@ def test_gyro_shape_channels_and_lowpass(tmp_path):
         _onnx_matches_torch(model, x.float(), tmp_path / f"m{k}.onnx")
     with pytest.raises(ValueError, match="gyro_channels"):
         VelocityNet(gyro_channels="relative")
+
+
+def test_speed_only_windows_learn_the_length_of_their_target():
+    """``wp_loss = "speed"``: a flagged window's loss is the likelihood of its speed (the variance the mean of the
+    two, counted twice), so that turning its target, as an error of the phone's heading or of the map yaw does,
+    changes nothing; the other windows keep the vector likelihood; the gradient is finite at a zero velocity;
+    another value of ``wp_loss`` is refused."""
+    from pdr_learn.velocity_train import VelocityTrainConfig, nll_loss
+
+    rng = np.random.default_rng(1)
+    n = 12
+    target = torch.tensor(rng.normal(size=(n, 2)))
+    mean = torch.tensor(rng.normal(size=(n, 2)), requires_grad=True)
+    var = torch.tensor(10 ** rng.uniform(-2, 0, (n, 2)))
+    out = torch.cat([mean, var, torch.zeros(n, 1, dtype=F64)], -1)
+    flag = torch.tensor([True, False] * (n // 2))
+    a = float(rng.uniform(0.3, 3.0))
+    turned = target @ torch.tensor([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    v = var.mean(-1)
+    speed = ((torch.linalg.vector_norm(mean, dim=-1) - torch.linalg.vector_norm(target, dim=-1)) ** 2 / v + torch.log(v))
+    vector = 0.5 * ((mean - target) ** 2 / var + torch.log(var)).sum(-1)
+    expect = float(torch.where(flag, speed, vector).mean())
+    assert float(nll_loss(out, target, speed_only=flag)) == pytest.approx(expect, rel=1e-9)
+    all_flag = torch.ones(n, dtype=torch.bool)
+    assert float(nll_loss(out, turned, speed_only=all_flag)) == pytest.approx(float(nll_loss(out, target, speed_only=all_flag)), rel=1e-9)
+    assert float(nll_loss(out, turned)) != pytest.approx(float(nll_loss(out, target)), rel=1e-3)
+    zero = torch.cat([torch.zeros(n, 2, dtype=F64, requires_grad=True), var, torch.zeros(n, 1, dtype=F64)], -1)
+    (g,) = torch.autograd.grad(nll_loss(zero, target, speed_only=all_flag), zero)
+    assert torch.isfinite(g).all()
+    with pytest.raises(ValueError, match="wp_loss"):
+        VelocityTrainConfig(wp_loss="heading")

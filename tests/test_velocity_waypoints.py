@@ -103,6 +103,32 @@ def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread
     assert set(yaws) == {"wp3"} and np.isfinite(yaws["wp3"])
 
 
+def test_speed_only_waypoint_loss_needs_no_map_yaw(tmp_path, one_torch_thread):
+    """``wp_loss = "speed"``: the waypoint recording's windows, and only they, are flagged speed-only, their
+    target's length is the interval's mean speed, no map yaw is fitted, and the training runs to a model."""
+    d, _ = sim(seed=1, placement="hand", exact_device=False)
+    d.name = "dense1"
+    _, wp = sim(seed=3, every_s=4.0, exact_device=False)
+    vcfg = VT.VelocityTrainConfig(epochs=1, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5, wp_loss="speed")
+    ex = VT.build_examples([d, wp], vcfg, (1.0,), {})
+    flagged = ex.speed_only
+    assert flagged is not None and flagged[ex.rec == 1].all() and not flagged[ex.rec == 0].any()
+    _, _, u_map, _ = VT.waypoint_windows(wp, vcfg)
+    np.testing.assert_allclose(np.linalg.norm(ex.target[ex.rec == 1], axis=1), np.linalg.norm(u_map, axis=1), rtol=1e-3)  # (L's up axis: the estimated gravity)
+    paths = [tmp_path / "dense1.h5", tmp_path / "wp3.h5"]
+    write_sequence(d, paths[0])
+    write_sequence(wp, paths[1])
+    lines = []
+    rep = VT.train_velocity(paths, tmp_path / "m.onnx", vcfg, mode_defaults("velocity"), echo=lines.append)
+    assert "wp3" in rep.train_names and not any("map yaw" in ln for ln in lines)
+    import json
+
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "m.onnx")).metadata_props}
+    assert json.loads(meta["training"])["map_yaw_rad"] == {}
+
+
 def test_waypoints_alone_are_refused(tmp_path):
     from pdr_core.errors import InputError
 
