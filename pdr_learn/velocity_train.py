@@ -44,6 +44,9 @@ from pdr_core.model.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, record
 from pdr_learn.velocity_net import CHANNEL_SCALINGS, HEADS, VelocityNet
 
 
+WP_LOSSES = ("vector", "speed", "speed_direction")  # VelocityTrainConfig.wp_loss
+
+
 @dataclass(frozen=True)
 class VelocityTrainConfig:
     """Settings of velocity-mode training (the ``[velocity]`` table of ``pdr-train --config``)."""
@@ -99,7 +102,8 @@ class VelocityTrainConfig:
     wp_bootstrap_epochs: int = 4
     # what a window of a recording with waypoints learns from its interval's mean velocity: "vector" (both
     # components in its L frame, through the phone's orientation and the fitted map yaw) or "speed" (its length
-    # only: unaffected by an error of the phone's heading or of the map yaw, which shrink a vector target)
+    # only: unaffected by an error of the phone's heading or of the map yaw, which shrink a vector target), or
+    # "speed_direction" (its length, and its direction by 1 - cos of the angle to it, which cannot shrink the speed)
     wp_loss: str = "vector"
 
     def __post_init__(self) -> None:
@@ -121,8 +125,8 @@ class VelocityTrainConfig:
             raise ValueError(f"acc_channels and gyro_channels must be one of {', '.join(CHANNEL_SCALINGS)}")
         if int(self.lowpass_samples) < 0:
             raise ValueError("lowpass_samples must be 0 (off) or a positive whole number")
-        if self.wp_loss not in ("vector", "speed"):
-            raise ValueError(f"wp_loss must be 'vector' or 'speed', not {self.wp_loss!r}")
+        if self.wp_loss not in WP_LOSSES:
+            raise ValueError(f"wp_loss must be one of {', '.join(WP_LOSSES)}, not {self.wp_loss!r}")
         if not (0 <= self.nll_beta <= 1):
             raise ValueError("nll_beta must be in [0, 1]")
         if not (0 <= self.dropout < 1):
@@ -270,7 +274,7 @@ def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tupl
             imus.append(x)
             targets.append(y)
             recs.append(np.full(len(y), i))
-            speed.append(np.full(len(y), is_sparse(s) and vcfg.wp_loss == "speed"))
+            speed.append(np.full(len(y), is_sparse(s) and vcfg.wp_loss != "vector"))
     if not imus:
         return Examples(np.zeros((0, 6, vcfg.window), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, int), [])
     only = np.concatenate(speed)
@@ -302,11 +306,12 @@ def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.ra
     return x, y
 
 
-def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_only: torch.Tensor | None = None) -> torch.Tensor:
+def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_only: torch.Tensor | None = None, direction: bool = False) -> torch.Tensor:
     """Mean Gaussian negative log-likelihood of the horizontal target under ``out`` = [v, var, z_up]; with
     ``beta > 0`` each term is weighted by ``var ** beta`` taken as a constant (beta-NLL). Windows flagged in
     ``speed_only`` (bool) are scored on the length of the velocity alone (variance: the mean of the two, counted
-    twice so that such a window weighs as much as another)."""
+    twice so that such a window weighs as much as another); with ``direction`` plus 1 - cos of the angle between the
+    velocity and its target."""
     var = out[:, 2:4]
     nll = 0.5 * ((out[:, :2] - target) ** 2 / var + torch.log(var))
     if beta > 0:
@@ -318,6 +323,8 @@ def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_o
         s_nll = ((speed - torch.linalg.vector_norm(target, dim=-1)) ** 2 / v + torch.log(v))
         if beta > 0:
             s_nll = s_nll * v.detach() ** beta
+        if direction:
+            s_nll = s_nll + 1.0 - (out[:, :2] * target).sum(-1) / (speed * torch.linalg.vector_norm(target, dim=-1) + 1e-6)
         nll = torch.where(speed_only, s_nll, nll)
     return nll.mean()
 
@@ -512,7 +519,7 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
             lr = vcfg.lr_min + 0.5 * (vcfg.lr - vcfg.lr_min) * (1 + math.cos(math.pi * min(step, total) / total))
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y), vcfg.nll_beta, None if tr.speed_only is None else torch.from_numpy(tr.speed_only[idx]))
+            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y), vcfg.nll_beta, None if tr.speed_only is None else torch.from_numpy(tr.speed_only[idx]), vcfg.wp_loss == "speed_direction")
             if not torch.isfinite(loss):
                 continue
             opt.zero_grad()
@@ -527,7 +534,7 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
         if va is not None and len(va):
             p = _predict(net, va.imu)
             row["val_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((p[:, :2] - va.target) ** 2, axis=1))))
-            row["val_nll"] = float(nll_loss(torch.from_numpy(p), torch.from_numpy(va.target), speed_only=None if va.speed_only is None else torch.from_numpy(va.speed_only)))
+            row["val_nll"] = float(nll_loss(torch.from_numpy(p), torch.from_numpy(va.target), speed_only=None if va.speed_only is None else torch.from_numpy(va.speed_only), direction=vcfg.wp_loss == "speed_direction"))
             if vcfg.early_stopping:
                 score = row["val_nll"]
         if not vcfg.early_stopping:
@@ -575,7 +582,7 @@ def train_velocity(
     if any(is_sparse(s) for s in seqs):
         if not dense_train:
             raise InputError(None, "recordings with waypoints train only beside dense (motion-capture) ones: their map yaw is fitted with a network trained on those first")
-        if vcfg.wp_loss == "vector":  # the speed-only loss needs no map yaw
+        if vcfg.wp_loss != "speed":  # the speed-only loss needs no map yaw
             boot_tr = build_examples(dense_train, vcfg, vcfg.tempos)
             boot = _new_net(vcfg, boot_tr)
             echo(f"waypoint recordings: fitting each one's map yaw with a network trained {vcfg.wp_bootstrap_epochs} epochs on the {len(dense_train)} dense recordings")

@@ -307,5 +307,10 @@ def test_speed_only_windows_learn_the_length_of_their_target():
     zero = torch.cat([torch.zeros(n, 2, dtype=F64, requires_grad=True), var, torch.zeros(n, 1, dtype=F64)], -1)
     (g,) = torch.autograd.grad(nll_loss(zero, target, speed_only=all_flag), zero)
     assert torch.isfinite(g).all()
+    # "speed_direction": plus 1 - cos of the angle between the velocity and the target, on the flagged windows
+    cos = (mean * target).sum(-1) / (torch.linalg.vector_norm(mean, dim=-1) * torch.linalg.vector_norm(target, dim=-1))
+    extra = float(torch.where(flag, 1.0 - cos, torch.zeros_like(cos)).sum()) / n
+    diff = float(nll_loss(out, target, speed_only=flag, direction=True)) - float(nll_loss(out, target, speed_only=flag))
+    assert diff == pytest.approx(extra, rel=1e-4)
     with pytest.raises(ValueError, match="wp_loss"):
         VelocityTrainConfig(wp_loss="heading")
