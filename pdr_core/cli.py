@@ -1,5 +1,9 @@
 """Command-line entry points (thin): parse, call one library function, write, report.
 
+(Over 600 lines with a reason: the four commands share their input expansion, output checks and the tasks that
+run in this process or on a Dask cluster's workers (``Job``, ``run_task``, ``eval_task``); those tasks print the
+commands' own lines, so they live with the commands rather than in ``pipeline``, which never prints.)
+
 Bad input -> one line on stderr naming the file and the problem, exit code 2; an internal error -> one
 line with a hint to report it, exit code 1 (``PDR_DEBUG=1`` shows the traceback).
 """

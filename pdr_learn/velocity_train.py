@@ -1,5 +1,8 @@
 """Training the velocity-measurement network (``pdr-train --mode velocity``).
 
+(Over 600 lines with a reason: the dense and the waypoint targets, the likelihood and the training loop use one
+window cutting and one configuration; split apart they would pass both back and forth.)
+
 Supervised on reference velocities: for each recording with a reference, windows every ``train_every``
 samples are cut exactly as the runtime cuts them (:func:`pdr_core.model.velocity.recording_windows`), and the target is
 the reference's horizontal velocity in the window's local frame L, ``(R_wi_ref R_il)^T v_ref``. Augmentation:

@@ -1,5 +1,8 @@
 """Importer for the Inria attitude benchmark ("On Attitude Estimation with Smartphones", PerCom 2017).
 
+(Just over 600 lines with a reason: three phones' log formats and the motion-capture files, each with the
+repairs its published files need.)
+
 Layout (``ROOT`` is the dataset root)::
 
     ROOT/android/<Person>_Nexus5_<NoDist|Dist>_<Placement>/   gyroscope-calibrated.txt, accelerometer.txt,

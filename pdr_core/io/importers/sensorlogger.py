@@ -1,5 +1,8 @@
 """Importer for exports of the Sensor Logger app (Kelvin Choi; iOS and Android), folder or zip form.
 
+(Over 600 lines with a reason: the app's two platforms and versions name, scale and sign their columns
+differently, and each variant's reading sits with its check and its one-line refusal.)
+
 An export is a folder, or a zip of the same files (flat, or inside one folder; read in memory, never extracted),
 of CSV files named after the sensors: ``Gyroscope.csv``, ``Accelerometer.csv`` (gravity removed), ``Gravity.csv``,
 ``Orientation.csv``, ``TotalAcceleration.csv`` (Android), ``Location.csv``, ``Metadata.csv`` and others that are
