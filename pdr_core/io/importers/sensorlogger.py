@@ -1,6 +1,6 @@
 """Importer for exports of the Sensor Logger app (Kelvin Choi; iOS and Android), folder or zip form.
 
-(Over 600 lines with a reason: the app's two platforms and versions name, scale and sign their columns
+(Over 600 lines with a reason: the app's two platforms order, sign and frame their columns and orientations
 differently, and each variant's reading sits with its check and its one-line refusal.)
 
 An export is a folder, or a zip of the same files (flat, or inside one folder; read in memory, never extracted),
