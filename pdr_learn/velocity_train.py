@@ -106,8 +106,10 @@ class VelocityTrainConfig:
     # what a window of a recording with waypoints learns from its interval's mean velocity: "vector" (both
     # components in its L frame, through the phone's orientation and the fitted map yaw) or "speed" (its length
     # only: unaffected by an error of the phone's heading or of the map yaw, which shrink a vector target), or
-    # "speed_direction" (its length, and its direction by 1 - cos of the angle to it, which cannot shrink the speed)
-    wp_loss: str = "vector"
+    # "speed_direction" (its length, and its direction by 1 - cos of the angle to it, which cannot shrink the speed;
+    # the default since 2026-12-20: each place left out, better than "vector" at the waypoints aligned, in distance
+    # and segment velocity on both malls, docs/velocity.md; the shipped model of 2026-12-17 was trained with "vector")
+    wp_loss: str = "speed_direction"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
