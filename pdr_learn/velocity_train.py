@@ -152,7 +152,8 @@ class VelocityTrainConfig:
 @dataclass
 class Examples:
     """Training windows of some recordings: inputs (M, 6, W) float32, targets (M, 2) float32, recording index (M,);
-    ``speed_only`` (M,) bool: windows whose target's length only is learned (``wp_loss = "speed"``), or None."""
+    ``speed_only`` (M,) bool: the waypoint windows under ``wp_loss = "speed"`` or ``"speed_direction"`` (scored by
+    :func:`nll_loss` on their target's length, and direction), or None."""
 
     imu: np.ndarray
     target: np.ndarray
@@ -325,11 +326,12 @@ def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_o
     if speed_only is not None and bool(speed_only.any()):
         v = var.mean(-1)
         speed = torch.sqrt((out[:, :2] ** 2).sum(-1) + 1e-12)
-        s_nll = ((speed - torch.linalg.vector_norm(target, dim=-1)) ** 2 / v + torch.log(v))
+        target_speed = torch.linalg.vector_norm(target, dim=-1)
+        s_nll = ((speed - target_speed) ** 2 / v + torch.log(v))
         if beta > 0:
             s_nll = s_nll * v.detach() ** beta
         if direction:
-            s_nll = s_nll + 1.0 - (out[:, :2] * target).sum(-1) / (speed * torch.linalg.vector_norm(target, dim=-1) + 1e-6)
+            s_nll = s_nll + 1.0 - (out[:, :2] * target).sum(-1) / (speed * target_speed + 1e-6)
         nll = torch.where(speed_only, s_nll, nll)
     return nll.mean()
 
