@@ -755,7 +755,7 @@ def evaluate_files(files: list[Path], adapter, cfg, executor, *, batch: int = 64
     moved = None if pages is None else pages.moved(ex.where(pages.out_dir), ex.where)
     job = Job(adapter, ex, cfg=cfg, quiet=quiet, batch=batch, pdr_step_length=pdr_step_length, methods=tuple(methods or METHODS), prog=prog, pages=moved)
     if moved is not None:
-        ex.expect_outputs(pages.out_dir / name for name in pages._planned.values())
+        ex.expect_outputs(pages.page_paths())
     back = {ex.where(f): f for f in files}
     tasks = [(job, [ex.where(f) for f in g], {ex.where(f): raw[f] for f in g if f in raw}) for g in plan_batches(list(files), raw, batch)]
     bar = progress_bar(range(len(files)), "evaluating") if len(files) > 1 else None

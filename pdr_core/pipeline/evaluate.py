@@ -259,6 +259,10 @@ class EvalReport:
                 if (self.out_dir / name).exists():
                     raise InputError(self.out_dir / name, "exists (use --force to overwrite)")
 
+    def page_paths(self) -> list:
+        """The pages :meth:`check` named, as paths in the report folder."""
+        return [self.out_dir / name for name in self._planned.values()]
+
     def moved(self, out_dir, where: Callable) -> "EvalReport":
         """A copy that writes into ``out_dir`` and knows the recordings by ``where(input path)`` (the paths as a
         cluster's workers see them, :meth:`pdr_core.pipeline.cluster.DaskExecutor.where`)."""
