@@ -115,3 +115,21 @@ def test_eval_report_on_a_mixed_folder_shows_the_waypoint_figures(tmp_path):
     index = (tmp_path / "rep" / "index.html").read_text()
     assert f'data-v="{iekf["wp_rmse_aligned"]!r}"' in index  # the index holds the waypoint figure, value for value
     assert (tmp_path / "rep" / "wp5.html").exists() and (tmp_path / "rep" / "dense6.html").exists()
+
+
+def test_means_count_only_the_recordings_they_are_over():
+    """A recording whose figures are all NaN (no reference inside its run) is left out of the mean and counted
+    apart; the mean and its count are those of the others."""
+    nan = float("nan")
+    rows = [
+        {"recording": "a", "dataset": "d", "placement": "", "method": "iekf", "gt_kind": "dense", "ate": 1.0, "vel_rmse": 0.2, "dist_err": -0.1},
+        {"recording": "b", "dataset": "d", "placement": "", "method": "iekf", "gt_kind": "dense", "ate": 3.0, "vel_rmse": 0.4, "dist_err": 0.3},
+        {"recording": "c", "dataset": "d", "placement": "", "method": "iekf", "gt_kind": "dense", "ate": nan, "vel_rmse": nan, "dist_err": nan},
+    ]
+    (avg,) = averages(rows)
+    assert (avg["n"], avg["n_unscored"]) == (2, 1)
+    assert avg["ate"] == pytest.approx(2.0) and avg["dist_err"] == pytest.approx(0.2)
+    assert "d (2; 1 unscored)" in format_report(rows)
+    assert "mean (2; 1 unscored)" in format_report(rows, "csv")
+    (avg,) = averages(rows[:2])
+    assert avg["n_unscored"] == 0 and "d (2)" in format_report(rows[:2])

@@ -134,10 +134,15 @@ def averages(rows: list[dict], by: str = "dataset") -> list[dict]:
             sel = [r for r in rows if r[by] == g and r["method"] == m]
             if not sel:
                 continue
-            avg = {by: g, "method": m, "n": len(sel), "gt_kind": sel[0].get("gt_kind", "dense") or "dense"}
+            avg = {by: g, "method": m, "gt_kind": sel[0].get("gt_kind", "dense") or "dense"}
             keys = WP_KEYS if avg["gt_kind"] != "dense" else METRIC_KEYS
+            # a recording none of whose figures is finite (a run stopped at once, no reference in its span) is not
+            # in the mean: it is counted apart so that "n" is the number the mean is over
+            scored = [r for r in sel if any(np.isfinite(float(r.get(k, float("nan")))) for k in keys)]
+            avg["n"], avg["n_unscored"] = len(scored), len(sel) - len(scored)
             for k in keys:
-                v = np.array([abs(r[k]) if k == "dist_err" else r[k] for r in sel], dtype=float)
+                v = np.array([r.get(k, float("nan")) for r in scored], dtype=float)
+                v = np.abs(v) if k == "dist_err" else v
                 avg[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
             if avg["gt_kind"] != "dense":
                 from pdr_core.evaluation.metrics import WP_PERCENTILE
@@ -172,6 +177,15 @@ def _is_sparse(r: dict) -> bool:
     return r.get("gt_kind", "dense") not in ("", "dense")
 
 
+def _count_text(a: dict) -> str:
+    """"12" or "12; 2 unscored": the recordings a mean is over, and those left out of it."""
+    return f"{a['n']}; {a['n_unscored']} unscored" if a.get("n_unscored") else f"{a['n']}"
+
+
+def _counted(a: dict) -> str:
+    return f"{a['dataset']} ({_count_text(a)})"
+
+
 def format_report(rows: list[dict], fmt: str = "markdown") -> str:
     """The per-recording table and the averages per dataset, as Markdown, CSV or JSON."""
     avg = averages(rows)
@@ -187,18 +201,18 @@ def format_report(rows: list[dict], fmt: str = "markdown") -> str:
         for r in rows:
             w.writerow(r)
         for a in avg + wp_avg:
-            w.writerow({"recording": f"mean ({a['n']})", **{k: v for k, v in a.items() if k != "n"}})
+            w.writerow({"recording": f"mean ({_count_text(a)})", **{k: v for k, v in a.items() if k not in ("n", "n_unscored")}})
         return buf.getvalue()
     dense_rows = [r for r in rows if not _is_sparse(r)]
     wp_rows = [r for r in rows if _is_sparse(r)]
     parts = []
     if dense_rows or not wp_rows:
         per = markdown_table(dense_rows, ["recording", "method"])
-        mean = markdown_table([{**a, "dataset": f"{a['dataset']} ({a['n']})"} for a in avg], ["dataset", "method"])
+        mean = markdown_table([{**a, "dataset": _counted(a)} for a in avg], ["dataset", "method"])
         parts.append(f"### Per recording\n\n{per}\n\n### Mean per dataset\n\n{mean}\n")
     if wp_rows:
         per = markdown_table(wp_rows, ["recording", "method"], WP_LABELS)
-        mean = markdown_table([{**a, "dataset": f"{a['dataset']} ({a['n']})"} for a in wp_avg], ["dataset", "method"], {**WP_LABELS, **WP_P75_LABELS})
+        mean = markdown_table([{**a, "dataset": _counted(a)} for a in wp_avg], ["dataset", "method"], {**WP_LABELS, **WP_P75_LABELS})
         parts.append(f"### Per recording, at the waypoints\n\n{per}\n\n### Mean per dataset, at the waypoints\n\n{mean}\n")
     return "\n".join(parts)
 
