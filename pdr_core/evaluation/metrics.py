@@ -25,6 +25,19 @@ RTE_SHORT_WINDOW_S = 10.0
 VEL_HALF_WINDOW_S = 0.5
 DIST_SAMPLE_S = 1.0
 
+# the metrics' names in tables and reports (pdr-eval's Markdown, the HTML pages), one place for both
+METRIC_LABELS = {
+    "ate": "ATE (m)",
+    "rte": "RTE (m)",
+    "ate_aligned": "ATE al. (m)",
+    "rte_aligned": "RTE al. (m)",
+    "rte_10s": "RTE 10s (m)",
+    "vel_rmse": "vel RMSE (m/s)",
+    "dist_err": "|dist err|",
+}
+WP_LABELS = {"wp_rmse_aligned": "wp RMSE al. (m)", "wp_rmse_abs": "wp RMSE abs (m)", "dist_err": "|dist err|", "seg_vel_rmse": "seg vel RMSE (m/s)"}
+WP_P75_LABELS = {"wp_p75_aligned": "p75 al. (m)", "wp_p75_abs": "p75 abs (m)"}
+
 
 def _h(p: np.ndarray) -> np.ndarray:
     """Horizontal part (N, 2) of positions (N, 2|3)."""

@@ -26,6 +26,7 @@ import numpy as np
 
 from pdr_core.config import ErrorState as E
 from pdr_core.errors import InputError
+from pdr_core.evaluation.metrics import METRIC_LABELS as _METRIC_LABELS, WP_LABELS as _WP_LABELS
 from pdr_core.io.sequence import atomic_output
 from pdr_core.io.display import MIN_WALK_SPEED_M_S, SPEED_WINDOW_S, CentredMean, Decimator, reference_display, speed_h, window_samples, yaw_deg_of_q
 
@@ -38,17 +39,9 @@ ELLIPSE_EVERY_S = 5.0  # an ellipse every this many seconds, or sparser to stay 
 PAGE_DATA_MAX_BYTES = 3_000_000  # a page without Plotly's JavaScript and without a floor plan image stays below this
 TRAJECTORY_HEIGHT_PX = 640
 TIMESERIES_HEIGHT_PX = 720
-METRIC_LABELS = {
-    "ate": "ATE (m)",
-    "rte": "RTE (m)",
-    "ate_aligned": "ATE al. (m)",
-    "rte_aligned": "RTE al. (m)",
-    "rte_10s": "RTE 10s (m)",
-    "vel_rmse": "vel RMSE (m/s)",
-    "dist_err": "|dist err|",
-    "wp_rmse_aligned": "WP RMSE al. (m)",
-    "wp_rmse_abs": "WP RMSE (m)",
-    "seg_vel_rmse": "seg. vel RMSE (m/s)",
+METRIC_LABELS = {  # the metrics' names (pdr_core.evaluation.metrics) and the reference's figures on a page
+    **_METRIC_LABELS,
+    **_WP_LABELS,
     "dist_ref_m": "ref. distance (m)",
     "duration_s": "duration (s)",
     "valid_fraction": "ref. valid",

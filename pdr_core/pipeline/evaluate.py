@@ -21,7 +21,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core.evaluation.metrics import evaluate as eval_metrics
+from pdr_core.evaluation.metrics import METRIC_LABELS, WP_LABELS, WP_P75_LABELS, evaluate as eval_metrics
 from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 from pdr_core.io.sequence import Sequence
 
@@ -29,17 +29,6 @@ METHODS = ("iekf", "inter", "still", "pdr", "ndi")
 METHOD_LABELS = {"iekf": "IEKF", "inter": "Inter", "still": "standing still", "pdr": "PDR", "ndi": "double integration"}
 METRIC_KEYS = ("ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse", "dist_err")
 WP_KEYS = ("wp_rmse_aligned", "wp_rmse_abs", "dist_err", "seg_vel_rmse")
-WP_LABELS = {"wp_rmse_aligned": "wp RMSE al. (m)", "wp_rmse_abs": "wp RMSE abs (m)", "dist_err": "|dist err|", "seg_vel_rmse": "seg vel RMSE (m/s)"}
-WP_P75_LABELS = {"wp_p75_aligned": "p75 al. (m)", "wp_p75_abs": "p75 abs (m)"}
-METRIC_LABELS = {
-    "ate": "ATE (m)",
-    "rte": "RTE (m)",
-    "ate_aligned": "ATE al. (m)",
-    "rte_aligned": "RTE al. (m)",
-    "rte_10s": "RTE 10s (m)",
-    "vel_rmse": "vel RMSE (m/s)",
-    "dist_err": "|dist err|",
-}
 
 
 def baseline_positions(seq: Sequence, init, pdr_step_length: float | None = None) -> dict[str, np.ndarray]:
