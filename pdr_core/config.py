@@ -90,6 +90,10 @@ class FilterConfig:
     gravity_m_s2: float = 9.81
     # velocity mode: factor on the network's velocity variances (overlapping windows give correlated errors)
     velocity_noise_scale: float = 1.0
+    # velocity mode: the updates of the run's first window length (whose windows would reach before the first
+    # sample, filled with copies of it: a phone at rest) take the first full window's velocity, turned into their
+    # own local frame by the gyro (pdr_core.model.velocity.start_from_first_window); False: the padded windows'
+    velocity_start_from_first_window: bool = True
     # numerical safety (docs/errors.md, "Divergence"): diagonal entries of P below p_floor (in each block's own
     # units: rad^2, (m/s)^2, m^2, ...) are raised to it after every step; an update whose Mahalanobis distance
     # squared (y - h)^T S^-1 (y - h) exceeds gate_chi2 is skipped (inf: no gating, the paper's filter)
@@ -140,6 +144,9 @@ class FilterConfig:
         object.__setattr__(self, "yaw_aid_std_deg", ys)
         object.__setattr__(self, "yaw_aid_gate_sigmas", yg)
         object.__setattr__(self, "yaw_aid_every", int(self.yaw_aid_every))
+        if not isinstance(self.velocity_start_from_first_window, (bool, np.bool_)):
+            raise ValueError("velocity_start_from_first_window must be true or false")
+        object.__setattr__(self, "velocity_start_from_first_window", bool(self.velocity_start_from_first_window))
 
     # --- derived matrices --------------------------------------------------------------------------
     @property

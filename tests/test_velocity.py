@@ -3,6 +3,8 @@ reference loop, the filter fed exact velocities, the ONNX contract, and the comm
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -19,6 +21,7 @@ from pdr_core.model.velocity import (
     gather_windows,
     local_frame_windows,
     recording_windows,
+    start_from_first_window,
     window_ends,
 )
 from tests.test_fastfilter import assert_same, walks
@@ -100,6 +103,35 @@ def _random_state(B, rng):
         R_wi=so3_exp(rng.normal(size=(B, 3))), v_w=rng.normal(size=(B, 3)), p_w=rng.normal(size=(B, 3)),
         bg=0.01 * rng.normal(size=(B, 3)), ba=0.1 * rng.normal(size=(B, 3)), R_bi=so3_exp(rng.normal(size=(B, 3))),
     )
+
+
+def test_start_from_first_window_turns_its_velocity_into_each_early_frame():
+    """A phone lying flat (L = IMU) turning at 30 deg/s about the vertical: the updates of the first 2 s take the
+    first full window's velocity (end 400) turned by the phone's turn from their end to 400, and its horizontal
+    variances turned likewise; the full windows and a recording without any full window are unchanged."""
+    n, w, ue = 1000, 400, 20
+    omega = np.radians(30.0)
+    gyro = np.tile([0.0, 0.0, omega], (n, 1))
+    ends = window_ends(n, ue)
+    R_il = np.broadcast_to(np.eye(3), (len(ends), 3, 3)).copy()
+    y = np.zeros((len(ends), 3))
+    y[:, 0], y[:, 1] = np.linspace(0.1, 0.9, len(ends)), 0.2
+    noise = np.tile([0.04, 0.01, 0.5], (len(ends), 1))
+    y1, n1 = start_from_first_window(ends, y, noise, R_il, gyro, 1.0 / RATE, w)
+    j = int(np.flatnonzero(ends == 400)[0])
+    early = ends < w - 1
+    assert early.sum() == 19 and np.array_equal(y1[~early], y[~early]) and np.array_equal(n1[~early], noise[~early])
+    for k in np.flatnonzero(early):
+        psi = omega * (400 - ends[k]) / RATE  # the phone turned by psi from this end to 400: L(400) is turned by psi
+        c, s = np.cos(psi), np.sin(psi)
+        np.testing.assert_allclose(y1[k, :2], [c * y[j, 0] - s * y[j, 1], s * y[j, 0] + c * y[j, 1]], atol=1e-12)
+        np.testing.assert_allclose(n1[k], [c * c * 0.04 + s * s * 0.01, s * s * 0.04 + c * c * 0.01, 0.5], atol=1e-12)
+        assert y1[k, 2] == 0.0
+    # no full window (a recording shorter than one): the padded windows' measurements stay
+    y2, n2 = start_from_first_window(ends[:10], y[:10], noise[:10], R_il[:10], gyro, 1.0 / RATE, w)
+    assert y2 is y[:10] or np.array_equal(y2, y[:10])
+    with pytest.raises(ValueError, match="velocity_start_from_first_window"):
+        FilterConfig(velocity_start_from_first_window="yes")
 
 
 def test_jacobian_by_finite_differences():
@@ -241,7 +273,7 @@ def test_onnx_matches_torch_and_selects_the_mode(velocity_model, walk):
     ad = load_adapter(path)
     assert ad.mode == "velocity" and ad.contract.window_samples == 400 and ad.contract.update_every == 20
     seq, _ = walk
-    cfg = mode_defaults("velocity")
+    cfg = dataclasses.replace(mode_defaults("velocity"), velocity_start_from_first_window=False)
     grav = seq.acc_m_s2 - seq.acc_lin_m_s2
     ends, y, noise, R_il = ad.velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, grav, cfg, rate_hz=RATE)
     _, imu, R_il2 = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav)
@@ -251,6 +283,12 @@ def test_onnx_matches_torch_and_selects_the_mode(velocity_model, walk):
     np.testing.assert_allclose(noise[:, :2], ref[:, 2:4], rtol=1e-5)
     np.testing.assert_allclose(noise[:, 2], cfg.N0[2] * 10.0 ** ref[:, 4], rtol=1e-5)
     assert np.all(y[:, 2] == 0) and np.array_equal(R_il, R_il2)
+    # the default: the first 2 s take the first full window's velocity (start_from_first_window), the rest as above
+    ends1, y1, noise1, _ = ad.velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, grav, mode_defaults("velocity"), rate_hz=RATE)
+    full = ends >= 399
+    assert np.array_equal(ends1, ends) and np.array_equal(y1[full], y[full]) and np.array_equal(noise1[full], noise[full])
+    y2, n2 = start_from_first_window(ends, y, noise, R_il, seq.gyro_rad_s, 1.0 / RATE, 400)
+    assert np.array_equal(y1, y2) and np.array_equal(noise1, n2) and not np.allclose(y1[~full], y[~full])
     # a velocity model gives measurements, not noise scalings
     from pdr_core.errors import InputError
 

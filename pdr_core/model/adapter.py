@@ -228,6 +228,8 @@ class OnnxAdapter:
         y[:, :2] = out[:, :2]
         var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * (c.noise_scale * cfg.velocity_noise_scale)
         noise = V.velocity_noise(var, np.clip(out[:, 4], -V.Z_UP_MAX, V.Z_UP_MAX), float(cfg.N0[2]))
+        if cfg.velocity_start_from_first_window:
+            y, noise = V.start_from_first_window(ends, y, noise, R_il, gyro_rad_s, 1.0 / c.rate_hz, c.window_samples)
         return ends, y, noise, R_il
 
     def z(self, imu_b6t: np.ndarray) -> np.ndarray:

@@ -240,6 +240,38 @@ def recording_windows(
     return ends, imu, R_il
 
 
+def start_from_first_window(ends: np.ndarray, y_l: np.ndarray, noise: np.ndarray, R_il: np.ndarray, gyro_rad_s: np.ndarray, dt_s: float, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """The measurements of the windows that reach before the arrays' first sample (``ends < window - 1``: filled
+    with copies of sample 0, a phone at rest, which reads a walk that starts in motion as slow) replaced by the
+    first full window's, turned into each one's L frame: ``y(e) = yaw(R_il(e)^T D_e R_il(f)) y(f)`` with ``f``
+    the first full window's end and ``D_e = exp(w_e dt) ... exp(w_{f-1} dt)`` (IMU at ``f`` to IMU at ``e``, the
+    gyro), the horizontal variances turned likewise (the diagonal of ``R diag R^T``). The velocity over the first
+    2 s stands for each update inside them. Unchanged when there is no early window or no full one.
+    ``(y_l, noise)``, new arrays where changed."""
+    ends = np.asarray(ends, dtype=np.int64)
+    early = np.flatnonzero(ends < window - 1)
+    full = np.flatnonzero(ends >= window - 1)
+    if not len(early) or not len(full):
+        return y_l, noise
+    j = int(full[0])
+    f = int(ends[j])
+    steps = so3_exp(np.asarray(gyro_rad_s, dtype=float)[:f] * dt_s)  # (f, 3, 3): IMU(k + 1) to IMU(k)
+    lo = int(ends[early].min())
+    D = np.empty((f - lo + 1, 3, 3))  # D[k - lo] = IMU(f) to IMU(k)
+    D[-1] = np.eye(3)
+    for k in range(f - 1, lo - 1, -1):
+        D[k - lo] = steps[k] @ D[k - lo + 1]
+    M = np.swapaxes(R_il[early], -1, -2) @ D[ends[early] - lo] @ R_il[j]
+    psi = yaw_of_rotation(M)
+    c, s = np.cos(psi), np.sin(psi)
+    y_l, noise = np.array(y_l, dtype=float), np.array(noise, dtype=float)
+    vx, vy = y_l[j, 0], y_l[j, 1]
+    y_l[early, 0], y_l[early, 1], y_l[early, 2] = c * vx - s * vy, s * vx + c * vy, 0.0
+    nx, ny = noise[j, 0], noise[j, 1]
+    noise[early, 0], noise[early, 1], noise[early, 2] = c * c * nx + s * s * ny, s * s * nx + c * c * ny, noise[j, 2]
+    return y_l, noise
+
+
 def yaw_of_rotation(M: np.ndarray) -> np.ndarray:
     """Yaw (rad) of rotations (..., 3, 3) that are close to a turn about z: ``atan2(M10 - M01, M00 + M11)``."""
     return np.arctan2(M[..., 1, 0] - M[..., 0, 1], M[..., 0, 0] + M[..., 1, 1])
