@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -202,15 +201,13 @@ def test_ctrl_c_cancels_cleanly(walks, tmp_path):
     """SIGINT to the command's process group (a terminal's Ctrl-C) while its local cluster works: one line, exit
     130, no temporary file, no worker process left."""
     out = tmp_path / "out"
-    # 24 recordings (copies of the 4 walks): after the first output there is seconds of work left to interrupt, on a
-    # loaded machine too (with the 4 alone the rest could finish before the signal arrived)
-    many = tmp_path / "many"
-    many.mkdir()
-    for k in range(6):
-        for f in sorted(walks.glob("*.h5")):
-            shutil.copyfile(f, many / f"{f.stem}_{k}.h5")
-    cmd = [sys.executable, "-c", "from pdr_core.cli import run_cmd; run_cmd()", str(many), "--batch", "1", "--no-model", "--workers", "2", "--out-dir", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, start_new_session=True)
+    cmd = [sys.executable, "-c", "from pdr_core.cli import run_cmd; run_cmd()", str(walks), "--batch", "1", "--no-model", "--workers", "2", "--out-dir", str(out)]
+    # SIGINT at its default in the command, as under a terminal: a shell that runs pytest in the background hands it
+    # (and so the command) SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     kids: list = []
     t0 = time.monotonic()
     try:
