@@ -8,7 +8,12 @@ this separates the network's reading of the speed from the filter's.
     python scripts/waypoint_speed.py MODEL.onnx SEQ.h5...
 
 Prints the mean over recordings of (sum of the intervals' predicted lengths / sum of their lengths - 1), and the
-mean predicted speed against the mean target speed of the windows.
+mean predicted speed against the mean target speed of the windows. With ``--filter`` also, like for like, the
+runtime's measurements (every update, the run's first 2 s as the runtime fills them) integrated in time in the
+phone's world frame and the filter's positions, each read at the waypoints inside the updates' span: their
+distance error against the waypoints' (the mean of sum |e_k - e_{k-1}| / sum |w_k - w_{k-1}| - 1).
+
+    python scripts/waypoint_speed.py MODEL.onnx SEQ.h5... [--filter]
 """
 
 from __future__ import annotations
@@ -27,11 +32,14 @@ from pdr_learn.velocity_train import VelocityTrainConfig, gyro_bias_removed, rec
 def main() -> None:
     if len(sys.argv) < 3:
         raise SystemExit(__doc__)
-    sess = ort.InferenceSession(sys.argv[1])
+    args = [a for a in sys.argv[1:] if a != "--filter"]
+    if "--filter" in sys.argv[1:]:
+        _like_for_like(args[0], args[1:])
+    sess = ort.InferenceSession(args[0])
     vcfg = dataclasses.replace(VelocityTrainConfig(), wp_train_every=20, train_every=20)
     cfg = mode_defaults("velocity")
     ratios, sp_pred, sp_tgt = [], [], []
-    for f in sys.argv[2:]:
+    for f in args[1:]:
         s = gyro_bias_removed(read_sequence(f, repair_max_s=REPAIR_MAX_S), cfg, lambda m: None)
         if s.gt is None:
             continue
@@ -59,6 +67,39 @@ def main() -> None:
         print(f"{len(ratios)} recordings with waypoints: the network's length of the intervals {np.mean(ratios):+.3f} (mean of sum predicted / sum reference - 1)")
     if sp_pred:
         print(f"mean predicted speed {np.mean(sp_pred):.3f} m/s, mean target speed {np.mean(sp_tgt):.3f} m/s ({len(sp_pred)} recordings)")
+
+
+def _like_for_like(model: str, files: list[str]) -> None:
+    """The runtime's velocity measurements integrated in time and the filter's positions, at the waypoints."""
+    from pdr_core.filter.lie import quat_to_rot
+    from pdr_core.model.adapter import load_adapter
+    from pdr_core.pipeline.run import run_sequences
+
+    ad, cfg = load_adapter(model), mode_defaults("velocity")
+    net, filt = [], []
+    for f in files:
+        s = read_sequence(f)
+        if s.gt is None or s.gt.is_dense or s.q_device_wxyz is None:
+            continue
+        [res] = run_sequences([s], ad, cfg)
+        i0 = res.init.index
+        acc = s.acc_m_s2[i0:]
+        ends, y, _, R_il = ad.velocity_measurements(s.gyro_rad_s[i0:] - res.init.bg_rad_s, acc, acc - s.acc_lin_m_s2[i0:], cfg, rate_hz=s.rate_hz)
+        if len(ends) < 2:
+            continue
+        v_w = np.einsum("eij,ejk,ek->ei", quat_to_rot(s.q_device_wxyz[i0:][ends]), R_il, y)[:, :2]
+        t_e = s.t_s[i0:][ends]
+        p_net = np.concatenate([np.zeros((1, 2)), np.cumsum(v_w[:-1] * np.diff(t_e)[:, None], axis=0)])
+        wt, wp = s.gt.t_s[s.gt.valid], s.gt.p_m[s.gt.valid][:, :2]
+        inside = (wt >= t_e[0]) & (wt <= t_e[-1])
+        if inside.sum() < 2:
+            continue
+        ref = np.linalg.norm(np.diff(wp[inside], axis=0), axis=1).sum()
+        for out, t, p in ((net, t_e, p_net), (filt, res.t_s, res.est["p_w"][:, :2])):
+            e = np.stack([np.interp(wt[inside], t, p[:, k]) for k in range(2)], axis=1)
+            out.append(np.linalg.norm(np.diff(e, axis=0), axis=1).sum() / ref - 1)
+    if net:
+        print(f"{len(net)} recordings, at the waypoints inside the updates' span: distance error of the runtime's measurements integrated {np.mean(net):+.3f}, of the filter {np.mean(filt):+.3f}")
 
 
 if __name__ == "__main__":
