@@ -70,7 +70,9 @@ def main() -> None:
 
 
 def _like_for_like(model: str, files: list[str]) -> None:
-    """The runtime's velocity measurements integrated in time and the filter's positions, at the waypoints."""
+    """The runtime's velocity measurements integrated in time and the filter's positions over the same span, each
+    scored at the waypoints by :func:`pdr_core.evaluation.metrics.waypoint_metrics` (its ``dist_err``)."""
+    from pdr_core.evaluation.metrics import waypoint_metrics
     from pdr_core.filter.lie import quat_to_rot
     from pdr_core.model.adapter import load_adapter
     from pdr_core.pipeline.run import run_sequences
@@ -90,14 +92,13 @@ def _like_for_like(model: str, files: list[str]) -> None:
         v_w = np.einsum("eij,ejk,ek->ei", quat_to_rot(s.q_device_wxyz[i0:][ends]), R_il, y)[:, :2]
         t_e = s.t_s[i0:][ends]
         p_net = np.concatenate([np.zeros((1, 2)), np.cumsum(v_w[:-1] * np.diff(t_e)[:, None], axis=0)])
+        span = (res.t_s >= t_e[0]) & (res.t_s <= t_e[-1])
         wt, wp = s.gt.t_s[s.gt.valid], s.gt.p_m[s.gt.valid][:, :2]
-        inside = (wt >= t_e[0]) & (wt <= t_e[-1])
-        if inside.sum() < 2:
-            continue
-        ref = np.linalg.norm(np.diff(wp[inside], axis=0), axis=1).sum()
-        for out, t, p in ((net, t_e, p_net), (filt, res.t_s, res.est["p_w"][:, :2])):
-            e = np.stack([np.interp(wt[inside], t, p[:, k]) for k in range(2)], axis=1)
-            out.append(np.linalg.norm(np.diff(e, axis=0), axis=1).sum() / ref - 1)
+        m_net = waypoint_metrics(t_e, p_net, wt, wp)
+        m_filt = waypoint_metrics(res.t_s[span], res.est["p_w"][span, :2], wt, wp)
+        if np.isfinite(m_net["dist_err"]) and np.isfinite(m_filt["dist_err"]):
+            net.append(m_net["dist_err"])
+            filt.append(m_filt["dist_err"])
     if net:
         print(f"{len(net)} recordings, at the waypoints inside the updates' span: distance error of the runtime's measurements integrated {np.mean(net):+.3f}, of the filter {np.mean(filt):+.3f}")
 

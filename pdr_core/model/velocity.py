@@ -255,12 +255,12 @@ def start_from_first_window(ends: np.ndarray, y_l: np.ndarray, noise: np.ndarray
         return y_l, noise
     j = int(full[0])
     f = int(ends[j])
-    steps = so3_exp(np.asarray(gyro_rad_s, dtype=float)[:f] * dt_s)  # (f, 3, 3): IMU(k + 1) to IMU(k)
     lo = int(ends[early].min())
+    steps = so3_exp(np.asarray(gyro_rad_s, dtype=float)[lo:f] * dt_s)  # steps[k - lo]: IMU(k + 1) to IMU(k)
     D = np.empty((f - lo + 1, 3, 3))  # D[k - lo] = IMU(f) to IMU(k)
     D[-1] = np.eye(3)
-    for k in range(f - 1, lo - 1, -1):
-        D[k - lo] = steps[k] @ D[k - lo + 1]
+    for k in range(f - lo - 1, -1, -1):
+        D[k] = steps[k] @ D[k + 1]
     M = np.swapaxes(R_il[early], -1, -2) @ D[ends[early] - lo] @ R_il[j]
     psi = yaw_of_rotation(M)
     c, s = np.cos(psi), np.sin(psi)
