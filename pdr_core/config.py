@@ -68,6 +68,9 @@ class FilterConfig:
     # acc bias (m/s^2)^2, misalignment rad^2
     p0_rot_rad2: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
     p0_vel_m2_s2: tuple[float, float, float] = (1e-5, 1e-5, 1e-5)
+    # velocity (m/s)^2, world frame (east/north/up), of a start whose velocity is assumed zero rather than taken
+    # from a dense reference (--init device, and recordings with a sparse reference): a walk may start in motion
+    p0_vel_assumed_m2_s2: tuple[float, float, float] = (1e-5, 1e-5, 1e-5)
     p0_pos_m2: tuple[float, float, float] = (0.0, 0.0, 0.0)
     p0_bg_rad2_s2: tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
     p0_ba_m2_s4: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
@@ -194,8 +197,10 @@ class FilterConfig:
 # the defaults of the velocity mode where they differ from the paper's (docs/velocity.md): the raw acceleration
 # mode, so that the filter estimates its tilt from gravity, and an accelerometer noise density that admits what
 # integrating a phone's accelerometer really costs (tilt errors of a degree or two, clipping at 2 g when
-# running), so that the learned velocity, not the integration, holds the velocity
-VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "q_acc": (1e-1, 1e-1, 1e-1), "device_gyro_bias_min_z": 20.0}
+# running), so that the learned velocity, not the integration, holds the velocity; the gyro bias from the phone's
+# orientation; and a start of unknown velocity (device, waypoints) with 1 (m/s)^2 horizontally, so that a walk that
+# starts in motion is believed at once
+VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "q_acc": (1e-1, 1e-1, 1e-1), "device_gyro_bias_min_z": 20.0, "p0_vel_assumed_m2_s2": (1.0, 1.0, 1e-5)}
 
 
 def mode_defaults(mode: str) -> FilterConfig:

@@ -110,6 +110,9 @@ class VelocityTrainConfig:
     # the default since 2026-12-20: each place left out, better than "vector" at the waypoints aligned, in distance
     # and segment velocity on both malls, docs/velocity.md; the shipped model of 2026-12-17 was trained with "vector")
     wp_loss: str = "speed_direction"
+    # after training, the factor on the network's velocities that makes the training recordings' waypoint
+    # intervals as long as the network reads them (speed_scale, in the model's metadata; 1 without waypoints)
+    calibrate_speed: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -495,6 +498,32 @@ def gyro_bias_removed(seq: Sequence, cfg: FilterConfig, echo: Callable[[str], No
     return dataclasses.replace(seq, gyro_rad_s=seq.gyro_rad_s - b)
 
 
+def speed_scale(predict: Callable[[np.ndarray], np.ndarray], seqs: list[Sequence], vcfg: VelocityTrainConfig) -> tuple[float, int]:
+    """The factor on the network's velocities that makes its reading of waypoint intervals as long as the intervals:
+    the median over the recordings with waypoints of ``sum_k |d_k| / sum_k |sum of the network's velocities over
+    interval k|`` (windows at the runtime's spacing, ``update_every``; through the phone's orientation, so the map's
+    yaw does not matter), with the number of recordings it came from; ``(1.0, 0)`` without any.
+    ``predict``: network inputs (E, 6, W) -> outputs (E, >= 2)."""
+    wcfg = dataclasses.replace(vcfg, wp_train_every=vcfg.update_every)
+    ratios = []
+    for s in seqs:
+        if not is_sparse(s) or s.q_device_wxyz is None:
+            continue
+        imu, R_wl, u_map, seg = waypoint_windows(s, wcfg, 1.0)
+        if len(seg) == 0:
+            continue
+        p = np.asarray(predict(imu), dtype=float)
+        v_w = (R_wl[:, :2, :2] @ p[:, :2, None])[:, :, 0]
+        k = int(seg.max()) + 1
+        est, ref = np.zeros((k, 2)), np.zeros((k, 2))
+        np.add.at(est, seg, v_w)
+        np.add.at(ref, seg, u_map)
+        e = np.linalg.norm(est, axis=1).sum()
+        if e > 0:
+            ratios.append(np.linalg.norm(ref, axis=1).sum() / e)
+    return (float(np.median(ratios)), len(ratios)) if ratios else (1.0, 0)
+
+
 def _predict(net: VelocityNet, x: np.ndarray, batch: int = 2048) -> np.ndarray:
     net.eval()
     with torch.no_grad():
@@ -606,6 +635,7 @@ def train_velocity(
         net.load_state_dict(best_state)
     noise_scale = error_correlation_scale(net, dense_train, vcfg)
     echo(f"error correlation over successive windows: variances widened {noise_scale:.2f}x in the filter")
+    extra = {"noise_scale": repr(noise_scale)}
     if vcfg.ft_minutes > 0:
         ft = fine_tune(net, dense_train, vcfg, cfg, echo, noise_scale=noise_scale)
         rows.append({"epoch": "fine-tuning", "train_nll": float("nan"), "minutes": (time.time() - t0) / 60,
@@ -614,6 +644,15 @@ def train_velocity(
             p = _predict(net, va.imu)
             rows[-1]["val_rmse_m_s"] = float(np.sqrt(np.mean(np.sum((p[:, :2] - va.target) ** 2, axis=1))))
         echo(f"fine-tuned: {len(ft)} steps")
+    if vcfg.calibrate_speed:
+        scale, n_cal = speed_scale(lambda x: _predict(net, x), train_seqs, vcfg)
+        if not n_cal:
+            echo("speed calibration: no training recording with waypoints, velocities unscaled")
+        elif not (0.5 <= scale <= 2.0):
+            echo(f"speed calibration on {n_cal} training recordings with waypoints: factor {scale:.3f} outside 0.5-2 (the network reads almost no speed, or the references are wrong), velocities unscaled")
+        else:
+            extra["speed_scale"] = repr(scale)
+            echo(f"speed calibration on {n_cal} training recordings with waypoints: velocities x {scale:.3f}")
     with open(log_path, "w", newline="") as fh:
         keys = list(dict.fromkeys(k for r in rows for k in r))
         w = csv.DictWriter(fh, fieldnames=keys)
@@ -626,7 +665,7 @@ def train_velocity(
         "best_epoch": best_epoch,
         "map_yaw_rad": {k: round(v, 4) for k, v in map_yaws.items()},
     }
-    export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary, "noise_scale": repr(noise_scale)})
+    export_velocity_onnx(net, out, rate_hz=cfg.rate_hz, update_every=vcfg.update_every, extra={"training": summary, **extra})
     last = rows[-1] if vcfg.ft_minutes > 0 else (rows[best_epoch - 1] if best_epoch else {})
     val_rmse = last.get("val_rmse_m_s") if rows else None
     return VelocityTrainReport(out, log_path, epoch, best_epoch, (time.time() - t0) / 60, val_rmse, len(tr), tr.names, [s.name for s in val_seqs], [p for p, v in zip(paths, is_val) if v])

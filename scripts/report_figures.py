@@ -27,7 +27,7 @@ from pdr_core.filter.loop import StreamingFilter
 from pdr_core.io.display import centred_mean, speed_h, window_samples
 from pdr_core.io.sequence import read_sequence
 from pdr_core.model.adapter import load_adapter
-from pdr_core.pipeline.init import initial_state
+from pdr_core.pipeline.init import initial_covariance, initial_state
 from pdr_core.pipeline.run import run_sequences
 from pdr_core.sim import SimConfig, simulate_walk
 
@@ -55,7 +55,7 @@ def speed_table(seq) -> None:
 def sigma_rows(seq, every_s: float = 5.0, max_s: float | None = None) -> None:
     cfg = FilterConfig()
     ini = initial_state(seq, "gt")
-    f = StreamingFilter(make_state(ini.R_wi[None], ini.v_w[None], ini.p_w[None], R_bi=ini.R_bi[None]), cfg.P0[None], cfg)
+    f = StreamingFilter(make_state(ini.R_wi[None], ini.v_w[None], ini.p_w[None], R_bi=ini.R_bi[None]), initial_covariance(cfg, ini)[None], cfg)
     n0 = np.asarray(cfg.N0)[None]
     stop = len(seq) if max_s is None else min(len(seq), ini.index + int(max_s * seq.rate_hz))
     worst = (0.0, None)

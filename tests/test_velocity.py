@@ -247,6 +247,43 @@ def test_exact_velocities_track_the_walk(mode):
     assert abs(m["dist_err"]) < 0.03, m
 
 
+def test_assumed_start_velocity_prior_lets_a_walk_that_starts_in_motion_catch_up():
+    """A run started 10 s into a walk at the assumed velocity zero, fed the true velocity in L with a wide
+    variance: with ``p0_vel_assumed_m2_s2`` wide the first second's speed is far closer to the truth than with
+    the tight prior; a start from a dense reference ("gt") keeps ``p0_vel_m2_s2`` (the same numbers either way)."""
+    from pdr_core.pipeline.init import InitialState, initial_covariance
+
+    seq, truth = simulate_walk(SimConfig(duration_s=40.0, n_turns=2, placement="pocket", seed=5))
+    i0 = int(10 * RATE)
+    assert np.linalg.norm(truth.v_w[i0, :2]) > 1.0  # walking there
+    gyro, acc, t = seq.gyro_rad_s[i0:], seq.acc_m_s2[i0:], seq.t_s[i0:]
+    ends, _, R_il = recording_windows(gyro, acc, RATE, 400, 20, gravity_i=(seq.acc_m_s2 - seq.acc_lin_m_s2)[i0:])
+    v_l = ((truth.R_wi[i0:][ends] @ R_il).mT @ truth.v_w[i0:][ends][:, :, None])[:, :, 0]
+    y = np.zeros((1, len(ends), 3))
+    y[0, :, :2] = v_l[:, :2]
+    base = mode_defaults("velocity")
+    noise_e = np.zeros((1, len(ends), 3))
+    noise_e[..., :2] = 1.0  # (m/s)^2: the network's variances as the runtime widens them
+    noise_e[..., 2] = base.N0[2]
+    speed_true = np.linalg.norm(truth.v_w[i0:, :2], axis=1)
+    first_s = slice(0, int(RATE))
+    err = {}
+    for method in ("gt", "device"):
+        for name, prior in (("tight", (1e-5,) * 3), ("wide", (1.0, 1.0, 1e-5))):
+            cfg = base.replace(p0_vel_assumed_m2_s2=prior)
+            ini = InitialState(0, truth.R_wi[i0], np.zeros(3), np.zeros(3), truth.R_bi[i0], 0.0, method)
+            P0 = initial_covariance(cfg, ini)
+            assert np.allclose(np.diag(P0)[3:6], cfg.p0_vel_m2_s2 if method == "gt" else prior)
+            s0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], R_bi=ini.R_bi[None])
+            out = run_filter(gyro[None], acc[None], t, dense_noise(len(t), ends, noise_e, cfg.N0), s0, P0[None], cfg, model=LearnedVelocity(ends, y, R_il[None]))
+            speed = np.linalg.norm(out.v_w[0, :, :2], axis=1)
+            err[method, name] = float(np.mean(speed[first_s] - speed_true[first_s]))
+    assert err["gt", "tight"] == err["gt", "wide"]
+    assert err["device", "tight"] == err["gt", "tight"]
+    assert err["device", "tight"] < -0.6, err  # the tight prior holds the walker near rest through the first second
+    assert abs(err["device", "wide"]) < 0.5 * abs(err["device", "tight"]), err
+
+
 # --- the model: ONNX against torch, the contract, the commands -------------------------------------------------------
 torch = pytest.importorskip("torch")
 
@@ -311,6 +348,38 @@ def test_contract_refuses_a_velocity_model_without_its_window(velocity_model, tm
     onnx.save(m, str(bad))
     with pytest.raises(InputError, match="lacks 'window_samples'"):
         load_adapter(bad)
+
+
+def test_speed_scale_metadata_scales_velocities_and_their_variances(velocity_model, walk, tmp_path):
+    """A model's ``speed_scale`` (its training's speed calibration) multiplies the velocities and their
+    variances by its square; an implausible one is refused."""
+    import onnx
+
+    from pdr_core.errors import InputError
+    from pdr_core.model.adapter import load_adapter
+
+    _, path = velocity_model
+    seq, _ = walk
+    grav = seq.acc_m_s2 - seq.acc_lin_m_s2
+    cfg = mode_defaults("velocity")
+
+    def with_scale(value: str):
+        m = onnx.load(str(path))
+        m.metadata_props.add(key="speed_scale", value=value)
+        out = tmp_path / f"scaled_{value}.onnx"
+        onnx.save(m, str(out))
+        return out
+
+    _, y0, n0, _ = load_adapter(path).velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, grav, cfg, rate_hz=RATE)
+    ad = load_adapter(with_scale("1.3"))
+    assert ad.contract.speed_scale == 1.3
+    _, y1, n1, _ = ad.velocity_measurements(seq.gyro_rad_s, seq.acc_m_s2, grav, cfg, rate_hz=RATE)
+    np.testing.assert_allclose(y1, 1.3 * y0, rtol=1e-12)
+    np.testing.assert_allclose(n1[:, :2], 1.69 * n0[:, :2], rtol=1e-12)
+    np.testing.assert_array_equal(n1[:, 2], n0[:, 2])
+    for bad in ("3.0", "nan", "fast"):
+        with pytest.raises(InputError, match="speed_scale"):
+            load_adapter(with_scale(bad))
 
 
 def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):

@@ -79,6 +79,28 @@ def test_map_yaw_recovered_from_right_velocities(monkeypatch):
     assert abs(yaw - YAW_MAP) < math.radians(2.0), math.degrees(yaw)
 
 
+def test_speed_scale_undoes_a_network_that_reads_short():
+    """A network that reads the true velocity (the dense target at the runtime's spacing) gives a speed scale near
+    1; one that reads 20% short gives 1.25 times it; dense recordings and no waypoints give (1.0, 0)."""
+    dense, wp = sim(seed=2, every_s=4.0)
+    vcfg = VT.VelocityTrainConfig()
+    _, y_true = VT.recording_examples(dense, dataclasses.replace(vcfg, train_every=vcfg.update_every))
+
+    def oracle(factor):
+        def predict(x):
+            out = np.zeros((len(x), 5), np.float32)
+            out[:, :2] = factor * y_true[: len(x)]
+            return out
+
+        return predict
+
+    s1, n1 = VT.speed_scale(oracle(1.0), [wp, dense], vcfg)
+    s08, _ = VT.speed_scale(oracle(0.8), [wp], vcfg)
+    assert n1 == 1 and abs(s1 - 1.0) < 0.05, s1
+    assert s08 == pytest.approx(1.25 * s1, rel=1e-5)
+    assert VT.speed_scale(oracle(1.0), [dense], vcfg) == (1.0, 0)
+
+
 def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread):
     paths = []
     for seed in (1, 2):
@@ -89,7 +111,7 @@ def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread
     _, wp = sim(seed=3, every_s=4.0, exact_device=False)
     paths.append(tmp_path / "wp3.h5")
     write_sequence(wp, paths[-1])
-    vcfg = VT.VelocityTrainConfig(epochs=2, wp_bootstrap_epochs=2, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5)
+    vcfg = VT.VelocityTrainConfig(epochs=2, wp_bootstrap_epochs=2, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5, calibrate_speed=True)
     lines = []
     rep = VT.train_velocity(paths, tmp_path / "m.onnx", vcfg, mode_defaults("velocity"), echo=lines.append)
     assert "wp3" in rep.train_names
@@ -101,6 +123,12 @@ def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / "m.onnx")).metadata_props}
     yaws = json.loads(meta["training"])["map_yaw_rad"]
     assert set(yaws) == {"wp3"} and np.isfinite(yaws["wp3"])
+    # the speed calibration on the waypoint recording (calibrate_speed, asked for here; off by default)
+    [cal] = [ln for ln in lines if ln.startswith("speed calibration on 1 training recordings")]
+    if "unscaled" in cal:  # a 2-epoch network may read almost no speed: refused, not written
+        assert "speed_scale" not in meta and "outside 0.5-2" in cal
+    else:
+        assert 0.5 <= float(meta["speed_scale"]) <= 2.0 and cal.endswith(f"x {float(meta['speed_scale']):.3f}")
 
 
 def test_speed_only_waypoint_loss_needs_no_map_yaw(tmp_path, one_torch_thread):
@@ -127,6 +155,7 @@ def test_speed_only_waypoint_loss_needs_no_map_yaw(tmp_path, one_torch_thread):
 
     meta = {p.key: p.value for p in onnx.load(str(tmp_path / "m.onnx")).metadata_props}
     assert json.loads(meta["training"])["map_yaw_rad"] == {}
+    assert "speed_scale" not in meta  # no calibration unless asked for
 
 
 def test_waypoints_alone_are_refused(tmp_path):

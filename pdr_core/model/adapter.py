@@ -58,6 +58,7 @@ class ModelContract:
     window_samples: int = 0  # velocity mode: samples per window
     update_every: int = 0  # velocity mode: samples between updates
     noise_scale: float = 1.0  # velocity mode: factor on the model's variances (correlation of successive windows)
+    speed_scale: float = 1.0  # velocity mode: factor on the model's velocities (their variances by its square)
 
 
 def contract_metadata(mode: str, rate_hz: float, acc_input: str, receptive_field: int, mean: np.ndarray, std: np.ndarray, extra: dict[str, Any] | None = None) -> dict[str, str]:
@@ -123,6 +124,12 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
             raise InputError(path, f"model metadata 'noise_scale' is malformed: {md['noise_scale']!r}") from None
         if not (np.isfinite(vals["noise_scale"]) and 0 < vals["noise_scale"] <= 1000):
             raise InputError(path, f"model metadata 'noise_scale' = {vals['noise_scale']} is not plausible")
+        try:
+            vals["speed_scale"] = float(md.get("speed_scale", "1.0"))
+        except ValueError:
+            raise InputError(path, f"model metadata 'speed_scale' is malformed: {md['speed_scale']!r}") from None
+        if not (np.isfinite(vals["speed_scale"]) and 0.5 <= vals["speed_scale"] <= 2.0):
+            raise InputError(path, f"model metadata 'speed_scale' = {vals['speed_scale']} is not plausible (0.5 to 2)")
     if list(vals["units"]) != list(IMU_UNITS):
         raise InputError(path, f"model expects units {vals['units']}, this version feeds {list(IMU_UNITS)}")
     if vals["acc_input"] not in ("linear", "raw"):
@@ -133,7 +140,7 @@ def parse_contract(md: dict[str, str], path: "str | os.PathLike[str] | None") ->
         raise InputError(path, f"model rate {vals['rate_hz']} Hz is not plausible")
     return ModelContract(
         vals["mode"], vals["rate_hz"], vals["acc_input"], vals["receptive_field"], vals["normalisation"], dict(md),
-        vals.get("window_samples", 0), vals.get("update_every", 0), vals.get("noise_scale", 1.0),
+        vals.get("window_samples", 0), vals.get("update_every", 0), vals.get("noise_scale", 1.0), vals.get("speed_scale", 1.0),
     )
 
 
@@ -209,7 +216,8 @@ class OnnxAdapter:
 
         gyro_rad_s, acc_m_s2 (accelerometer with gravity), gravity_i (the phone's gravity estimate in IMU
         axes): (N, 3). ``y_l = [v_x, v_y, 0]`` in the local frame; noise = the model's variances and
-        ``N0_up 10**z_up``. ``ends``: window ends (indices into the arrays), default every ``update_every``
+        ``N0_up 10**z_up``; the velocities times the model's ``speed_scale`` (1 unless its training calibrated
+        it), the variances times its square and ``noise_scale``. ``ends``: window ends (indices into the arrays), default every ``update_every``
         samples (see :func:`pdr_core.model.velocity.recording_windows` for processing a recording in pieces).
         """
         from pdr_core.model import velocity as V
@@ -225,8 +233,8 @@ class OnnxAdapter:
         if not np.all(np.isfinite(out)):
             raise InputError(self.path, "model produced non-finite outputs")
         y = np.zeros((len(ends), 3))
-        y[:, :2] = out[:, :2]
-        var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * (c.noise_scale * cfg.velocity_noise_scale)
+        y[:, :2] = out[:, :2] * c.speed_scale
+        var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * (c.noise_scale * c.speed_scale**2 * cfg.velocity_noise_scale)
         noise = V.velocity_noise(var, np.clip(out[:, 4], -V.Z_UP_MAX, V.Z_UP_MAX), float(cfg.N0[2]))
         if cfg.velocity_start_from_first_window:
             y, noise = V.start_from_first_window(ends, y, noise, R_il, gyro_rad_s, 1.0 / c.rate_hz, c.window_samples)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pdr_core.config import ErrorState, FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.io.importers._attitude import device_gyro_bias
 from pdr_core.filter.lie import quat_to_rot
@@ -82,6 +83,16 @@ def with_device_gyro_bias(ini: InitialState, seq: Sequence, min_z: float) -> Ini
     if est.z.max() < min_z:
         return replace(ini, note=f"{ini.note}; gyro bias from the phone's orientation {found} not significant: zero")
     return replace(ini, bg_rad_s=np.array(est.bg_rad_s), note=f"{ini.note}; gyro bias {found} from the phone's orientation")
+
+
+def initial_covariance(cfg: FilterConfig, ini: InitialState) -> np.ndarray:
+    """The filter's initial covariance (18, 18) for a run from ``ini``: ``cfg.P0``, with the velocity block
+    ``cfg.p0_vel_assumed_m2_s2`` where the start's velocity is assumed zero (methods "device", "waypoints")
+    rather than taken from a dense reference."""
+    P0 = cfg.P0.copy()
+    if ini.method != "gt":
+        P0[ErrorState.V, ErrorState.V] = np.diag(cfg.p0_vel_assumed_m2_s2)
+    return P0
 
 
 def resolve_init_mode(seq: Sequence, mode: str) -> str:

@@ -19,7 +19,7 @@ from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.filter.loop import run_filter_checked
 from pdr_core.filter.iekf import make_state
-from pdr_core.pipeline.init import InitialState, initial_state, with_device_gyro_bias
+from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
 from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.io.sequence import Sequence
 from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset
@@ -107,7 +107,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
         bg=np.stack([i.bg_rad_s for i in inits]),
         R_bi=np.stack([i.R_bi for i in inits]),
     )
-    P0 = np.broadcast_to(cfg.P0, (len(seqs), 18, 18)).copy()
+    P0 = np.stack([initial_covariance(cfg, i) for i in inits])
     if not velocity:
         model = BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([i.speed0_m_s for i in inits]))
     out, health = run_filter_checked(gyro, acc, t, noise, state0, P0, cfg, model=model)

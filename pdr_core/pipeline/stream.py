@@ -155,7 +155,7 @@ def stream_run(
     of the run, ``extra["n_samples"]`` the number of samples of the run.
     """
     from pdr_core.filter.fast import FastFilter
-    from pdr_core.pipeline.init import initial_state, with_device_gyro_bias
+    from pdr_core.pipeline.init import initial_covariance, initial_state, with_device_gyro_bias
     from pdr_core.io.sinks import ResultSink, Sinks, TrajectorySink
     from pdr_core.model.velocity import device_yaw_offset
     from pdr_core.pipeline.run import RunResult, _check_rate, filter_acc
@@ -177,7 +177,7 @@ def stream_run(
         del head  # (memory: the pieces are read on their own)
         ctx = (adapter.contract.window_samples if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
-        ff = FastFilter(state0, cfg.P0[None], cfg, v_fw0_m_s=None if velocity else np.array([ini.speed0_m_s]), velocity=velocity)
+        ff = FastFilter(state0, initial_covariance(cfg, ini)[None], cfg, v_fw0_m_s=None if velocity else np.array([ini.speed0_m_s]), velocity=velocity)
         res = RunResult(rd.name, np.array([np.nan, np.nan]), {}, ini, cfg, adapter.describe(), input_path=Path(path))
         sinks = Sinks([ResultSink(out, compress)] if isinstance(out, (str, os.PathLike)) else out)
         # the metrics need the whole trajectory: kept in memory from the stream (never read back from an output)
