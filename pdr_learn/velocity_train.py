@@ -113,6 +113,11 @@ class VelocityTrainConfig:
     # after training, the factor on the network's velocities that makes the training recordings' waypoint
     # intervals as long as the network reads them (speed_scale, in the model's metadata; 1 without waypoints)
     calibrate_speed: bool = False
+    # weight of the interval term (0: off): for the windows of one interval between two waypoints (in one batch),
+    # the squared difference (m/s)^2 between the length of their mean predicted velocity, each turned into a
+    # frame common to the interval, and the interval's mean speed: the per-window targets' chord speed does not
+    # see that window-to-window scatter of the directions shortens the sum of the velocities
+    wp_interval_weight: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -141,6 +146,8 @@ class VelocityTrainConfig:
             raise ValueError("dropout must be in [0, 1)")
         if self.max_minutes <= 0 or self.lr <= 0 or self.lr_min <= 0 or self.ft_lr <= 0:
             raise ValueError("max_minutes, lr, lr_min and ft_lr must be positive")
+        if not (math.isfinite(float(self.wp_interval_weight)) and float(self.wp_interval_weight) >= 0):
+            raise ValueError("wp_interval_weight must be a number >= 0 (0: off)")
         if self.ft_minutes < 0 or self.ft_window_s <= 0 or self.ft_batch_size < 1:
             raise ValueError("ft_minutes must be >= 0, ft_window_s and ft_batch_size positive")
 
@@ -163,6 +170,7 @@ class Examples:
     rec: np.ndarray
     names: list[str]
     speed_only: np.ndarray | None = None
+    group: np.ndarray | None = None  # (M,) the interval of a waypoint window (one id per recording, tempo, interval), -1 else
 
     def __len__(self) -> int:
         return len(self.target)
@@ -257,12 +265,15 @@ def map_yaw(net: VelocityNet, seq: Sequence, vcfg: VelocityTrainConfig) -> float
     return fit_yaw_2d(est, ref)
 
 
-def waypoint_examples(seq: Sequence, vcfg: VelocityTrainConfig, yaw_map_rad: float, tempo: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Windows and targets of a recording with waypoints: each window's interval velocity in its L frame."""
-    imu, R_wl, u_map, _ = waypoint_windows(seq, vcfg, tempo)
+def waypoint_examples(seq: Sequence, vcfg: VelocityTrainConfig, yaw_map_rad: float, tempo: float = 1.0, with_segments: bool = False):
+    """Windows and targets of a recording with waypoints: each window's interval velocity in its L frame
+    (``(imu, target)``; with ``with_segments`` also each window's interval index)."""
+    imu, R_wl, u_map, seg = waypoint_windows(seq, vcfg, tempo)
     u_w = np.zeros((len(u_map), 3))
     u_w[:, :2] = _rot2(-yaw_map_rad, u_map)
     v_l = (R_wl.mT @ u_w[:, :, None])[:, :, 0]
+    if with_segments:
+        return imu, v_l[:, :2].astype(np.float32), seg
     return imu, v_l[:, :2].astype(np.float32)
 
 
@@ -273,13 +284,17 @@ def is_sparse(seq: Sequence) -> bool:
 
 def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tuple[float, ...], map_yaws: dict[str, float] | None = None) -> Examples:
     """Windows of the recordings at each tempo; recordings with waypoints need their map yaw in ``map_yaws``."""
-    imus, targets, recs, speed = [], [], [], []
+    imus, targets, recs, speed, groups = [], [], [], [], []
+    next_group = 0
     for i, s in enumerate(seqs):
         for tempo in tempos:
             if is_sparse(s):
-                x, y = waypoint_examples(s, vcfg, map_yaws.get(s.name, 0.0) if vcfg.wp_loss == "speed" else map_yaws[s.name], tempo)
+                x, y, seg = waypoint_examples(s, vcfg, map_yaws.get(s.name, 0.0) if vcfg.wp_loss == "speed" else map_yaws[s.name], tempo, with_segments=True)
+                groups.append(next_group + seg)
+                next_group += int(seg.max()) + 1 if len(seg) else 0
             else:
                 x, y = recording_examples(s, vcfg, tempo)
+                groups.append(np.full(len(y), -1))
             imus.append(x)
             targets.append(y)
             recs.append(np.full(len(y), i))
@@ -287,7 +302,8 @@ def build_examples(seqs: list[Sequence], vcfg: VelocityTrainConfig, tempos: tupl
     if not imus:
         return Examples(np.zeros((0, 6, vcfg.window), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, int), [])
     only = np.concatenate(speed)
-    return Examples(np.concatenate(imus), np.concatenate(targets), np.concatenate(recs), [s.name for s in seqs], only if only.any() else None)
+    group = np.concatenate(groups).astype(np.int64)
+    return Examples(np.concatenate(imus), np.concatenate(targets), np.concatenate(recs), [s.name for s in seqs], only if only.any() else None, group if (group >= 0).any() else None)
 
 
 def _augment(x: np.ndarray, y: np.ndarray, vcfg: VelocityTrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -337,6 +353,34 @@ def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_o
             s_nll = s_nll + 1.0 - (out[:, :2] * target).sum(-1) / (speed * target_speed + 1e-6)
         nll = torch.where(speed_only, s_nll, nll)
     return nll.mean()
+
+
+INTERVAL_MIN_SPEED_M_S = 0.2  # intervals slower than this have no direction to turn their windows by: left out
+
+
+def interval_loss(out: torch.Tensor, target: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
+    """Mean over the intervals with at least two windows in the batch (``group`` >= 0; target speed at least
+    :data:`INTERVAL_MIN_SPEED_M_S`) of (|mean_k R(-angle(target_k)) v_k| - |target|)^2: each window's predicted
+    velocity turned by the angle that takes its own target onto +x, which is one frame for all windows of an
+    interval (they share the interval's velocity; only their L frames differ), so the mean's length is what the
+    sum of the velocities covers. Zero (with a gradient) when no interval qualifies."""
+    speed = torch.linalg.vector_norm(target, dim=-1)
+    keep = (group >= 0) & (speed >= INTERVAL_MIN_SPEED_M_S)
+    if not bool(keep.any()):
+        return out[:, 0].sum() * 0.0
+    g = torch.unique(group[keep], return_inverse=True)[1]
+    c, s = target[keep, 0] / speed[keep], target[keep, 1] / speed[keep]
+    v = out[keep, :2]
+    r = torch.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], dim=-1)  # R(-angle) v
+    n_g = int(g.max()) + 1
+    sums = torch.zeros(n_g, 2, dtype=out.dtype).index_add(0, g, r)
+    cnt = torch.zeros(n_g, dtype=out.dtype).index_add(0, g, torch.ones_like(c))
+    tgt = torch.zeros(n_g, dtype=out.dtype).index_add(0, g, speed[keep]) / cnt
+    ok = cnt >= 2
+    if not bool(ok.any()):
+        return out[:, 0].sum() * 0.0
+    mean_len = torch.linalg.vector_norm(sums[ok] / cnt[ok, None], dim=-1)
+    return ((mean_len - tgt[ok]) ** 2).mean()
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -535,6 +579,17 @@ def _new_net(vcfg: VelocityTrainConfig, tr: Examples) -> VelocityNet:
     return VelocityNet(window=vcfg.window, width=vcfg.width, dropout=vcfg.dropout, mean=mean, std=std, head=vcfg.head, acc_channels=vcfg.acc_channels, gyro_channels=vcfg.gyro_channels, lowpass_samples=vcfg.lowpass_samples)
 
 
+def _window_order(tr: Examples, rng: np.random.Generator, by_interval: bool) -> np.ndarray:
+    """A random order of the training windows; ``by_interval``: the windows of one interval together (the
+    intervals, and the other windows, in random order), so that the interval term sees them in one batch."""
+    if not by_interval or tr.group is None:
+        return rng.permutation(len(tr))
+    n_groups = int(tr.group.max()) + 1
+    unit = np.where(tr.group >= 0, tr.group, n_groups + np.arange(len(tr)))
+    key = rng.permutation(n_groups + len(tr))[unit]
+    return np.argsort(key, kind="stable")
+
+
 def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrainConfig, rng: np.random.Generator, progress, echo, t0: float):
     """The supervised epochs (AdamW, cosine learning rate, the likelihood loss); returns ``(rows, last epoch,
     best epoch, best state)``: the log rows, and the state of the epoch with the best validation likelihood
@@ -546,7 +601,7 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
     best, best_state, best_epoch, step, epoch = math.inf, None, 0, 0, 0
     for epoch in range(1, vcfg.epochs + 1):
         net.train()
-        order = rng.permutation(len(tr))
+        order = _window_order(tr, rng, vcfg.wp_interval_weight > 0)
         losses = []
         batches = range(steps_per_epoch)
         for b in progress(batches, f"epoch {epoch}") if progress is not None else batches:
@@ -555,7 +610,10 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
             lr = vcfg.lr_min + 0.5 * (vcfg.lr - vcfg.lr_min) * (1 + math.cos(math.pi * min(step, total) / total))
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss = nll_loss(net(torch.from_numpy(x)), torch.from_numpy(y), vcfg.nll_beta, None if tr.speed_only is None else torch.from_numpy(tr.speed_only[idx]), vcfg.wp_loss == "speed_direction")
+            out = net(torch.from_numpy(x))
+            loss = nll_loss(out, torch.from_numpy(y), vcfg.nll_beta, None if tr.speed_only is None else torch.from_numpy(tr.speed_only[idx]), vcfg.wp_loss == "speed_direction")
+            if vcfg.wp_interval_weight > 0 and tr.group is not None:
+                loss = loss + vcfg.wp_interval_weight * interval_loss(out, torch.from_numpy(y), torch.from_numpy(tr.group[idx]))
             if not torch.isfinite(loss):
                 continue
             opt.zero_grad()

@@ -101,6 +101,40 @@ def test_speed_scale_undoes_a_network_that_reads_short():
     assert VT.speed_scale(oracle(1.0), [dense], vcfg) == (1.0, 0)
 
 
+def test_interval_loss_sees_a_short_reading_and_the_scatter_of_directions():
+    """Windows of one interval share its velocity u, each in its own L frame (target R(-psi_k) u): predictions 0.8x
+    their targets give (0.2 |u|)^2; predictions turned by +-0.3 rad give the shortening of their mean; a slow
+    interval, a lone window and the dense windows are left out; the windows of an interval come together in
+    the training order."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    u = np.array([1.2, 0.3])
+    psi = rng.uniform(0, 2 * np.pi, 7)
+    y = np.stack([rot2(-p, u[None])[0] for p in psi])
+    y[6] *= 0.1  # a slow interval (0.12 m/s): no direction to turn by
+    group = np.array([0, 0, 0, 1, 1, -1, 2])
+    out = np.zeros((7, 5))
+    out[:, :2] = 0.8 * y
+    f = lambda o: float(VT.interval_loss(torch.tensor(o), torch.tensor(y), torch.tensor(group)))  # noqa: E731
+    assert f(out) == pytest.approx((0.2 * np.linalg.norm(u)) ** 2, rel=1e-9)
+    turn = np.array([0.3, -0.3, 0.0, 0.3, -0.3, 0.0, 0.0])
+    out[:, :2] = np.stack([rot2(d, yy[None])[0] for d, yy in zip(turn, y)])
+    short = np.linalg.norm(u) * np.array([1 - (2 * np.cos(0.3) + 1) / 3, 1 - np.cos(0.3)])
+    assert f(out) == pytest.approx(np.mean(short**2), rel=1e-9)
+    out[:, :2] = y
+    assert f(out) == pytest.approx(0.0, abs=1e-20)
+    assert float(VT.interval_loss(torch.tensor(out), torch.tensor(y), torch.tensor([0, 1, 2, 3, 4, -1, 5]))) == 0.0
+    # the training order keeps an interval's windows next to each other
+    ex = VT.Examples(np.zeros((7, 6, 4), np.float32), y.astype(np.float32), np.zeros(7, int), ["a"], None, group)
+    for seed in range(5):
+        order = VT._window_order(ex, np.random.default_rng(seed), True).tolist()
+        assert sorted(order) == list(range(7))
+        for g in (0, 1):
+            pos = sorted(order.index(i) for i in np.flatnonzero(group == g))
+            assert pos == list(range(pos[0], pos[0] + len(pos)))
+
+
 def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread):
     paths = []
     for seed in (1, 2):
