@@ -118,6 +118,9 @@ class VelocityTrainConfig:
     # frame common to the interval, and the interval's mean speed: the per-window targets' chord speed does not
     # see that window-to-window scatter of the directions shortens the sum of the velocities
     wp_interval_weight: float = 0.0
+    # the interval term on the mean vector in that frame against (speed, 0) (its length and its direction, which
+    # the length alone leaves free) instead of its length alone
+    wp_interval_vector: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -358,12 +361,13 @@ def nll_loss(out: torch.Tensor, target: torch.Tensor, beta: float = 0.0, speed_o
 INTERVAL_MIN_SPEED_M_S = 0.2  # intervals slower than this have no direction to turn their windows by: left out
 
 
-def interval_loss(out: torch.Tensor, target: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
+def interval_loss(out: torch.Tensor, target: torch.Tensor, group: torch.Tensor, vector: bool = False) -> torch.Tensor:
     """Mean over the intervals with at least two windows in the batch (``group`` >= 0; target speed at least
     :data:`INTERVAL_MIN_SPEED_M_S`) of (|mean_k R(-angle(target_k)) v_k| - |target|)^2: each window's predicted
     velocity turned by the angle that takes its own target onto +x, which is one frame for all windows of an
     interval (they share the interval's velocity; only their L frames differ), so the mean's length is what the
-    sum of the velocities covers. Zero (with a gradient) when no interval qualifies."""
+    sum of the velocities covers; ``vector``: |mean_k R(-angle(target_k)) v_k - (|target|, 0)|^2 instead (the
+    length and the direction the interval's windows share). Zero (with a gradient) when no interval qualifies."""
     speed = torch.linalg.vector_norm(target, dim=-1)
     keep = (group >= 0) & (speed >= INTERVAL_MIN_SPEED_M_S)
     if not bool(keep.any()):
@@ -379,8 +383,10 @@ def interval_loss(out: torch.Tensor, target: torch.Tensor, group: torch.Tensor) 
     ok = cnt >= 2
     if not bool(ok.any()):
         return out[:, 0].sum() * 0.0
-    mean_len = torch.linalg.vector_norm(sums[ok] / cnt[ok, None], dim=-1)
-    return ((mean_len - tgt[ok]) ** 2).mean()
+    mean = sums[ok] / cnt[ok, None]
+    if vector:
+        return ((mean[:, 0] - tgt[ok]) ** 2 + mean[:, 1] ** 2).mean()
+    return ((torch.linalg.vector_norm(mean, dim=-1) - tgt[ok]) ** 2).mean()
 
 
 def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -613,7 +619,7 @@ def _fit(net: VelocityNet, tr: Examples, va: Examples | None, vcfg: VelocityTrai
             out = net(torch.from_numpy(x))
             loss = nll_loss(out, torch.from_numpy(y), vcfg.nll_beta, None if tr.speed_only is None else torch.from_numpy(tr.speed_only[idx]), vcfg.wp_loss == "speed_direction")
             if vcfg.wp_interval_weight > 0 and tr.group is not None:
-                loss = loss + vcfg.wp_interval_weight * interval_loss(out, torch.from_numpy(y), torch.from_numpy(tr.group[idx]))
+                loss = loss + vcfg.wp_interval_weight * interval_loss(out, torch.from_numpy(y), torch.from_numpy(tr.group[idx]), vcfg.wp_interval_vector)
             if not torch.isfinite(loss):
                 continue
             opt.zero_grad()

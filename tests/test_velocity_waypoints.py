@@ -103,7 +103,8 @@ def test_speed_scale_undoes_a_network_that_reads_short():
 
 def test_interval_loss_sees_a_short_reading_and_the_scatter_of_directions():
     """Windows of one interval share its velocity u, each in its own L frame (target R(-psi_k) u): predictions 0.8x
-    their targets give (0.2 |u|)^2; predictions turned by +-0.3 rad give the shortening of their mean; a slow
+    their targets give (0.2 |u|)^2; predictions turned by +-0.3 rad give the shortening of their mean; all turned
+    by 0.3 rad nothing, but |u|^2 (2 - 2 cos 0.3) with the vector term; a slow
     interval, a lone window and the dense windows are left out; the windows of an interval come together in
     the training order."""
     import torch
@@ -124,6 +125,11 @@ def test_interval_loss_sees_a_short_reading_and_the_scatter_of_directions():
     assert f(out) == pytest.approx(np.mean(short**2), rel=1e-9)
     out[:, :2] = y
     assert f(out) == pytest.approx(0.0, abs=1e-20)
+    # a direction off by the same angle in every window: the length term does not see it, the vector term does
+    out[:, :2] = np.stack([rot2(0.3, yy[None])[0] for yy in y])
+    assert f(out) == pytest.approx(0.0, abs=1e-20)
+    fv = float(VT.interval_loss(torch.tensor(out), torch.tensor(y), torch.tensor(group), vector=True))
+    assert fv == pytest.approx(np.linalg.norm(u) ** 2 * (2 - 2 * np.cos(0.3)), rel=1e-9)
     assert float(VT.interval_loss(torch.tensor(out), torch.tensor(y), torch.tensor([0, 1, 2, 3, 4, -1, 5]))) == 0.0
     # the training order keeps an interval's windows next to each other
     ex = VT.Examples(np.zeros((7, 6, 4), np.float32), y.astype(np.float32), np.zeros(7, int), ["a"], None, group)
