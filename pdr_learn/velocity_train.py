@@ -121,6 +121,10 @@ class VelocityTrainConfig:
     # the interval term on the mean vector in that frame against (speed, 0) (its length and its direction, which
     # the length alone leaves free) instead of its length alone
     wp_interval_vector: bool = False
+    # the yaw between a waypoint walk's map and the phone's world frame: "fitted" per walk (with a network trained
+    # wp_bootstrap_epochs on the dense recordings) or "phone": none, the map taken as east/north like the phone's
+    # own orientation (a magnetic-north-referenced rotation vector; landmarks in metres east/north)
+    wp_map_yaw: str = "fitted"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
@@ -135,6 +139,8 @@ class VelocityTrainConfig:
             raise ValueError("threads must be 0 (torch's default) or a positive whole number")
         if not self.tempos or min(self.tempos) <= 0:
             raise ValueError("tempos must be positive factors")
+        if self.wp_map_yaw not in ("fitted", "phone"):
+            raise ValueError("wp_map_yaw must be 'fitted' or 'phone'")
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {', '.join(HEADS)}")
         if self.acc_channels not in CHANNEL_SCALINGS or self.gyro_channels not in CHANNEL_SCALINGS:
@@ -682,7 +688,10 @@ def train_velocity(
     if any(is_sparse(s) for s in seqs):
         if not dense_train:
             raise InputError(None, "recordings with waypoints train only beside dense (motion-capture) ones: their map yaw is fitted with a network trained on those first")
-        if vcfg.wp_loss != "speed":  # the speed-only loss needs no map yaw
+        if vcfg.wp_loss != "speed" and vcfg.wp_map_yaw == "phone":
+            map_yaws = {s.name: 0.0 for s in seqs if is_sparse(s)}
+            echo("waypoint recordings: the map taken as the phone's east/north frame (wp_map_yaw = \"phone\")")
+        elif vcfg.wp_loss != "speed":  # the speed-only loss needs no map yaw
             boot_tr = build_examples(dense_train, vcfg, vcfg.tempos)
             boot = _new_net(vcfg, boot_tr)
             echo(f"waypoint recordings: fitting each one's map yaw with a network trained {vcfg.wp_bootstrap_epochs} epochs on the {len(dense_train)} dense recordings")

@@ -198,6 +198,30 @@ def test_speed_only_waypoint_loss_needs_no_map_yaw(tmp_path, one_torch_thread):
     assert "speed_scale" not in meta  # no calibration unless asked for
 
 
+def test_phone_map_yaw_takes_the_map_as_east_north(tmp_path, one_torch_thread):
+    """``wp_map_yaw = "phone"``: no map yaw is fitted (each is 0: the waypoints' frame taken as the phone's
+    east/north), so the targets are the intervals' velocities through the phone's orientation alone; a value
+    other than "fitted" or "phone" is refused."""
+    d, _ = sim(seed=1, placement="hand", exact_device=False)
+    d.name = "dense1"
+    _, wp = sim(seed=3, every_s=4.0, yaw_map=0.0)
+    vcfg = VT.VelocityTrainConfig(epochs=1, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5, wp_map_yaw="phone")
+    paths = [tmp_path / "dense1.h5", tmp_path / "wp3.h5"]
+    write_sequence(d, paths[0])
+    write_sequence(wp, paths[1])
+    lines = []
+    VT.train_velocity(paths, tmp_path / "m.onnx", vcfg, mode_defaults("velocity"), echo=lines.append)
+    assert any('wp_map_yaw = "phone"' in ln for ln in lines) and not any("fitting each one's map yaw" in ln for ln in lines)
+    import json
+
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "m.onnx")).metadata_props}
+    assert json.loads(meta["training"])["map_yaw_rad"] == {"wp3": 0.0}
+    with pytest.raises(ValueError, match="wp_map_yaw"):
+        VT.VelocityTrainConfig(wp_map_yaw="magnetic")
+
+
 def test_waypoints_alone_are_refused(tmp_path):
     from pdr_core.errors import InputError
 
