@@ -113,18 +113,20 @@ class VelocityTrainConfig:
     # after training, the factor on the network's velocities that makes the training recordings' waypoint
     # intervals as long as the network reads them (speed_scale, in the model's metadata; 1 without waypoints)
     calibrate_speed: bool = False
-    # weight of the interval term (0: off): for the windows of one interval between two waypoints (in one batch),
+    # weight of the interval term (0: off; 10 the default since 2026-12-20, with wp_map_yaw = "phone": each place
+    # left out better in every figure, docs/velocity.md): for the windows of one interval between two waypoints (in one batch),
     # the squared difference (m/s)^2 between the length of their mean predicted velocity, each turned into a
     # frame common to the interval, and the interval's mean speed: the per-window targets' chord speed does not
     # see that window-to-window scatter of the directions shortens the sum of the velocities
-    wp_interval_weight: float = 0.0
+    wp_interval_weight: float = 10.0
     # the interval term on the mean vector in that frame against (speed, 0) (its length and its direction, which
     # the length alone leaves free) instead of its length alone
     wp_interval_vector: bool = False
     # the yaw between a waypoint walk's map and the phone's world frame: "fitted" per walk (with a network trained
     # wp_bootstrap_epochs on the dense recordings) or "phone": none, the map taken as east/north like the phone's
-    # own orientation (a magnetic-north-referenced rotation vector; landmarks in metres east/north)
-    wp_map_yaw: str = "fitted"
+    # own orientation (a magnetic-north-referenced rotation vector; landmarks in metres east/north; the default
+    # since 2026-12-20)
+    wp_map_yaw: str = "phone"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "tempos", tuple(float(x) for x in self.tempos))
