@@ -151,7 +151,7 @@ def test_training_mixes_dense_and_waypoint_recordings(tmp_path, one_torch_thread
     _, wp = sim(seed=3, every_s=4.0, exact_device=False)
     paths.append(tmp_path / "wp3.h5")
     write_sequence(wp, paths[-1])
-    vcfg = VT.VelocityTrainConfig(epochs=2, wp_bootstrap_epochs=2, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5, calibrate_speed=True)
+    vcfg = VT.VelocityTrainConfig(epochs=2, wp_bootstrap_epochs=2, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5, calibrate_speed=True, wp_map_yaw="fitted")
     lines = []
     rep = VT.train_velocity(paths, tmp_path / "m.onnx", vcfg, mode_defaults("velocity"), echo=lines.append)
     assert "wp3" in rep.train_names
