@@ -259,21 +259,29 @@ def _rot2(yaw: float, v: np.ndarray) -> np.ndarray:
     return np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], axis=1)
 
 
+def interval_sums(predict: Callable[[np.ndarray], np.ndarray], seq: Sequence, vcfg: VelocityTrainConfig):
+    """The network on the windows of a recording with waypoints (:func:`waypoint_windows`, at tempo 1), summed
+    over each interval: ``(est (K, 2), ref (K, 2), p (E, >= 2), u_map (E, 2))``, the sums of its velocities through
+    the phone's orientation (world frame) and of the intervals' mean velocities (map frame), the predictions and
+    the windows' targets; None without windows. ``predict``: network inputs (E, 6, W) -> outputs (E, >= 2)."""
+    imu, R_wl, u_map, seg = waypoint_windows(seq, vcfg, 1.0)
+    if len(seg) == 0:
+        return None
+    p = np.asarray(predict(imu), dtype=float)
+    v_w = (R_wl[:, :2, :2] @ p[:, :2, None])[:, :, 0]
+    K = int(seg.max()) + 1
+    est, ref = np.zeros((K, 2)), np.zeros((K, 2))
+    np.add.at(est, seg, v_w)
+    np.add.at(ref, seg, u_map)
+    return est, ref, p, u_map
+
+
 def map_yaw(net: VelocityNet, seq: Sequence, vcfg: VelocityTrainConfig) -> float:
     """The yaw (rad) from the phone's world frame to the map's of a recording with waypoints: ``map = R(yaw)
     world``, fitted between the waypoint displacements and the displacements the network predicts over the same
-    intervals (its velocities through the phone's orientation, summed over each interval's windows)."""
-    imu, R_wl, u_map, seg = waypoint_windows(seq, vcfg, 1.0)
-    if len(seg) == 0:
-        return 0.0
-    p = _predict(net, imu)
-    v_w = (R_wl[:, :2, :2] @ p[:, :2, None].astype(float))[:, :, 0]
-    K = int(seg.max()) + 1
-    est = np.zeros((K, 2))
-    ref = np.zeros((K, 2))
-    np.add.at(est, seg, v_w)
-    np.add.at(ref, seg, u_map)
-    return fit_yaw_2d(est, ref)
+    intervals (:func:`interval_sums`)."""
+    sums = interval_sums(lambda x: _predict(net, x), seq, vcfg)
+    return 0.0 if sums is None else fit_yaw_2d(sums[0], sums[1])
 
 
 def waypoint_examples(seq: Sequence, vcfg: VelocityTrainConfig, yaw_map_rad: float, tempo: float = 1.0, with_segments: bool = False):
@@ -565,20 +573,12 @@ def speed_scale(predict: Callable[[np.ndarray], np.ndarray], seqs: list[Sequence
     wcfg = dataclasses.replace(vcfg, wp_train_every=vcfg.update_every)
     ratios = []
     for s in seqs:
-        if not is_sparse(s) or s.q_device_wxyz is None:
+        sums = interval_sums(predict, s, wcfg) if is_sparse(s) and s.q_device_wxyz is not None else None
+        if sums is None:
             continue
-        imu, R_wl, u_map, seg = waypoint_windows(s, wcfg, 1.0)
-        if len(seg) == 0:
-            continue
-        p = np.asarray(predict(imu), dtype=float)
-        v_w = (R_wl[:, :2, :2] @ p[:, :2, None])[:, :, 0]
-        k = int(seg.max()) + 1
-        est, ref = np.zeros((k, 2)), np.zeros((k, 2))
-        np.add.at(est, seg, v_w)
-        np.add.at(ref, seg, u_map)
-        e = np.linalg.norm(est, axis=1).sum()
+        e = np.linalg.norm(sums[0], axis=1).sum()
         if e > 0:
-            ratios.append(np.linalg.norm(ref, axis=1).sum() / e)
+            ratios.append(np.linalg.norm(sums[1], axis=1).sum() / e)
     return (float(np.median(ratios)), len(ratios)) if ratios else (1.0, 0)
 
 
@@ -689,7 +689,7 @@ def train_velocity(
     map_yaws: dict[str, float] = {}
     if any(is_sparse(s) for s in seqs):
         if not dense_train:
-            raise InputError(None, "recordings with waypoints train only beside dense (motion-capture) ones: their map yaw is fitted with a network trained on those first")
+            raise InputError(None, "recordings with waypoints train only beside dense (motion-capture) ones: the filter's noise scale is measured on those (and, with wp_map_yaw = 'fitted', the walks' map yaws with a network trained on them first)")
         if vcfg.wp_loss != "speed" and vcfg.wp_map_yaw == "phone":
             map_yaws = {s.name: 0.0 for s in seqs if is_sparse(s)}
             echo("waypoint recordings: the map taken as the phone's east/north frame (wp_map_yaw = \"phone\")")

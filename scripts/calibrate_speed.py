@@ -13,9 +13,7 @@ import dataclasses
 import fnmatch
 from pathlib import Path
 
-import numpy as np
 import onnx
-import onnxruntime as ort
 
 from pdr_core.config import mode_defaults
 from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence, sequence_files
@@ -30,14 +28,9 @@ def main() -> None:
     ap.add_argument("seqs", nargs="+", type=Path)
     ap.add_argument("--exclude", action="append", default=[], metavar="GLOB", help="recording names to leave out (a held-out fold)")
     a = ap.parse_args()
-    contract = load_adapter(a.model).contract
-    sess = ort.InferenceSession(str(a.model))
+    ad = load_adapter(a.model)
     cfg = mode_defaults("velocity")
-    vcfg = dataclasses.replace(VelocityTrainConfig(), window=contract.window_samples, update_every=contract.update_every)
-
-    def predict(x: np.ndarray) -> np.ndarray:
-        return np.concatenate([sess.run(None, {"imu_local": x[k : k + 4096]})[0] for k in range(0, len(x), 4096)]) if len(x) else np.zeros((0, 5))
-
+    vcfg = dataclasses.replace(VelocityTrainConfig(), window=ad.contract.window_samples, update_every=ad.contract.update_every)
     seqs = []
     for p in sequence_files(tuple(a.seqs)):
         if any(fnmatch.fnmatch(p.stem, g) for g in a.exclude):
@@ -45,13 +38,10 @@ def main() -> None:
         s = read_sequence(p, repair_max_s=REPAIR_MAX_S)
         if is_sparse(s):
             seqs.append(gyro_bias_removed(s, cfg, lambda m: None))
-    scale, n = speed_scale(predict, seqs, vcfg)
+    scale, n = speed_scale(ad.velocity_outputs, seqs, vcfg)
     m = onnx.load(str(a.model))
-    props = {p.key: p.value for p in m.metadata_props}
-    props["speed_scale"] = repr(scale)
-    del m.metadata_props[:]
-    for k, v in props.items():
-        m.metadata_props.add(key=k, value=v)
+    old = [p for p in m.metadata_props if p.key == "speed_scale"]
+    (old[0] if old else m.metadata_props.add(key="speed_scale")).value = repr(scale)
     onnx.save(m, str(a.out))
     print(f"{a.out}: speed_scale {scale:.4f} from {n} recordings with waypoints")
 

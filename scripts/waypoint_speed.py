@@ -22,11 +22,11 @@ import dataclasses
 import sys
 
 import numpy as np
-import onnxruntime as ort
 
 from pdr_core.config import mode_defaults
 from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
-from pdr_learn.velocity_train import VelocityTrainConfig, gyro_bias_removed, recording_examples, waypoint_windows
+from pdr_core.model.adapter import load_adapter
+from pdr_learn.velocity_train import VelocityTrainConfig, gyro_bias_removed, interval_sums, recording_examples
 
 
 def main() -> None:
@@ -35,7 +35,7 @@ def main() -> None:
     args = [a for a in sys.argv[1:] if a != "--filter"]
     if "--filter" in sys.argv[1:]:
         _like_for_like(args[0], args[1:])
-    sess = ort.InferenceSession(args[0])
+    predict = load_adapter(args[0]).velocity_outputs
     vcfg = dataclasses.replace(VelocityTrainConfig(), wp_train_every=20, train_every=20)
     cfg = mode_defaults("velocity")
     ratios, sp_pred, sp_tgt = [], [], []
@@ -45,22 +45,15 @@ def main() -> None:
             continue
         if s.gt.is_dense:
             x, y = recording_examples(s, vcfg, 1.0)
-            p = sess.run(None, {"imu_local": x})[0]
+            p = predict(x)
             sp_pred.append(np.linalg.norm(p[:, :2], axis=1).mean())
             sp_tgt.append(np.linalg.norm(y, axis=1).mean())
             continue
-        imu, R_wl, u_map, seg = waypoint_windows(s, vcfg, 1.0)
-        if len(seg) == 0:
+        sums = interval_sums(predict, s, vcfg)  # lengths: the map's yaw does not matter
+        if sums is None:
             continue
-        p = sess.run(None, {"imu_local": imu})[0]
-        v_w = (R_wl[:, :2, :2] @ p[:, :2, None].astype(float))[:, :, 0]  # lengths: the map's yaw does not matter
-        k = int(seg.max()) + 1
-        est, ref, n = np.zeros((k, 2)), np.zeros((k, 2)), np.zeros(k)
-        np.add.at(est, seg, v_w)
-        np.add.at(ref, seg, u_map)
-        np.add.at(n, seg, 1)
-        ok = n > 0
-        ratios.append(np.linalg.norm(est[ok], axis=1).sum() / np.linalg.norm(ref[ok], axis=1).sum() - 1)
+        est, ref, p, u_map = sums
+        ratios.append(np.linalg.norm(est, axis=1).sum() / np.linalg.norm(ref, axis=1).sum() - 1)
         sp_pred.append(np.linalg.norm(p[:, :2], axis=1).mean())
         sp_tgt.append(np.linalg.norm(u_map, axis=1).mean())
     if ratios:
@@ -74,7 +67,6 @@ def _like_for_like(model: str, files: list[str]) -> None:
     scored at the waypoints by :func:`pdr_core.evaluation.metrics.waypoint_metrics` (its ``dist_err``)."""
     from pdr_core.evaluation.metrics import waypoint_metrics
     from pdr_core.filter.lie import quat_to_rot
-    from pdr_core.model.adapter import load_adapter
     from pdr_core.pipeline.run import run_sequences
 
     ad, cfg = load_adapter(model), mode_defaults("velocity")

@@ -227,11 +227,7 @@ class OnnxAdapter:
         self._check_rate(rate_hz)
         c = self.contract
         ends, imu, R_il = V.recording_windows(gyro_rad_s, acc_m_s2, c.rate_hz, c.window_samples, c.update_every, gravity_i=gravity_i, ends=ends)
-        out = np.concatenate([self._run(imu[k : k + V.ONNX_BATCH]) for k in range(0, len(imu), V.ONNX_BATCH)]) if len(imu) else np.zeros((0, 5))
-        if out.shape != (len(ends), 5):
-            raise InputError(self.path, f"model output has shape {out.shape}, expected {(len(ends), 5)}")
-        if not np.all(np.isfinite(out)):
-            raise InputError(self.path, "model produced non-finite outputs")
+        out = self.velocity_outputs(imu)
         y = np.zeros((len(ends), 3))
         y[:, :2] = out[:, :2] * c.speed_scale
         var = np.clip(out[:, 2:4], V.VAR_MIN_M2_S2, V.VAR_MAX_M2_S2) * (c.noise_scale * c.speed_scale**2 * cfg.velocity_noise_scale)
@@ -239,6 +235,18 @@ class OnnxAdapter:
         if cfg.velocity_start_from_first_window:
             y, noise = V.start_from_first_window(ends, y, noise, R_il, gyro_rad_s, 1.0 / c.rate_hz, c.window_samples)
         return ends, y, noise, R_il
+
+    def velocity_outputs(self, imu_local: np.ndarray) -> np.ndarray:
+        """Velocity mode: the network's raw outputs (E, 5) for windows (E, 6, window_samples) in L, in batches of
+        ``ONNX_BATCH`` (no speed or noise scale applied); InputError on a wrong shape or non-finite outputs."""
+        from pdr_core.model import velocity as V
+
+        out = np.concatenate([self._run(imu_local[k : k + V.ONNX_BATCH]) for k in range(0, len(imu_local), V.ONNX_BATCH)]) if len(imu_local) else np.zeros((0, 5))
+        if out.shape != (len(imu_local), 5):
+            raise InputError(self.path, f"model output has shape {out.shape}, expected {(len(imu_local), 5)}")
+        if not np.all(np.isfinite(out)):
+            raise InputError(self.path, "model produced non-finite outputs")
+        return out
 
     def z(self, imu_b6t: np.ndarray) -> np.ndarray:
         """Raw model output (B, T, 3) for IMU (B, 6, T), in chunks with receptive-field context."""
