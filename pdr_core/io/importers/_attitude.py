@@ -30,12 +30,23 @@ decide, because the phones of the development data that are wrong are wrong by a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pdr_core.io.importers._sync import GRAVITY_M_S2
 from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot, rotvec_to_quat
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
+
+
+def _Rotation():
+    """SciPy's ``Rotation``, imported on first use (``scipy.spatial`` takes about half a second to import, which
+    every ``pdr-run`` would pay though a run on an imported file rarely needs it)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 HALF_WINDOW_S = 5.0  # half-width of the triangular window of the own gravity estimate
 TILT_MAX_DEG = 9.0  # disagreement above which the phone's orientation is judged bad (the own estimate: at most 5.0 deg off the mocap)
@@ -66,7 +77,7 @@ def gyro_attitude(t_s: np.ndarray, gyro_rad_s: np.ndarray) -> Rotation:
     while s < len(P):
         P = np.concatenate([P[:s], quat_normalize(quat_mul(P[:-s], P[s:]))])
         s *= 2
-    return Rotation.from_quat(P[:, [1, 2, 3, 0]])
+    return _Rotation().from_quat(P[:, [1, 2, 3, 0]])
 
 
 def _box_sum(x: np.ndarray, h: int) -> np.ndarray:
@@ -107,19 +118,19 @@ def own_orientation(up_i: np.ndarray, t_s: np.ndarray, gyro_rad_s: np.ndarray, b
     cos = np.clip(z_w @ ez, -1.0, 1.0)
     ang = np.arctan2(sin, cos)
     rv = np.where(sin[:, None] > 1e-12, axis / np.maximum(sin, 1e-12)[:, None] * ang[:, None], 0.0)
-    R = Rotation.from_rotvec(rv) * G
+    R = _Rotation().from_rotvec(rv) * G
     if q_yaw_ref_wxyz is not None:
-        x_ref = Rotation.from_quat(_xyzw(q_yaw_ref_wxyz)).apply([1.0, 0.0, 0.0])
+        x_ref = _Rotation().from_quat(_xyzw(q_yaw_ref_wxyz)).apply([1.0, 0.0, 0.0])
         x_own = R[0].apply([1.0, 0.0, 0.0])
         dyaw = np.arctan2(x_ref[1], x_ref[0]) - np.arctan2(x_own[1], x_own[0])
-        R = Rotation.from_rotvec([0.0, 0.0, dyaw]) * R
+        R = _Rotation().from_rotvec([0.0, 0.0, dyaw]) * R
     q = R.as_quat()[:, [3, 0, 1, 2]]
     return np.where(q[:, :1] < 0, -q, q)
 
 
 def device_up(q_device_wxyz: np.ndarray) -> np.ndarray:
     """The world's up direction in the phone frame from the phone's orientation (N, 4): ``R_device^T e_z``."""
-    return Rotation.from_quat(_xyzw(q_device_wxyz)).inv().apply([0.0, 0.0, 1.0])
+    return _Rotation().from_quat(_xyzw(q_device_wxyz)).inv().apply([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -184,7 +195,7 @@ def gyro_agreement(t_s: np.ndarray, gyro_rad_s: np.ndarray, q_device_wxyz: np.nd
     idx = np.arange(0, len(t) - k, k)
     if len(idx) < AGREE_MIN_SPANS:
         return None
-    R = Rotation.from_quat(_xyzw(q_device_wxyz))
+    R = _Rotation().from_quat(_xyzw(q_device_wxyz))
     w_dev = (R[idx].inv() * R[idx + k]).as_rotvec() / (t[idx + k] - t[idx])[:, None]
     c = np.concatenate([np.zeros((1, 3)), np.cumsum(np.asarray(gyro_rad_s, dtype=float), axis=0)])
     d = (c[idx + k] - c[idx]) / k - w_dev  # (m, 3)
