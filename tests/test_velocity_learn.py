@@ -142,7 +142,7 @@ def test_augmentation_turns_window_and_target_together():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(32, 6, 400)).astype(np.float32)
     y = rng.normal(size=(32, 2)).astype(np.float32)
-    quiet = VelocityTrainConfig(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0, tilt_std_rad=0.0)
+    quiet = VelocityTrainConfig(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0, tilt_std_rad=0.0, acc_scale_range=(1.0, 1.0))
     xa, ya = _augment(x, y, quiet, np.random.default_rng(1))
     th_y = np.arctan2(ya[:, 1], ya[:, 0]) - np.arctan2(y[:, 1], y[:, 0])
     for c in (0, 3):
@@ -150,7 +150,7 @@ def test_augmentation_turns_window_and_target_together():
         np.testing.assert_allclose(np.cos(th_x - th_y), 1.0, atol=1e-5)
         np.testing.assert_allclose(xa[:, c + 2], x[:, c + 2], atol=1e-6)  # vertical untouched by yaw
     np.testing.assert_allclose(np.hypot(ya[:, 0], ya[:, 1]), np.hypot(y[:, 0], y[:, 1]), rtol=1e-5)
-    tilted = VelocityTrainConfig(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0, tilt_std_rad=0.03)
+    tilted = VelocityTrainConfig(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0, tilt_std_rad=0.03, acc_scale_range=(1.0, 1.0))
     xt, _ = _augment(x, y, tilted, np.random.default_rng(1))
     norm = lambda a: np.linalg.norm(a.reshape(32, 2, 3, 400), axis=2)  # noqa: E731
     np.testing.assert_allclose(norm(xt), norm(x), rtol=1e-4)  # rotations keep each vector's length
@@ -159,14 +159,14 @@ def test_augmentation_turns_window_and_target_together():
 
 def test_acceleration_scale_augmentation():
     """acc_scale_range scales each window's acceleration channels by one factor in the range (gyro and target
-    untouched); the default (1, 1) is off; a reversed range is refused."""
+    untouched); (1, 1) is off; a reversed range is refused."""
     from pdr_learn.velocity_train import VelocityTrainConfig, _augment
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(64, 6, 400)).astype(np.float32)
     y = rng.normal(size=(64, 2)).astype(np.float32)
     base = dict(gyro_bias_std_rad_s=0.0, acc_noise_std_m_s2=0.0)
-    x0, y0 = _augment(x, y, VelocityTrainConfig(**base), np.random.default_rng(1))
+    x0, y0 = _augment(x, y, VelocityTrainConfig(acc_scale_range=(1.0, 1.0), **base), np.random.default_rng(1))
     x1, y1 = _augment(x, y, VelocityTrainConfig(acc_scale_range=(0.7, 1.4), **base), np.random.default_rng(1))
     np.testing.assert_allclose(y1, y0)
     np.testing.assert_allclose(x1[:, :3], x0[:, :3])
