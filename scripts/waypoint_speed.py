@@ -1,6 +1,6 @@
 """The velocity network alone on recordings with waypoints: how much of each interval's length its velocities cover.
 
-For each recording the network's velocities (windows every 20 samples, the runtime's spacing; the phone's
+For each recording the network's velocities (windows every `update_every` samples of the model's contract, the runtime's spacing: 20 for the shipped model; the phone's
 orientation takes them to its world frame) are summed over each interval between two waypoints and compared in
 length with the interval's displacement; dense recordings give the mean predicted and reference speed. No filter:
 this separates the network's reading of the speed from the filter's.
@@ -35,8 +35,9 @@ def main() -> None:
     args = [a for a in sys.argv[1:] if a != "--filter"]
     if "--filter" in sys.argv[1:]:
         _like_for_like(args[0], args[1:])
-    predict = load_adapter(args[0]).velocity_outputs
-    vcfg = dataclasses.replace(VelocityTrainConfig(), wp_train_every=20, train_every=20)
+    ad = load_adapter(args[0])
+    predict, c = ad.velocity_outputs, ad.contract  # windows as the model's contract says, every update
+    vcfg = dataclasses.replace(VelocityTrainConfig(), window=c.window_samples, update_every=c.update_every, wp_train_every=c.update_every, train_every=c.update_every)
     cfg = mode_defaults("velocity")
     ratios, sp_pred, sp_tgt = [], [], []
     for f in args[1:]:

@@ -405,8 +405,8 @@ def test_pdr_run_velocity_mode(velocity_model, walk, tmp_path):
 def test_shipped_velocity_model_tracks_the_demo_walk():
     """The shipped default model on the bundled real walk (one of its training recordings): it loads as a velocity
     model and tracks better than standing still, and its distance (measured with the model trained on every
-    development recording with the interval term and the phone's map frame: ATE 1.91 m against 2.84 m, distance
-    error -1.5%; 1.46, 0.67, 1.01, 0.52 and 0.79 m with earlier trainings: one recording's ATE moves with the draw,
+    development recording with the interval term, the phone's map frame and the acceleration scaling: ATE 1.06 m
+    against 2.84 m; 1.91, 1.46, 0.67, 1.01, 0.52 and 0.79 m with earlier trainings: one recording's ATE moves with the draw,
     so its bound is relative and loose; the distance error is the sharper check: a model that under-reads the
     speed fails it)."""
     from pathlib import Path
