@@ -1,5 +1,7 @@
-"""A simulated hour through the filter: P stays symmetric positive semi-definite, estimates stay finite (the
-linear acceleration mode, whose propagation differs from the raw one by the gravity term only, over 20 minutes)."""
+"""A long simulated walk through the filter (the paper mode, an update at every sample): P stays symmetric positive
+semi-definite, estimates stay finite. 20 minutes (240 000 steps) with the raw acceleration; the linear acceleration
+mode, whose propagation differs from the raw one by the gravity term only, over 10 minutes. (An hour, 720 000 steps,
+took two minutes of a cold test run.)"""
 
 from __future__ import annotations
 
@@ -15,8 +17,8 @@ from pdr_core.sim import SimConfig, simulate_walk
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("acc_mode,duration_s", [("linear", 1200.0), ("raw", 3600.0)])
-def test_one_simulated_hour(acc_mode, duration_s):
+@pytest.mark.parametrize("acc_mode,duration_s", [("linear", 600.0), ("raw", 1200.0)])
+def test_a_long_simulated_walk(acc_mode, duration_s):
     seq, _ = simulate_walk(SimConfig(duration_s=duration_s, placement="pocket", n_turns=round(duration_s / 30), n_stops=round(duration_s / 120), seed=5))
     cfg = FilterConfig(acc_mode=acc_mode)
     init = reference_initial_state(seq)

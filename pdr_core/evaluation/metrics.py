@@ -82,7 +82,9 @@ def ate(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray
     ok = _mask(valid, len(e)) & _finite_rows(e) & _finite_rows(r)
     if not ok.any():
         return float("nan")
-    return float(np.sqrt(np.mean(np.sum((e[ok] - r[ok]) ** 2, axis=1))))
+    d = e - r
+    d[~ok] = 0.0
+    return float(np.sqrt(np.einsum("ij,ij->", d, d) / np.count_nonzero(ok)))
 
 
 def rte(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray, window_s: float = RTE_WINDOW_S) -> float:
@@ -112,8 +114,11 @@ def rte(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray
     pair = ok[:-k] & ok[k:]
     if not pair.any():
         return float("nan")
-    d = (e[k:] - e[:-k]) - (r[k:] - r[:-k])
-    return float(np.sqrt(np.mean(np.sum(d[pair] ** 2, axis=1))))
+    d = e[k:] - e[:-k]  # (p_est(j) - p_est(i)) - (p_ref(j) - p_ref(i)) in one array
+    d -= r[k:]
+    d += r[:-k]
+    d[~pair] = 0.0
+    return float(np.sqrt(np.einsum("ij,ij->", d, d) / np.count_nonzero(pair)))
 
 
 def align_2d(p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,14 +134,15 @@ def align_2d(p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray) -> tuple[n
     ok = _mask(valid, len(e)) & _finite_rows(e) & _finite_rows(r)
     if ok.sum() < 2:
         return np.eye(2), np.zeros(2)
-    e, r = e[ok], r[ok]
-    me, mr = e.mean(axis=0), r.mean(axis=0)
-    ec, rc = e - me, r - mr
+    cols = [e[:, 0], e[:, 1], r[:, 0], r[:, 1]]  # column by column, centred: four (N,) arrays at most
+    if not ok.all():
+        cols = [x[ok] for x in cols]
+    means = [float(np.mean(x)) for x in cols]
+    ex, ey, rx, ry = (x - m for x, m in zip(cols, means))
     # the optimal angle maximises sum r . (R e): atan2 of the cross and dot sums
-    s = np.sum(ec[:, 0] * rc[:, 1] - ec[:, 1] * rc[:, 0])
-    c = np.sum(ec[:, 0] * rc[:, 0] + ec[:, 1] * rc[:, 1])
-    th = np.arctan2(s, c)
+    th = np.arctan2(np.dot(ex, ry) - np.dot(ey, rx), np.dot(ex, rx) + np.dot(ey, ry))
     R2 = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    me, mr = np.array(means[:2]), np.array(means[2:])
     return R2, mr - R2 @ me
 
 
@@ -172,19 +178,29 @@ def velocity_h(t_s: np.ndarray, p: np.ndarray, half_window_s: float = VEL_HALF_W
 
 def velocity_rmse(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray) -> float:
     """RMSE (m/s) of the horizontal velocity error, over samples whose difference window has valid ends
-    and a valid centre. NaN when there is none."""
-    ve, oke = velocity_h(t_s, p_est)
-    vr, okr = velocity_h(t_s, p_ref)
-    n = len(ve)
+    and a valid centre. NaN when there is none.
+
+    The difference of the two :func:`velocity_h`, computed in one array (an hour at 200 Hz: 11 MB instead of the
+    four of two velocities and their difference)."""
+    t_s = np.asarray(t_s, dtype=float)
+    pe, pr = _h(p_est), _h(p_ref)
+    n = len(t_s)
     valid = _mask(valid, n)
-    k = _steps(np.asarray(t_s, dtype=float), VEL_HALF_WINDOW_S)
-    ends = np.zeros(n, bool)
-    if 2 * k < n:
-        ends[k : n - k] = valid[2 * k :] & valid[: n - 2 * k]
-    ok = oke & okr & valid & ends & _finite_rows(ve) & _finite_rows(vr)
-    if not ok.any():
+    if n < 3:
         return float("nan")
-    return float(np.sqrt(np.mean(np.sum((ve[ok] - vr[ok]) ** 2, axis=1))))
+    k = _steps(t_s, VEL_HALF_WINDOW_S)
+    if 2 * k >= n:
+        return float("nan")
+    dv = pe[2 * k :] - pe[: n - 2 * k]
+    dv -= pr[2 * k :]
+    dv += pr[: n - 2 * k]
+    dv /= (t_s[2 * k :] - t_s[: n - 2 * k])[:, None]
+    ok = valid[k : n - k] & valid[2 * k :] & valid[: n - 2 * k] & _finite_rows(dv)
+    m = int(np.count_nonzero(ok))
+    if m == 0:
+        return float("nan")
+    dv[~ok] = 0.0
+    return float(np.sqrt(np.einsum("ij,ij->", dv, dv) / m))
 
 
 def distance_travelled(t_s: np.ndarray, p: np.ndarray, valid: np.ndarray, sample_s: float = DIST_SAMPLE_S) -> float:

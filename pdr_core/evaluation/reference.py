@@ -65,7 +65,9 @@ def gt_on_clock(gt, t_s: np.ndarray, max_bridge_s: float = MAX_BRIDGE_S, orienta
         n = len(t_s)
         return np.full((n, 3), np.nan), np.full((n, 4), np.nan) if orientations else None, np.zeros(n, bool)
     tv = gt.t_s[v]
-    p = np.stack([np.interp(t_s, tv, gt.p_m[v, j]) for j in range(3)], axis=1)
+    p = np.empty((len(t_s), 3))
+    for j in range(3):  # column by column (np.stack of the three would hold them twice)
+        p[:, j] = np.interp(t_s, tv, gt.p_m[v, j])
     ok = _valid_on(t_s, gt.t_s, _bridged_valid(gt.t_s, v, max_bridge_s))
     p[~ok] = np.nan
     if not orientations:

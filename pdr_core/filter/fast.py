@@ -376,6 +376,7 @@ class FastFilter:
         self._open: _OpenBlock | None = None
         self._stepwise = False
         self._preint: dict[int, PreintWork] = {}
+        self._inner_buffers: dict = {}  # the work arrays of inner_diagonals, kept between pieces (freed with the filter)
 
     @property
     def health(self) -> FilterHealth:
@@ -609,7 +610,7 @@ class FastFilter:
                             continue
                         first_steps = np.array([blocks[b_i][0] for b_i in ids])
                         idx = first_steps[:, None] + np.arange(n_b)
-                        d = inner_diagonals(P_start[ids], X_prior[idx], dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel())
+                        d = inner_diagonals(P_start[ids], X_prior[idx], dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel(), self._inner_buffers)
                         keep = idx >= m  # this piece's steps
                         keep[[k for k, b_i in enumerate(ids) if blocks[b_i][2]], -1] = False  # recorded after the update
                         rows = d[keep]

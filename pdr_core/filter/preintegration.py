@@ -192,35 +192,35 @@ def propagate_to_end(X: np.ndarray, bias: np.ndarray, P: np.ndarray, gyro_rad_s:
 _CHUNK_BLOCKS = 128  # blocks of inner_diagonals at once (its work arrays stay in the cache)
 
 
-def inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w: np.ndarray | None, q6: np.ndarray, q_walk: np.ndarray) -> np.ndarray:
+def inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w: np.ndarray | None, q6: np.ndarray, q_walk: np.ndarray, buffers: dict | None = None) -> np.ndarray:
     """The diagonal of P after each step of ``nb`` blocks of n steps of B recordings: :func:`_inner_diagonals` in
-    chunks of :data:`_CHUNK_BLOCKS` blocks. Returns (nb, n, B, 18)."""
+    chunks of :data:`_CHUNK_BLOCKS` blocks. Returns (nb, n, B, 18). ``buffers``: a dict that keeps the work arrays
+    between calls (the caller's, freed with it; fresh pages cost more than the arithmetic here), or None."""
     nb = dt_s.shape[0]
+    buffers = {} if buffers is None else buffers
     if nb <= _CHUNK_BLOCKS:
-        return _inner_diagonals(P0, X_prior, dt_s, g_w, q6, q_walk)
+        return _inner_diagonals(P0, X_prior, dt_s, g_w, q6, q_walk, buffers)
     out = np.empty(dt_s.shape + (D,))
     for a in range(0, nb, _CHUNK_BLOCKS):
         sl = slice(a, a + _CHUNK_BLOCKS)
-        out[sl] = _inner_diagonals(P0[sl], X_prior[sl], dt_s[sl], g_w, q6, q_walk)
+        out[sl] = _inner_diagonals(P0[sl], X_prior[sl], dt_s[sl], g_w, q6, q_walk, buffers)
     return out
 
 
-_BUFFERS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-
-
-def _buffers(n: int, M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """G (n, M, 9, 15), G9 (n, M, 9, 6) and [0 | C q / dt] (n, M, 9, 15) of :func:`_inner_diagonals`, kept by size
-    (a few sizes per run: the blocks of a chunk). Their entries that are written are written at every call."""
+def _buffers(n: int, M: int, kept: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """G (n, M, 9, 15), G9 (n, M, 9, 6) and [0 | C q / dt] (n, M, 9, 15) of :func:`_inner_diagonals`, kept in
+    ``kept`` by size (a few sizes per run: the blocks of a chunk). Their entries that are written are written at
+    every call."""
     key = (n, M)
-    bufs = _BUFFERS.get(key)
+    bufs = kept.get(key)
     if bufs is None:
-        if len(_BUFFERS) > 8:
-            _BUFFERS.clear()
-        bufs = _BUFFERS[key] = (np.zeros((n, M, 9, 15)), np.zeros((n, M, 9, 6)), np.zeros((n, M, 9, 15)))
+        if len(kept) > 8:
+            kept.clear()
+        bufs = kept[key] = (np.zeros((n, M, 9, 15)), np.zeros((n, M, 9, 6)), np.zeros((n, M, 9, 15)))
     return bufs
 
 
-def _inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w: np.ndarray | None, q6: np.ndarray, q_walk: np.ndarray) -> np.ndarray:
+def _inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w: np.ndarray | None, q6: np.ndarray, q_walk: np.ndarray, buffers: dict) -> np.ndarray:
     """The diagonal of P after each step of ``nb`` blocks of n steps of B recordings, all blocks at once.
 
     P0 (nb, B, 18, 18): the covariance at each block's start; X_prior (nb, n, B, 3, 5): the state before each step;
@@ -237,8 +237,8 @@ def _inner_diagonals(P0: np.ndarray, X_prior: np.ndarray, dt_s: np.ndarray, g_w:
     dt3 = dt[..., None, None]
     R = Xp[..., :3]
     # G (n, M, 9, 15): [A_nav dt | C], C = -dt G9, G9 = [[R, 0], [skew(v) R, R], [skew(p) R, 0]] (buffers kept
-    # between calls: their zero entries stay zero, and fresh pages cost more than the arithmetic here)
-    G, G9, Cq = _buffers(n, M)
+    # between calls: their zero entries stay zero)
+    G, G9, Cq = _buffers(n, M, buffers)
     G9[..., 0:3, 0:3] = R
     G9[..., 3:6, 3:6] = R
     vp_hat = (Xp[..., 3:].reshape(n * M, 3, 2).transpose(0, 2, 1).reshape(n * M * 2, 3) @ _HAT).reshape(n, M, 2, 3, 3)

@@ -54,7 +54,12 @@ class ResultAppender:
     widths : per field of :data:`EST_FIELDS`, the number of columns.  compress : as :func:`pdr_core.io.sinks.write_result`.
     """
 
-    ROWS_PER_CHUNK = 16384  # HDF5 chunk length (rows)
+    # HDF5 chunk length (rows): the widest field's chunk (P_diag, 18 columns: 576 kB) fits the chunk cache of
+    # CHUNK_CACHE_BYTES that each dataset has, so appends that cut chunks are not read back and rewritten
+    ROWS_PER_CHUNK = 4096
+    # the chunk cache of each dataset (h5py's default, 8 MiB per dataset, held ~80 MB for the ten fields of an
+    # hour-long stream)
+    CHUNK_CACHE_BYTES = 1 << 20
 
     def __init__(self, fh, res, widths: dict[str, int], compress: bool = False) -> None:
         _write_header(fh, res)

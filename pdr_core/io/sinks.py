@@ -83,7 +83,7 @@ class ResultSink:
     def open(self, res) -> None:
         import h5py
 
-        self.fh = h5py.File(self.file.begin(), "w")
+        self.fh = h5py.File(self.file.begin(), "w", rdcc_nbytes=ResultAppender.CHUNK_CACHE_BYTES)
         self.app = ResultAppender(self.fh, res, EST_WIDTHS, self.compress)
 
     def append(self, t_s, est) -> None:

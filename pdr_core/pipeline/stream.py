@@ -78,11 +78,12 @@ class SequenceReader:
     def __exit__(self, *exc) -> None:
         self.fh.close()
 
-    def reference(self) -> Reference | None:
-        """The whole reference (``/gt``), or None."""
-        return self._reference(None)
+    def reference(self, orientations: bool = True) -> Reference | None:
+        """The whole reference (``/gt``), or None; ``orientations=False`` leaves its orientations unread (None: the
+        metrics need positions only)."""
+        return self._reference(None, orientations)
 
-    def _reference(self, t_end_s: float | None) -> Reference | None:
+    def _reference(self, t_end_s: float | None, orientations: bool = True) -> Reference | None:
         """The reference up to ``t_end_s`` (all of it when None, and always all of a sparse one: a few samples a
         minute), or None when the file has none."""
         if "/gt" not in self.fh:
@@ -91,7 +92,7 @@ class SequenceReader:
         kind = self.attrs.get("gt_kind", "dense")
         m = None if t_end_s is None or kind != "dense" else int(np.searchsorted(g["t"][()], t_end_s, side="right"))
         part = lambda name: g[name][:m] if name in g else None  # noqa: E731
-        return Reference(part("t"), part("p"), part("q"), np.asarray(part("valid")), kind, part("floor"), part("accuracy_m"))
+        return Reference(part("t"), part("p"), part("q") if orientations else None, np.asarray(part("valid")), kind, part("floor"), part("accuracy_m"))
 
     def piece(self, a: int, b: int, repair_max_s: float = 0.0, units: bool = False, gt: bool = False) -> Sequence:
         """Rows ``a:b`` as a validated :class:`Sequence` (short non-finite runs repaired up to ``repair_max_s``);
@@ -221,7 +222,7 @@ def stream_run(
             stop = int(h.stop_sample[0])
             res.status, res.n_gated, res.n_floored, res.stop_sample = h.status(0), int(h.n_gated[0]), int(h.n_floored[0]), stop
             res.extra["n_samples"] = n_rows
-            gt = rd.reference() if track is not None and res.status == "ok" else None
+            gt = rd.reference(orientations=False) if track is not None and res.status == "ok" else None
             if gt is not None:
                 track.close(res)
                 from pdr_core.evaluation.metrics import evaluate as eval_metrics
