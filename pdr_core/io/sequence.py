@@ -531,6 +531,12 @@ def _attr_store(v: Any) -> Any:
     return v
 
 
+# the sequence file's float arrays: HDF5's shuffle filter before gzip. Sensor floats (interpolated onto the
+# run's clock) barely compress by gzip alone (4-7%); byte-shuffled they do (an hour at 200 Hz: 70.4 -> 61.6 MB), and
+# read 1.8x and write 1.6x faster (benchmarks/README.md)
+_PACKED = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+
+
 def write_sequence(seq: Sequence, path: "str | os.PathLike[str]") -> Path:
     """Validate ``seq`` and write it to ``path`` atomically (a temporary file renamed when complete)."""
     import h5py
@@ -552,20 +558,20 @@ def write_sequence(seq: Sequence, path: "str | os.PathLike[str]") -> Path:
                 fh.attrs[k] = _attr_store(v)
             imu = fh.create_group("imu")
             imu.create_dataset("t", data=seq.t_s)
-            imu.create_dataset("gyro", data=seq.gyro_rad_s, compression="gzip", compression_opts=4)
-            imu.create_dataset("acc_lin", data=seq.acc_lin_m_s2, compression="gzip", compression_opts=4)
+            imu.create_dataset("gyro", data=seq.gyro_rad_s, **_PACKED)
+            imu.create_dataset("acc_lin", data=seq.acc_lin_m_s2, **_PACKED)
             if seq.acc_m_s2 is not None:
-                imu.create_dataset("acc", data=seq.acc_m_s2, compression="gzip", compression_opts=4)
+                imu.create_dataset("acc", data=seq.acc_m_s2, **_PACKED)
             if seq.q_device_wxyz is not None:
-                imu.create_dataset("q_device", data=seq.q_device_wxyz, compression="gzip", compression_opts=4)
+                imu.create_dataset("q_device", data=seq.q_device_wxyz, **_PACKED)
             if seq.acc_clipped is not None:
-                imu.create_dataset("acc_clipped", data=np.asarray(seq.acc_clipped, dtype=bool), compression="gzip", compression_opts=4)
+                imu.create_dataset("acc_clipped", data=np.asarray(seq.acc_clipped, dtype=bool), **_PACKED)
             if seq.gt is not None:
                 gt = fh.create_group("gt")
                 gt.create_dataset("t", data=seq.gt.t_s)
-                gt.create_dataset("p", data=seq.gt.p_m, compression="gzip", compression_opts=4)
+                gt.create_dataset("p", data=seq.gt.p_m, **_PACKED)
                 if seq.gt.q_wxyz is not None:
-                    gt.create_dataset("q", data=seq.gt.q_wxyz, compression="gzip", compression_opts=4)
+                    gt.create_dataset("q", data=seq.gt.q_wxyz, **_PACKED)
                 gt.create_dataset("valid", data=np.asarray(seq.gt.valid, dtype=bool))
                 for name, a in (("floor", seq.gt.floor), ("accuracy_m", seq.gt.accuracy_m)):
                     if a is not None:
