@@ -43,7 +43,9 @@ VAR_MAX_M2_S2 = 3.0**2
 Z_UP_MAX = 3.0
 DEFAULT_WINDOW = 400  # 2 s at 200 Hz
 DEFAULT_UPDATE_EVERY = 20  # 10 Hz
-ONNX_BATCH = 64  # windows per onnxruntime call: its memory arena grows with the batch (an hour's peak: 302 MB at 64, 320 at 256, 337 at 4096), its speed does not (52-62 us a window at 64 to 600)
+# windows per onnxruntime call: its memory arena grows with the largest batch and keeps it (the peak of an hour at
+# 200 Hz: 302 MB at 64, 307 at 128, 320 at 256), its speed does not (52-62 us a window from 64 to 600)
+ONNX_BATCH = 64
 
 
 def window_ends(n_samples: int, update_every: int) -> np.ndarray:
