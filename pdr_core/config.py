@@ -102,6 +102,10 @@ class FilterConfig:
     # squared (y - h)^T S^-1 (y - h) exceeds gate_chi2 is skipped (inf: no gating, the paper's filter)
     p_floor: float = 1e-12
     gate_chi2: float = float("inf")
+    # velocity mode: False gives P_diag at the updates only, the rows between them holding the last update's (the
+    # per-sample covariance inside the blocks is then not computed, nor checked against p_floor there: the hour at
+    # 200 Hz ~9% faster; the estimates are the same; docs/outputs.md)
+    p_diag_every_sample: bool = True
     # gyro bias at the start from the phone's own orientation (/imu/q_device; pdr_core.pipeline.init.device_gyro_bias): used
     # where its significance (|median| over its standard error across 10-s blocks) reaches this on some axis;
     # inf: never, the biases start at zero (the paper's filter)

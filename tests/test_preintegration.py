@@ -13,7 +13,7 @@ from pdr_core.filter.fast import FastFilter, run_filter_fast_checked
 from pdr_core.filter.loop import run_filter
 from pdr_core.model.velocity import LearnedVelocity, dense_noise
 from tests.test_fastfilter import assert_same, walks
-from tests.test_stream import _velocity_inputs, concat
+from tests.test_stream import _velocity_inputs, concat, cut_points
 
 
 def _start(B: int, mode: str, seed: int):
@@ -137,4 +137,55 @@ def test_pieces_that_cut_blocks_equal_one_run():
         outs.append(ff_last)
     assert carried > 20  # pieces did end inside blocks
     assert not ff._stepwise
+    assert_same(concat(outs), whole, tol=0.0)
+
+
+def _held(P_diag: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """P_diag (B, N, 18) with every row but the first and the updates' replaced by the last update's before it."""
+    out = P_diag.copy()
+    anchor = np.zeros(P_diag.shape[1], dtype=bool)
+    anchor[ends] = anchor[0] = True
+    last = np.maximum.accumulate(np.where(anchor, np.arange(len(anchor)), 0))
+    out[:, ~anchor] = P_diag[:, last[~anchor]]
+    return out
+
+
+@pytest.mark.parametrize("B", [1, 2, 6])
+def test_covariance_at_the_updates_only(B):
+    """``p_diag_every_sample = False`` (B = 1, 2: the preintegrated blocks, which then skip the covariance inside
+    them; B = 6: the per-step path, which computes it and holds it the same way): every estimate, the state and the
+    last P are those of the default run bit for bit, P_diag equals the default's at the first sample and at the
+    updates, and between them holds the last update's."""
+    cfg = mode_defaults("velocity")
+    kinds = ["swinging", "hand", "pocket"] * 2
+    gyro, acc, t, s0 = walks(kinds[:B], "raw", seed0=31)
+    model, noise_e = _velocity_inputs(gyro, acc, B, 6)
+    nd = dense_noise(gyro.shape[1], model.ends, noise_e, cfg.N0)
+    P0 = np.tile(cfg.P0, (B, 1, 1))
+    every, _ = run_filter_fast_checked(gyro, acc, t, nd, s0, P0, cfg, velocity=model)
+    held, _ = run_filter_fast_checked(gyro, acc, t, nd, s0, P0, cfg.replace(p_diag_every_sample=False), velocity=model)
+    for name in every._fields[:-2]:
+        if name != "P_diag":
+            assert np.array_equal(getattr(held, name), getattr(every, name), equal_nan=True), name
+    np.testing.assert_array_equal(held.P, every.P)
+    want = _held(every.P_diag, model.ends)
+    assert not np.array_equal(want, every.P_diag)  # the covariance does move between the updates
+    np.testing.assert_array_equal(held.P_diag, want)
+
+
+def test_covariance_at_the_updates_only_in_pieces():
+    """The same in pieces that cut blocks and hold no update (1 to 45 samples): the rows before a piece's first
+    update take the last update of an earlier piece; the pieces give the one-piece run bit for bit."""
+    cfg = mode_defaults("velocity").replace(p_diag_every_sample=False)
+    gyro, acc, t, s0 = walks(["pocket"], "raw", seed0=23)
+    gyro, acc, t = gyro[:, :900], acc[:, :900], t[:900]
+    model, noise_e = _velocity_inputs(gyro, acc, 1, 5)
+    n = gyro.shape[1]
+    nd = dense_noise(n, model.ends, noise_e, cfg.N0)
+    whole, _ = run_filter_fast_checked(gyro, acc, t, nd, s0, cfg.P0[None], cfg, velocity=model)
+    ff = FastFilter(s0, cfg.P0[None], cfg, velocity=True)
+    outs = []
+    for a, b in zip(cut_points(n, [1, 2, 19, 20, 21, 7, 40, 13, 45, 3] * 10), cut_points(n, [1, 2, 19, 20, 21, 7, 40, 13, 45, 3] * 10)[1:]):
+        sel = (model.ends >= a) & (model.ends < b)
+        outs.append(ff.advance(gyro[:, a:b], acc[:, a:b], t[a:b], nd[:, a:b], velocity=LearnedVelocity(model.ends[sel], model.y_l[:, sel], model.R_il[:, sel])))
     assert_same(concat(outs), whole, tol=0.0)

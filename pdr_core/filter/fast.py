@@ -377,6 +377,7 @@ class FastFilter:
         self._stepwise = False
         self._preint: dict[int, PreintWork] = {}
         self._inner_buffers: dict = {}  # the work arrays of inner_diagonals, kept between pieces (freed with the filter)
+        self._p_anchor: np.ndarray | None = None  # P_diag after the last update (cfg.p_diag_every_sample False)
 
     @property
     def health(self) -> FilterHealth:
@@ -400,6 +401,22 @@ class FastFilter:
         if pw is None:
             pw = self._preint[n] = PreintWork(n, self.B, self._w.g_w)
         return pw
+
+    def _hold_between_updates(self, P_diag: np.ndarray, update_rows: np.ndarray, first: bool) -> None:
+        """P_diag (L, B, 18) of a piece, in place: every row but those of the updates (and the run's first) takes the
+        row of the last update before it (of an earlier piece where the piece has none before it)."""
+        L = P_diag.shape[0]
+        anchor = np.zeros(L, dtype=bool)
+        anchor[np.asarray(update_rows, dtype=np.int64)] = True
+        anchor[0] |= first
+        last = np.maximum.accumulate(np.where(anchor, np.arange(L), -1))
+        src = last[~anchor]
+        vals = P_diag[np.maximum(src, 0)]
+        if np.any(src < 0):
+            vals[src < 0] = self._p_anchor
+        P_diag[~anchor] = vals
+        if anchor.any():
+            self._p_anchor = P_diag[np.flatnonzero(anchor)[-1]].copy()
 
     # --- failures and the covariance check ----------------------------------------------------------------------
     def _fail(self, b: int, n: int, t_s: float, code: int) -> None:
@@ -488,6 +505,9 @@ class FastFilter:
         floor = cfg.p_floor
         gate = cfg.gate_chi2
         scalar = B <= _SCALAR_MAX_B
+        # P_diag between the velocity updates held at the last update's (cfg.p_diag_every_sample False): the
+        # preintegrated blocks then skip the covariance inside them
+        hold = velocity is not None and not cfg.p_diag_every_sample
 
         def record(i: int) -> None:
             X = w.X
@@ -604,7 +624,7 @@ class FastFilter:
                     elif not blocks or blocks[-1][2]:
                         self._open = None
                     # the covariance inside the blocks, all blocks of a length at once, and its checks
-                    for n_b, ids in groups.items():
+                    for n_b, ids in ({} if hold else groups).items():
                         ids = [b_i for b_i in ids if b_i < n_done]
                         if not ids:
                             continue
@@ -676,6 +696,8 @@ class FastFilter:
                     if self._all_stopped:
                         break
                 y_meas[i0:, :, 1:] = 0.0
+        if hold:
+            self._hold_between_updates(P_diag, velocity.ends - n0, first)
         self.n = n0 + L
         self._p_hist = p_ext[L:].copy()
         self._t_hist = t_ext[L:].copy()
