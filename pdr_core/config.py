@@ -104,7 +104,7 @@ class FilterConfig:
     gate_chi2: float = float("inf")
     # velocity mode: False gives P_diag at the updates only, the rows between them holding the last update's (the
     # per-sample covariance inside the blocks is then not computed, nor checked against p_floor there: the hour at
-    # 200 Hz ~9% faster; the estimates are the same; docs/outputs.md)
+    # 200 Hz 10-20% faster; the estimates are the same; docs/outputs.md)
     p_diag_every_sample: bool = True
     # gyro bias at the start from the phone's own orientation (/imu/q_device; pdr_core.pipeline.init.device_gyro_bias): used
     # where its significance (|median| over its standard error across 10-s blocks) reaches this on some axis;
