@@ -184,8 +184,8 @@ def test_covariance_at_the_updates_only_in_pieces():
     nd = dense_noise(n, model.ends, noise_e, cfg.N0)
     whole, _ = run_filter_fast_checked(gyro, acc, t, nd, s0, cfg.P0[None], cfg, velocity=model)
     ff = FastFilter(s0, cfg.P0[None], cfg, velocity=True)
-    outs = []
-    for a, b in zip(cut_points(n, [1, 2, 19, 20, 21, 7, 40, 13, 45, 3] * 10), cut_points(n, [1, 2, 19, 20, 21, 7, 40, 13, 45, 3] * 10)[1:]):
+    outs, pts = [], cut_points(n, [1, 2, 19, 20, 21, 7, 40, 13, 45, 3] * 10)
+    for a, b in zip(pts, pts[1:]):
         sel = (model.ends >= a) & (model.ends < b)
         outs.append(ff.advance(gyro[:, a:b], acc[:, a:b], t[a:b], nd[:, a:b], velocity=LearnedVelocity(model.ends[sel], model.y_l[:, sel], model.R_il[:, sel])))
     assert_same(concat(outs), whole, tol=0.0)
