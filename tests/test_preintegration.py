@@ -143,10 +143,10 @@ def test_pieces_that_cut_blocks_equal_one_run():
 def _held(P_diag: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """P_diag (B, N, 18) with every row but the first and the updates' replaced by the last update's before it."""
     out = P_diag.copy()
-    anchor = np.zeros(P_diag.shape[1], dtype=bool)
-    anchor[ends] = anchor[0] = True
-    last = np.maximum.accumulate(np.where(anchor, np.arange(len(anchor)), 0))
-    out[:, ~anchor] = P_diag[:, last[~anchor]]
+    anchors = {0, *np.asarray(ends).tolist()}
+    for k in range(1, P_diag.shape[1]):
+        if k not in anchors:
+            out[:, k] = out[:, k - 1]
     return out
 
 

@@ -56,6 +56,13 @@ def _finite_rows(x: np.ndarray) -> np.ndarray:
     return ok
 
 
+def _rms_of_rows(d: np.ndarray, ok: np.ndarray) -> float:
+    """``sqrt(mean_ok |d_n|^2)`` of the rows of ``d`` (N, k) where ``ok`` (N,) holds (at least one), in place: the
+    other rows are zeroed, no masked copy is made."""
+    d[~ok] = 0.0
+    return float(np.sqrt(np.einsum("ij,ij->", d, d) / np.count_nonzero(ok)))
+
+
 def _mask(valid, n: int) -> np.ndarray:
     valid = np.asarray(valid, dtype=bool)
     if valid.shape != (n,):
@@ -82,9 +89,7 @@ def ate(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray
     ok = _mask(valid, len(e)) & _finite_rows(e) & _finite_rows(r)
     if not ok.any():
         return float("nan")
-    d = e - r
-    d[~ok] = 0.0
-    return float(np.sqrt(np.einsum("ij,ij->", d, d) / np.count_nonzero(ok)))
+    return _rms_of_rows(e - r, ok)
 
 
 def rte(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray, window_s: float = RTE_WINDOW_S) -> float:
@@ -117,8 +122,7 @@ def rte(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray
     d = e[k:] - e[:-k]  # (p_est(j) - p_est(i)) - (p_ref(j) - p_ref(i)) in one array
     d -= r[k:]
     d += r[:-k]
-    d[~pair] = 0.0
-    return float(np.sqrt(np.einsum("ij,ij->", d, d) / np.count_nonzero(pair)))
+    return _rms_of_rows(d, pair)
 
 
 def align_2d(p_est: np.ndarray, p_ref: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,11 +200,9 @@ def velocity_rmse(t_s: np.ndarray, p_est: np.ndarray, p_ref: np.ndarray, valid: 
     dv += pr[: n - 2 * k]
     dv /= (t_s[2 * k :] - t_s[: n - 2 * k])[:, None]
     ok = valid[k : n - k] & valid[2 * k :] & valid[: n - 2 * k] & _finite_rows(dv)
-    m = int(np.count_nonzero(ok))
-    if m == 0:
+    if not ok.any():
         return float("nan")
-    dv[~ok] = 0.0
-    return float(np.sqrt(np.einsum("ij,ij->", dv, dv) / m))
+    return _rms_of_rows(dv, ok)
 
 
 def distance_travelled(t_s: np.ndarray, p: np.ndarray, valid: np.ndarray, sample_s: float = DIST_SAMPLE_S) -> float:
