@@ -638,8 +638,30 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
             f = lambda d, k: f"{d[k]:.2f}" if k in d and np.isfinite(d[k]) else "n/a"  # noqa: E731
             wp = f"{f(m, 'wp_rmse_aligned')} / {100 * m['dist_err']:+.0f}%" if np.isfinite(m.get("wp_rmse_aligned", np.nan)) else "n/a"
             click.echo(f"| {r.name} | {r.t_s[-1] - r.t_s[0]:.1f} | {r.init.method} | {f(m, 'ate')} | {f(m, 'rte')} | {f(mi, 'ate')} | {out_dir / (files.stem(Path(r.input_path)) + '.h5')} | {wp} |")
+        for r in rows:
+            click.echo(verdict_line(r))
     if failures:
         sys.exit(EXIT_BAD_INPUT)
+
+
+def verdict_line(r) -> str:
+    """One line: the run's verdict, its reasons, and what its measurements did (velocity mode)."""
+    fu = getattr(r, "fusion", None) or {}
+    q = getattr(r, "quality", "ok")
+    head = f"verdict: {r.name}: {q}" + (f" ({'; '.join(r.quality_reasons)})" if q != "ok" and r.quality_reasons else "")
+    if not fu:
+        return head
+    pct = lambda x: "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.0f}%"  # noqa: E731
+    if fu.get("heading_fused"):
+        heading = f"heading from the phone ({fu['heading_reference']}): {pct(fu.get('heading_used_fraction'))} of its updates used, {pct(fu.get('heading_disturbed_fraction'))} refused as disturbed, {pct(fu.get('heading_gated_fraction'))} gated"
+    else:
+        heading = f"heading from the gyro (the phone's orientation: {fu.get('heading_reference', 'none')})"
+    cad = fu.get("cadence_hz")
+    steps = f"{fu.get('steps', 0)} steps" + (f" at {cad:.2f} steps/s" if cad is not None and np.isfinite(cad) else "")
+    speed = f"speed: {fu.get('speed_source')}"
+    if fu.get("speed_source") == "fused":
+        speed += f", the network's set aside over {pct(fu.get('network_set_aside_fraction'))} of the walk"
+    return f"{head} | {heading} | {steps} | {speed}"
 
 
 def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=_stderr):

@@ -49,6 +49,7 @@ IMU_CHANNELS = ("gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z")
 IMU_UNITS = ("rad/s",) * 3 + ("m/s^2",) * 3
 
 ACC_MODES = ("linear", "raw")
+SPEED_SOURCES = ("fused", "network", "steps")
 
 
 def _triple(x: Any, name: str) -> tuple[float, float, float]:
@@ -117,6 +118,34 @@ class FilterConfig:
     yaw_aid_std_deg: float = float("inf")
     yaw_aid_every: int = 10
     yaw_aid_gate_sigmas: float = 3.0
+    # the yaw aiding only where the recording's orientation is referenced to north (attribute heading_reference:
+    # "magnetic north" or "true north"), whose heading does not drift; false: wherever there is one
+    yaw_aid_needs_north: bool = True
+    # the magnetic-disturbance test: a yaw update is refused where the phone's heading turned away from its gyro by
+    # more than yaw_disturbance_deg over the yaw_disturbance_window_s before it (inf: no test)
+    yaw_disturbance_deg: float = 3.0
+    yaw_disturbance_window_s: float = 2.0
+    # velocity mode, the walker's speed: "fused" (the network's velocity and the step measurement, the network's
+    # speed set aside where it disagrees with the steps persistently), "network" (the network alone), "steps" (the
+    # network gives the direction, the steps the speed); pdr_core.model.fusion
+    speed_source: str = "network"
+    # the step measurement (pdr_core.model.steps): the window it looks at, Weinberg's constant (m per
+    # (m/s^2)^(1/4), fitted on training walks: scripts/fit_step_length.py), the speed's standard deviation
+    # step_speed_std_m_s + step_speed_rel_std * speed, the zero velocity's where the phone is at rest, the gate
+    step_window_s: float = 2.0
+    step_weinberg_k: float = 0.40
+    step_speed_std_m_s: float = 0.1
+    step_speed_rel_std: float = 0.15
+    step_still_std_m_s: float = 0.05
+    step_gate_sigmas: float = 4.0
+    # the consistency test between the two speeds: over the last speed_check_window_s, where the steps show a
+    # walking rhythm for at least speed_check_min_walk_s, the network's summed speed over the steps' beyond
+    # speed_check_ratio (or under its inverse) marks the network lost there: its speed's variance becomes
+    # speed_lost_var_m2_s2 (its direction is kept)
+    speed_check_window_s: float = 10.0
+    speed_check_min_walk_s: float = 4.0
+    speed_check_ratio: float = 1.3
+    speed_lost_var_m2_s2: float = 100.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -151,6 +180,23 @@ class FilterConfig:
         object.__setattr__(self, "yaw_aid_std_deg", ys)
         object.__setattr__(self, "yaw_aid_gate_sigmas", yg)
         object.__setattr__(self, "yaw_aid_every", int(self.yaw_aid_every))
+        if self.speed_source not in SPEED_SOURCES:
+            raise ValueError(f"speed_source must be one of {SPEED_SOURCES}, not {self.speed_source!r}")
+        for name in ("step_window_s", "step_weinberg_k", "step_speed_std_m_s", "step_still_std_m_s", "step_gate_sigmas", "speed_check_window_s", "speed_check_ratio", "speed_lost_var_m2_s2", "yaw_disturbance_window_s", "yaw_disturbance_deg"):
+            v = float(getattr(self, name))
+            if not (v > 0):  # inf allowed where it means "none"
+                raise ValueError(f"{name} must be a positive number")
+            object.__setattr__(self, name, v)
+        for name in ("step_speed_rel_std", "speed_check_min_walk_s"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0")
+            object.__setattr__(self, name, v)
+        if self.speed_check_ratio < 1:
+            raise ValueError("speed_check_ratio must be at least 1")
+        if not isinstance(self.yaw_aid_needs_north, (bool, np.bool_)):
+            raise ValueError("yaw_aid_needs_north must be true or false")
+        object.__setattr__(self, "yaw_aid_needs_north", bool(self.yaw_aid_needs_north))
         if not isinstance(self.velocity_start_from_first_window, (bool, np.bool_)):
             raise ValueError("velocity_start_from_first_window must be true or false")
         object.__setattr__(self, "velocity_start_from_first_window", bool(self.velocity_start_from_first_window))
@@ -204,7 +250,16 @@ class FilterConfig:
 # running), so that the learned velocity, not the integration, holds the velocity; the gyro bias from the phone's
 # orientation; and a start of unknown velocity (device, waypoints) with 1 (m/s)^2 horizontally, so that a walk that
 # starts in motion is believed at once
-VELOCITY_MODE_DEFAULTS: dict[str, Any] = {"acc_mode": "raw", "q_acc": (1e-1, 1e-1, 1e-1), "device_gyro_bias_min_z": 20.0, "p0_vel_assumed_m2_s2": (1.0, 1.0, 1e-5)}
+# and the fusion (pdr_core.model.fusion): the network's velocity, the steps and, where the recording's orientation is
+# referenced to north, the phone's heading (5 deg, gated, with the magnetic-disturbance test)
+VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
+    "acc_mode": "raw",
+    "q_acc": (1e-1, 1e-1, 1e-1),
+    "device_gyro_bias_min_z": 20.0,
+    "p0_vel_assumed_m2_s2": (1.0, 1.0, 1e-5),
+    "speed_source": "fused",
+    "yaw_aid_std_deg": 5.0,
+}
 
 
 def mode_defaults(mode: str) -> FilterConfig:

@@ -28,7 +28,9 @@ def test_jacobian_by_finite_differences():
     tilt = so3_exp(np.concatenate([0.3 * rng.normal(size=(B, 2)), rng.uniform(-3, 3, (B, 1))], axis=1))
     R_di = (tilt @ state.R_wi)[:, None]  # M = R_wi R_di^T = tilt^T: a yaw and a tilt of up to ~0.6 rad
     yaw = DeviceYaw(np.ones((B, 1), bool), R_di, np.zeros(B), 0.01, np.inf)
-    h, innovation, H_R = yaw.predict(state.R_wi, 0)
+    h, innovation, H, var = yaw.predict(state.R_wi, None, 0)
+    H_R = H[:, :3]
+    assert np.all(H[:, 3:] == 0.0) and np.all(var == 0.01)
     np.testing.assert_allclose(h, yaw_of_rotation(state.R_wi @ R_di[:, 0].mT), atol=1e-12)
     np.testing.assert_allclose(innovation, wrap_angle(-h), atol=1e-12)
     assert np.abs(H_R[:, :2]).max() > 0.05  # the tilt terms are exercised
@@ -36,8 +38,8 @@ def test_jacobian_by_finite_differences():
     for i in range(18):
         dx = np.zeros((B, 18))
         dx[:, i] = eps
-        hp = yaw.predict(retract(state, dx).R_wi, 0)[0]
-        hm = yaw.predict(retract(state, -dx).R_wi, 0)[0]
+        hp = yaw.predict(retract(state, dx).R_wi, None, 0)[0]
+        hm = yaw.predict(retract(state, -dx).R_wi, None, 0)[0]
         fd = wrap_angle(hp - hm) / (2 * eps)
         np.testing.assert_allclose(fd, H_R[:, i] if i < 3 else 0.0, atol=1e-7, err_msg=f"column {i}")
 
@@ -114,7 +116,8 @@ def test_a_right_phone_orientation_stops_the_heading_drift_and_a_wrong_one_is_ga
     # a gyro bias about the phone's z (held flat in the hand: about the vertical), 0.5 deg/s
     seq.gyro_rad_s = seq.gyro_rad_s + np.array([0.0, 0.0, np.radians(0.5)])
     adapter = _ExactVelocity(truth)
-    cfg = replace(mode_defaults("velocity"), device_gyro_bias_min_z=np.inf)
+    seq.attrs["heading_reference"] = "magnetic north"  # as an importer says of a rotation vector
+    cfg = replace(mode_defaults("velocity"), device_gyro_bias_min_z=np.inf, speed_source="network", yaw_aid_std_deg=np.inf)
     ini = initial_state(seq, "gt")
     i0 = ini.index
     yaw_err = {}
@@ -173,7 +176,8 @@ def test_device_yaw_rows_and_config():
     at_piece = device_yaw(q, ends[4:], cfg, n_e=4)[0]
     assert np.array_equal(at_piece, at[4:])
     assert not device_yaw(None, ends, cfg)[0].any()
-    assert not device_yaw(q, ends, mode_defaults("velocity"))[0].any()  # off by default
+    assert not device_yaw(q, ends, mode_defaults("paper"))[0].any()  # off in the paper mode
+    assert device_yaw(q, ends, mode_defaults("velocity"))[0].any()  # on by default in the velocity mode (where north-referenced)
     for bad in ({"yaw_aid_std_deg": 0.0}, {"yaw_aid_std_deg": float("nan")}, {"yaw_aid_every": 0}, {"yaw_aid_every": 1.5}, {"yaw_aid_gate_sigmas": -1.0}):
         with pytest.raises(ValueError, match="yaw_aid"):
             FilterConfig(**bad)

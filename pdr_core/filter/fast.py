@@ -305,15 +305,25 @@ def _update(
     return codes, gated
 
 
-def _yaw_update(w: _Work, yaw, e: int) -> np.ndarray | None:
-    """The yaw aiding's scalar update at velocity update ``e`` (:class:`pdr_core.model.velocity.DeviceYaw`), in place:
-    ``P -= K S K^T``, the state retracted by ``K (y - h)``. Returns the gated recordings (B,) or None."""
-    _, innovation, H = yaw.predict(w.X[:, :, :3], e)
-    K, S, take, gated = yaw.gain(w.P[:, :, E.R], H, innovation, e)
-    if np.any(take):
-        w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
-        _retract(w, K * np.where(take, innovation, 0.0)[:, None])
-    return gated if np.any(gated) else None
+def _aid_updates(w: _Work, aids, e: int) -> np.ndarray | None:
+    """The aids' scalar rows at velocity update ``e`` (:mod:`pdr_core.model.aids`), one after the other, in place:
+    ``P -= S K K^T``, the state retracted by ``K (y - h)``. Returns the gated recordings (B,) or None."""
+    from pdr_core.model.aids import row_gain
+
+    gated_any = None
+    for aid in aids:
+        if not aid.any_at[e]:
+            continue
+        for j in range(aid.rows):
+            _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
+            K, S, take, gated = row_gain(w.P, H, innovation, var, aid.at[:, e, j], aid.gate_sigmas)
+            aid.count(j, take, gated)
+            if np.any(take):
+                w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
+                _retract(w, K * np.where(take, innovation, 0.0)[:, None])
+            if np.any(gated):
+                gated_any = gated if gated_any is None else gated_any | gated
+    return gated_any
 
 
 def _retract(w: _Work, dx: np.ndarray) -> None:
@@ -537,7 +547,7 @@ class FastFilter:
                 ends = velocity.ends - n0
                 if np.any(ends < i0) or np.any(ends >= L):
                     raise ValueError(f"the velocity updates of this piece must be at samples {n0 + i0}..{n0 + L - 1} of the run")
-                yaw = velocity.yaw
+                aids = velocity.aids
                 y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
                 R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
                 y_bad = [np.flatnonzero(~np.all(np.isfinite(y), axis=-1)) for y in y_T]  # measured values not finite
@@ -554,10 +564,10 @@ class FastFilter:
                         else:
                             y_e = y_T[e]
                         codes, gated = _update(w, y_e, noise_T[i], R_il_T[e], gate)
-                        if yaw is not None and yaw.any_at[e]:  # the yaw aiding's update (gated: counted once a step)
-                            yaw_gated = _yaw_update(w, yaw, e)
-                            if yaw_gated is not None:
-                                gated = yaw_gated if gated is None else gated | yaw_gated
+                        if aids:  # the aids' updates (heading, steps; gated: counted once a step)
+                            aid_gated = _aid_updates(w, aids, e)
+                            if aid_gated is not None:
+                                gated = aid_gated if gated is None else gated | aid_gated
                         if codes is not None or gated is not None:
                             self._after_update(codes, gated, n0 + i, t_T[i])
                         y_meas[i] = y_T[e]

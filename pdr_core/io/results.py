@@ -91,9 +91,18 @@ class ResultAppender:
         write_health_attrs(self.fh, res)
 
 
+def _strict(d: dict) -> dict:
+    """Non-finite numbers as None (JSON null)."""
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
+
+
 def write_health_attrs(fh, res) -> None:
     """Root attributes ``status``, ``stop_sample``, ``gated_updates`` and ``floor_events`` of a result file."""
     fh.attrs["status"] = res.status
     fh.attrs["stop_sample"] = int(getattr(res, "stop_sample", -1))
     fh.attrs["gated_updates"] = int(getattr(res, "n_gated", 0))
     fh.attrs["floor_events"] = int(getattr(res, "n_floored", 0))
+    # the verdict and what the measurements did (velocity mode; strict JSON: NaN written as null)
+    fh.attrs["quality"] = str(getattr(res, "quality", "ok"))
+    fh.attrs["quality_reasons"] = json.dumps(list(getattr(res, "quality_reasons", [])))
+    fh.attrs["fusion"] = json.dumps(_strict(dict(getattr(res, "fusion", {}) or {})))

@@ -28,6 +28,7 @@ import numpy as np
 from pdr_core.config import MEAS_DIM, STATE_DIM, ErrorState
 from pdr_core.filter.iekf import State
 from pdr_core.filter.lie import so3_exp
+from pdr_core.model.aids import DeviceYaw, StepSpeed, wrap_angle  # noqa: F401 (the aids live in pdr_core.model.aids)
 
 E = ErrorState
 # an IMU axis whose horizontal part is shorter than this (|cos| of its angle to the vertical above ~0.94)
@@ -279,68 +280,6 @@ def yaw_of_rotation(M: np.ndarray) -> np.ndarray:
     return np.arctan2(M[..., 1, 0] - M[..., 0, 1], M[..., 0, 0] + M[..., 1, 1])
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles (rad) into [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-class DeviceYaw:
-    """Optional yaw aiding of the velocity mode from the phone's own orientation (``/imu/q_device``).
-
-    The rotation between the filter's world frame and the phone's, ``M = R_wi R_di^T`` (``R_di``: the phone's
-    orientation, its world from IMU), is a turn about the vertical that does not change while both are right; its
-    yaw at the run's first sample is the measured value: ``h(x) = yaw(R_wi R_di^T)``, ``y = yaw0``, innovation
-    wrapped to [-pi, pi). With the left (world-frame) rotation error ``R_wi = exp(xi_R) R_wi_hat``,
-    ``H[R] = [(a M21 - b M20) / r^2, -(b M21 + a M20) / r^2, 1]`` with ``a = M10 - M01``, ``b = M00 + M11``,
-    ``r^2 = a^2 + b^2`` (``[0, 0, 1]`` for a pure yaw), zero elsewhere. A magnetically disturbed or drifting phone
-    orientation disagrees with the filter: an update whose innovation exceeds ``gate_sigmas`` standard deviations
-    of its prediction is skipped (counted as gated).
-
-    Parameters
-    ----------
-    at : (B, E) bool, the velocity updates (of :class:`LearnedVelocity`'s ``ends``) that carry a yaw update.
-    R_di : (B, E, 3, 3) the phone's orientation at those samples (any value where ``at`` is False).
-    yaw0_rad : (B,) the yaw of ``R_wi R_di^T`` at the run's first sample.
-    var_rad2 : its variance; gate_sigmas : the gate (inf: none).
-    """
-
-    def __init__(self, at: np.ndarray, R_di: np.ndarray, yaw0_rad: np.ndarray, var_rad2: float, gate_sigmas: float) -> None:
-        self.at = np.asarray(at, dtype=bool)
-        self.R_di = np.asarray(R_di, dtype=float)
-        self.yaw0_rad = np.asarray(yaw0_rad, dtype=float)
-        if self.at.ndim != 2 or self.R_di.shape != self.at.shape + (3, 3) or self.yaw0_rad.shape != self.at.shape[:1]:
-            raise ValueError(f"at must be (B, E), R_di (B, E, 3, 3) and yaw0_rad (B,), not {self.at.shape}, {self.R_di.shape}, {self.yaw0_rad.shape}")
-        self.var_rad2, self.gate_sigmas = float(var_rad2), float(gate_sigmas)
-        self.any_at = self.at.any(axis=0)  # (E,)
-
-    @classmethod
-    def from_config(cls, at: np.ndarray, R_di: np.ndarray, yaw0_rad: np.ndarray, cfg) -> "DeviceYaw":
-        """With the variance and gate of ``cfg`` (``yaw_aid_std_deg``, ``yaw_aid_gate_sigmas``)."""
-        return cls(at, R_di, yaw0_rad, np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas)
-
-    def predict(self, R_wi: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """At velocity update ``e``: ``h`` (B,), the wrapped innovation ``y - h`` (B,) and ``H[R]`` (B, 3)."""
-        M = R_wi @ self.R_di[:, e].mT
-        a = M[:, 1, 0] - M[:, 0, 1]
-        b = M[:, 0, 0] + M[:, 1, 1]
-        r2 = a * a + b * b
-        H = np.stack([(a * M[:, 2, 1] - b * M[:, 2, 0]) / r2, -(b * M[:, 2, 1] + a * M[:, 2, 0]) / r2, np.ones_like(a)], axis=-1)
-        h = np.arctan2(a, b)
-        return h, wrap_angle(self.yaw0_rad - h), H
-
-    def gain(self, P_rows_R: np.ndarray, H: np.ndarray, innovation: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The scalar update at velocity update ``e`` from ``P[:, :, R]`` (B, 18, 3): the gain ``K`` (B, 18), ``S``
-        (B,), the recordings that take it (B,) bool (``at``, finite, inside the gate; K is zero elsewhere) and the
-        gated ones (B,) bool."""
-        PH = (P_rows_R @ H[:, :, None])[:, :, 0]  # (B, 18) = P H^T
-        S = np.einsum("bi,bi->b", PH[:, E.R], H) + self.var_rad2
-        ok = self.at[:, e] & np.isfinite(innovation) & np.isfinite(S) & (S > 0)
-        with np.errstate(invalid="ignore"):
-            inside = innovation * innovation <= self.gate_sigmas**2 * S
-        take = ok & inside
-        return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), S, take, ok & ~inside
-
-
 def device_yaw(q_device_wxyz: np.ndarray | None, ends: np.ndarray, cfg, n_e: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The :class:`DeviceYaw` rows of one recording: which of the velocity updates ``ends`` carry a yaw update
     (every ``cfg.yaw_aid_every``-th of the run's; ``n_e``: the number of the first of ``ends`` among them, for a
@@ -362,13 +301,15 @@ def device_yaw_offset(R_wi0: np.ndarray, q0_device_wxyz: np.ndarray) -> float:
 
 
 class LearnedVelocity:
-    """The learned velocity measurement (interface of :class:`pdr_core.filter.measurements.MeasurementModel`).
+    """The learned velocity measurement (interface of :class:`pdr_core.filter.measurements.MeasurementModel`), and the
+    scalar aids that follow it at its updates (:mod:`pdr_core.model.aids`: the phone's heading, the steps).
 
     Parameters
     ----------
     ends : (E,) the samples where it updates (the same for the B recordings run together).
     y_l : (B, E, 3) measured ``[v_x^L, v_y^L, 0]``, m/s.
     R_il : (B, E, 3, 3) IMU-from-L rotations at those samples.
+    aids : the aids (a list, one aid, or None), applied in order after the velocity update.
 
     The memory is the index of the current step; at other steps ``measure`` returns None (no update). The
     variances come from the loop's ``noise_diag`` at the update samples.
@@ -378,9 +319,9 @@ class LearnedVelocity:
     # the fast loop (pdr_core.filter.fast) runs this model itself (its velocity path)
     fast_path = "velocity"
 
-    def __init__(self, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray, yaw: DeviceYaw | None = None) -> None:
+    def __init__(self, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray, aids=None) -> None:
         self.ends = np.asarray(ends, dtype=np.int64)
-        self.yaw = yaw
+        self.aids = [] if aids is None else ([aids] if not isinstance(aids, (list, tuple)) else [a for a in aids if a is not None])
         self.y_l = np.asarray(y_l, dtype=float)
         self.R_il = np.asarray(R_il, dtype=float)
         E_ = len(self.ends)
@@ -388,9 +329,15 @@ class LearnedVelocity:
             raise ValueError(f"y_l must be (B, E={E_}, 3) and R_il (B, E, 3, 3), not {self.y_l.shape} and {self.R_il.shape}")
         if E_ and (np.any(np.diff(self.ends) <= 0) or self.ends[0] < 1):
             raise ValueError("ends must be strictly increasing sample indices >= 1")
-        if yaw is not None and yaw.at.shape != self.y_l.shape[:2]:
-            raise ValueError(f"the yaw aiding must have one row per recording and update, (B, E) = {self.y_l.shape[:2]}, not {yaw.at.shape}")
+        for aid in self.aids:
+            if aid.at.shape[:2] != self.y_l.shape[:2]:
+                raise ValueError(f"an aid must have one row per recording and update, (B, E) = {self.y_l.shape[:2]}, not {aid.at.shape[:2]}")
         self._epoch = {int(n): e for e, n in enumerate(self.ends)}
+
+    @property
+    def yaw(self) -> DeviceYaw | None:
+        """The heading aid, if any."""
+        return next((a for a in self.aids if isinstance(a, DeviceYaw)), None)
 
     def init_memory(self, state0: State, t0_s: np.ndarray) -> int:
         return 0
@@ -412,25 +359,33 @@ class LearnedVelocity:
         return memory + 1
 
     def extra_update(self, state: State, P: np.ndarray, memory: int) -> tuple[State, np.ndarray, np.ndarray]:
-        """After the velocity update of the step after ``memory``: the yaw aiding's update where it has one
-        (:class:`DeviceYaw`; Joseph form); returns the state, P and the gated recordings (B,)."""
+        """After the velocity update of the step after ``memory``: each aid's rows there, one scalar update after
+        the other (Joseph form); returns the state, P and the gated recordings (B,)."""
         from pdr_core.filter.iekf import update
+        from pdr_core.model.aids import row_gain
 
         B = state.p_w.shape[0]
+        gated_any = np.zeros(B, dtype=bool)
         e = self._epoch.get(memory + 1)
-        if self.yaw is None or e is None or not self.yaw.any_at[e]:
-            return state, P, np.zeros(B, dtype=bool)
-        h, innovation, H_R = self.yaw.predict(state.R_wi, e)
-        _, _, take, gated = self.yaw.gain(P[:, :, E.R], H_R, innovation, e)
-        if not np.any(take):
-            return state, P, gated
-        H = np.zeros((B, 1, STATE_DIM))
-        H[:, 0, E.R] = H_R
-        new, P_new, _ = update(state, P, (h + innovation)[:, None], h[:, None], H, np.full((B, 1), self.yaw.var_rad2))
-        if np.all(take):
-            return new, P_new, gated
-        state = State(*(np.where(take.reshape((B,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(new, state)))
-        return state, np.where(take[:, None, None], P_new, P), gated
+        if e is None:
+            return state, P, gated_any
+        for aid in self.aids:
+            if not aid.any_at[e]:
+                continue
+            for j in range(aid.rows):
+                h, innovation, H_row, var = aid.predict(state.R_wi, state.v_w, e, j)
+                _, _, take, gated = row_gain(P, H_row, innovation, var, aid.at[:, e, j], aid.gate_sigmas)
+                aid.count(j, take, gated)
+                gated_any |= gated
+                if not np.any(take):
+                    continue
+                new, P_new, _ = update(state, P, np.where(take, h + innovation, h)[:, None], h[:, None], H_row[:, None], np.where(take, var, 1.0)[:, None])
+                if np.all(take):
+                    state, P = new, P_new
+                else:
+                    state = State(*(np.where(take.reshape((B,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(new, state)))
+                    P = np.where(take[:, None, None], P_new, P)
+        return state, P, gated_any
 
 
 def velocity_noise(var_l: np.ndarray, z_up: np.ndarray, n0_up_m2_s2: float) -> np.ndarray:

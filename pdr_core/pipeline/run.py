@@ -22,7 +22,8 @@ from pdr_core.filter.iekf import make_state
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
 from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.io.sequence import Sequence
-from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset
+from pdr_core.model import fusion
+from pdr_core.model.velocity import device_yaw_offset
 
 DEFAULT_BATCH = 64
 
@@ -45,6 +46,21 @@ class RunResult:
     n_gated: int = 0  # updates skipped by the gate (cfg.gate_chi2)
     n_floored: int = 0  # steps after which a diagonal entry of P was raised to cfg.p_floor
     stop_sample: int = -1  # the first NaN row of est when the run stopped, else -1
+    # velocity mode: what the run's measurements did (pdr_core.model.fusion.FusionCounts.summary) and its verdict
+    fusion: dict = field(default_factory=dict)
+    quality: str = "ok"  # "ok" or "suspect" (pdr_core.model.fusion.verdict)
+    quality_reasons: list = field(default_factory=list)
+
+    def judge(self) -> None:
+        """Set ``quality`` and ``quality_reasons`` from the status, the fusion summary and the estimated speed."""
+        speed = float("nan")
+        v = self.est.get("v_w") if self.est else None
+        if v is not None and len(v):
+            with np.errstate(invalid="ignore"):
+                speed = float(np.nanmedian(np.hypot(v[:, 0], v[:, 1]))) if np.any(np.isfinite(v[:, 0])) else float("nan")
+        elif "median_speed_m_s" in self.extra:
+            speed = float(self.extra["median_speed_m_s"])
+        self.quality, self.quality_reasons = fusion.verdict(self.fusion, self.status, speed)
 
 
 def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
@@ -96,8 +112,9 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     # the recording's own clock, extended uniformly over the padding
     t = np.stack([np.concatenate([s.t_s[i.index :], s.t_s[-1] + dt * np.arange(1, n - L + 1)]) for s, i, L in zip(seqs, inits, lens)])
     velocity = getattr(adapter, "mode", "paper") == "velocity"
+    counts = None
     if velocity:
-        model, noise = _velocity_model(seqs, inits, gyro, n, cfg, adapter)
+        model, noise, counts = _velocity_model(seqs, inits, gyro, n, cfg, adapter)
     else:
         noise = np.stack([_pad(nz[i.index :], n, cfg.N0) for nz, i in zip(noises, inits)])
     state0 = make_state(
@@ -114,8 +131,11 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     res = []
     for b, L in enumerate(lens):
         stop = int(health.stop_sample[b])
+        if counts is not None:
+            counts[b].add_aids(model, b)
         res.append(
             {
+                "_fusion": {} if counts is None else counts[b].summary(),
                 "_health": {
                     "status": health.status(b) if 0 <= stop < L else "ok",
                     "n_gated": int(health.n_gated[b]),
@@ -137,27 +157,33 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     return res
 
 
-def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, adapter) -> tuple[LearnedVelocity, np.ndarray]:
-    """The velocity measurements of padded recordings (B, n): the model and the per-sample variances."""
-    ys, noises, rots, ends, yaws = [], [], [], None, []
+def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, adapter):
+    """The velocity measurements of padded recordings (B, n) (:mod:`pdr_core.model.fusion`): the model, the
+    per-sample variances and each recording's :class:`~pdr_core.model.fusion.FusionCounts` (its updates counted;
+    the aids' counts are added after the run)."""
+    recs, yaw0, heading, valid, counts = [], [], [], [], []
+    ends = None
     for b, (s, i) in enumerate(zip(seqs, inits)):
         acc = velocity_acc(s)[i.index :]
         grav = acc - s.acc_lin_m_s2[i.index :]
-        # the network's windows with the gyro bias the run starts with taken out (zero unless from the phone)
-        ends, y, nz, R_il = adapter.velocity_measurements(gyro[b] - i.bg_rad_s, _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, rate_hz=s.rate_hz)
-        ys.append(y)
-        noises.append(nz)
-        rots.append(R_il)
-        if np.isfinite(cfg.yaw_aid_std_deg):  # the yaw aiding's rows (none past the recording's end, in the padding)
-            q = None if s.q_device_wxyz is None else s.q_device_wxyz[i.index :]
-            at, R_di = device_yaw(None if q is None else _pad(q, n, q[-1]), ends, cfg)
-            yaws.append((at & (ends < len(s) - i.index), R_di, 0.0 if q is None else device_yaw_offset(i.R_wi, q[0])))
-    noise_e = np.stack(noises)
-    yaw = None
-    if yaws:
-        at, R_di, yaw0 = zip(*yaws)
-        yaw = DeviceYaw.from_config(np.stack(at), np.stack(R_di), np.array(yaw0), cfg)
-    return LearnedVelocity(ends, np.stack(ys), np.stack(rots), yaw), dense_noise(n, ends, noise_e, cfg.N0)
+        q = None if s.q_device_wxyz is None else s.q_device_wxyz[i.index :]
+        ref = fusion.heading_reference(s.attrs, q is not None)
+        use = fusion.uses_heading(cfg, ref)
+        ends, rec = fusion.recording_updates(
+            adapter, gyro[b], _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, s.rate_hz, i.bg_rad_s,
+            q_device_wxyz=None if q is None else _pad(q, n, q[-1]), heading=use,
+        )
+        inside = ends < len(s) - i.index  # no update past the recording's end, in the padding
+        c = fusion.FusionCounts(ref, use, cfg.speed_source, fusion.update_interval_s(adapter, ends, s.rate_hz))
+        c.add_updates(rec, inside)
+        c.add_samples(acc)
+        recs.append(rec)
+        yaw0.append(0.0 if q is None else device_yaw_offset(i.R_wi, q[0]))
+        heading.append(use)
+        valid.append(inside)
+        counts.append(c)
+    model, noise = fusion.velocity_model(ends, recs, np.array(yaw0), np.stack(valid), n, cfg, np.array(heading))
+    return model, noise, counts
 
 
 def run_sequences(
@@ -187,10 +213,12 @@ def run_sequences(
             s, ini = seqs[i], inits[i]
             t = s.t_s[ini.index :]
             h = est.pop("_health")
+            fus = est.pop("_fusion")
             status = h["status"]
             if status == "ok" and not all(np.all(np.isfinite(v)) for v in est.values()):
                 status = "diverged (non-finite estimate)"
-            r = RunResult(s.name, t, est, ini, cfg, adapter.describe(), status=status, n_gated=h["n_gated"], n_floored=h["n_floored"], stop_sample=h["stop_sample"])
+            r = RunResult(s.name, t, est, ini, cfg, adapter.describe(), status=status, n_gated=h["n_gated"], n_floored=h["n_floored"], stop_sample=h["stop_sample"], fusion=fus)
+            r.judge()
             if evaluate and s.gt is not None and status == "ok":
                 r.metrics = eval_metrics(t, est["p_w"], s.gt)
                 r.metrics_inter = eval_metrics(t, est["p_inter_w"], s.gt)

@@ -173,10 +173,17 @@ def stream_run(
             raise InputError(rd.name, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
         ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
         i0 = ini.index
-        # the yaw aiding's measured value (velocity mode; None: no phone orientation)
-        yaw0 = None if head.q_device_wxyz is None else device_yaw_offset(ini.R_wi, head.q_device_wxyz[i0])
+        # the heading aid: whether the run fuses it and its measured value (velocity mode)
+        from pdr_core.model import fusion
+
+        ref = fusion.heading_reference(rd.attrs, head.q_device_wxyz is not None)
+        use_heading = velocity and fusion.uses_heading(cfg, ref)
+        yaw0 = 0.0 if head.q_device_wxyz is None else device_yaw_offset(ini.R_wi, head.q_device_wxyz[i0])
+        counts = fusion.FusionCounts(ref, use_heading, cfg.speed_source, fusion.update_interval_s(adapter, None, rd.rate_hz)) if velocity else None
+        history = None
+        speeds = []  # the estimate's horizontal speed, a sample per update interval (the verdict's median)
         del head  # (memory: the pieces are read on their own)
-        ctx = (adapter.contract.window_samples if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
+        ctx = (max(adapter.contract.window_samples, _step_context(cfg, rd.rate_hz)) if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
         ff = FastFilter(state0, initial_covariance(cfg, ini)[None], cfg, v_fw0_m_s=None if velocity else np.array([ini.speed0_m_s]), velocity=velocity)
         res = RunResult(rd.name, np.array([np.nan, np.nan]), {}, ini, cfg, adapter.describe(), input_path=Path(path))
@@ -202,8 +209,14 @@ def stream_run(
                 k = len(ctx_seq) - len(cur)  # context rows in front
                 gyro, acc, t = _run_samples(cur, cfg, 0)
                 if velocity:
-                    model, noise = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (cur.q_device_wxyz, yaw0))
+                    model, noise, rec, valid = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (use_heading, yaw0), history)
                     out_piece = ff.advance(gyro[None], acc[None], t, noise[None], velocity=model)
+                    history = rec.history
+                    counts.add_updates(rec, valid)
+                    counts.add_aids(model, 0)
+                    counts.add_samples(cur.acc_m_s2)
+                    v = out_piece.v_w[0, :: adapter.contract.update_every]
+                    speeds.append(np.hypot(v[:, 0], v[:, 1]))
                 else:
                     nz = adapter.noise_diag(ctx_seq.gyro_rad_s[None], ctx_seq.acc_lin_m_s2[None], None if ctx_seq.acc_m_s2 is None else ctx_seq.acc_m_s2[None], cfg, rate_hz=rd.rate_hz)[0]
                     out_piece = ff.advance(gyro[None], acc[None], t, nz[None, k:])
@@ -222,6 +235,11 @@ def stream_run(
             stop = int(h.stop_sample[0])
             res.status, res.n_gated, res.n_floored, res.stop_sample = h.status(0), int(h.n_gated[0]), int(h.n_floored[0]), stop
             res.extra["n_samples"] = n_rows
+            if counts is not None:
+                res.fusion = counts.summary()
+                sp = np.concatenate(speeds) if speeds else np.zeros(0)
+                res.extra["median_speed_m_s"] = float(np.nanmedian(sp)) if np.any(np.isfinite(sp)) else float("nan")
+            res.judge()
             gt = rd.reference(orientations=False) if track is not None and res.status == "ok" else None
             if gt is not None:
                 track.close(res)
@@ -236,18 +254,23 @@ def stream_run(
     return res
 
 
+def _step_context(cfg: FilterConfig, rate_hz: float) -> int:
+    """The samples the step measurement and the disturbance test look back at each window end (plus one)."""
+    return max(int(round(cfg.step_window_s * rate_hz)), int(round(cfg.yaw_disturbance_window_s * rate_hz))) + 1
+
+
 def _with_context(prev: Sequence | None, cur: Sequence, ctx: int) -> Sequence:
     """``cur`` with up to ``ctx`` rows of ``prev`` in front (only the arrays the adapters read)."""
     if prev is None or ctx <= 0:
         return cur
     keep = prev if len(prev) <= ctx else _rows(prev, slice(len(prev) - ctx, None))
     cat = lambda x, y: None if x is None or y is None else np.concatenate([x, y])  # noqa: E731
-    return Sequence(cat(keep.t_s, cur.t_s), cat(keep.gyro_rad_s, cur.gyro_rad_s), cat(keep.acc_lin_m_s2, cur.acc_lin_m_s2), cat(keep.acc_m_s2, cur.acc_m_s2), attrs=cur.attrs, name=cur.name)
+    return Sequence(cat(keep.t_s, cur.t_s), cat(keep.gyro_rad_s, cur.gyro_rad_s), cat(keep.acc_lin_m_s2, cur.acc_lin_m_s2), cat(keep.acc_m_s2, cur.acc_m_s2), cat(keep.q_device_wxyz, cur.q_device_wxyz), attrs=cur.attrs, name=cur.name)
 
 
 def _rows(s: Sequence, sl: slice) -> Sequence:
     pick = lambda x: None if x is None else x[sl]  # noqa: E731
-    return Sequence(s.t_s[sl], s.gyro_rad_s[sl], s.acc_lin_m_s2[sl], pick(s.acc_m_s2), attrs=s.attrs, name=s.name)
+    return Sequence(s.t_s[sl], s.gyro_rad_s[sl], s.acc_lin_m_s2[sl], pick(s.acc_m_s2), pick(s.q_device_wxyz), attrs=s.attrs, name=s.name)
 
 
 def _keep_context(ctx_seq: Sequence, ctx: int) -> Sequence:
@@ -257,14 +280,15 @@ def _keep_context(ctx_seq: Sequence, ctx: int) -> Sequence:
     return _rows(ctx_seq, slice(max(0, len(ctx_seq) - ctx), None))
 
 
-def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig, bg0_rad_s: np.ndarray, yaw_in=None):
-    """The velocity measurements of one piece: a LearnedVelocity with the run's sample numbers and the per-sample
-    variances (L, 3). ``ctx_seq`` holds ``k`` context rows, then the piece, whose first row is sample ``r0`` of the
-    run (the run starts at row ``i0`` of the file: windows never reach before it). ``bg0_rad_s``: the gyro bias the
-    run starts with, taken out of the network's windows (as :func:`pdr_core.pipeline.run.run_batch`). ``yaw_in``: the
-    piece's phone orientation (L, 4) and the yaw aiding's measured value (``cfg.yaw_aid_std_deg``; the rows of
-    :func:`pdr_core.model.velocity.device_yaw`, as the batch run; either None: no aiding)."""
-    from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw
+def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig, bg0_rad_s: np.ndarray, heading=None, history=None):
+    """The velocity measurements of one piece (:mod:`pdr_core.model.fusion`, as the batch run): a LearnedVelocity
+    with the run's sample numbers, the per-sample variances (L, 3), the piece's
+    :class:`~pdr_core.model.fusion.RecordingUpdates` and its valid updates. ``ctx_seq`` holds ``k`` context rows, then
+    the piece, whose first row is sample ``r0`` of the run (the run starts at row ``i0`` of the file: windows never
+    reach before it). ``bg0_rad_s``: the gyro bias the run starts with. ``heading``: ``(use, yaw0)``, whether the
+    run fuses the phone's heading and its measured value. ``history``: the consistency test's, from the previous
+    piece."""
+    from pdr_core.model import fusion
 
     L = len(ctx_seq) - k
     # the run's rows only: context rows before the run's first sample are not part of its windows
@@ -274,19 +298,15 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     first = max(ue, -(-r0 // ue) * ue)
     ends_run = np.arange(first, r0 + L, ue, dtype=np.int64)
     ends_loc = ends_run - r0 + k_run
-    if len(ends_run):
-        _, y, nz, R_il = adapter.velocity_measurements(s.gyro_rad_s - bg0_rad_s, s.acc_m_s2, s.acc_m_s2 - s.acc_lin_m_s2, cfg, rate_hz=s.rate_hz, ends=ends_loc)
-    else:
-        y, nz, R_il = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
-    noise = dense_noise(L, ends_run - r0, nz[None], cfg.N0)[0]
-    yaw = None
-    if np.isfinite(cfg.yaw_aid_std_deg):
-        q_piece, yaw0 = yaw_in if yaw_in is not None else (None, None)
-        have = q_piece is not None and yaw0 is not None
-        # the update's number among the run's (every update_every samples from update_every on)
-        at, R_di = device_yaw(q_piece if have else None, ends_run - r0, cfg, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0)
-        yaw = DeviceYaw.from_config(at[None], R_di[None], np.array([yaw0 if have else 0.0]), cfg)
-    return LearnedVelocity(ends_run, y[None], R_il[None], yaw), noise
+    use, yaw0 = heading if heading is not None else (False, 0.0)
+    _, rec = fusion.recording_updates(
+        adapter, s.gyro_rad_s, s.acc_m_s2, s.acc_m_s2 - s.acc_lin_m_s2, cfg, s.rate_hz, bg0_rad_s, ends=ends_loc,
+        q_device_wxyz=s.q_device_wxyz, heading=use, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0, history=history,
+    )
+    valid = np.ones(len(ends_run), dtype=bool)
+    model, noise = fusion.velocity_model(ends_run - r0, [rec], np.array([yaw0]), valid[None], L, cfg, np.array([use]))
+    model = type(model)(ends_run, model.y_l, model.R_il, model.aids)
+    return model, noise[0], rec, valid
 
 
 def _est_of(out) -> dict[str, np.ndarray]:

@@ -249,6 +249,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         "gt_time_offset_s": 0.0,
         "gt_frame": GT_FRAME,
         "q_device_frame": "east-north-up, magnetic north (Android rotation vector)",
+        "heading_reference": "magnetic north",
         "origin_lat_deg": lat0,
         "origin_lon_deg": lon0,
         "building": buildings[0] if len(buildings) == 1 else buildings,

@@ -598,6 +598,8 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         "dropped_for_gaps_s": float(dropped_s),
         "acc_clipped_fraction": round(float(np.mean(acc_clipped)), 6),
         "acc_clip_rails": clip_rails,
+        # Android's rotation vector: magnetic north; CoreMotion's x-north-z-vertical frame (the dataset's README)
+        "heading_reference": "magnetic north",
         **judged.attrs(t),
         "import_notices": notices,
     }

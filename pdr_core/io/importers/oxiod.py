@@ -304,6 +304,8 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
     summary = report.summary()
     attrs = {
         "source_format": "oxiod",
+        # CoreMotion's attitude of the dataset's files: its reference frame is not stated (treated as arbitrary)
+        "heading_reference": "arbitrary",
         "device": "iPhone (OxIOD)",
         "placement": _norm(between[0]),
         "person": _norm(person),

@@ -169,6 +169,8 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         "original_files": [str(path.absolute().relative_to(folder.parent))],
         "acc_lin_source": "device: Android linear acceleration (linacce)",
         "q_device_source": "game_rv" if dev is DEVICE_ORIENTATION[0] else ("rv" if dev is not None else "none"),
+        # the game rotation vector has no magnetometer: its yaw is arbitrary; the rotation vector's is magnetic north
+        "heading_reference": "arbitrary" if dev is DEVICE_ORIENTATION[0] else ("magnetic north" if dev is not None else "none"),
         "rate_hz": float(rate_hz),
         "sync_report": summary if summary else "no duplicate stamps or gaps",
         "gt_time_offset_s": 0.0,

@@ -189,6 +189,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     summary = report.summary()
     attrs = {
         "source_format": "ronin",
+        "heading_reference": "magnetic north" if notes.get("q_device_source") == "synced/rv" else "arbitrary",
         "device": str(info.get("device", "unknown")),
         "placement": str(info.get("placement", "unknown")),
         "person": str(info.get("person", info.get("subject", "unknown"))),

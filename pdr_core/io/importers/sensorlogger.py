@@ -603,6 +603,7 @@ def _load(exp: _Export, rate_hz: float) -> Sequence:
         )
         if q_dev is not None
         else "absent: no Orientation.csv (--init device then starts from gravity with yaw 0)",
+        "heading_reference": ("true north" if platform == "ios" else "magnetic north") if q_dev is not None else "none",
         "missing_streams": missing,
         "original_files": [f"{rec.name}/{exp.members[f]}" for f in sorted(exp.members) if f.endswith(".csv")],
         "rate_hz": float(rate_hz),

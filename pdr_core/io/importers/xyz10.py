@@ -293,6 +293,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         "gt_time_offset_s": 0.0,
         "gt_frame": GT_FRAME,
         "q_device_frame": "east-north-up, magnetic north (Android rotation vector)",
+        "heading_reference": "magnetic north",
         "sync_report": summary if summary else "no duplicate stamps or gaps",
         "q_device_held_rows": n_held,
         "q_device_longest_hold_s": round(hold_s, 3),

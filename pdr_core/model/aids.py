@@ -1,0 +1,163 @@
+"""Scalar measurements that update the velocity mode's filter after the network's velocity, at its updates.
+
+Each aid is an object with ``rows`` scalar rows per velocity update and one interface, used by the reference
+loop (:mod:`pdr_core.filter.loop`) and the fast loop (:mod:`pdr_core.filter.fast`) alike:
+
+- ``at`` (B, E, rows) bool: which rows of which update it measures; ``any_at`` (E,): whether update e has any;
+- ``predict(R_wi, v_w, e, j)``: for row ``j`` at update ``e``, from the current estimate (R_wi (B, 3, 3),
+  v_w (B, 3)): the prediction ``h`` (B,), the innovation ``y - h`` (B,), the Jacobian ``H`` (B, 18) of the
+  right-invariant error (:class:`pdr_core.config.ErrorState`) and the variance (B,);
+- ``gate_sigmas``: a row whose innovation exceeds that many standard deviations of its prediction is skipped;
+- ``n_used`` / ``n_gated`` (B,): the rows taken and skipped so far (what the result reports).
+
+The rows are processed one after the other (a sequential Kalman update, each at the state the previous one left).
+:func:`row_gain` is the update's arithmetic, shared by both loops.
+
+The aids:
+
+- :class:`DeviceYaw`: the phone's own north-referenced heading (``/imu/q_device``), with a magnetic-disturbance test;
+- :class:`StepSpeed`: the walker's horizontal speed from the steps (:mod:`pdr_core.model.steps`), or zero horizontal
+  velocity where the phone is at rest.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pdr_core.config import STATE_DIM, ErrorState
+
+E = ErrorState
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles (rad) into [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarray, at: np.ndarray, gate_sigmas: float):
+    """One scalar row's update from P (B, 18, 18): the gain ``K`` (B, 18) (zero where not taken), ``S`` (B,), the
+    recordings that take it (``at``, finite, inside the gate) and those it gates (B,) bool."""
+    PH = (P @ H[:, :, None])[:, :, 0]
+    S = np.einsum("bi,bi->b", PH, H) + var
+    with np.errstate(invalid="ignore"):
+        ok = at & np.isfinite(innovation) & np.isfinite(S) & (S > 0)
+        inside = innovation * innovation <= gate_sigmas**2 * S
+    take = ok & inside
+    return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), S, take, ok & ~inside
+
+
+class _Aid:
+    rows = 1
+    name = "aid"
+
+    def _init_counts(self) -> None:
+        self.any_at = self.at.any(axis=(0, 2))
+        B = self.at.shape[0]
+        self.n_used = np.zeros((B, self.rows), dtype=np.int64)
+        self.n_gated = np.zeros((B, self.rows), dtype=np.int64)
+
+    def count(self, j: int, take: np.ndarray, gated: np.ndarray) -> None:
+        self.n_used[:, j] += take
+        self.n_gated[:, j] += gated
+
+
+def _linear_rows(v_w: np.ndarray, a_w: np.ndarray) -> np.ndarray:
+    """H (B, 18) of ``h = a^T v_w`` for a fixed world direction ``a`` (B, 3): with the right-invariant error
+    ``v = exp(xi_R) v_hat + J xi_v``, ``H[R] = (v x a)^T``, ``H[V] = a^T``."""
+    H = np.zeros((v_w.shape[0], STATE_DIM))
+    H[:, E.R] = np.cross(v_w, a_w)
+    H[:, E.V] = a_w
+    return H
+
+
+class DeviceYaw(_Aid):
+    """The yaw between the filter's world frame and the phone's (``M = R_wi R_di^T``, ``R_di`` the phone's
+    orientation, world from IMU), a turn about the vertical that does not change while both are right, measured
+    against its value at the run's first sample: ``h(x) = yaw(R_wi R_di^T)``, ``y = yaw0``, innovation wrapped to
+    [-pi, pi). With the left (world-frame) rotation error ``R_wi = exp(xi_R) R_wi_hat``,
+    ``H[R] = [(a M21 - b M20) / r^2, -(b M21 + a M20) / r^2, 1]`` with ``a = M10 - M01``, ``b = M00 + M11``,
+    ``r^2 = a^2 + b^2``, zero elsewhere.
+
+    Parameters
+    ----------
+    at : (B, E) bool, the velocity updates that carry a yaw update (off where the magnetic-disturbance test fails).
+    R_di : (B, E, 3, 3) the phone's orientation at those samples.
+    yaw0_rad : (B,) the yaw of ``R_wi R_di^T`` at the run's first sample.
+    var_rad2 : its variance; gate_sigmas : the gate (inf: none).
+    disturbed : (B, E) bool, the updates the disturbance test refused (counted, never measured).
+    """
+
+    name = "heading"
+
+    def __init__(self, at, R_di, yaw0_rad, var_rad2: float, gate_sigmas: float, disturbed=None) -> None:
+        at = np.asarray(at, dtype=bool)
+        self.R_di = np.asarray(R_di, dtype=float)
+        self.yaw0_rad = np.asarray(yaw0_rad, dtype=float)
+        if at.ndim != 2 or self.R_di.shape != at.shape + (3, 3) or self.yaw0_rad.shape != at.shape[:1]:
+            raise ValueError(f"at must be (B, E), R_di (B, E, 3, 3) and yaw0_rad (B,), not {at.shape}, {self.R_di.shape}, {self.yaw0_rad.shape}")
+        self.at = at[:, :, None]
+        self.var_rad2, self.gate_sigmas = float(var_rad2), float(gate_sigmas)
+        self.disturbed = np.zeros(at.shape, dtype=bool) if disturbed is None else np.asarray(disturbed, dtype=bool)
+        self._init_counts()
+
+    @classmethod
+    def from_config(cls, at, R_di, yaw0_rad, cfg, disturbed=None) -> "DeviceYaw":
+        """With the variance and gate of ``cfg`` (``yaw_aid_std_deg``, ``yaw_aid_gate_sigmas``)."""
+        return cls(at, R_di, yaw0_rad, np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas, disturbed)
+
+    def predict(self, R_wi: np.ndarray, v_w: np.ndarray | None, e: int, j: int = 0):
+        M = R_wi @ self.R_di[:, e].mT
+        a = M[:, 1, 0] - M[:, 0, 1]
+        b = M[:, 0, 0] + M[:, 1, 1]
+        r2 = a * a + b * b
+        H = np.zeros((R_wi.shape[0], STATE_DIM))
+        H[:, E.R] = np.stack([(a * M[:, 2, 1] - b * M[:, 2, 0]) / r2, -(b * M[:, 2, 1] + a * M[:, 2, 0]) / r2, np.ones_like(a)], axis=-1)
+        h = np.arctan2(a, b)
+        return h, wrap_angle(self.yaw0_rad - h), H, np.full(h.shape, self.var_rad2)
+
+
+class StepSpeed(_Aid):
+    """The step measurement (:mod:`pdr_core.model.steps`): row 0 the horizontal speed ``h = |v_h|`` where the
+    steps show a walking rhythm (``a = v_h / |v_h|``, skipped while the estimate's horizontal speed is under
+    :data:`MIN_DIRECTION_M_S`, whose direction is not known), or ``h = v_x`` where the phone is at rest; row 1
+    ``h = v_y`` at rest. Measured: the step speed, or 0.
+
+    Parameters
+    ----------
+    speed_m_s, std_m_s : (B, E) the step measurement and its standard deviation (NaN: none).
+    walking, still : (B, E) bool.
+    gate_sigmas : the gate.
+    """
+
+    rows = 2
+    name = "steps"
+    MIN_DIRECTION_M_S = 0.2
+
+    def __init__(self, speed_m_s, std_m_s, walking, still, gate_sigmas: float) -> None:
+        self.speed_m_s = np.asarray(speed_m_s, dtype=float)
+        self.var = np.asarray(std_m_s, dtype=float) ** 2
+        self.walking = np.asarray(walking, dtype=bool)
+        self.still = np.asarray(still, dtype=bool) & ~self.walking
+        if self.speed_m_s.ndim != 2 or not (self.speed_m_s.shape == self.var.shape == self.walking.shape == self.still.shape):
+            raise ValueError("speed_m_s, std_m_s, walking and still must all be (B, E)")
+        self.at = np.stack([self.walking | self.still, self.still], axis=-1)
+        self.gate_sigmas = float(gate_sigmas)
+        self._init_counts()
+
+    def predict(self, R_wi: np.ndarray, v_w: np.ndarray, e: int, j: int = 0):
+        B = v_w.shape[0]
+        still = self.still[:, e]
+        a = np.zeros((B, 3))
+        speed = np.hypot(v_w[:, 0], v_w[:, 1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if j == 0:
+                a[:, 0] = np.where(still, 1.0, v_w[:, 0] / speed)
+                a[:, 1] = np.where(still, 0.0, v_w[:, 1] / speed)
+            else:
+                a[:, 1] = 1.0
+        h = np.einsum("bi,bi->b", a, v_w)
+        y = np.where(still, 0.0, self.speed_m_s[:, e])
+        innovation = y - h
+        if j == 0:  # no direction to measure a speed along: no update (neither taken nor gated)
+            innovation = np.where(still | (speed >= self.MIN_DIRECTION_M_S), innovation, np.nan)
+        return h, innovation, _linear_rows(v_w, np.nan_to_num(a)), self.var[:, e]
