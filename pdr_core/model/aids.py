@@ -35,7 +35,7 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
 
 
 def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarray, at: np.ndarray, gate_sigmas: float):
-    """One scalar row's update from P (B, 18, 18): the gain ``K`` (B, 18) (zero where not taken), ``S`` (B,), the
+    """One scalar row's update from P (B, 18, 18): the gain ``K`` (B, 18) and ``S`` (B,) (both zero where not taken), the
     recordings that take it (``at``, finite, inside the gate) and those it gates (B,) bool."""
     PH = (P @ H[:, :, None])[:, :, 0]
     S = np.einsum("bi,bi->b", PH, H) + var
@@ -43,7 +43,7 @@ def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarr
         ok = at & np.isfinite(innovation) & np.isfinite(S) & (S > 0)
         inside = innovation * innovation <= gate_sigmas**2 * S
     take = ok & inside
-    return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), S, take, ok & ~inside
+    return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), np.where(take, S, 0.0), take, ok & ~inside
 
 
 class _Aid:
@@ -117,29 +117,36 @@ class DeviceYaw(_Aid):
 
 
 class StepSpeed(_Aid):
-    """The step measurement (:mod:`pdr_core.model.steps`): row 0 the horizontal speed ``h = |v_h|`` where the
-    steps show a walking rhythm (``a = v_h / |v_h|``, skipped while the estimate's horizontal speed is under
-    :data:`MIN_DIRECTION_M_S`, whose direction is not known), or ``h = v_x`` where the phone is at rest; row 1
-    ``h = v_y`` at rest. Measured: the step speed, or 0.
+    """The step measurement (:mod:`pdr_core.model.steps`). Where the steps show a walking rhythm, row 0 measures the
+    walker's speed along the network's walking direction: ``h = a^T v_w`` with ``a = R_wi R_dir x`` the world
+    direction of the network's velocity (``R_dir``: its L frame turned so that x lies along that velocity), so that
+    ``H[V] = a^T`` and ``H[R] = 0`` exactly (the direction turns with the estimate, as the network's measurement
+    does); where the network's speed is under :data:`MIN_DIRECTION_M_S` (no direction) the speed along the
+    estimate's own horizontal velocity, ``h = |v_h|`` (``H[R] = (v x a)^T``, ``H[V] = a^T``, ``a = v_h / |v_h|``),
+    skipped while that is under :data:`MIN_DIRECTION_M_S` too. Where the phone is at rest, rows 0 and 1 measure
+    ``v_x = 0`` and ``v_y = 0``.
 
     Parameters
     ----------
     speed_m_s, std_m_s : (B, E) the step measurement and its standard deviation (NaN: none).
     walking, still : (B, E) bool.
     gate_sigmas : the gate.
+    R_dir : (B, E, 3, 3) IMU-from-walking-direction frames; dir_ok : (B, E) bool, where the network gave a direction.
     """
 
     rows = 2
     name = "steps"
     MIN_DIRECTION_M_S = 0.2
 
-    def __init__(self, speed_m_s, std_m_s, walking, still, gate_sigmas: float) -> None:
+    def __init__(self, speed_m_s, std_m_s, walking, still, gate_sigmas: float, R_dir=None, dir_ok=None) -> None:
         self.speed_m_s = np.asarray(speed_m_s, dtype=float)
         self.var = np.asarray(std_m_s, dtype=float) ** 2
         self.walking = np.asarray(walking, dtype=bool)
         self.still = np.asarray(still, dtype=bool) & ~self.walking
         if self.speed_m_s.ndim != 2 or not (self.speed_m_s.shape == self.var.shape == self.walking.shape == self.still.shape):
             raise ValueError("speed_m_s, std_m_s, walking and still must all be (B, E)")
+        self.R_dir = None if R_dir is None else np.asarray(R_dir, dtype=float)
+        self.dir_ok = np.zeros(self.walking.shape, dtype=bool) if dir_ok is None else np.asarray(dir_ok, dtype=bool)
         self.at = np.stack([self.walking | self.still, self.still], axis=-1)
         self.gate_sigmas = float(gate_sigmas)
         self._init_counts()
@@ -149,15 +156,22 @@ class StepSpeed(_Aid):
         still = self.still[:, e]
         a = np.zeros((B, 3))
         speed = np.hypot(v_w[:, 0], v_w[:, 1])
+        along_net = (~still) & self.dir_ok[:, e] if j == 0 else np.zeros(B, dtype=bool)
         with np.errstate(invalid="ignore", divide="ignore"):
             if j == 0:
                 a[:, 0] = np.where(still, 1.0, v_w[:, 0] / speed)
                 a[:, 1] = np.where(still, 0.0, v_w[:, 1] / speed)
+                if np.any(along_net):
+                    a_net = (R_wi @ self.R_dir[:, e])[:, :, 0]
+                    a = np.where(along_net[:, None], a_net, a)
             else:
                 a[:, 1] = 1.0
+        a = np.nan_to_num(a)
         h = np.einsum("bi,bi->b", a, v_w)
         y = np.where(still, 0.0, self.speed_m_s[:, e])
         innovation = y - h
         if j == 0:  # no direction to measure a speed along: no update (neither taken nor gated)
-            innovation = np.where(still | (speed >= self.MIN_DIRECTION_M_S), innovation, np.nan)
-        return h, innovation, _linear_rows(v_w, np.nan_to_num(a)), self.var[:, e]
+            innovation = np.where(still | along_net | (speed >= self.MIN_DIRECTION_M_S), innovation, np.nan)
+        H = _linear_rows(v_w, a)
+        H[along_net, E.R] = 0.0
+        return h, innovation, H, self.var[:, e]

@@ -79,6 +79,8 @@ class RecordingUpdates:
     yaw_disturbed: np.ndarray  # (E,) bool: a scheduled heading update refused by the disturbance test
     R_di: np.ndarray  # (E, 3, 3) the phone's orientation at the ends (identity without heading)
     history: SpeedHistory
+    R_dir: np.ndarray | None = None  # (E, 3, 3) the network's L frame turned to its velocity (x along it)
+    dir_ok: np.ndarray | None = None  # (E,) bool: the network gave a direction (speed >= StepSpeed.MIN_DIRECTION_M_S)
 
 
 def _rz(psi: np.ndarray) -> np.ndarray:
@@ -184,6 +186,8 @@ def recording_updates(
         lost = steps.walking.copy()
     else:
         lost = np.zeros(E_, dtype=bool)
+    R_dir = R_il @ _rz(np.arctan2(y[:, 1], y[:, 0]))
+    dir_ok = net >= StepSpeed.MIN_DIRECTION_M_S
     y, noise, R_il = set_speed_aside(y, noise, R_il, lost, cfg.speed_lost_var_m2_s2)
     if heading and q_device_wxyz is not None and E_:
         sched = (n_e + np.arange(E_) + 1) % cfg.yaw_aid_every == 0
@@ -193,7 +197,7 @@ def recording_updates(
     else:
         disturbed = yaw_at = np.zeros(E_, dtype=bool)
         R_di = np.broadcast_to(np.eye(3), (E_, 3, 3))
-    return ends, RecordingUpdates(y, noise, R_il, steps, lost, net, yaw_at, disturbed, R_di, history or SpeedHistory())
+    return ends, RecordingUpdates(y, noise, R_il, steps, lost, net, yaw_at, disturbed, R_di, history or SpeedHistory(), R_dir, dir_ok)
 
 
 def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.ndarray, valid: np.ndarray, n_samples: int, cfg, heading: np.ndarray) -> tuple[LearnedVelocity, np.ndarray]:
@@ -209,7 +213,10 @@ def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.
         aids.append(DeviceYaw.from_config(at, np.stack([r.R_di for r in recs]), np.asarray(yaw0_rad, dtype=float), cfg, np.stack([r.yaw_disturbed for r in recs]) & valid))
     if cfg.speed_source != "network":
         st = [r.steps for r in recs]
-        aids.append(StepSpeed(np.stack([s.speed_m_s for s in st]), np.stack([s.std_m_s for s in st]), np.stack([s.walking for s in st]) & valid, np.stack([s.still for s in st]) & valid, cfg.step_gate_sigmas))
+        aids.append(StepSpeed(
+            np.stack([s.speed_m_s for s in st]), np.stack([s.std_m_s for s in st]), np.stack([s.walking for s in st]) & valid,
+            np.stack([s.still for s in st]) & valid, cfg.step_gate_sigmas, np.stack([r.R_dir for r in recs]), np.stack([r.dir_ok for r in recs]),
+        ))
     return LearnedVelocity(ends, y, R_il, aids), dense_noise(n_samples, ends, noise_e, cfg.N0)
 
 
@@ -308,7 +315,7 @@ def verdict(summary: dict, status: str = "ok", median_speed_m_s: float = float("
     if median_speed_m_s > VEHICLE_SPEED_M_S:
         reasons.append(f"the speed of a vehicle: median {median_speed_m_s:.1f} m/s")
     lost = summary.get("network_set_aside_fraction", float("nan"))
-    if lost > LOST_MAX_FRACTION:
+    if summary.get("speed_source") == "fused" and lost > LOST_MAX_FRACTION:
         reasons.append(f"the speed sources disagree: the network's speed was set aside for the steps' over {100 * lost:.0f}% of the walk (a phone or carry it never saw)")
     if summary.get("heading_fused") and summary.get("heading_updates", 0) >= 10:
         rej = summary["heading_disturbed_fraction"] + summary["heading_gated_fraction"]
