@@ -131,11 +131,13 @@ class FilterConfig:
     speed_source: str = "network"
     # the step measurement (pdr_core.model.steps): the window it looks at, Weinberg's constant (m per
     # (m/s^2)^(1/4), fitted on training walks: scripts/fit_step_length.py), the speed's standard deviation
-    # step_speed_std_m_s + step_speed_rel_std * speed, the zero velocity's where the phone is at rest, the gate
+    # step_speed_std_m_s + step_speed_rel_std * speed (a single window's scatter, 0.1 + 0.15 speed, times
+    # sqrt(20): the 20 updates a 2-s window spans share its errors), the zero velocity's where the phone is at rest,
+    # the gate
     step_window_s: float = 2.0
     step_weinberg_k: float = 0.40
-    step_speed_std_m_s: float = 0.1
-    step_speed_rel_std: float = 0.15
+    step_speed_std_m_s: float = 0.45
+    step_speed_rel_std: float = 0.67
     step_still_std_m_s: float = 0.05
     step_gate_sigmas: float = 4.0
     # the consistency test between the two speeds: over the last speed_check_window_s, where the steps show a

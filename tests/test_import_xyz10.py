@@ -329,3 +329,21 @@ def test_bridge_equals_the_step_by_step_rotation():
             ref[k] = (R[j] * Rotation.from_rotvec(u * phi)).as_quat()[[3, 0, 1, 2]]
     err = (Rotation.from_quat(out[:, [1, 2, 3, 0]]).inv() * Rotation.from_quat(ref[:, [1, 2, 3, 0]])).magnitude()
     assert err.max() < 1e-12
+
+
+def test_kaggle_indoor_counts_sites_and_phones(raw_data_dir):
+    """kaggle-indoor (three more malls, three vivo phones; its README's table) is found and imported as xyz10 is, and
+    ``pdr-import auto`` over the development data finds both folders' walks under distinct names."""
+    from collections import Counter
+
+    root = raw_data_dir / "kaggle-indoor"
+    recs, notices = xyz10.find(root)
+    assert len(recs) == 99 and not notices
+    sites = Counter((h["SiteID"], h["Model"]) for h in map(xyz10.read_header, recs))
+    assert sites == {("5cdbc652853bc856e89a8694", "vivo X20A"): 79, ("5cd969e439e2fc0b4afea869", "vivo X21A"): 12, ("5cd56c0ce2acfd2d33b6ab27", "vivo X20"): 8}
+    seq = xyz10.load(recs[0])
+    assert seq.attrs["heading_reference"] == "magnetic north" and seq.attrs["device"].startswith("vivo")
+    assert seq.gt.kind == "waypoints" and seq.gt.valid.sum() >= 4
+    plan, _ = plan_import("auto", raw_data_dir, raw_data_dir / "never-written")
+    names = [n for f, _, n, _ in plan if f == "xyz10"]
+    assert len(names) == 988 + 99 and len(set(names)) == len(names)

@@ -165,10 +165,12 @@ def test_stream_equals_run_sequences_velocity(recording, tmp_path):
     res = stream_run(recording, adapter, cfg, tmp_path / "out.h5", init_mode="gt", piece_s=3.333)
     assert_file_equals_run(tmp_path / "out.h5", ref)
     assert res.status == "ok" and ref.init.index > 0
+    # the fusion's counts (the steps, the network's speed set aside) and the verdict: the same in pieces
+    assert ref.fusion["steps"] > 0 and res.fusion == ref.fusion and (res.quality, res.quality_reasons) == (ref.quality, ref.quality_reasons)
     with h5py.File(tmp_path / "out.h5") as f:  # the learned velocities moved the estimate: not a vacuous comparison
         assert np.ptp(f["est/noise_diag"][:, 0]) > 0
     # with the yaw aiding (every 3rd update: the pieces cut its grid too), the same again, and not the run without it
-    cfg_yaw = cfg.replace(yaw_aid_std_deg=2.0, yaw_aid_every=3)
+    cfg_yaw = cfg.replace(yaw_aid_std_deg=2.0, yaw_aid_every=3, yaw_aid_needs_north=False)  # the simulated phone's frame is not said to be north
     ref_yaw = run_sequences([read_sequence(recording)], adapter, cfg_yaw, init_mode="gt")[0]
     stream_run(recording, adapter, cfg_yaw, tmp_path / "out_yaw.h5", init_mode="gt", piece_s=3.333)
     assert_file_equals_run(tmp_path / "out_yaw.h5", ref_yaw)
