@@ -4,6 +4,8 @@ velocity windows anywhere); errors in a later piece leave no output; pdr-run str
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -166,7 +168,7 @@ def test_stream_equals_run_sequences_velocity(recording, tmp_path):
     assert_file_equals_run(tmp_path / "out.h5", ref)
     assert res.status == "ok" and ref.init.index > 0
     # the fusion's counts (the steps, the network's speed set aside) and the verdict: the same in pieces
-    assert ref.fusion["steps"] > 0 and res.fusion == ref.fusion and (res.quality, res.quality_reasons) == (ref.quality, ref.quality_reasons)
+    assert ref.fusion["steps"] > 0 and json.dumps(res.fusion, sort_keys=True) == json.dumps(ref.fusion, sort_keys=True) and (res.quality, res.quality_reasons) == (ref.quality, ref.quality_reasons)
     with h5py.File(tmp_path / "out.h5") as f:  # the learned velocities moved the estimate: not a vacuous comparison
         assert np.ptp(f["est/noise_diag"][:, 0]) > 0
     # with the yaw aiding (every 3rd update: the pieces cut its grid too), the same again, and not the run without it

@@ -29,10 +29,7 @@ from pdr_core.evaluation.reference import ReferenceInit, rot_z
 # 0.7 / 4^(1/4) = 0.495.
 WEINBERG_K = 0.5
 GRAVITY_M_S2 = 9.81
-STEP_LOWPASS_S = 0.25  # length of the Hann smoothing window of the step signal (-6 dB near 4 Hz)
-STEP_MIN_INTERVAL_S = 0.3  # at most about 3.3 steps per second
-STEP_MIN_PEAK_M_S2 = 0.6  # a step peak rises at least this far above 1 g
-STEP_MIN_SWING_M_S2 = 1.0  # and swings at least this much from the preceding trough
+from pdr_core.model.steps import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_PEAK_M_S2, STEP_MIN_SWING_M_S2  # noqa: E402,F401 (one definition)
 HEADING_WINDOW_S = 10.0  # walking used for the walking-direction offset, from the first step
 STEP_MODELS = ("weinberg", "constant")  # step length K (a_max - a_min)^(1/4), or a constant length
 

@@ -308,7 +308,7 @@ def _update(
 def _aid_updates(w: _Work, aids, e: int) -> np.ndarray | None:
     """The aids' scalar rows at velocity update ``e`` (:mod:`pdr_core.model.aids`), one after the other, in place:
     ``P -= S K K^T``, the state retracted by ``K (y - h)``. Returns the gated recordings (B,) or None."""
-    from pdr_core.model.aids import row_gain
+    from pdr_core.filter.measurements import row_gain
 
     gated_any = None
     for aid in aids:

@@ -148,3 +148,15 @@ class BodyVelocityPseudo:
     def remember(self, state: State, memory: SpeedMemory, t_s: np.ndarray) -> SpeedMemory:
         """Store the updated position."""
         return push_speed_memory(memory, state.p_w, t_s)
+
+
+def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarray, at: np.ndarray, gate_sigmas: float):
+    """One scalar row's update from P (B, 18, 18): the gain ``K`` (B, 18) and ``S`` (B,) (both zero where not taken), the
+    recordings that take it (``at``, finite, inside the gate) and those it gates (B,) bool."""
+    PH = (P @ H[:, :, None])[:, :, 0]
+    S = np.einsum("bi,bi->b", PH, H) + var
+    with np.errstate(invalid="ignore"):
+        ok = at & np.isfinite(innovation) & np.isfinite(S) & (S > 0)
+        inside = innovation * innovation <= gate_sigmas**2 * S
+    take = ok & inside
+    return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), np.where(take, S, 0.0), take, ok & ~inside

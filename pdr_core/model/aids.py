@@ -11,7 +11,7 @@ loop (:mod:`pdr_core.filter.loop`) and the fast loop (:mod:`pdr_core.filter.fast
 - ``n_used`` / ``n_gated`` (B,): the rows taken and skipped so far (what the result reports).
 
 The rows are processed one after the other (a sequential Kalman update, each at the state the previous one left).
-:func:`row_gain` is the update's arithmetic, shared by both loops.
+:func:`pdr_core.filter.measurements.row_gain` is the update's arithmetic, shared by both loops.
 
 The aids:
 
@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from pdr_core.config import STATE_DIM, ErrorState
+from pdr_core.filter.measurements import row_gain  # noqa: F401 (the update's arithmetic, in the filter layer)
 
 E = ErrorState
 
@@ -32,18 +33,6 @@ E = ErrorState
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles (rad) into [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarray, at: np.ndarray, gate_sigmas: float):
-    """One scalar row's update from P (B, 18, 18): the gain ``K`` (B, 18) and ``S`` (B,) (both zero where not taken), the
-    recordings that take it (``at``, finite, inside the gate) and those it gates (B,) bool."""
-    PH = (P @ H[:, :, None])[:, :, 0]
-    S = np.einsum("bi,bi->b", PH, H) + var
-    with np.errstate(invalid="ignore"):
-        ok = at & np.isfinite(innovation) & np.isfinite(S) & (S > 0)
-        inside = innovation * innovation <= gate_sigmas**2 * S
-    take = ok & inside
-    return np.where(take[:, None], PH / np.where(take, S, 1.0)[:, None], 0.0), np.where(take, S, 0.0), take, ok & ~inside
 
 
 class _Aid:

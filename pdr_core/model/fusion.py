@@ -200,10 +200,11 @@ def recording_updates(
     return ends, RecordingUpdates(y, noise, R_il, steps, lost, net, yaw_at, disturbed, R_di, history or SpeedHistory(), R_dir, dir_ok)
 
 
-def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.ndarray, valid: np.ndarray, n_samples: int, cfg, heading: np.ndarray) -> tuple[LearnedVelocity, np.ndarray]:
+def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.ndarray, valid: np.ndarray, n_samples: int, cfg, heading: np.ndarray, noise_ends: np.ndarray | None = None) -> tuple[LearnedVelocity, np.ndarray]:
     """The :class:`LearnedVelocity` of B recordings run together (their updates at the same ``ends``) with its aids,
     and the per-sample variances (B, n_samples, 3). ``valid`` (B, E): the updates inside each recording (not its
-    padding); ``yaw0_rad`` (B,) the heading aid's measured value; ``heading`` (B,) bool: which fuse the heading."""
+    padding); ``yaw0_rad`` (B,) the heading aid's measured value; ``heading`` (B,) bool: which fuse the heading;
+    ``noise_ends``: the rows of the variances' array that the updates fall on (default ``ends``; a piece's own)."""
     y = np.stack([r.y_l for r in recs])
     noise_e = np.stack([r.noise for r in recs])
     R_il = np.stack([r.R_il for r in recs])
@@ -217,7 +218,7 @@ def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.
             np.stack([s.speed_m_s for s in st]), np.stack([s.std_m_s for s in st]), np.stack([s.walking for s in st]) & valid,
             np.stack([s.still for s in st]) & valid, cfg.step_gate_sigmas, np.stack([r.R_dir for r in recs]), np.stack([r.dir_ok for r in recs]),
         ))
-    return LearnedVelocity(ends, y, R_il, aids), dense_noise(n_samples, ends, noise_e, cfg.N0)
+    return LearnedVelocity(ends, y, R_il, aids), dense_noise(n_samples, ends if noise_ends is None else noise_ends, noise_e, cfg.N0)
 
 
 # --- what a run reports of its measurements, and its verdict ------------------------------------------------------

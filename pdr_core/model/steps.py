@@ -5,7 +5,7 @@ on their own, as the network's windows are (so a recording run whole or in piece
 
 1. the step signal is the specific-force magnitude ``|a|`` minus its window mean (whatever the carry: held in
    front, texting, phoning, pockets, swinging hand, running), low-passed by a Hann window of
-   :data:`pdr_core.evaluation.baselines.STEP_LOWPASS_S` (a length in seconds: the same at every rate);
+   :data:`STEP_LOWPASS_S` (a length in seconds: the same at every rate);
 2. a step is a sample that is the largest within ``STEP_MIN_INTERVAL_S`` on either side, at least
    ``STEP_MIN_PEAK_M_S2`` above the window mean and ``STEP_MIN_SWING_M_S2`` above the lowest value of the
    preceding :data:`TROUGH_S` (the thresholds of the step-and-heading baseline); peaks in the last
@@ -26,7 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import convolve1d, maximum_filter1d, minimum_filter1d
 
-from pdr_core.evaluation.baselines import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_PEAK_M_S2, STEP_MIN_SWING_M_S2
+# the step thresholds, shared with the step-and-heading baseline (pdr_core.evaluation.baselines)
+STEP_LOWPASS_S = 0.25  # length of the Hann smoothing window of the step signal (-6 dB near 4 Hz)
+STEP_MIN_INTERVAL_S = 0.3  # at most about 3.3 steps per second
+STEP_MIN_PEAK_M_S2 = 0.6  # a step peak rises at least this far above 1 g (here: above the window's mean)
+STEP_MIN_SWING_M_S2 = 1.0  # and swings at least this much from the preceding trough
 
 TROUGH_S = 0.6  # the trough of a step is looked for this far before its peak (one step at 1.7 steps/s)
 EDGE_S = 0.15  # peaks this close to the window's end are not counted (their right-hand neighbours are unseen)

@@ -362,7 +362,7 @@ class LearnedVelocity:
         """After the velocity update of the step after ``memory``: each aid's rows there, one scalar update after
         the other (Joseph form); returns the state, P and the gated recordings (B,)."""
         from pdr_core.filter.iekf import update
-        from pdr_core.model.aids import row_gain
+        from pdr_core.filter.measurements import row_gain
 
         B = state.p_w.shape[0]
         gated_any = np.zeros(B, dtype=bool)

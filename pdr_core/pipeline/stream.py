@@ -304,8 +304,7 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
         q_device_wxyz=s.q_device_wxyz, heading=use, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0, history=history,
     )
     valid = np.ones(len(ends_run), dtype=bool)
-    model, noise = fusion.velocity_model(ends_run - r0, [rec], np.array([yaw0]), valid[None], L, cfg, np.array([use]))
-    model = type(model)(ends_run, model.y_l, model.R_il, model.aids)
+    model, noise = fusion.velocity_model(ends_run, [rec], np.array([yaw0]), valid[None], L, cfg, np.array([use]), noise_ends=ends_run - r0)
     return model, noise[0], rec, valid
 
 
