@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pdr_core.config import FilterConfig, mode_defaults
+from pdr_core.config import mode_defaults
 from pdr_core.filter.iekf import retract
 from pdr_core.filter.lie import rot_to_quat, so3_exp
 from pdr_core.model import fusion
@@ -86,8 +86,9 @@ def test_speed_set_aside_keeps_the_measured_vector_and_raises_only_its_speed_var
     np.testing.assert_allclose((R2 @ y2[:, :, None])[..., 0], (R_il @ y[:, :, None])[..., 0], atol=1e-12)  # the same vector
     np.testing.assert_array_equal(y2[~lost], y[~lost])
     assert np.all(n2[lost, 0] == 100.0) and np.all(y2[lost, 1] == 0.0)
-    np.testing.assert_allclose(n2[lost, 1] + np.minimum(noise[lost, 0], noise[lost, 1]), n2[lost, 1] + np.minimum(noise[lost, 0], noise[lost, 1]))
-    assert np.all(n2[lost, 1] <= np.maximum(noise[lost, 0], noise[lost, 1]) + 1e-15)
+    psi = np.arctan2(y[lost, 1], y[lost, 0])  # the lateral variance: the network's turned into its velocity's frame
+    np.testing.assert_allclose(n2[lost, 1], np.sin(psi) ** 2 * noise[lost, 0] + np.cos(psi) ** 2 * noise[lost, 1], rtol=1e-12)
+    np.testing.assert_array_equal(n2[lost, 2], noise[lost, 2])
 
 
 def test_consistency_test_marks_a_persistently_short_network_and_pieces_agree():
@@ -140,13 +141,13 @@ def test_disturbance_test_finds_a_heading_that_leaves_the_gyro():
 
 def test_verdict_names_its_reasons():
     ok = {"speed_source": "fused", "duration_s": 60.0, "walking_fraction": 0.9, "network_set_aside_fraction": 0.05, "heading_fused": True, "heading_updates": 50,
-          "heading_disturbed_fraction": 0.1, "heading_gated_fraction": 0.05, "clipped_fraction": 0.0}
-    assert fusion.verdict(ok, "ok", 1.2) == ("ok", [])
-    q, why = fusion.verdict({**ok, "walking_fraction": 0.02}, "ok", 1.2)
+          "heading_disturbed_fraction": 0.1, "heading_gated_fraction": 0.05, "clipped_fraction": 0.0, "median_speed_m_s": 1.2}
+    assert fusion.verdict(ok, "ok") == ("ok", [])
+    q, why = fusion.verdict({**ok, "walking_fraction": 0.02}, "ok")
     assert q == "suspect" and "no walking cadence" in why[0]
-    q, why = fusion.verdict({**ok, "network_set_aside_fraction": 0.6, "heading_disturbed_fraction": 0.5, "clipped_fraction": 0.03}, "ok", 9.0)
+    q, why = fusion.verdict({**ok, "network_set_aside_fraction": 0.6, "heading_disturbed_fraction": 0.5, "clipped_fraction": 0.03, "median_speed_m_s": 9.0}, "ok")
     assert q == "suspect" and len(why) == 4 and any("vehicle" in w for w in why) and any("disagree" in w for w in why) and any("clipped" in w for w in why)
-    assert fusion.verdict(ok, "diverged at sample 3", 1.0)[0] == "suspect"
+    assert fusion.verdict(ok, "diverged at sample 3")[0] == "suspect"
 
 
 class _ShortNetwork:

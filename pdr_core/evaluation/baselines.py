@@ -23,13 +23,13 @@ from pdr_core.evaluation.heading import phone_yaw, walking_direction
 from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.metrics import waypoint_metrics, waypoints_in_span
 from pdr_core.evaluation.reference import ReferenceInit, rot_z
+from pdr_core.model.steps import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_PEAK_M_S2, STEP_MIN_SWING_M_S2  # noqa: F401 (defined once, there)
 
 # Weinberg constant (m per (m/s^2)^(1/4)): a generic value, not fitted to any recording. A typical walking
 # step (about 0.7 m) swings the low-passed specific-force magnitude by about 4 m/s^2 peak to peak:
 # 0.7 / 4^(1/4) = 0.495.
 WEINBERG_K = 0.5
 GRAVITY_M_S2 = 9.81
-from pdr_core.model.steps import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_PEAK_M_S2, STEP_MIN_SWING_M_S2  # noqa: E402,F401 (one definition)
 HEADING_WINDOW_S = 10.0  # walking used for the walking-direction offset, from the first step
 STEP_MODELS = ("weinberg", "constant")  # step length K (a_max - a_min)^(1/4), or a constant length
 

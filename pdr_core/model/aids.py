@@ -25,7 +25,6 @@ from __future__ import annotations
 import numpy as np
 
 from pdr_core.config import STATE_DIM, ErrorState
-from pdr_core.filter.measurements import row_gain  # noqa: F401 (the update's arithmetic, in the filter layer)
 
 E = ErrorState
 

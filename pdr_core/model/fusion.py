@@ -26,7 +26,7 @@ import numpy as np
 from pdr_core.filter.lie import quat_to_rot
 from pdr_core.model.aids import DeviceYaw, StepSpeed
 from pdr_core.model.steps import StepWindows, step_windows
-from pdr_core.model.velocity import LearnedVelocity, dense_noise, yaw_of_rotation
+from pdr_core.model.velocity import LearnedVelocity, dense_noise, device_yaw, yaw_of_rotation
 
 NORTH_REFERENCES = ("magnetic north", "true north")
 
@@ -90,16 +90,25 @@ def _rz(psi: np.ndarray) -> np.ndarray:
     return R
 
 
-def set_speed_aside(y_l: np.ndarray, noise: np.ndarray, R_il: np.ndarray, lost: np.ndarray, var_m2_s2: float):
-    """The network's measurements with the speed of the ``lost`` ones set aside (module notes); new arrays."""
+def walking_frames(y_l: np.ndarray, R_il: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The network's L frames turned so that x lies along its measured velocity: ``(R_dir = R_il Rz(psi) (E, 3, 3),
+    psi (E,))``."""
+    psi = np.arctan2(y_l[:, 1], y_l[:, 0])
+    return np.asarray(R_il, dtype=float) @ _rz(psi), psi
+
+
+def set_speed_aside(y_l: np.ndarray, noise: np.ndarray, R_il: np.ndarray, lost: np.ndarray, var_m2_s2: float, frames=None):
+    """The network's measurements with the speed of the ``lost`` ones set aside (module notes); new arrays.
+    ``frames``: :func:`walking_frames` of these measurements, when already computed."""
     y_l, noise, R_il = np.array(y_l, dtype=float), np.array(noise, dtype=float), np.array(R_il, dtype=float)
     k = np.flatnonzero(lost)
     if not len(k):
         return y_l, noise, R_il
-    psi = np.arctan2(y_l[k, 1], y_l[k, 0])
+    R_dir, psi = walking_frames(y_l, R_il) if frames is None else frames
+    psi = psi[k]
     c2, s2 = np.cos(psi) ** 2, np.sin(psi) ** 2
     nx, ny = noise[k, 0], noise[k, 1]
-    R_il[k] = R_il[k] @ _rz(psi)
+    R_il[k] = R_dir[k]
     y_l[k, 0], y_l[k, 1] = np.hypot(y_l[k, 0], y_l[k, 1]), 0.0
     noise[k, 0], noise[k, 1] = np.maximum(var_m2_s2, c2 * nx + s2 * ny), s2 * nx + c2 * ny
     return y_l, noise, R_il
@@ -186,17 +195,12 @@ def recording_updates(
         lost = steps.walking.copy()
     else:
         lost = np.zeros(E_, dtype=bool)
-    R_dir = R_il @ _rz(np.arctan2(y[:, 1], y[:, 0]))
+    R_dir, psi = walking_frames(y, R_il)
     dir_ok = net >= StepSpeed.MIN_DIRECTION_M_S
-    y, noise, R_il = set_speed_aside(y, noise, R_il, lost, cfg.speed_lost_var_m2_s2)
-    if heading and q_device_wxyz is not None and E_:
-        sched = (n_e + np.arange(E_) + 1) % cfg.yaw_aid_every == 0
-        disturbed = sched & heading_disturbed(gyro_rad_s, q_device_wxyz, ends, rate_hz, bg_rad_s, cfg)
-        R_di = quat_to_rot(np.asarray(q_device_wxyz, dtype=float)[ends])
-        yaw_at = sched & ~disturbed
-    else:
-        disturbed = yaw_at = np.zeros(E_, dtype=bool)
-        R_di = np.broadcast_to(np.eye(3), (E_, 3, 3))
+    y, noise, R_il = set_speed_aside(y, noise, R_il, lost, cfg.speed_lost_var_m2_s2, (R_dir, psi))
+    sched, R_di = device_yaw(q_device_wxyz if heading else None, ends, cfg, n_e)
+    disturbed = sched & heading_disturbed(gyro_rad_s, q_device_wxyz, ends, rate_hz, bg_rad_s, cfg) if sched.any() else np.zeros(E_, dtype=bool)
+    yaw_at = sched & ~disturbed
     return ends, RecordingUpdates(y, noise, R_il, steps, lost, net, yaw_at, disturbed, R_di, history or SpeedHistory(), R_dir, dir_ok)
 
 
@@ -228,32 +232,21 @@ WALKING_MIN_FRACTION = 0.1  # of the run's updates with a walking rhythm, in a r
 VERDICT_MIN_S = 20.0
 LOST_MAX_FRACTION = 0.3  # of the walking updates where the network's speed was set aside
 HEADING_MAX_REJECTED = 0.5  # of the scheduled heading updates refused (disturbance) or gated
-CLIPPED_MAX_FRACTION = 0.005  # of the samples with an accelerometer axis at its extreme (clipping)
+CLIPPED_MAX_FRACTION = 0.005  # of the samples at the accelerometer's range (/imu/acc_clipped, or the importers' test)
 VEHICLE_SPEED_M_S = 2.5  # a median speed above this is no walk
-CLIP_MIN_M_S2 = 15.0  # an accelerometer whose extreme is below this does not clip a walk
-
-
-def clipped_samples(acc_m_s2: np.ndarray) -> int:
-    """Samples where an accelerometer axis sits at its extreme over ``acc_m_s2`` (N, 3) (within 0.1% of the largest
-    magnitude, that magnitude at least :data:`CLIP_MIN_M_S2`, and at least 3 samples there: a plateau)."""
-    a = np.abs(np.asarray(acc_m_s2, dtype=float))
-    if not len(a):
-        return 0
-    top = np.nanmax(a, axis=0)
-    at = (a >= 0.999 * top) & (top >= CLIP_MIN_M_S2)
-    at[:, at.sum(axis=0) < 3] = False
-    return int(at.any(axis=1).sum())
 
 
 class FusionCounts:
     """The counts a run adds up over its updates (whole or piece by piece) and reports (:meth:`summary`)."""
 
     KEYS = ("updates", "walking", "still", "lost", "steps", "yaw_scheduled", "yaw_disturbed", "yaw_used", "yaw_gated", "step_used", "step_gated", "samples", "clipped")
+    # the estimate's horizontal speed at the updates, kept for the verdict's median
 
     def __init__(self, reference: str, heading: bool, speed_source: str, update_dt_s: float) -> None:
         self.reference, self.heading, self.speed_source, self.update_dt_s = reference, bool(heading), speed_source, float(update_dt_s)
         self.n = dict.fromkeys(self.KEYS, 0.0)
         self.cadence: list[np.ndarray] = []
+        self.speeds: list[np.ndarray] = []
 
     def add_updates(self, rec: RecordingUpdates, valid: np.ndarray) -> None:
         v = np.asarray(valid, dtype=bool)
@@ -276,14 +269,20 @@ class FusionCounts:
                 self.n["step_used"] += int(aid.n_used[b].sum())
                 self.n["step_gated"] += int(aid.n_gated[b].sum())
 
-    def add_samples(self, acc_m_s2: np.ndarray) -> None:
-        self.n["samples"] += len(acc_m_s2)
-        self.n["clipped"] += clipped_samples(acc_m_s2)
+    def add_samples(self, n_samples: int, n_clipped: int) -> None:
+        """Samples of the run, and those at the accelerometer's range."""
+        self.n["samples"] += int(n_samples)
+        self.n["clipped"] += int(n_clipped)
+
+    def add_speeds(self, v_w: np.ndarray) -> None:
+        """The estimate's velocity (K, 3) at the run's updates."""
+        self.speeds.append(np.hypot(v_w[:, 0], v_w[:, 1]))
 
     def summary(self) -> dict:
         """The run's figures (plain numbers and strings, for the result file and the printout)."""
         n = self.n
         cad = np.concatenate(self.cadence) if self.cadence else np.zeros(0)
+        sp = np.concatenate(self.speeds) if self.speeds else np.zeros(0)
         frac = lambda a, b: float(a / b) if b else float("nan")  # noqa: E731
         return {
             "heading_reference": self.reference,
@@ -302,13 +301,14 @@ class FusionCounts:
             "step_rows_gated": int(n["step_gated"]),
             "clipped_fraction": frac(n["clipped"], n["samples"]),
             "duration_s": float(n["updates"] * self.update_dt_s),
+            "median_speed_m_s": float(np.nanmedian(sp)) if np.any(np.isfinite(sp)) else float("nan"),
         }
 
 
-def verdict(summary: dict, status: str = "ok", median_speed_m_s: float = float("nan")) -> tuple[str, list[str]]:
-    """The run's quality, ``("ok" | "suspect", reasons)``, from its :meth:`FusionCounts.summary`, its status and the
-    median of its estimated horizontal speed."""
+def verdict(summary: dict, status: str = "ok") -> tuple[str, list[str]]:
+    """The run's quality, ``("ok" | "suspect", reasons)``, from its :meth:`FusionCounts.summary` and its status."""
     reasons = []
+    median_speed_m_s = summary.get("median_speed_m_s", float("nan"))
     if status != "ok":
         reasons.append(f"the filter stopped ({status})")
     if summary.get("duration_s", 0.0) >= VERDICT_MIN_S and not (summary.get("walking_fraction", 0.0) >= WALKING_MIN_FRACTION):

@@ -17,8 +17,9 @@ expressed in a **local frame L** built from the window alone:
 third row is the zero-vertical-velocity pseudo-measurement), and with the right-invariant error
 ``H[V] = (R_wi R_il)^T`` exactly, zero elsewhere. The heading therefore comes from the filter's own gyro
 integration (with its bias estimate), the speed and direction relative to the phone from the network; an optional
-yaw aiding from the phone's own orientation (:class:`DeviceYaw`, ``FilterConfig.yaw_aid_std_deg``, off by default)
-measures the turn between the filter's world frame and the phone's.
+yaw aiding from the phone's own orientation (:class:`DeviceYaw`, ``FilterConfig.yaw_aid_std_deg``; on by default where
+the recording's orientation is north-referenced, :mod:`pdr_core.model.fusion`) measures the turn between the
+filter's world frame and the phone's.
 """
 
 from __future__ import annotations

@@ -52,15 +52,8 @@ class RunResult:
     quality_reasons: list = field(default_factory=list)
 
     def judge(self) -> None:
-        """Set ``quality`` and ``quality_reasons`` from the status, the fusion summary and the estimated speed."""
-        speed = float("nan")
-        v = self.est.get("v_w") if self.est else None
-        if v is not None and len(v):
-            with np.errstate(invalid="ignore"):
-                speed = float(np.nanmedian(np.hypot(v[:, 0], v[:, 1]))) if np.any(np.isfinite(v[:, 0])) else float("nan")
-        elif "median_speed_m_s" in self.extra:
-            speed = float(self.extra["median_speed_m_s"])
-        self.quality, self.quality_reasons = fusion.verdict(self.fusion, self.status, speed)
+        """Set ``quality`` and ``quality_reasons`` from the status and the fusion summary."""
+        self.quality, self.quality_reasons = fusion.verdict(self.fusion, self.status)
 
 
 def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
@@ -133,6 +126,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
         stop = int(health.stop_sample[b])
         if counts is not None:
             counts[b].add_aids(model, b)
+            counts[b].add_speeds(out.v_w[b, model.ends[model.ends < L]])
         res.append(
             {
                 "_fusion": {} if counts is None else counts[b].summary(),
@@ -176,7 +170,7 @@ def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, ad
         inside = ends < len(s) - i.index  # no update past the recording's end, in the padding
         c = fusion.FusionCounts(ref, use, cfg.speed_source, fusion.update_interval_s(adapter, ends, s.rate_hz))
         c.add_updates(rec, inside)
-        c.add_samples(acc)
+        c.add_samples(len(acc), clipped_count(s, i.index))
         recs.append(rec)
         yaw0.append(0.0 if q is None else device_yaw_offset(i.R_wi, q[0]))
         heading.append(use)
@@ -184,6 +178,18 @@ def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, ad
         counts.append(c)
     model, noise = fusion.velocity_model(ends, recs, np.array(yaw0), np.stack(valid), n, cfg, np.array(heading))
     return model, noise, counts
+
+
+def clipped_count(seq: Sequence, i0: int = 0) -> int:
+    """Accelerometer samples at the sensor's range from row ``i0``: the importer's ``/imu/acc_clipped`` where the
+    file has it, else the importers' own test on the samples (:func:`pdr_core.io.importers._sync.clipped_samples`)."""
+    if seq.acc_clipped is not None:
+        return int(np.count_nonzero(seq.acc_clipped[i0:]))
+    if seq.acc_m_s2 is None or len(seq) - i0 < 2:
+        return 0
+    from pdr_core.io.importers._sync import clipped_samples
+
+    return int(np.count_nonzero(clipped_samples(seq.acc_m_s2[i0:])[0]))
 
 
 def run_sequences(

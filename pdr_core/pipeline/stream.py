@@ -30,11 +30,12 @@ from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.filter.iekf import make_state
 from pdr_core.io.sequence import REPAIR_MAX_S, Reference, Sequence, _repair_imu, validate
+from pdr_core.model import fusion
 
 STREAM_MIN_S = 600.0  # pdr-run streams recordings longer than this (s)
 INIT_HEAD_S = 600.0  # the initial state is found in this first part of the recording (s)
 DEFAULT_PIECE_S = 60.0  # samples per piece, in seconds of recording (memory: ~1 MB per second of piece)
-_IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"))
+_IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"), ("acc_clipped", "/imu/acc_clipped"))
 
 
 def recording_duration_s(path: "str | os.PathLike[str]") -> float | None:
@@ -159,7 +160,7 @@ def stream_run(
     from pdr_core.pipeline.init import initial_covariance, initial_state, with_device_gyro_bias
     from pdr_core.io.sinks import ResultSink, Sinks, TrajectorySink
     from pdr_core.model.velocity import device_yaw_offset
-    from pdr_core.pipeline.run import RunResult, _check_rate, filter_acc
+    from pdr_core.pipeline.run import RunResult, _check_rate, clipped_count, filter_acc
 
     velocity = getattr(adapter, "mode", "paper") == "velocity"
     with SequenceReader(path) as rd:
@@ -174,14 +175,11 @@ def stream_run(
         ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
         i0 = ini.index
         # the heading aid: whether the run fuses it and its measured value (velocity mode)
-        from pdr_core.model import fusion
-
         ref = fusion.heading_reference(rd.attrs, head.q_device_wxyz is not None)
         use_heading = velocity and fusion.uses_heading(cfg, ref)
         yaw0 = 0.0 if head.q_device_wxyz is None else device_yaw_offset(ini.R_wi, head.q_device_wxyz[i0])
         counts = fusion.FusionCounts(ref, use_heading, cfg.speed_source, fusion.update_interval_s(adapter, None, rd.rate_hz)) if velocity else None
         history = None
-        speeds = []  # the estimate's horizontal speed, a sample per update interval (the verdict's median)
         del head  # (memory: the pieces are read on their own)
         ctx = (max(adapter.contract.window_samples, _step_context(cfg, rd.rate_hz)) if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
@@ -214,9 +212,8 @@ def stream_run(
                     history = rec.history
                     counts.add_updates(rec, valid)
                     counts.add_aids(model, 0)
-                    counts.add_samples(cur.acc_m_s2)
-                    v = out_piece.v_w[0, :: adapter.contract.update_every]
-                    speeds.append(np.hypot(v[:, 0], v[:, 1]))
+                    counts.add_samples(len(cur), clipped_count(cur))
+                    counts.add_speeds(out_piece.v_w[0, model.ends - (a - i0)])
                 else:
                     nz = adapter.noise_diag(ctx_seq.gyro_rad_s[None], ctx_seq.acc_lin_m_s2[None], None if ctx_seq.acc_m_s2 is None else ctx_seq.acc_m_s2[None], cfg, rate_hz=rd.rate_hz)[0]
                     out_piece = ff.advance(gyro[None], acc[None], t, nz[None, k:])
@@ -237,8 +234,6 @@ def stream_run(
             res.extra["n_samples"] = n_rows
             if counts is not None:
                 res.fusion = counts.summary()
-                sp = np.concatenate(speeds) if speeds else np.zeros(0)
-                res.extra["median_speed_m_s"] = float(np.nanmedian(sp)) if np.any(np.isfinite(sp)) else float("nan")
             res.judge()
             gt = rd.reference(orientations=False) if track is not None and res.status == "ok" else None
             if gt is not None:
@@ -288,8 +283,6 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     reach before it). ``bg0_rad_s``: the gyro bias the run starts with. ``heading``: ``(use, yaw0)``, whether the
     run fuses the phone's heading and its measured value. ``history``: the consistency test's, from the previous
     piece."""
-    from pdr_core.model import fusion
-
     L = len(ctx_seq) - k
     # the run's rows only: context rows before the run's first sample are not part of its windows
     k_run = min(k, r0)
