@@ -20,6 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from pdr_core import install_hint
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 
 
@@ -97,7 +98,7 @@ def with_options(options):
 
 # the options that run a command's tasks on a Dask cluster (pdr_core.pipeline.cluster, docs/cluster.md)
 CLUSTER_OPTIONS = [
-    click.option("--workers", type=click.IntRange(min=0), default=None, metavar="N", help="Run on a local Dask cluster of N single-threaded worker processes (pip install 'pdr[dask]'); 0: in this process. Same results as without."),
+    click.option("--workers", type=click.IntRange(min=0), default=None, metavar="N", help=f"Run on a local Dask cluster of N single-threaded worker processes ({install_hint('dask')}); 0: in this process. Same results as without."),
     click.option("--scheduler", metavar="ADDRESS", default=None, help="Run on an existing Dask cluster (e.g. tcp://host:8786; default $DASK_SCHEDULER_ADDRESS, unless --workers is given). Its workers must see the inputs, the outputs and the model at the same paths."),
 ]
 

@@ -18,7 +18,7 @@ import pytest
 
 from cli_helpers import REPO, assert_clean_error, run_cli
 
-distributed = pytest.importorskip("distributed", reason="Dask is an optional extra (pip install 'pdr[dask]'; make test installs it)")
+distributed = pytest.importorskip("distributed", reason="Dask is an optional extra (pip install 'pdr-iekf[dask]'; make test installs it)")
 import psutil  # noqa: E402  (a dependency of distributed)
 
 from pdr_core.io.sequence import write_sequence  # noqa: E402

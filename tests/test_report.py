@@ -20,7 +20,7 @@ from pdr_core.io.display import SPEED_WINDOW_S, CentredMean, Decimator, centred_
 from pdr_core.io.sequence import Reference, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
-plotly = pytest.importorskip("plotly", reason="plotly not installed (pip install 'pdr[report]')")
+plotly = pytest.importorskip("plotly", reason="plotly not installed (pip install 'pdr-iekf[report]')")
 
 from pdr_core.io import report as rp  # noqa: E402
 from pdr_core.io.report import PAGE_DATA_MAX_BYTES, MAX_POINTS, ReportSink  # noqa: E402
@@ -332,7 +332,7 @@ def test_pdr_run_report(walks, tmp_path):
     code = "import sys; sys.modules['plotly'] = None; from pdr_core.cli import run_cmd; run_cmd()"
     out = tmp_path / "noplotly"
     p = subprocess.run([sys.executable, "-c", code, str(walks / "walk0.h5"), "--no-model", "--out-dir", str(out), "--report"], capture_output=True, text=True, cwd=REPO, timeout=300)
-    assert_clean_error(p, "--report needs plotly (pip install 'pdr[report]')")
+    assert_clean_error(p, "--report needs plotly (pip install 'pdr-iekf[report]')")
     assert not out.exists() or not list(out.iterdir())
 
 

@@ -19,7 +19,7 @@ from report_helpers import feed_pieces, run_header
 from pdr_core.io.sequence import Reference, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
-pytest.importorskip("plotly", reason="plotly not installed (pip install 'pdr[report]')")
+pytest.importorskip("plotly", reason="plotly not installed (pip install 'pdr-iekf[report]')")
 
 if CHROMIUM is None:
     if os.environ.get("PDR_REQUIRE_BROWSER"):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pdr_core import install_hint
 from pdr_core.errors import InputError
 from pdr_core.io.sequence import atomic_output
 
@@ -26,7 +27,7 @@ def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise InputError(None, "--plot needs matplotlib (pip install 'pdr[plot]')") from None
+        raise InputError(None, f"--plot needs matplotlib ({install_hint('plot')})") from None
     from pdr_core.evaluation.reference import gt_on_clock
     from pdr_core.io.display import SPEED_WINDOW_S, centred_mean, reference_display, speed_h, window_samples
 

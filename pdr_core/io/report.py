@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pdr_core import install_hint
 from pdr_core.config import ErrorState as E
 from pdr_core.errors import InputError
 from pdr_core.evaluation.metrics import METRIC_LABELS as _METRIC_LABELS, WP_LABELS as _WP_LABELS
@@ -57,7 +58,7 @@ def require_plotly():
         import plotly  # noqa: F401
         import plotly.graph_objects  # noqa: F401
     except ImportError:
-        raise InputError(None, "--report needs plotly (pip install 'pdr[report]')") from None
+        raise InputError(None, f"--report needs plotly ({install_hint('report')})") from None
     return plotly
 
 
