@@ -20,7 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core import install_hint
+from pdr_core import DISTRIBUTION, install_hint
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 
 
@@ -103,10 +103,16 @@ CLUSTER_OPTIONS = [
 ]
 
 
+def version_option(prog: str):
+    """``--version``: ``PROG VERSION (DISTRIBUTION)``, the installed distribution's version (importlib.metadata)."""
+    return click.version_option(package_name=DISTRIBUTION, prog_name=prog, message="%(prog)s %(version)s (%(package)s)", help="Show the version and exit.")
+
+
 # --- pdr-import ------------------------------------------------------------------------------------------
 
 
 @click.command(name="pdr-import", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("pdr-import")
 @click.argument("fmt", metavar="FORMAT")
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
@@ -391,7 +397,7 @@ def check_output_file(path: Path, force: bool) -> None:
 
 
 model_options = [
-    click.option("--model", type=click.Path(path_type=Path), default=None, help="Noise-adapter ONNX model (default: the shipped model)."),
+    click.option("--model", type=click.Path(path_type=Path), default=None, help="ONNX model: a velocity model (velocity mode) or a noise adapter (paper mode). Default: the shipped velocity model, models/velocity.onnx, which runs the velocity mode (models/paper.onnx with --mode paper; $PDR_MODEL_DIR instead of models/)."),
     click.option("--no-model", is_flag=True, help="Constant noise N = N0 (no model; paper mode)."),
     click.option("--mode", type=click.Choice(["paper", "velocity"]), default=None, help="Filter mode: the paper's pseudo-measurements (paper) or the learned velocity measurement (velocity). Default: the model's; picks the shipped model of that mode when --model is not given."),
     click.option("--config", type=click.Path(path_type=Path), default=None, help="Filter configuration (TOML; keys of FilterConfig)."),
@@ -553,6 +559,7 @@ def _run_tasks(ex, fn, tasks: list[tuple], files_of, bar, prog: str):
 
 
 @click.command(name="pdr-run", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("pdr-run")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @with_options(model_options)
 @click.option("--out-dir", type=click.Path(path_type=Path), default=Path("out"), show_default=True, help="Folder for the outputs.")
@@ -572,6 +579,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     recognises (imported in memory with its defaults).
 
     Writes OUT_DIR/NAME.h5 per input (estimates, configuration, model), prints ATE/RTE where a reference exists.
+    Without --model, the shipped velocity model (models/velocity.onnx) runs the velocity mode.
     """
     from pdr_core.io.sinks import output_paths
     from pdr_core.pipeline import stream
@@ -705,9 +713,10 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 
 
 @click.command(name="pdr-eval", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("pdr-eval")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @with_options(model_options)
-@click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True)
+@click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True, help="The report's format: markdown (a table per recording and method, then the means per dataset), csv (one row per recording and method, then the means), or json (an object with 'recordings' and 'averages').")
 @click.option("--output", "-o", type=click.Path(path_type=Path), default=None, help="Write the report to this file (default: stdout).")
 @click.option("--report", "report_dir", type=click.Path(path_type=Path), default=None, help="Also write an HTML report into this folder: index.html (a sortable row per recording, the means per dataset) and a page per recording (needs plotly: the report extra).")
 @click.option("--force", is_flag=True, help="Overwrite an existing report file (and report pages).")

@@ -10,7 +10,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core.cli import CLUSTER_OPTIONS, Command, check_output_file, guarded, load_config, read_config, read_inputs, with_options
+from pdr_core.cli import CLUSTER_OPTIONS, Command, check_output_file, guarded, load_config, read_config, read_inputs, version_option, with_options
 from pdr_core.errors import EXIT_BAD_INPUT, InputError
 
 
@@ -21,6 +21,7 @@ def _bar(items, desc):
 
 
 @click.command(name="pdr-train", cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("pdr-train")
 @click.option("--data", "data", multiple=True, required=True, type=click.Path(path_type=Path), help="Sequence files or folders of them (repeatable).")
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path), help="The model to write (.onnx); OUT.ckpt and OUT.csv go beside it.")
 @click.option("--config", type=click.Path(path_type=Path), default=None, help="TOML with a [train] table (pdr_learn.train.TrainConfig) and a [filter] table (FilterConfig).")

@@ -65,3 +65,51 @@ def test_no_install_hint_names_pdr():
 @pytest.mark.xfail(strict=True, reason="pdr_core.pipeline.cluster.DASK_MISSING still says pip install 'pdr[dask]'")
 def test_the_dask_hint_names_the_distribution():
     assert not _stale_hints([REPO / p for p in sorted(PENDING)])
+
+
+# --- every command says its version; the help says what the defaults are ----------------------------------
+
+
+def _commands():
+    from pdr_core.cli import eval_cmd, import_cmd, run_cmd
+    from pdr_learn.cli import train_cmd
+
+    return {"pdr-import": import_cmd, "pdr-run": run_cmd, "pdr-eval": eval_cmd, "pdr-train": train_cmd}
+
+
+def _flat(text: str) -> str:
+    return " ".join(text.split())
+
+
+@pytest.mark.parametrize("prog", ["pdr-import", "pdr-run", "pdr-eval", "pdr-train"])
+def test_every_command_says_the_installed_version(prog):
+    from importlib.metadata import version
+
+    from click.testing import CliRunner
+
+    res = CliRunner().invoke(_commands()[prog], ["--version"])
+    assert res.exit_code == 0, res.output
+    assert res.output == f"{prog} {version(pdr_core.DISTRIBUTION)} ({pdr_core.DISTRIBUTION})\n"
+    assert version(pdr_core.DISTRIBUTION) == PYPROJECT["project"]["version"] == pdr_core.__version__
+    assert "--version" in CliRunner().invoke(_commands()[prog], ["--help"]).output
+
+
+def test_pdr_run_help_names_the_default_model_that_really_runs():
+    from click.testing import CliRunner
+
+    from pdr_core.cli import default_model, pick_adapter
+
+    help_text = _flat(CliRunner().invoke(_commands()["pdr-run"], ["--help"]).output)
+    assert "Default: the shipped velocity model, models/velocity.onnx, which runs the velocity mode" in help_text
+    assert "Without --model, the shipped velocity model (models/velocity.onnx) runs the velocity mode" in help_text
+    # what the code does without --model and --mode
+    assert default_model() == REPO / "models" / "velocity.onnx"
+    assert pick_adapter(None, False, True, None).mode == "velocity"
+
+
+def test_pdr_eval_format_is_described():
+    from click.testing import CliRunner
+
+    help_text = _flat(CliRunner().invoke(_commands()["pdr-eval"], ["--help"]).output)
+    described = help_text.split("--format [markdown|csv|json]")[1].split("--output")[0]
+    assert "markdown (a table per recording and method" in described and "json (an object with 'recordings' and 'averages'" in described
