@@ -3,10 +3,13 @@ bad input gets its own diagnosis and leaves nothing behind, and what the tools w
 
 from __future__ import annotations
 
+import json
+import math
 import re
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import pdr_core
@@ -17,7 +20,7 @@ PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
 # an install hint that names the distribution "pdr" (another project on PyPI): 'pdr[extra]' or "pip install pdr"
 STALE_HINT = re.compile(r"(?<![\w-])pdr\[|pip install ['\"]?pdr(?![\w-])")
 # the Dask hint of pdr_core.pipeline.cluster (DASK_MISSING) still names "pdr"
-PENDING = {"pdr_core/pipeline/cluster.py"}
+PENDING: set[str] = set()
 
 
 def _hint_files() -> list[Path]:
@@ -62,9 +65,10 @@ def test_no_install_hint_names_pdr():
     assert not _stale_hints(files)
 
 
-@pytest.mark.xfail(strict=True, reason="pdr_core.pipeline.cluster.DASK_MISSING still says pip install 'pdr[dask]'")
 def test_the_dask_hint_names_the_distribution():
-    assert not _stale_hints([REPO / p for p in sorted(PENDING)])
+    from pdr_core.pipeline.cluster import DASK_MISSING
+
+    assert pdr_core.install_hint("dask") in DASK_MISSING
 
 
 # --- every command says its version; the help says what the defaults are ----------------------------------
@@ -113,3 +117,103 @@ def test_pdr_eval_format_is_described():
     help_text = _flat(CliRunner().invoke(_commands()["pdr-eval"], ["--help"]).output)
     described = help_text.split("--format [markdown|csv|json]")[1].split("--output")[0]
     assert "markdown (a table per recording and method" in described and "json (an object with 'recordings' and 'averages'" in described
+
+
+# --- strict JSON: a missing figure is null, never NaN or Infinity ----------------------------------------------
+
+
+def _strict_loads(text: str):
+    """``json.loads`` that refuses NaN, Infinity and -Infinity (as a strict parser does)."""
+    return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(f"not JSON: {c}")))
+
+
+def _has_nan(obj) -> bool:
+    if isinstance(obj, float):
+        return not math.isfinite(obj)
+    if isinstance(obj, dict):
+        return any(_has_nan(v) for v in obj.values())
+    if isinstance(obj, list):
+        return any(_has_nan(v) for v in obj)
+    return False
+
+
+def test_strict_json_writes_null_for_every_non_finite_number():
+    from pdr_core import strict_json
+
+    obj = {"a": float("nan"), "b": [1.5, float("inf"), np.float64(-np.inf)], "c": np.array([[1.0, np.nan]]), "d": (np.int64(3), np.bool_(True)), "e": "NaN"}
+    text = strict_json.dumps(obj)
+    assert _strict_loads(text) == {"a": None, "b": [1.5, None, None], "c": [[1.0, None]], "d": [3, True], "e": "NaN"}
+    with pytest.raises(ValueError):
+        _strict_loads(json.dumps({"a": float("nan")}))  # the parser above is strict
+    with pytest.raises(ValueError):  # a non-finite number that got past the conversion is refused, never written
+        strict_json.dumps({"a": object()}, default=lambda o: float("nan"))
+
+
+@pytest.fixture(scope="module")
+def sparse_and_bare(tmp_path_factory):
+    """A simulated walk with waypoints only (its dense metrics have no value) and one without a reference."""
+    from pdr_core.io.sequence import Reference, write_sequence
+    from pdr_core.sim import SimConfig, simulate_walk
+
+    d = tmp_path_factory.mktemp("strict")
+    seq, _ = simulate_walk(SimConfig(placement="texting", seed=3, duration_s=30.0, n_turns=2, n_stops=0))
+    g = seq.gt
+    k = np.arange(0, len(g.t_s), int(4.0 * seq.rate_hz))
+    p = g.p_m[k].copy()
+    p[:, 2] = np.nan
+    seq.gt = Reference(g.t_s[k], p, None, np.ones(len(k), bool), kind="waypoints")
+    seq.name = "wp"
+    write_sequence(seq, d / "wp.h5")
+    bare, _ = simulate_walk(SimConfig(seed=4, duration_s=20.0, n_turns=1, n_stops=0))
+    bare.gt, bare.name = None, "bare"
+    write_sequence(bare, d / "bare.h5")
+    return d
+
+
+def test_pdr_eval_json_is_strict(sparse_and_bare, tmp_path):
+    from click.testing import CliRunner
+
+    from pdr_core.cli import eval_cmd
+
+    d = sparse_and_bare
+    res = CliRunner().invoke(eval_cmd, [str(d / "wp.h5"), str(d / "bare.h5"), "--no-model", "--format", "json", "-q"])
+    assert res.exit_code == 2  # the recording without a reference is reported, the other evaluated
+    assert f"{d / 'bare.h5'}: no reference to evaluate against" in res.stderr
+    rep = _strict_loads(res.stdout)
+    iekf = next(r for r in rep["recordings"] if r["method"] == "iekf")
+    assert iekf["recording"] == "wp" and iekf["ate"] is None and iekf["wp_rmse_aligned"] > 0  # dense metrics: null
+    assert rep["averages"] and not _has_nan(rep)
+    # the same written to a file
+    out = tmp_path / "r.json"
+    res = CliRunner().invoke(eval_cmd, [str(d / "wp.h5"), "--no-model", "--format", "json", "-o", str(out), "-q"])
+    assert res.exit_code == 0, res.output
+    assert _strict_loads(out.read_text())["recordings"][0]["ate"] is None
+
+
+def test_the_result_file_json_attributes_are_strict(sparse_and_bare, tmp_path):
+    import h5py
+    from click.testing import CliRunner
+
+    from pdr_core.cli import run_cmd
+
+    res = CliRunner().invoke(run_cmd, [str(sparse_and_bare / "wp.h5"), "--no-model", "--out-dir", str(tmp_path), "-q"])
+    assert res.exit_code == 0, res.output
+    with h5py.File(tmp_path / "wp.h5") as fh:
+        attrs = {k: fh.attrs[k] for k in ("config", "adapter", "init", "metrics", "quality_reasons", "fusion")}
+    got = {k: _strict_loads(v) for k, v in attrs.items()}
+    assert got["metrics"]["ate"] is None and got["metrics"]["wp_rmse_aligned"] > 0
+    assert got["config"]["gate_chi2"] is None  # inf in the paper mode: no gating
+
+
+def test_sequence_file_attributes_are_strict(tmp_path):
+    import h5py
+
+    from pdr_core.io.sequence import read_sequence, write_sequence
+    from pdr_core.sim import SimConfig, simulate_walk
+
+    seq, _ = simulate_walk(SimConfig(seed=5, duration_s=20.0, n_turns=1, n_stops=0))
+    seq.attrs["own_gyro_bias_rad_s"] = [0.001, float("nan"), float("inf")]
+    write_sequence(seq, tmp_path / "s.h5")
+    with h5py.File(tmp_path / "s.h5") as fh:
+        assert _strict_loads(fh.attrs["own_gyro_bias_rad_s"]) == [0.001, None, None]
+    assert read_sequence(tmp_path / "s.h5").attrs["own_gyro_bias_rad_s"] == [0.001, None, None]

@@ -26,12 +26,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
+from pdr_core import install_hint
 from pdr_core.errors import InputError
 
 ENV_ADDRESS = "DASK_SCHEDULER_ADDRESS"  # the scheduler used when --scheduler is not given (and --workers is not)
 CONNECT_TIMEOUT_S = 5.0  # an address that does not answer within this is an error, not a hang
 WORKERS_TIMEOUT_S = 10.0  # a scheduler with no worker after this is an error
-DASK_MISSING = "--workers and --scheduler need Dask: pip install 'pdr[dask]' (dask[distributed])"
+DASK_MISSING = f"--workers and --scheduler need Dask: {install_hint('dask')} (dask[distributed])"
 
 
 @dataclass(frozen=True)
