@@ -20,7 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core import DISTRIBUTION, install_hint
+from pdr_core import DISTRIBUTION, install_hint, strict_json
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 
 
@@ -716,7 +716,7 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
 @version_option("pdr-eval")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @with_options(model_options)
-@click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True, help="The report's format: markdown (a table per recording and method, then the means per dataset), csv (one row per recording and method, then the means), or json (an object with 'recordings' and 'averages').")
+@click.option("--format", "fmt", type=click.Choice(["markdown", "csv", "json"]), default="markdown", show_default=True, help="The report's format: markdown (a table per recording and method, then the means per dataset), csv (one row per recording and method, then the means), or json (an object with 'recordings' and 'averages'; strict JSON, a missing figure null).")
 @click.option("--output", "-o", type=click.Path(path_type=Path), default=None, help="Write the report to this file (default: stdout).")
 @click.option("--report", "report_dir", type=click.Path(path_type=Path), default=None, help="Also write an HTML report into this folder: index.html (a sortable row per recording, the means per dataset) and a page per recording (needs plotly: the report extra).")
 @click.option("--force", is_flag=True, help="Overwrite an existing report file (and report pages).")
@@ -730,7 +730,7 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
     with a reference; print a table per recording and the averages per dataset."""
     from pdr_core.io.sequence import atomic_output
     from pdr_core.pipeline.cluster import open_executor
-    from pdr_core.pipeline.evaluate import METHODS, format_report
+    from pdr_core.pipeline.evaluate import METHODS
 
     pages = None
     if report_dir is not None:
@@ -756,7 +756,7 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
         index = pages.write_index(done.rows, done.pages)
         if not quiet:
             click.echo(f"HTML report written to {index}", err=True)
-    report = format_report(done.rows, fmt)
+    report = eval_report_text(done.rows, fmt)
     if output is not None:
         try:
             with atomic_output(output) as tmp:
@@ -769,6 +769,16 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
         click.echo(report)
     if done.failures:
         sys.exit(EXIT_BAD_INPUT)
+
+
+def eval_report_text(rows: list[dict], fmt: str) -> str:
+    """pdr-eval's report: Markdown or CSV by :func:`pdr_core.pipeline.evaluate.format_report`; JSON strict, its
+    missing figures null (:mod:`pdr_core.strict_json`), an object ``{"recordings": rows, "averages": means}``."""
+    from pdr_core.pipeline.evaluate import averages, format_report
+
+    if fmt == "json":
+        return strict_json.dumps({"recordings": rows, "averages": averages(rows)}, indent=1, default=float)
+    return format_report(rows, fmt)
 
 
 def evaluate_files(files: list[Path], adapter, cfg, executor, *, batch: int = 64, pdr_step_length: float | None = None, quiet: bool = False, methods=None, prog: str = "pdr-eval", pages=None) -> TaskReport:

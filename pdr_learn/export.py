@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 
+from pdr_core import strict_json
 from pdr_core.model.adapter import INPUT_NAME, OUTPUT_NAME, contract_metadata
 from pdr_core.io.sequence import atomic_output
 
@@ -19,7 +20,7 @@ def export_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float, acc_inpu
     ``z`` (batch, time, 3), and the contract metadata. Written atomically."""
     m = copy.deepcopy(net).float().eval()
     x = torch.zeros(1, 6, 64, dtype=torch.float32)
-    md = contract_metadata(mode, rate_hz, acc_input, m.receptive_field, m.mean.numpy(), m.std.numpy(), extra)
+    md = contract_metadata(mode, rate_hz, acc_input, m.receptive_field, m.mean.numpy(), m.std.numpy(), _strict_extra(extra))
     with atomic_output(path) as tmp:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -46,7 +47,7 @@ def export_velocity_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float,
     x = torch.zeros(2, 6, m.window, dtype=torch.float32)
     md = contract_metadata(
         "velocity", rate_hz, "raw", m.window, m.mean.numpy(), m.std.numpy(),
-        {"window_samples": str(m.window), "update_every": str(int(update_every)), **(extra or {})},
+        {"window_samples": str(m.window), "update_every": str(int(update_every)), **_strict_extra(extra)},
     )
     with atomic_output(path) as tmp:
         with warnings.catch_warnings():
@@ -57,6 +58,11 @@ def export_velocity_onnx(net, path: "str | os.PathLike[str]", *, rate_hz: float,
             )
         _add_metadata(tmp, md)
     return Path(path)
+
+
+def _strict_extra(extra: dict[str, Any] | None) -> dict[str, Any]:
+    """The extra metadata with every non-finite number as None: its JSON values are strict (missing figures null)."""
+    return {k: v if isinstance(v, str) else strict_json.finite_or_none(v) for k, v in (extra or {}).items()}
 
 
 def _add_metadata(path: Path, md: dict[str, str]) -> None:

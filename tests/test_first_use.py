@@ -217,3 +217,14 @@ def test_sequence_file_attributes_are_strict(tmp_path):
     with h5py.File(tmp_path / "s.h5") as fh:
         assert _strict_loads(fh.attrs["own_gyro_bias_rad_s"]) == [0.001, None, None]
     assert read_sequence(tmp_path / "s.h5").attrs["own_gyro_bias_rad_s"] == [0.001, None, None]
+
+
+def test_a_models_training_metadata_is_strict(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from pdr_core.model.adapter import OnnxAdapter
+    from pdr_learn.export import export_onnx
+    from pdr_learn.net import NoiseAdapterNet
+
+    path = export_onnx(NoiseAdapterNet(), tmp_path / "m.onnx", rate_hz=200.0, acc_input="linear", extra={"training": {"val_ate": float("nan"), "epochs": 2}})
+    assert _strict_loads(OnnxAdapter(path).contract.metadata["training"]) == {"val_ate": None, "epochs": 2}

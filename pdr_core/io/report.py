@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
-from pdr_core import install_hint
+from pdr_core import install_hint, strict_json
 from pdr_core.config import ErrorState as E
 from pdr_core.errors import InputError
 from pdr_core.evaluation.metrics import METRIC_LABELS as _METRIC_LABELS, WP_LABELS as _WP_LABELS
@@ -374,11 +373,11 @@ class ReportSink:
         dur = float(d["t"][-1] - d["t"][0]) if len(d["t"]) > 1 else 0.0
         ini = res.init
         rows = [("status", res.status), ("duration", f"{dur:.1f} s ({self._dec.n_seen} samples)"), ("initial state", f"{ini.method}" + (f": {ini.note}" if ini.note else "")),
-                ("adapter", json.dumps(res.adapter)), ("gated updates", str(res.n_gated)), ("covariance floor events", str(res.n_floored))]
+                ("adapter", strict_json.dumps(res.adapter)), ("gated updates", str(res.n_gated)), ("covariance floor events", str(res.n_floored))]
         if res.input_path is not None:
             rows.insert(0, ("input", str(res.input_path)))
         cfg = res.config.to_dict() if hasattr(res.config, "to_dict") else {}
-        rows.append(("configuration", json.dumps(cfg, default=str)))
+        rows.append(("configuration", strict_json.dumps(cfg, default=str)))
         return rows
 
 
@@ -400,7 +399,7 @@ def _fmt_metric(v: float | None, k: str) -> str:
 
 def _attr_text(v) -> str:
     if isinstance(v, (list, dict)):
-        return json.dumps(v)
+        return strict_json.dumps(v)
     if isinstance(v, float):
         return f"{v:g}"
     return str(v)

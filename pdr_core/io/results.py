@@ -3,9 +3,9 @@ from the estimate stream, :mod:`pdr_core.io.plot` draws the PNG."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
+
+from pdr_core import strict_json
 
 
 RESULT_FORMAT = "pdr-result"
@@ -39,9 +39,10 @@ def _write_header(fh, res) -> None:
     fh.attrs["format_version"] = RESULT_VERSION
     fh.attrs["name"] = res.name
     fh.attrs["input"] = str(res.input_path or "")
-    fh.attrs["config"] = json.dumps(res.config.to_dict())
-    fh.attrs["adapter"] = json.dumps(res.adapter)
-    fh.attrs["init"] = json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note, "bg_rad_s": [float(x) for x in res.init.bg_rad_s]})
+    # strict JSON (pdr_core.strict_json): a missing figure is null; in config, null is an infinite setting ("off")
+    fh.attrs["config"] = strict_json.dumps(res.config.to_dict())
+    fh.attrs["adapter"] = strict_json.dumps(res.adapter)
+    fh.attrs["init"] = strict_json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note, "bg_rad_s": [float(x) for x in res.init.bg_rad_s]})
 
 
 class ResultAppender:
@@ -87,13 +88,8 @@ class ResultAppender:
 
     def finish(self, res) -> None:
         """The attributes known at the end: metrics and health."""
-        self.fh.attrs["metrics"] = json.dumps(res.metrics or {})
+        self.fh.attrs["metrics"] = strict_json.dumps(res.metrics or {})
         write_health_attrs(self.fh, res)
-
-
-def _strict(d: dict) -> dict:
-    """Non-finite numbers as None (JSON null)."""
-    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}
 
 
 def write_health_attrs(fh, res) -> None:
@@ -104,5 +100,5 @@ def write_health_attrs(fh, res) -> None:
     fh.attrs["floor_events"] = int(getattr(res, "n_floored", 0))
     # the verdict and what the measurements did (velocity mode; strict JSON: NaN written as null)
     fh.attrs["quality"] = str(getattr(res, "quality", "ok"))
-    fh.attrs["quality_reasons"] = json.dumps(list(getattr(res, "quality_reasons", [])))
-    fh.attrs["fusion"] = json.dumps(_strict(dict(getattr(res, "fusion", {}) or {})))
+    fh.attrs["quality_reasons"] = strict_json.dumps(list(getattr(res, "quality_reasons", [])))
+    fh.attrs["fusion"] = strict_json.dumps(dict(getattr(res, "fusion", {}) or {}))

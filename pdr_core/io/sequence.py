@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from pdr_core import strict_json
 from pdr_core.errors import InputError
 
 FORMAT_NAME = "pdr-sequence"
@@ -527,7 +528,7 @@ def _attr_store(v: Any) -> Any:
     if v is None:
         return ""
     if isinstance(v, (list, tuple, dict)):
-        return json.dumps(v)
+        return strict_json.dumps(v)
     return v
 
 

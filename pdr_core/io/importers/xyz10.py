@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pdr_core import strict_json
 from pdr_core.errors import InputError
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
@@ -107,7 +108,7 @@ def read_header(path: Path) -> dict[str, str]:
                 continue
             for k, v in pairs:
                 out.setdefault(k.strip(), v.strip())
-    out["sensors"] = json.dumps(sensors, ensure_ascii=False)
+    out["sensors"] = strict_json.dumps(sensors, ensure_ascii=False)
     return out
 
 
