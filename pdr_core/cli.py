@@ -367,22 +367,48 @@ def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str, echo=_s
 
 
 def check_output_dir(out_dir: Path) -> None:
-    """Create ``out_dir`` if needed and make sure files can be written there (:class:`InputError` if not)."""
+    """Make sure files can be written in ``out_dir`` (:class:`InputError` if not) without creating it: the writers
+    create it with their first file (:func:`pdr_core.io.sequence.atomic_output`), so a command that writes nothing
+    leaves no new folder. A missing ``out_dir`` is checked at its nearest existing ancestor."""
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(out_dir, "exists and is not a folder")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(out_dir, f"cannot create the output folder ({e.strerror or e})") from None
-    if not os.access(out_dir, os.W_OK):
+    anc = out_dir
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if anc != out_dir:
+        if not anc.is_dir():
+            raise InputError(out_dir, f"cannot create the output folder ({anc} is a file, not a folder)")
+        if not os.access(anc, os.W_OK | os.X_OK):
+            raise InputError(out_dir, f"cannot create the output folder ({anc} is not writable)")
+    elif not os.access(out_dir, os.W_OK):
         raise InputError(out_dir, "output folder is not writable")
     import tempfile
 
     try:  # os.access says yes to root even on a read-only mount: try for real
-        with tempfile.TemporaryFile(dir=out_dir):
+        with tempfile.TemporaryFile(dir=anc):
             pass
     except OSError as e:
-        raise InputError(out_dir, f"output folder is not writable ({e.strerror or e})") from None
+        why = e.strerror or e
+        raise InputError(out_dir, f"output folder is not writable ({why})" if anc == out_dir else f"cannot create the output folder ({anc} is not writable: {why})") from None
+
+
+@contextlib.contextmanager
+def remove_if_left_empty(*folders: "Path | None"):
+    """The folders a command may create (its output folders and their missing parents, as they are at the start):
+    whichever of them it created and leaves empty (nothing written: every input refused, a failed write, Ctrl-C)
+    is removed when it ends, deepest first. A folder that existed before is never touched."""
+    new: list[Path] = []
+    for f in folders:
+        p = None if f is None else Path(f).absolute()
+        while p is not None and not p.exists() and not p.is_symlink() and p != p.parent:
+            new.append(p)
+            p = p.parent
+    try:
+        yield
+    finally:
+        for p in sorted(set(new), key=lambda q: len(q.parts), reverse=True):
+            with contextlib.suppress(OSError):
+                p.rmdir()  # an empty folder only
 
 
 def check_output_file(path: Path, force: bool) -> None:
@@ -622,7 +648,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     long = [f for f in todo if f not in files.raw and (d := stream.recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
     short = [f for f in todo if f not in set(long)]
     rows = []
-    with open_executor(workers, scheduler) as ex:
+    with remove_if_left_empty(out_dir), open_executor(workers, scheduler) as ex:
         job = Job(adapter, ex, cfg=cfg, init_mode=init_mode, out_dir=str(ex.where(out_dir)), tum=tum, plot=plot, report=report, floor_plans=None if floor_plans is None else str(ex.where(floor_plans)), compress=compress, quiet=quiet, batch=batch)
         back = {ex.where(f): f for f in todo}  # a task's paths as the workers see them -> as given
         tasks = [(job, "stream", [ex.where(f)], {}) for f in long]
@@ -750,8 +776,10 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
         raise InputError(None, f"--pdr-step-length must be a positive number, not {pdr_step_length}")
     if pages is not None:
         pages.check((f, files.stem(f)) for f in files)
-    with open_executor(workers, scheduler) as ex:
+    with remove_if_left_empty(report_dir), open_executor(workers, scheduler) as ex:
         done = evaluate_files(files, adapter, cfg, ex, batch=batch, pdr_step_length=pdr_step_length, quiet=quiet, methods=METHODS, pages=pages)
+    if not done.rows and done.failures:  # no input was usable (each reported on its line): nothing is written
+        sys.exit(EXIT_BAD_INPUT)
     if pages is not None and done.rows:
         index = pages.write_index(done.rows, done.pages)
         if not quiet:
@@ -759,7 +787,7 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
     report = eval_report_text(done.rows, fmt)
     if output is not None:
         try:
-            with atomic_output(output) as tmp:
+            with remove_if_left_empty(output.parent), atomic_output(output) as tmp:
                 tmp.write_text(report)
         except OSError as e:
             raise InputError(output, f"cannot write the report ({e.strerror or e})") from None

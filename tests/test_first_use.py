@@ -19,8 +19,6 @@ PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
 
 # an install hint that names the distribution "pdr" (another project on PyPI): 'pdr[extra]' or "pip install pdr"
 STALE_HINT = re.compile(r"(?<![\w-])pdr\[|pip install ['\"]?pdr(?![\w-])")
-# the Dask hint of pdr_core.pipeline.cluster (DASK_MISSING) still names "pdr"
-PENDING: set[str] = set()
 
 
 def _hint_files() -> list[Path]:
@@ -61,7 +59,7 @@ def test_the_stale_hint_pattern_is_not_vacuous():
 
 
 def test_no_install_hint_names_pdr():
-    files = [f for f in _hint_files() if str(f.relative_to(REPO)) not in PENDING and f.name != "test_first_use.py"]
+    files = [f for f in _hint_files() if f.name != "test_first_use.py"]
     assert not _stale_hints(files)
 
 
@@ -228,3 +226,93 @@ def test_a_models_training_metadata_is_strict(tmp_path):
 
     path = export_onnx(NoiseAdapterNet(), tmp_path / "m.onnx", rate_hz=200.0, acc_input="linear", extra={"training": {"val_ate": float("nan"), "epochs": 2}})
     assert _strict_loads(OnnxAdapter(path).contract.metadata["training"]) == {"val_ate": None, "epochs": 2}
+
+
+# --- nothing written after a refusal; Ctrl-C leaves no empty folder ------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def short_walk(tmp_path_factory):
+    from pdr_core.io.sequence import write_sequence
+    from pdr_core.sim import SimConfig, simulate_walk
+
+    d = tmp_path_factory.mktemp("short")
+    seq, _ = simulate_walk(SimConfig(seed=6, duration_s=20.0, n_turns=1, n_stops=0))
+    seq.name = "walk"
+    write_sequence(seq, d / "walk.h5")
+    return d / "walk.h5"
+
+
+def _invoke(cmd, *args):
+    from click.testing import CliRunner
+
+    from pdr_core import cli
+
+    return CliRunner().invoke(getattr(cli, cmd), [str(a) for a in args])
+
+
+def _garbage(tmp_path) -> Path:
+    bad = tmp_path / "in" / "x.h5"
+    bad.parent.mkdir()
+    bad.write_text("not a recording\n")
+    return bad
+
+
+def _only_error_lines(res, prog: str, bad: Path) -> None:
+    assert res.exit_code == 2, res.output
+    assert res.stdout == "" and "Traceback" not in res.stderr
+    assert res.stderr == f"{prog}: error: {bad}: not an HDF5 file (or truncated)\n"
+
+
+def test_pdr_eval_writes_no_report_when_no_input_is_usable(tmp_path):
+    bad = _garbage(tmp_path)
+    res = _invoke("eval_cmd", bad, "--no-model", "-o", tmp_path / "res.md")
+    _only_error_lines(res, "pdr-eval", bad)
+    assert not (tmp_path / "res.md").exists()
+    res = _invoke("eval_cmd", bad, "--no-model", "-o", tmp_path / "new" / "res.md")  # nor its folder
+    _only_error_lines(res, "pdr-eval", bad)
+    assert not (tmp_path / "new").exists()
+    _only_error_lines(_invoke("eval_cmd", bad, "--no-model"), "pdr-eval", bad)  # no empty tables on stdout
+    _only_error_lines(_invoke("eval_cmd", bad, "--no-model", "--format", "json"), "pdr-eval", bad)
+
+
+def test_pdr_eval_report_folder_is_not_created_when_no_input_is_usable(tmp_path):
+    pytest.importorskip("plotly")
+    bad = _garbage(tmp_path)
+    _only_error_lines(_invoke("eval_cmd", bad, "--no-model", "--report", tmp_path / "rep"), "pdr-eval", bad)
+    assert not (tmp_path / "rep").exists()
+
+
+def test_pdr_eval_still_reports_the_usable_inputs(tmp_path, short_walk):
+    bad = _garbage(tmp_path)
+    res = _invoke("eval_cmd", bad, short_walk, "--no-model", "-o", tmp_path / "sub" / "res.md", "-q")
+    assert res.exit_code == 2 and res.stderr == f"pdr-eval: error: {bad}: not an HDF5 file (or truncated)\n"
+    assert "| walk | IEKF |" in (tmp_path / "sub" / "res.md").read_text()
+
+
+def test_pdr_run_creates_no_output_folder_when_no_input_is_usable(tmp_path):
+    bad = _garbage(tmp_path)
+    _only_error_lines(_invoke("run_cmd", bad, "--no-model", "--out-dir", tmp_path / "new" / "out"), "pdr-run", bad)
+    assert not (tmp_path / "new").exists()
+
+
+def test_the_output_folder_is_created_with_the_first_output(tmp_path, short_walk):
+    res = _invoke("run_cmd", short_walk, "--no-model", "--out-dir", tmp_path / "a" / "b", "-q")
+    assert res.exit_code == 0, res.output
+    assert [p.name for p in (tmp_path / "a" / "b").iterdir()] == ["walk.h5"]
+
+
+def test_ctrl_c_leaves_no_empty_folder_of_its_own(tmp_path, short_walk, monkeypatch):
+    from pdr_core.io.sinks import ResultSink
+
+    def interrupted(self, t_s, est):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ResultSink, "append", interrupted)  # after the result file was opened in its folder
+    res = _invoke("run_cmd", short_walk, "--no-model", "--out-dir", tmp_path / "a" / "b")
+    assert res.exit_code == 130 and res.stderr == "pdr-run: error: interrupted\n", res.output
+    assert not (tmp_path / "a").exists()
+    # a folder that existed before is kept, empty as it was
+    (tmp_path / "kept").mkdir()
+    res = _invoke("run_cmd", short_walk, "--no-model", "--out-dir", tmp_path / "kept")
+    assert res.exit_code == 130 and (tmp_path / "kept").is_dir() and not list((tmp_path / "kept").iterdir())
