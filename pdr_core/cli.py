@@ -270,10 +270,24 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | No
             if not quiet:
                 click.echo("notice: no shipped model found; running with the constant adapter (N = N0)", err=True)
             return load_adapter(None)
-    adapter = load_adapter(model)
+    try:
+        adapter = load_adapter(model)
+    except InputError as e:
+        if e.path == str(model) and e.problem.startswith("not a loadable ONNX model"):  # onnxruntime's text in brackets
+            raise InputError(model, f"not a loadable ONNX model ({_why_not_onnx(model)})") from None
+        raise
     if mode is not None and adapter.mode != mode:
         raise InputError(model, f"is a {adapter.mode} model but --mode {mode} was asked for")
     return adapter
+
+
+def _why_not_onnx(model: Path) -> str:
+    """A plain reason for a model file that onnxruntime cannot load."""
+    if model.is_dir():
+        return "it is a folder"
+    if model.stat().st_size == 0:
+        return "the file is empty"
+    return "the file is damaged, truncated or of another kind"
 
 
 def _stderr(line: str) -> None:
@@ -301,6 +315,8 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr)
             s.attrs["_path"] = str(f)
             seqs.append(s)
         except InputError as e:
+            if f not in raw:
+                e = _not_a_sequence(f, e)
             errors.append(str(e))
             echo(f"{prog}: error: {e}")
             continue
@@ -308,6 +324,24 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr)
             for rep in s.repairs:
                 echo(f"{prog}: notice: {f}: {rep.describe()}")
     return seqs, errors
+
+
+def _not_a_sequence(f: Path, e: InputError) -> InputError:
+    """The error of a file that is neither a sequence file nor a recording an importer recognised: for a file that is
+    no HDF5 file at all, the importers' own message where one reads files of its suffix (a ``.zip``: "not a Sensor
+    Logger export (...)"), else ``e`` (read_sequence's)."""
+    import h5py
+
+    from pdr_core.io.importing import why_not_a_recording
+
+    if f.suffix.lower() in (".h5", ".hdf5") or not f.is_file():
+        return e
+    try:
+        if h5py.is_hdf5(f):
+            return e
+    except OSError:
+        return e
+    return why_not_a_recording(f) or e
 
 
 def _problem(e: InputError, seq) -> str:

@@ -316,3 +316,45 @@ def test_ctrl_c_leaves_no_empty_folder_of_its_own(tmp_path, short_walk, monkeypa
     (tmp_path / "kept").mkdir()
     res = _invoke("run_cmd", short_walk, "--no-model", "--out-dir", tmp_path / "kept")
     assert res.exit_code == 130 and (tmp_path / "kept").is_dir() and not list((tmp_path / "kept").iterdir())
+
+
+# --- the right diagnosis: the importer's own message, a plain sentence for a bad model ----------------------------
+
+
+def test_a_zip_that_is_no_export_gets_the_importers_message(tmp_path, short_walk):
+    import zipfile
+
+    bad = tmp_path / "export.zip"
+    with zipfile.ZipFile(bad, "w") as z:
+        z.writestr("readme.md", "not an export")
+    imp = _invoke("import_cmd", "sensorlogger", bad, tmp_path / "seqs", "-q")
+    said = imp.stderr.strip().split("pdr-import: error: ", 1)[1]
+    assert said.startswith(f"{bad}: not a Sensor Logger export")
+    for cmd, prog in (("run_cmd", "pdr-run"), ("eval_cmd", "pdr-eval")):
+        res = _invoke(cmd, bad, "--no-model", "--out-dir" if cmd == "run_cmd" else "-o", tmp_path / ("o" if cmd == "run_cmd" else "r.md"))
+        assert res.exit_code == 2 and res.stderr == f"{prog}: error: {said}\n", res.output
+    # among good inputs: reported, the others run
+    res = _invoke("run_cmd", bad, short_walk, "--no-model", "--out-dir", tmp_path / "o", "-q")
+    assert res.exit_code == 2 and res.stderr == f"pdr-run: error: {said}\n" and (tmp_path / "o" / "walk.h5").is_file()
+
+
+def test_a_text_file_gets_the_messages_of_the_importers_of_text_files(tmp_path):
+    bad = tmp_path / "notes.txt"
+    bad.write_text("shopping list\n")
+    res = _invoke("run_cmd", bad, "--no-model", "--out-dir", tmp_path / "o")
+    assert res.exit_code == 2 and len(res.stderr.splitlines()) == 1 and "HDF5" not in res.stderr
+    assert res.stderr.startswith(f"pdr-run: error: {bad}: not an indoor-location-competition path file") and "not a GetSensorData log" in res.stderr
+    # a file of a suffix that no importer reads, and a text file named .h5: read as sequence files
+    for name in ("x.bin", "x.h5"):
+        (tmp_path / name).write_text("not HDF5\n")
+        res = _invoke("run_cmd", tmp_path / name, "--no-model", "--out-dir", tmp_path / "o")
+        assert res.stderr == f"pdr-run: error: {tmp_path / name}: not an HDF5 file (or truncated)\n"
+
+
+@pytest.mark.parametrize("content, why", [(b"garbage\n", "the file is damaged, truncated or of another kind"), (b"", "the file is empty")])
+def test_an_invalid_model_file_is_one_plain_sentence(tmp_path, short_walk, content, why):
+    model = tmp_path / "garbage.onnx"
+    model.write_bytes(content)
+    for cmd, prog in (("run_cmd", "pdr-run"), ("eval_cmd", "pdr-eval")):
+        res = _invoke(cmd, short_walk, "--model", model)
+        assert res.exit_code == 2 and res.stderr == f"{prog}: error: {model}: not a loadable ONNX model ({why})\n", res.output

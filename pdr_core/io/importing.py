@@ -128,6 +128,27 @@ def find_recordings(src: "str | os.PathLike[str]") -> tuple[list[tuple[str, Path
     return _find_any(src, AUTO)
 
 
+def why_not_a_recording(path: "str | os.PathLike[str]") -> InputError | None:
+    """Why the file ``path``, which no importer recognises, is no recording: the messages of the importers whose
+    recordings can be a file of its suffix (:data:`pdr_core.io.importers.FILE_SUFFIXES`; for a ``.zip``: "not a
+    Sensor Logger export (...)"), joined into one line; None when no importer reads files of that suffix."""
+    from pdr_core.io.importers import FILE_SUFFIXES
+
+    path = Path(path)
+    problems: list[str] = []
+    for fmt, suffixes in FILE_SUFFIXES.items():
+        if path.suffix.lower() not in suffixes:
+            continue
+        try:
+            recs, _ = get_importer(fmt).find(path)
+        except InputError as e:
+            problems.append(e.problem if e.path in (None, str(path)) else str(e))
+            continue
+        if recs:  # recognised after all
+            return None
+    return InputError(path, "; ".join(problems)) if problems else None
+
+
 def load_recording(fmt: str, rec: "str | os.PathLike[str]", name: str | None = None, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     """One raw recording imported in memory by the importer of ``fmt`` (its defaults), named ``name``."""
     seq = get_importer(fmt).load(Path(rec), rate_hz=rate_hz)

@@ -11,6 +11,10 @@ import importlib
 from types import ModuleType
 
 FORMAT_MODULES = {"inria": "inria", "oxiod": "oxiod", "ridi": "ridi", "ronin": "ronin", "xyz10": "xyz10", "gsd": "gsd", "sensorlogger": "sensorlogger"}
+# the suffixes of the single files that a format's recording can be (a Sensor Logger export's zip, a path file, a
+# GetSensorData log, an OxIOD imuN.csv, a RIDI data.csv): a file of such a suffix that no importer recognises is
+# explained by these importers' own messages (pdr_core.io.importing.why_not_a_recording)
+FILE_SUFFIXES = {"sensorlogger": (".zip",), "xyz10": (".txt",), "gsd": (".txt",), "oxiod": (".csv",), "ridi": (".csv",)}
 
 
 def get_importer(fmt: str) -> ModuleType:
