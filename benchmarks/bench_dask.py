@@ -200,7 +200,7 @@ def overhead(tmp: Path, workers: int, n_noop: int, n_trivial: int) -> tuple[floa
     cfg = mode_defaults("paper")
 
     def tasks(ex, out, fs):
-        job = Job(ConstantAdapter(), ex, cfg=cfg, init_mode="auto", out_dir=str(tmp / out), tum=False, plot=False, report=False, floor_plans=None, compress=False, quiet=True, batch=1)
+        job = Job(ConstantAdapter(), ex, cfg=cfg, init_mode="auto", out_dir=str(tmp / out), tum=False, plot=False, report=False, floor_plans=None, compress=False, quiet=True, batch=1, exports=())
         return [(job, "batch", [f], {}) for f in fs]
 
     warm, timed = files[: 2 * workers], files[2 * workers :]

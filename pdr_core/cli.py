@@ -541,7 +541,7 @@ def run_task(job: Job, kind: str, files: list[Path], raw: dict) -> TaskReport:
     lines: list[str] = []
     adapter, cfg, out_dir = job.adapter(), job.cfg, Path(job.out_dir)
     if kind == "stream":
-        r, failed = _run_streamed(files[0], adapter, cfg, job.init_mode, out_dir, job.tum, job.plot, job.quiet, job.compress, job.report, echo=lines.append)
+        r, failed = _run_streamed(files[0], adapter, cfg, job.init_mode, out_dir, job.tum, job.plot, job.quiet, job.compress, job.report, echo=lines.append, exports=job.exports)
         return TaskReport([] if r is None else [r], lines, failed, 1)
     g = _task_inputs(files, raw)
     seqs, errs = read_inputs(g, "pdr-run", job.quiet, echo=lines.append)
@@ -560,11 +560,14 @@ def run_task(job: Job, kind: str, files: list[Path], raw: dict) -> TaskReport:
         stem = g.stem(src)
         try:
             plan = floor_plan_for(s, src, None if job.floor_plans is None else Path(job.floor_plans)) if job.report else None
-            feed(r, run_outputs(out_dir, stem, tum=job.tum, plot=job.plot, report=job.report, gt=s.gt, attrs=s.attrs, notes=[rep.describe() for rep in s.repairs], floor_plan=plan, compress=job.compress))
+            said: list[str] = []
+            feed(r, run_outputs(out_dir, stem, tum=job.tum, plot=job.plot, report=job.report, gt=s.gt, attrs=s.attrs, notes=[rep.describe() for rep in s.repairs], floor_plan=plan, compress=job.compress, exports=job.exports, notices=said))
         except OSError as e:
             lines.append(f"pdr-run: error: {out_dir / stem}.*: cannot write ({e.strerror or e})")
             failures += 1
             continue
+        if not job.quiet:
+            lines.extend(f"pdr-run: notice: {src}: {n}" for n in said)
         if r.status != "ok":
             lines.append(f"pdr-run: error: {src}: {r.status}")
             failures += 1
@@ -626,6 +629,9 @@ def _run_tasks(ex, fn, tasks: list[tuple], files_of, bar, prog: str):
 @click.option("--tum", is_flag=True, help="Also write NAME.tum (IEKF) and NAME.inter.tum (Inter) trajectories.")
 @click.option("--plot", is_flag=True, help="Also write NAME.png (trajectory and speed).")
 @click.option("--report", is_flag=True, help="Also write NAME.html: an interactive page (trajectory, speed, heading, uncertainty, metrics), self-contained and offline (needs plotly: the report extra).")
+@click.option("--geojson", is_flag=True, help="Also write NAME.geojson: the track as an RFC 7946 LineString (longitude, latitude where the recording has a geographic origin and the run is in its frame, else local metres, said in its properties), about 10 points a second.")
+@click.option("--gpx", is_flag=True, help="Also write NAME.gpx: a GPX 1.1 track with times (needs gpxpy: the export extra), where the recording has a geographic origin (GPS fixes, surveyed landmarks) and the run is in its frame; otherwise a notice and no file.")
+@click.option("--csv", "csv_out", is_flag=True, help="Also write NAME.csv: one row per sample, time_s, x_m, y_m, z_m, speed_m_s, heading_deg and their 1-sigma columns.")
 @click.option("--floor-plans", type=click.Path(path_type=Path, file_okay=False), default=None, help="Dataset root where the recordings' floor plans lie (indoor-location files: data/SITE/FLOOR/floor_image.png), for --report on sequence files; raw recordings find theirs.")
 @click.option("--init", "init_mode", type=click.Choice(["auto", "gt", "device"]), default="auto", show_default=True, help="Initial state: from the reference (gt; a waypoint reference gives the position, the phone the orientation), from the phone alone (device), or gt when a reference exists (auto).")
 @click.option("--compress", is_flag=True, help="Compress the result files (HDF5 shuffle + gzip 1: about half the size, about 3 s more per hour of 200 Hz data).")
@@ -634,7 +640,7 @@ def _run_tasks(ex, fn, tasks: list[tuple], files_of, bar, prog: str):
 @BATCH_OPTION
 @with_options(CLUSTER_OPTIONS)
 @guarded("pdr-run")
-def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, report, floor_plans, init_mode, compress, force, quiet, batch, workers, scheduler) -> None:
+def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot, report, geojson, gpx, csv_out, floor_plans, init_mode, compress, force, quiet, batch, workers, scheduler) -> None:
     """Track the walker in each INPUT: sequence files, folders of them, or raw recordings that pdr-import
     recognises (imported in memory with its defaults).
 
@@ -649,6 +655,11 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         from pdr_core.io.report import require_plotly
 
         require_plotly()
+    exports = tuple(fmt for fmt, on in (("geojson", geojson), ("gpx", gpx), ("csv", csv_out)) if on)
+    if gpx:
+        from pdr_core.io.exports import require_gpxpy
+
+        require_gpxpy()
     adapter = pick_adapter(model, no_model, quiet, mode)
     cfg = load_config(config, acc_mode, adapter.mode)
     files = expand_inputs(inputs)
@@ -661,7 +672,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     stems: dict[str, Path] = {}
     for f in files:
         stem = files.stem(f)
-        outs = output_paths(out_dir, stem, tum=tum, plot=plot, report=report)
+        outs = output_paths(out_dir, stem, tum=tum, plot=plot, report=report, exports=exports)
         problem = None
         if stem in stems:
             problem = f"{f}: has the same name as {stems[stem]}; their outputs would overwrite each other (skipped)"
@@ -683,11 +694,11 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     short = [f for f in todo if f not in set(long)]
     rows = []
     with remove_if_left_empty(out_dir), open_executor(workers, scheduler) as ex:
-        job = Job(adapter, ex, cfg=cfg, init_mode=init_mode, out_dir=str(ex.where(out_dir)), tum=tum, plot=plot, report=report, floor_plans=None if floor_plans is None else str(ex.where(floor_plans)), compress=compress, quiet=quiet, batch=batch)
+        job = Job(adapter, ex, cfg=cfg, init_mode=init_mode, out_dir=str(ex.where(out_dir)), tum=tum, plot=plot, report=report, floor_plans=None if floor_plans is None else str(ex.where(floor_plans)), compress=compress, quiet=quiet, batch=batch, exports=exports)
         back = {ex.where(f): f for f in todo}  # a task's paths as the workers see them -> as given
         tasks = [(job, "stream", [ex.where(f)], {}) for f in long]
         tasks += [(job, "batch", [ex.where(f) for f in g], {ex.where(f): files.raw[f] for f in g if f in files.raw}) for g in plan_batches(short, files.raw, batch)]
-        ex.expect_outputs(o for f in todo for o in output_paths(out_dir, files.stem(f), tum=tum, plot=plot, report=report))
+        ex.expect_outputs(o for f in todo for o in output_paths(out_dir, files.stem(f), tum=tum, plot=plot, report=report, exports=exports))
         bar = progress_bar(range(len(todo)), "tracking") if len(todo) > 1 else None
         try:
             for rep in _run_tasks(ex, run_task, tasks, lambda t: [back[p] for p in t[2]], bar, "pdr-run"):
@@ -733,7 +744,7 @@ def verdict_line(r) -> str:
     return f"{head} | {heading} | {steps} | {speed}"
 
 
-def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=_stderr):
+def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=_stderr, exports=()):
     """``pdr-run`` on one long recording by :func:`pdr_core.pipeline.stream.stream_run`, its pieces fed to every
     output as they are produced; its error and notice lines as for the others (to ``echo``). Returns the RunResult
     (None when it could not run) and the number of failures (0, 1)."""
@@ -741,12 +752,13 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
     from pdr_core.pipeline.stream import SequenceReader, stream_run
 
     notices: list = []
+    said: list[str] = []
     try:
         gt, rate_hz, n, attrs = None, None, None, None
-        if plot or report:
+        if plot or report or exports:
             with SequenceReader(f) as rd:
                 gt, rate_hz, n, attrs = rd.reference(), rd.rate_hz, rd.n, rd.attrs
-        sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, report=report, gt=gt, attrs=attrs, notes=notices, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress)
+        sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, report=report, gt=gt, attrs=attrs, notes=notices, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress, exports=exports, notices=said)
         r = stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress)
     except InputError as e:
         model = getattr(adapter, "path", None)
@@ -763,6 +775,8 @@ def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: boo
     if not quiet:
         for rep in notices:
             echo(f"pdr-run: notice: {f}: {rep.describe()}")
+        for line in said:
+            echo(f"pdr-run: notice: {f}: {line}")
     if r.status != "ok":
         echo(f"pdr-run: error: {f}: {r.status}")
         return r, 1

@@ -2,7 +2,8 @@
 
 A run produces its estimates once, as a whole recording (:func:`pdr_core.pipeline.run.run_sequences`) or piece
 by piece (:func:`pdr_core.pipeline.stream.stream_run`), and hands each piece to every requested output: the result
-HDF5 file, the TUM trajectories, the PNG plot, the metrics. Nothing is written and read back to make another output.
+HDF5 file, the TUM trajectories, the PNG plot, the metrics, the tracks for other tools (GeoJSON, GPX, CSV:
+:mod:`pdr_core.io.exports`). Nothing is written and read back to make another output.
 
 A sink has three calls: ``open(res)`` with the run's header (a :class:`~pdr_core.pipeline.run.RunResult` whose
 name, configuration, model and initial state are known), ``append(t_s, est)`` per piece (times (L,) and the fields
@@ -132,6 +133,105 @@ class TumSink:
         self.file.discard()
 
 
+class CsvSink:
+    """The CSV track (:mod:`pdr_core.io.exports`): one row per sample, written piece by piece."""
+
+    def __init__(self, path: "str | os.PathLike[str]") -> None:
+        self.file = _AtomicFile(path)
+        self.fh = None
+
+    def open(self, res) -> None:
+        from pdr_core.io.exports import csv_header
+
+        self.fh = open(self.file.begin(), "w")
+        self.fh.write(csv_header())
+
+    def append(self, t_s, est) -> None:
+        from pdr_core.io.exports import csv_rows, csv_table
+
+        self.fh.write(csv_rows(csv_table(t_s, est)))
+
+    def close(self, res) -> None:
+        self.fh.close()
+        self.fh = None
+        self.file.commit()
+
+    def abort(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+        self.file.discard()
+
+
+class MapTrackSink:
+    """The map track of a run (GeoJSON or GPX, :mod:`pdr_core.io.exports`): every k-th sample of the stream and the
+    last one (:func:`~pdr_core.io.exports.map_track_every` of the run's rate), written at ``close`` in the frame of
+    :func:`~pdr_core.io.exports.track_frame` (``attrs``: the recording's attributes). ``kind``: ``geojson`` or
+    ``gpx``; a GPX of a run without a geographic frame is not written, and ``notices`` gets a line saying why."""
+
+    def __init__(self, path: "str | os.PathLike[str]", kind: str, attrs=None, notices: list | None = None) -> None:
+        if kind not in ("geojson", "gpx"):
+            raise ValueError(f"unknown map track format {kind!r}")
+        self.path = Path(path)
+        self.kind = kind
+        self.attrs = dict(attrs or {})
+        self.notices = notices if notices is not None else []
+        self._reset()
+
+    def _reset(self) -> None:
+        self._t: list[np.ndarray] = []
+        self._p: list[np.ndarray] = []
+        self._seen = 0
+        self._first_t = self._last_t = None
+        self._last_p = None
+
+    def open(self, res) -> None:
+        from pdr_core.io.exports import map_track_every
+
+        self._reset()
+        self.every = map_track_every(float(getattr(res.config, "rate_hz", 0.0) or 0.0))
+
+    def append(self, t_s, est) -> None:
+        L = len(t_s)
+        if L == 0:
+            return
+        sl = slice((-self._seen) % self.every, None, self.every)  # samples 0, every, 2 every, ... of the whole run
+        self._t.append(np.array(t_s[sl], dtype=float))
+        self._p.append(np.array(est["p_w"][sl], dtype=float))
+        if self._first_t is None:
+            self._first_t = float(t_s[0])
+        self._last_t, self._last_p = float(t_s[-1]), np.array(est["p_w"][-1], dtype=float)
+        self._seen += L
+
+    def track(self) -> tuple[np.ndarray, np.ndarray]:
+        """Times (M,) and positions (M, 3) kept: :func:`~pdr_core.io.exports.map_track_indices` of the run."""
+        t = np.concatenate(self._t) if self._t else np.empty(0)
+        p = np.concatenate(self._p) if self._p else np.empty((0, 3))
+        if self._seen and (self._seen - 1) % self.every:
+            t, p = np.append(t, self._last_t), np.vstack([p, self._last_p])
+        return t, p
+
+    def close(self, res) -> None:
+        from pdr_core.io import exports
+
+        frame = exports.track_frame(self.attrs, res.init.method)
+        t, p = self.track()
+        unix = exports.unix_time_offset_s(self.attrs)
+        if self.kind == "geojson":
+            duration = 0.0 if self._first_t is None else self._last_t - self._first_t
+            exports.write_geojson(self.path, exports.geojson_track(res.name, t, p, frame, duration_s=duration, every=self.every, unix_time_offset_s=unix))
+        elif not frame.geographic:
+            self.notices.append(f"{self.path.name} not written (GPX needs a geographic origin): {frame.note}")
+        else:
+            if unix is None:
+                self.notices.append(f"{self.path.name}: its points have no times (the recording has no absolute clock)")
+            exports.write_gpx(self.path, res.name, t, p, frame, unix)
+        self._reset()
+
+    def abort(self) -> None:
+        self._reset()
+
+
 class TrajectorySink:
     """Keeps the named fields of the stream in memory (one copy, the pieces concatenated at the end): what the plot,
     the report and the metrics need of the whole trajectory. ``every`` keeps every ``every``-th sample only (for
@@ -257,11 +357,17 @@ def feed(res, sinks) -> None:
     group.close(res)
 
 
-def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False, gt=None, attrs=None, notes=None, floor_plan=None, rate_hz=None, duration_s=None, compress: bool = False) -> list:
+# the tracks for other tools (pdr-run --geojson --gpx --csv, pdr_core.io.exports): format -> file suffix
+EXPORT_SUFFIXES = {"geojson": ".geojson", "gpx": ".gpx", "csv": ".csv"}
+
+
+def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False, gt=None, attrs=None, notes=None, floor_plan=None, rate_hz=None, duration_s=None, compress: bool = False, exports=(), notices: list | None = None) -> list:
     """The sinks of ``pdr-run``'s outputs for one recording: ``OUT_DIR/STEM.h5``, and with ``tum`` ``STEM.tum`` /
     ``STEM.inter.tum``, with ``plot`` ``STEM.png``, with ``report`` ``STEM.html`` (:class:`pdr_core.io.report.ReportSink`,
     self-contained: Plotly's script inlined; ``attrs`` the recording's attributes, ``notes`` its warnings,
-    ``floor_plan`` ``(png_path, width_m, height_m)`` or None)."""
+    ``floor_plan`` ``(png_path, width_m, height_m)`` or None), and ``STEM.geojson`` / ``STEM.gpx`` / ``STEM.csv`` for
+    the formats in ``exports`` (:data:`EXPORT_SUFFIXES`; ``notices`` gets what they have to say, e.g. a GPX not
+    written)."""
     sinks: list = [ResultSink(out_dir / f"{stem}.h5", compress)]
     if tum:
         sinks += [TumSink(out_dir / f"{stem}.tum", "p_w"), TumSink(out_dir / f"{stem}.inter.tum", "p_inter_w")]
@@ -271,6 +377,9 @@ def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = Fal
         from pdr_core.io.report import ReportSink
 
         sinks.append(ReportSink(out_dir / f"{stem}.html", gt=gt, attrs=attrs, notes=notes, floor_plan=floor_plan, plotlyjs="inline"))
+    for fmt in exports:
+        path = out_dir / f"{stem}{EXPORT_SUFFIXES[fmt]}"
+        sinks.append(CsvSink(path) if fmt == "csv" else MapTrackSink(path, fmt, attrs, notices))
     return sinks
 
 
@@ -281,10 +390,10 @@ def write_result(res, path: "str | os.PathLike[str]", compress: bool = False) ->
     return Path(path)
 
 
-def output_paths(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False) -> list[Path]:
+def output_paths(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = False, report: bool = False, exports=()) -> list[Path]:
     """The files :func:`run_outputs` writes for one recording."""
     d = Path(out_dir)
-    return [d / f"{stem}.h5"] + ([d / f"{stem}.tum", d / f"{stem}.inter.tum"] if tum else []) + ([d / f"{stem}.png"] if plot else []) + ([d / f"{stem}.html"] if report else [])
+    return [d / f"{stem}.h5"] + ([d / f"{stem}.tum", d / f"{stem}.inter.tum"] if tum else []) + ([d / f"{stem}.png"] if plot else []) + ([d / f"{stem}.html"] if report else []) + [d / f"{stem}{EXPORT_SUFFIXES[f]}" for f in exports]
 
 
 def remove_partial_outputs(paths) -> int:

@@ -1,4 +1,4 @@
-"""Geodetic coordinates (WGS84 latitude, longitude) -> local metres east and north of an origin.
+"""Geodetic coordinates (WGS84 latitude, longitude) -> local metres east and north of an origin, and back.
 
 The conversion is the exact one onto the plane tangent to the WGS84 ellipsoid at the origin: both points go to
 Earth-centred Earth-fixed coordinates and their difference is rotated into the origin's east-north-up axes.
@@ -57,6 +57,51 @@ def enu_from_geodetic(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float, h_m=No
     east = np.array([-np.sin(lam), np.cos(lam), 0.0])
     north = np.array([-np.sin(phi) * np.cos(lam), -np.sin(phi) * np.sin(lam), np.cos(phi)])
     return np.stack([d @ east, d @ north, up], axis=-1)
+
+
+def ecef_to_geodetic(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ECEF coordinates (..., 3), m -> WGS84 latitude, longitude (degrees) and ellipsoidal height (m); Bowring's
+    iteration (sub-millimetre after five steps away from the poles)."""
+    xyz = np.asarray(xyz, dtype=float)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1.0 - WGS84_E2))
+    for _ in range(5):
+        n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+        h = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
+    n = WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
+    return np.degrees(lat), np.degrees(np.arctan2(y, x)), p / np.cos(lat) - n
+
+
+def geodetic_from_enu(east_m, north_m, lat0_deg: float, lon0_deg: float, up_m=None, h0_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """WGS84 latitude, longitude (degrees) of points ``east_m``, ``north_m`` of the origin: the inverse of
+    :func:`enu_from_geodetic`, with the same heights (``up_m`` the height above ``h0_m``, NaN: at ``h0_m``; None:
+    heights ignored, as there).
+
+    A point of given east and north lies on the line through ``origin + east e + north n`` along the origin's up
+    axis (the forward map drops that component); it is the point of that line at the point's height, found by
+    Newton steps on the height (the line meets the ellipsoid's normal at an angle of ``d / R``).
+    """
+    e = np.asarray(east_m, dtype=float)
+    nn = np.asarray(north_m, dtype=float)
+    shape = np.broadcast(e, nn).shape
+    if up_m is None:
+        h, h0 = np.zeros(shape), 0.0
+    else:
+        up = np.broadcast_to(np.asarray(up_m, dtype=float), shape)
+        h, h0 = float(h0_m) + np.where(np.isfinite(up), up, 0.0), float(h0_m)
+    phi, lam = np.radians(lat0_deg), np.radians(lon0_deg)
+    east = np.array([-np.sin(lam), np.cos(lam), 0.0])
+    north = np.array([-np.sin(phi) * np.cos(lam), -np.sin(phi) * np.sin(lam), np.cos(phi)])
+    up_axis = np.array([np.cos(phi) * np.cos(lam), np.cos(phi) * np.sin(lam), np.sin(phi)])
+    base = geodetic_to_ecef(lat0_deg, lon0_deg, h0) + e[..., None] * east + nn[..., None] * north
+    t = (h - h0) - (e**2 + nn**2) / (2.0 * MEAN_EARTH_RADIUS_M)  # the tangent plane rises above the ellipsoid
+    for _ in range(4):
+        lat, lon, hh = ecef_to_geodetic(base + t[..., None] * up_axis)
+        t = t + (h - hh)
+    lat, lon, _ = ecef_to_geodetic(base + t[..., None] * up_axis)
+    return lat, lon
 
 
 def haversine_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m: float = MEAN_EARTH_RADIUS_M) -> np.ndarray:
