@@ -233,7 +233,6 @@ def _bad_value(lines):
     "edit, fragment",
     [
         (lambda lines: lines[: len(HEADER)], "no IMU lines (TYPE_ACCELEROMETER, TYPE_GYROSCOPE, TYPE_ROTATION_VECTOR)"),
-        (_drop("TYPE_WAYPOINT"), "no TYPE_WAYPOINT line: the recording has no reference"),
         (_drop("TYPE_ROTATION_VECTOR"), "fewer than 2 TYPE_ROTATION_VECTOR lines"),
         (lambda lines: [ln.replace("\t3.0\t3", "\tx\t3") if "TYPE_MAGNETIC" in ln else ln for ln in lines], None),  # ignored lines may hold anything
         (_bad_value, "line 20: TYPE_GYROSCOPE has a value that is not a number (1600000000161 abc"),
@@ -253,6 +252,18 @@ def test_bad_files_are_one_line_errors(tmp_path, edit, fragment):
     assert fragment in msg and msg.startswith(str(path)) and "\n" not in msg, msg
 
 
+def test_a_path_file_without_waypoints_tracks_without_a_reference(tmp_path):
+    path = write_lines(tmp_path / "in" / "nowp.txt", _drop("TYPE_WAYPOINT")(synthetic_lines()))
+    seq = xyz10.load(path)
+    assert seq.gt is None and "gt_frame" not in seq.attrs and seq.q_device_wxyz is not None
+    with_wp = xyz10.load(write_lines(tmp_path / "wp.txt", synthetic_lines()))
+    np.testing.assert_array_equal(seq.acc_m_s2, with_wp.acc_m_s2)  # the same IMU, only the reference differs
+    res = run_cli("pdr-run", path, "--out-dir", tmp_path / "out")
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "out" / "xyz10_nowp.h5").exists()
+    assert "verdict: xyz10_nowp" in res.stdout
+
+
 def test_find_refuses_what_is_not_a_path_file(tmp_path):
     (tmp_path / "readme.txt").write_text("hello\n")
     with pytest.raises(InputError, match="holds no indoor-location-competition path file"):
@@ -263,12 +274,12 @@ def test_find_refuses_what_is_not_a_path_file(tmp_path):
 
 def test_cli_reports_a_bad_file_and_imports_the_others(tmp_path):
     write_lines(tmp_path / "in" / "good.txt", synthetic_lines())
-    write_lines(tmp_path / "in" / "nowp.txt", _drop("TYPE_WAYPOINT")(synthetic_lines()))
+    write_lines(tmp_path / "in" / "norv.txt", _drop("TYPE_ROTATION_VECTOR")(synthetic_lines()))
     res = run_cli("pdr-import", "xyz10", tmp_path / "in", tmp_path / "out")
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert "| xyz10_good | 10.0 | 200 | 3 waypoints |" in res.stdout
-    assert "no TYPE_WAYPOINT line" in res.stdout
-    assert (tmp_path / "out" / "xyz10_good.h5").exists() and not (tmp_path / "out" / "xyz10_nowp.h5").exists()
+    assert "fewer than 2 TYPE_ROTATION_VECTOR lines" in res.stdout
+    assert (tmp_path / "out" / "xyz10_good.h5").exists() and not (tmp_path / "out" / "xyz10_norv.h5").exists()
     assert "1 of 2 recording(s) imported" in res.stderr
 
 

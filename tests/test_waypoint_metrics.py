@@ -199,6 +199,19 @@ def test_too_few_waypoints_give_nan(k_inside):
     assert np.isnan(agg["wp_rmse_aligned"]) and np.isnan(agg["wp_p75_abs"])
 
 
+def test_one_interval_is_not_a_score():
+    """Two waypoints give one interval, which the yaw fit matches exactly: no score; a third gives one."""
+    t_wp = np.array([1.0, 4.0, 8.0])
+    w = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 4.0]])
+    e = np.array([[0.0, 0.0], [0.0, 3.0], [-4.0, 3.0]])  # the walk turned by 90 degrees: the fit undoes it
+    t, p = _dense(t_wp, e)
+    one = waypoint_metrics(t, p, t_wp[:2], w[:2])
+    assert one["n_wp"] == 2 and np.isnan(one["wp_rmse_aligned"]) and np.isnan(one["dist_err"]) and len(one["err_abs_m"]) == 0
+    two = waypoint_metrics(t, p, t_wp, w)
+    assert two["wp_rmse_aligned"] == pytest.approx(0.0, abs=1e-9) and two["wp_rmse_abs"] > 3.0
+    assert two["dist_err"] == pytest.approx(0.0, abs=1e-12)
+
+
 def test_bad_input():
     t = np.arange(0.0, 10.0, 0.1)
     p = np.zeros((len(t), 2))

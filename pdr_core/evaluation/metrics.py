@@ -392,7 +392,8 @@ def waypoint_metrics(
     ``n_wp`` (waypoints used), ``dist_ref_m, dist_est_m`` (the two sums of ``dist_err``, m), ``duration_s``
     (from the first to the last used waypoint), ``wp_index`` (n_wp,) indices of the used waypoints in the
     input, ``err_aligned_m, err_abs_m`` (n_wp - 1,) the errors at ``wp_index[1:]`` (k >= 1), m.
-    With fewer than 2 waypoints used, every figure is NaN (the errors empty).
+    With fewer than :data:`MIN_WP_INTERVALS` intervals (3 waypoints) used, every figure is NaN and the errors
+    are empty: one interval is matched exactly by the yaw fit, so its score would say nothing.
     """
     ok, e_all, w_all = _wp_select(t_est_s, p_est_w, t_wp_s, p_wp, span_tol_s)
     if weights is None:
@@ -410,7 +411,7 @@ def waypoint_metrics(
         "n_wp": int(len(idx)), "dist_ref_m": nan, "dist_est_m": nan, "duration_s": nan,
         "wp_index": idx, "err_aligned_m": np.zeros(0), "err_abs_m": np.zeros(0),
     }
-    if len(idx) < 2:
+    if len(idx) < MIN_WP_INTERVALS + 1:
         return out
     tw = np.asarray(t_wp_s, dtype=float)[idx]
     e, w, c = e_all[idx], w_all[idx], c_all[idx]
@@ -438,6 +439,7 @@ def waypoint_metrics(
     return out
 
 
+MIN_WP_INTERVALS = 2  # a waypoint score needs at least this many intervals between used waypoints
 WP_MEAN_KEYS = ("wp_rmse_aligned", "wp_rmse_abs", "dist_err", "seg_vel_rmse")
 
 

@@ -197,10 +197,7 @@ def read_lines(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
         raise InputError(path, "no IMU lines (TYPE_ACCELEROMETER, TYPE_GYROSCOPE, TYPE_ROTATION_VECTOR): not a path file, or an empty one")
     if missing:
         raise InputError(path, f"fewer than 2 {' or '.join(missing)} lines: the accelerometer, gyro and rotation vector are all needed")
-    wp = out.pop(WAYPOINT)
-    if len(wp) == 0:
-        raise InputError(path, "no TYPE_WAYPOINT line: the recording has no reference")
-    return out, wp
+    return out, out.pop(WAYPOINT)
 
 
 def rotation_vector_to_quat(xyz: np.ndarray) -> np.ndarray:
@@ -243,7 +240,8 @@ def _plan(floor_dir: Path | None, root: Path) -> dict[str, object]:
 
 
 def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
-    """One path file -> a validated :class:`Sequence` at ``rate_hz`` with its waypoints as the reference."""
+    """One path file -> a validated :class:`Sequence` at ``rate_hz`` with its waypoints as the reference (none
+    without ``TYPE_WAYPOINT`` lines)."""
     rec = Path(rec)
     streams, wp = read_lines(rec)
     head = read_header(rec)
@@ -261,17 +259,19 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     # bridged by the gyro between the fresh values around it
     q_raw, n_held, hold_s = bridge_held_orientation(t_r, rotation_vector_to_quat(rv), held_rows(rv), interp_linear(t_r, t_g, gyr))
     q_dev = interp_quat(t, t_r, q_raw)
-    t_w, p_w = _waypoints(rec, wp, report)
     floor_name = head.get("FloorName", "")
     fl = floor_number(floor_name)
-    gt = Reference(
-        t_s=t_w,
-        p_m=np.column_stack([p_w, np.full(len(t_w), np.nan)]),
-        q_wxyz=None,
-        valid=np.ones(len(t_w), bool),
-        kind="waypoints",
-        floor=np.full(len(t_w), fl),
-    )
+    gt = None  # a path file without TYPE_WAYPOINT lines tracks like any recording without a reference
+    if len(wp):
+        t_w, p_w = _waypoints(rec, wp, report)
+        gt = Reference(
+            t_s=t_w,
+            p_m=np.column_stack([p_w, np.full(len(t_w), np.nan)]),
+            q_wxyz=None,
+            valid=np.ones(len(t_w), bool),
+            kind="waypoints",
+            floor=np.full(len(t_w), fl),
+        )
     root, _, floor_dir = _layout(rec)
     summary = report.summary()
     raw_hz = 1.0 / float(np.median(np.diff(t_a)))
@@ -291,8 +291,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         "acc_lin_source": ACC_LIN_DERIVED,
         "rate_hz": float(rate_hz),
         "raw_rate_hz": round(raw_hz, 1),
-        "gt_time_offset_s": 0.0,
-        "gt_frame": GT_FRAME,
+        **({"gt_time_offset_s": 0.0, "gt_frame": GT_FRAME} if gt is not None else {}),
         "q_device_frame": "east-north-up, magnetic north (Android rotation vector)",
         "heading_reference": "magnetic north",
         "sync_report": summary if summary else "no duplicate stamps or gaps",
