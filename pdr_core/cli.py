@@ -22,6 +22,7 @@ import numpy as np
 
 from pdr_core import DISTRIBUTION, install_hint, strict_json
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
+from pdr_core.model.fusion import describe
 
 
 def _fail(prog: str, msg: str, code: int) -> None:
@@ -725,23 +726,9 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
 
 
 def verdict_line(r) -> str:
-    """One line: the run's verdict, its reasons, and what its measurements did (velocity mode)."""
-    fu = getattr(r, "fusion", None) or {}
-    q = getattr(r, "quality", "ok")
-    head = f"verdict: {r.name}: {q}" + (f" ({'; '.join(r.quality_reasons)})" if q != "ok" and r.quality_reasons else "")
-    if not fu:
-        return head
-    pct = lambda x: "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.0f}%"  # noqa: E731
-    if fu.get("heading_fused"):
-        heading = f"heading from the phone ({fu['heading_reference']}): {pct(fu.get('heading_used_fraction'))} of its updates used, {pct(fu.get('heading_disturbed_fraction'))} refused as disturbed, {pct(fu.get('heading_gated_fraction'))} gated"
-    else:
-        heading = f"heading from the gyro (the phone's orientation: {fu.get('heading_reference', 'none')})"
-    cad = fu.get("cadence_hz")
-    steps = f"{fu.get('steps', 0)} steps" + (f" at {cad:.2f} steps/s" if cad is not None and np.isfinite(cad) else "")
-    speed = f"speed: {fu.get('speed_source')}"
-    if fu.get("speed_source") == "fused":
-        speed += f", the network's set aside over {pct(fu.get('network_set_aside_fraction'))} of the walk"
-    return f"{head} | {heading} | {steps} | {speed}"
+    """One line: the run's verdict and its summary (:func:`pdr_core.model.fusion.describe`)."""
+    parts = describe(getattr(r, "fusion", None) or {}, getattr(r, "quality", "ok"), list(getattr(r, "quality_reasons", []) or []))
+    return f"verdict: {r.name}: {parts[0][1]}" + "".join(f" | {k} {v}" for k, v in parts[1:])
 
 
 def _run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=_stderr, exports=()):

@@ -221,3 +221,19 @@ def test_step_speed_along_the_networks_direction_jacobian_by_finite_differences(
         sp, sm = retract(state, dx), retract(state, -dx)
         fd = (aid.predict(sp.R_wi, sp.v_w, 0, 0)[0] - aid.predict(sm.R_wi, sm.v_w, 0, 0)[0]) / (2 * eps)
         np.testing.assert_allclose(fd, H[:, i], atol=1e-7, err_msg=f"column {i}")
+
+
+def test_summary_distance_and_mean_speed_from_the_updates():
+    """The distance a run reports is its horizontal speed integrated over the updates, whole or in pieces."""
+    c = fusion.FusionCounts("magnetic north", True, "fused", 0.1)
+    v = np.zeros((30, 3))
+    v[:10, 0], v[10:, 1] = 1.2, -0.6  # 10 updates at 1.2 m/s east, 20 at 0.6 m/s south
+    c.add_speeds(v[:7])
+    c.add_speeds(v[7:])
+    s = c.summary()
+    assert s["distance_m"] == pytest.approx(0.1 * (10 * 1.2 + 20 * 0.6), rel=1e-12)
+    assert s["mean_speed_m_s"] == pytest.approx((12 + 12) / 30, rel=1e-12)
+    lines = dict(fusion.describe(s, "ok", []))
+    assert lines["verdict"] == "ok" and lines["walked"].startswith("2 m in ")
+    assert "mean speed 0.80 m/s" in lines["walked"]
+    assert dict(fusion.describe({}, "suspect", ["x"])) == {"verdict": "suspect (x)"}

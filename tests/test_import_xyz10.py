@@ -261,7 +261,7 @@ def test_a_path_file_without_waypoints_tracks_without_a_reference(tmp_path):
     res = run_cli("pdr-run", path, "--out-dir", tmp_path / "out")
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "out" / "xyz10_nowp.h5").exists()
-    assert "verdict: xyz10_nowp" in res.stdout
+    assert "verdict: xyz10_nowp" in res.stdout and " | walked " in res.stdout
 
 
 def test_find_refuses_what_is_not_a_path_file(tmp_path):

@@ -275,6 +275,26 @@ def test_gps_page_has_accuracy_circles_and_the_floor_plan(tmp_path):
         ReportSink(tmp_path / "x.html", floor_plan=(img, 0, 1))
 
 
+def test_page_top_says_the_verdict_and_the_summary(tmp_path):
+    """The page opens with the run's verdict (red when suspect, with its reasons) and what a person asks first."""
+    fu = {"heading_reference": "magnetic north", "heading_fused": True, "speed_source": "fused", "steps": 168, "cadence_hz": 1.75,
+          "walking_fraction": 0.9, "network_set_aside_fraction": 0.4, "heading_used_fraction": 0.8, "heading_disturbed_fraction": 0.15,
+          "heading_gated_fraction": 0.05, "duration_s": 100.0, "distance_m": 123.4, "mean_speed_m_s": 1.234}
+    res = run_header("walk", fusion=fu, quality="suspect", quality_reasons=["the speed sources disagree"])
+    s = _sink(tmp_path)
+    feed_pieces([s], res, 2000, 1000)
+    page = s.path.read_text()
+    top = page.split('id="verdict"')[1].split("</table>")[0]
+    assert "verdict: suspect (the speed sources disagree)" in top
+    assert 'class="status bad" id="verdict"' in page and "status ok" not in page
+    assert "123 m in 100.0 s, mean speed 1.23 m/s" in top and "168 at 1.75 steps/s" in top
+    assert "from the phone (magnetic north): 80% of its updates used" in top and "set aside over 40% of the walk" in top
+    ok = run_header("still", fusion=fu)
+    s2 = _sink(tmp_path, name="ok.html")
+    feed_pieces([s2], ok, 2000, 1000)
+    assert 'class="status ok" id="verdict">verdict: ok<' in s2.path.read_text()
+
+
 def test_waypoint_page_metrics_warnings_and_abort(tmp_path):
     tw = np.arange(0, 30, 5.0)
     gt = Reference(tw, np.column_stack([tw, tw, np.full(len(tw), np.nan)]), None, np.ones(len(tw), bool), kind="waypoints", floor=np.full(len(tw), 2.0))

@@ -27,6 +27,7 @@ from pdr_core import install_hint, strict_json
 from pdr_core.config import ErrorState as E
 from pdr_core.errors import InputError
 from pdr_core.evaluation.metrics import METRIC_LABELS as _METRIC_LABELS, WP_LABELS as _WP_LABELS
+from pdr_core.model.fusion import describe
 from pdr_core.io.sequence import atomic_output
 from pdr_core.io.display import MIN_WALK_SPEED_M_S, SPEED_WINDOW_S, CentredMean, Decimator, reference_display, speed_h, window_samples, yaw_deg_of_q
 
@@ -297,10 +298,12 @@ class ReportSink:
         div_ts = pio.to_html(fts, full_html=False, include_plotlyjs=False, div_id="timeseries", config=cfg, default_width="100%", default_height=f"{TIMESERIES_HEIGHT_PX}px")
         title = html.escape(str(res.name))
         warnings = self._warnings(res)
-        status_ok = res.status == "ok"
+        quality = getattr(res, "quality", "ok") if res.status == "ok" else "suspect"
+        summary = describe(getattr(res, "fusion", None) or {}, quality, list(getattr(res, "quality_reasons", []) or []))
         parts = [
             f"<h1>{title}</h1>",
-            f'<p class="status {"ok" if status_ok else "bad"}">status: {html.escape(res.status)}</p>',
+            f'<p class="status {"ok" if quality == "ok" else "bad"}" id="verdict">verdict: {html.escape(summary[0][1])}</p>',
+            '<table class="kv summary" id="summary">' + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in summary[1:]) + f"<tr><th>filter</th><td>{html.escape(res.status)}</td></tr></table>",
         ]
         if warnings:
             parts.append('<div class="warnings"><b>Warnings</b><ul>' + "".join(f"<li>{html.escape(w)}</li>" for w in warnings) + "</ul></div>")

@@ -302,7 +302,32 @@ class FusionCounts:
             "clipped_fraction": frac(n["clipped"], n["samples"]),
             "duration_s": float(n["updates"] * self.update_dt_s),
             "median_speed_m_s": float(np.nanmedian(sp)) if np.any(np.isfinite(sp)) else float("nan"),
+            # the estimate's horizontal speed integrated over the updates: the distance the run says was covered
+            "distance_m": float(np.nansum(sp) * self.update_dt_s),
+            "mean_speed_m_s": frac(float(np.nansum(sp)), np.isfinite(sp).sum()),
         }
+
+
+def describe(summary: dict, quality: str, reasons: list[str]) -> list[tuple[str, str]]:
+    """What a person asks first about a run, as ``(label, text)`` pairs, from its :meth:`FusionCounts.summary` and
+    verdict: the verdict, distance and duration, steps and cadence, where the heading came from, the speed's source."""
+    pct = lambda x: "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.0f}%"  # noqa: E731
+    num = lambda x, f: "n/a" if x is None or not np.isfinite(x) else format(x, f)  # noqa: E731
+    out = [("verdict", quality + (f" ({'; '.join(reasons)})" if quality != "ok" and reasons else ""))]
+    if not summary:
+        return out
+    out.append(("walked", f"{num(summary.get('distance_m'), '.0f')} m in {num(summary.get('duration_s'), '.1f')} s, mean speed {num(summary.get('mean_speed_m_s'), '.2f')} m/s"))
+    cad = summary.get("cadence_hz")
+    out.append(("steps", f"{summary.get('steps', 0)}" + (f" at {cad:.2f} steps/s" if cad is not None and np.isfinite(cad) else "") + f", walking in {pct(summary.get('walking_fraction'))} of the run"))
+    if summary.get("heading_fused"):
+        out.append(("heading", f"from the phone ({summary['heading_reference']}): {pct(summary.get('heading_used_fraction'))} of its updates used, {pct(summary.get('heading_disturbed_fraction'))} refused as disturbed, {pct(summary.get('heading_gated_fraction'))} gated"))
+    else:
+        out.append(("heading", f"from the gyro (the phone's orientation: {summary.get('heading_reference', 'none')})"))
+    speed = str(summary.get("speed_source"))
+    if speed == "fused":
+        speed += f" (network and steps), the network's set aside over {pct(summary.get('network_set_aside_fraction'))} of the walk"
+    out.append(("speed", speed))
+    return out
 
 
 def verdict(summary: dict, status: str = "ok") -> tuple[str, list[str]]:
