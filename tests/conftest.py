@@ -83,3 +83,11 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test that reads the development recordings (through :func:`raw_data_dir` or :func:`dev_import`) is
+    marked ``realdata``, so that ``-m "not realdata"`` (``make test-fast``) leaves them out."""
+    for item in items:
+        if {"raw_data_dir", "dev_import"} & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.realdata)

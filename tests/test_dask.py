@@ -115,7 +115,7 @@ def test_workers_give_the_serial_outputs(walks, serial_run, cluster, tmp_path):
     assert "Traceback" not in res.stderr and "error" not in res.stderr, res.stderr
     assert_same_outputs(ser_out, out)
     assert _table(res.stdout, out) == _table(ser.stdout, ser_out)
-    assert res.stdout.count("| walk") == 4
+    assert sum(ln.startswith("| walk") for ln in res.stdout.splitlines()) == 4  # table rows
 
     cl, _ = cluster
     a = run_cli("pdr-eval", walks, "--batch", "2", "--format", "json")
@@ -194,7 +194,7 @@ def test_a_killed_worker_has_its_recordings_run_again(walks, serial_run, cluster
     assert proc.returncode == 0, stderr
     assert "Traceback" not in stderr, stderr
     assert_same_outputs(ser_out, out)
-    assert stdout.count("| walk") == 4
+    assert sum(ln.startswith("| walk") for ln in stdout.splitlines()) == 4  # table rows
 
 
 def test_ctrl_c_cancels_cleanly(walks, tmp_path):
