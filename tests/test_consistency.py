@@ -17,6 +17,8 @@ from pdr_core.filter.iekf import local_error, make_state, retract
 from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.sim import SimConfig, simulate_walk
 
+pytestmark = pytest.mark.slow  # trainings, browsers or long filter runs: make test-fast leaves this module out
+
 RUNS = 24
 DURATION_S = 40.0
 CHECKS_S = (5.0, 15.0, 25.0, 39.0)

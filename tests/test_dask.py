@@ -331,6 +331,7 @@ def test_a_task_bad_input_error_reaches_the_command(cluster):
     assert e.value.path == "/nonexistent/model.onnx" and e.value.problem.startswith("no such model file")
 
 
+@pytest.mark.slow
 def test_reports_on_a_cluster(walks, cluster, tmp_path):
     """pdr-run --report and pdr-eval --report on a cluster: the workers write the pages of the serial run, and
     pdr-eval's index (written by the command from the gathered rows) links every recording's page."""

@@ -343,6 +343,7 @@ def test_models_that_do_not_fit_pdr_eval(walks, tmp_path):
     assert_clean_error(run_cli("pdr-eval", walks / "walk0.h5", "--model", bad_md), "nometa.onnx: model metadata lacks 'rate_hz'")
 
 
+@pytest.mark.slow
 def test_pdr_train_bad_checkpoint_and_bad_data_file(walks, tmp_path):
     torch = pytest.importorskip("torch")
     (tmp_path / "junk.ckpt").write_text("not a checkpoint")

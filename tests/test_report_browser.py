@@ -19,6 +19,8 @@ from report_helpers import feed_pieces, run_header
 from pdr_core.io.sequence import Reference, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
 
+pytestmark = pytest.mark.slow  # trainings, browsers or long filter runs: make test-fast leaves this module out
+
 pytest.importorskip("plotly", reason="plotly not installed (pip install 'pdr-iekf[report]')")
 
 if CHROMIUM is None:

@@ -19,6 +19,8 @@ from pdr_learn import data as D  # noqa: E402
 from pdr_learn import train as T  # noqa: E402
 from pdr_learn.net import NoiseAdapterNet  # noqa: E402
 
+pytestmark = pytest.mark.slow  # trainings, browsers or long filter runs: make test-fast leaves this module out
+
 TOML = """
 [train]
 window = 300

@@ -110,6 +110,7 @@ def test_network_output_bounds_and_yaw_of_the_untrained_head():
     assert float(out[:, 4].abs().max()) <= 3.0
 
 
+@pytest.mark.slow
 def test_pdr_train_velocity_mode(tmp_path):
     """pdr-train --mode velocity on simulated walks: a velocity model the runtime loads, a fine-tuning pass
     through the filter, the validation table, and the CSV log."""
