@@ -25,7 +25,7 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest
 
-# the slice to run while editing: no development recordings, no test marked slow (a few minutes)
+# the slice to run while editing: no development recordings, no test marked slow (about 6 min here, 13 for all)
 test-fast: setup
 	$(BIN)/python -m pytest -m "not slow and not realdata"
 
