@@ -15,6 +15,7 @@ only by ``close``, so an aborted or failed run leaves no partial output.
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 from pathlib import Path
 from typing import Protocol
@@ -104,52 +105,25 @@ class ResultSink:
         self.file.discard()
 
 
-class TumSink:
-    """A TUM trajectory file, ``t x y z qx qy qz qw`` per line (evo reads it), of the position field ``position``
-    (``p_w``: IEKF, ``p_inter_w``: Inter) with the orientation ``q_wi``."""
-
-    def __init__(self, path: "str | os.PathLike[str]", position: str = "p_w") -> None:
-        self.file = _AtomicFile(path)
-        self.position = position
-        self.fh = None
-
-    def open(self, res) -> None:
-        self.fh = open(self.file.begin(), "w")
-
-    def append(self, t_s, est) -> None:
-        q = np.asarray(est["q_wi"])
-        rows = np.column_stack([t_s, est[self.position], q[:, 1], q[:, 2], q[:, 3], q[:, 0]])
-        np.savetxt(self.fh, rows, fmt="%.9f")
-
-    def close(self, res) -> None:
-        self.fh.close()
-        self.fh = None
-        self.file.commit()
-
-    def abort(self) -> None:
-        if self.fh is not None:
-            self.fh.close()
-            self.fh = None
-        self.file.discard()
-
-
-class CsvSink:
-    """The CSV track (:mod:`pdr_core.io.exports`): one row per sample, written piece by piece."""
+class _TextSink:
+    """A text file written piece by piece and committed at ``close`` (``header``, then ``rows`` of each piece)."""
 
     def __init__(self, path: "str | os.PathLike[str]") -> None:
         self.file = _AtomicFile(path)
         self.fh = None
 
-    def open(self, res) -> None:
-        from pdr_core.io.exports import csv_header
+    def header(self) -> str:
+        return ""
 
+    def rows(self, t_s, est) -> str:
+        raise NotImplementedError
+
+    def open(self, res) -> None:
         self.fh = open(self.file.begin(), "w")
-        self.fh.write(csv_header())
+        self.fh.write(self.header())
 
     def append(self, t_s, est) -> None:
-        from pdr_core.io.exports import csv_rows, csv_table
-
-        self.fh.write(csv_rows(csv_table(t_s, est)))
+        self.fh.write(self.rows(t_s, est))
 
     def close(self, res) -> None:
         self.fh.close()
@@ -161,6 +135,35 @@ class CsvSink:
             self.fh.close()
             self.fh = None
         self.file.discard()
+
+
+class TumSink(_TextSink):
+    """A TUM trajectory file, ``t x y z qx qy qz qw`` per line (evo reads it), of the position field ``position``
+    (``p_w``: IEKF, ``p_inter_w``: Inter) with the orientation ``q_wi``."""
+
+    def __init__(self, path: "str | os.PathLike[str]", position: str = "p_w") -> None:
+        super().__init__(path)
+        self.position = position
+
+    def rows(self, t_s, est) -> str:
+        q = np.asarray(est["q_wi"])
+        buf = io.StringIO()
+        np.savetxt(buf, np.column_stack([t_s, est[self.position], q[:, 1], q[:, 2], q[:, 3], q[:, 0]]), fmt="%.9f")
+        return buf.getvalue()
+
+
+class CsvSink(_TextSink):
+    """The CSV track (:mod:`pdr_core.io.exports`): one row per sample, written piece by piece."""
+
+    def header(self) -> str:
+        from pdr_core.io.exports import csv_header
+
+        return csv_header()
+
+    def rows(self, t_s, est) -> str:
+        from pdr_core.io.exports import csv_rows, csv_table
+
+        return csv_rows(csv_table(t_s, est))
 
 
 class MapTrackSink:
