@@ -121,6 +121,10 @@ class FilterConfig:
     # the yaw aiding only where the recording's orientation is referenced to north (attribute heading_reference:
     # "magnetic north" or "true north"), whose heading does not drift; false: wherever there is one
     yaw_aid_needs_north: bool = True
+    # after this many heading updates in a row outside the gate, the next as many are taken whatever their innovation:
+    # the filter's heading is then taken as lost, not the phone's (pdr_core.model.aids.DeviceYaw; 0: a gate without
+    # recovery)
+    yaw_aid_recover_after: int = 0
     # the magnetic-disturbance test: a yaw update is refused where the phone's heading turned away from its gyro by
     # more than yaw_disturbance_deg over the yaw_disturbance_window_s before it (inf: no test)
     yaw_disturbance_deg: float = 3.0
@@ -177,6 +181,9 @@ class FilterConfig:
         ys, yg = float(self.yaw_aid_std_deg), float(self.yaw_aid_gate_sigmas)
         if not (ys > 0) or not (yg > 0):  # inf allowed (off, no gate); NaN refused
             raise ValueError("yaw_aid_std_deg and yaw_aid_gate_sigmas must be positive numbers or inf")
+        if int(self.yaw_aid_recover_after) != self.yaw_aid_recover_after or int(self.yaw_aid_recover_after) < 0:
+            raise ValueError("yaw_aid_recover_after must be a whole number >= 0 (heading updates)")
+        object.__setattr__(self, "yaw_aid_recover_after", int(self.yaw_aid_recover_after))
         if int(self.yaw_aid_every) != self.yaw_aid_every or int(self.yaw_aid_every) < 1:
             raise ValueError("yaw_aid_every must be a positive whole number (velocity updates)")
         object.__setattr__(self, "yaw_aid_std_deg", ys)

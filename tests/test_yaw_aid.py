@@ -14,6 +14,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.filter.loop import run_filter, run_filter_checked
 from pdr_core.filter.iekf import retract
 from pdr_core.filter.lie import quat_to_rot, rot_to_quat, so3_exp
+from pdr_core.filter.measurements import row_gain
 from pdr_core.model.velocity import DeviceYaw, LearnedVelocity, dense_noise, device_yaw, device_yaw_offset, wrap_angle, yaw_of_rotation
 from tests.test_fastfilter import assert_same, walks
 from tests.test_velocity import _random_state, _velocity_inputs
@@ -162,6 +163,38 @@ class _ExactVelocity:
         noise[:, :2] = 0.05**2
         noise[:, 2] = cfg.N0[2]
         return e, y, noise, R_il
+
+
+def test_gate_recovery_takes_the_phone_after_a_run_of_refusals():
+    """With ``recover_after = 2``, a recording whose every innovation lies outside the gate is refused twice, then
+    taken twice (the gate off), then refused twice again; one whose innovations lie inside is always taken; the
+    count goes on from a previous piece's ``gated_run``."""
+    B = 2
+    aid = DeviceYaw(np.ones((B, 8), bool), np.broadcast_to(np.eye(3), (B, 8, 3, 3)), np.zeros(B), 0.01, 3.0, recover_after=2)
+    P = np.zeros((B, 18, 18))
+    P[:, 2, 2] = 1e-4
+    taken = []
+    for e in range(8):
+        R_wi = so3_exp(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.05]]))  # 57 deg off (outside), 3 deg off (inside)
+        _, innovation, H, var = aid.predict(R_wi, None, e)
+        _, _, take, gated = row_gain(P, H, innovation, var, aid.at[:, e, 0], aid.gate_sigmas)
+        aid.count(0, take, gated)
+        taken.append(take.tolist())
+    assert [t[0] for t in taken] == [False, False, True, True, False, False, True, True]
+    assert all(t[1] for t in taken)
+    assert aid.n_gated[:, 0].tolist() == [4, 0] and aid.n_used[:, 0].tolist() == [4, 8]
+    # a piece after one that left recording 0 one refusal short of recovering
+    piece = DeviceYaw(np.ones((B, 2), bool), np.broadcast_to(np.eye(3), (B, 2, 3, 3)), np.zeros(B), 0.01, 3.0, recover_after=2, gated_run=[1, 0])
+    assert np.isfinite(piece.gate_sigmas).all()
+    piece.count(0, np.array([False, True]), np.array([True, False]))
+    assert piece.gate_sigmas.tolist() == [np.inf, 3.0]
+    # without recovery (0) the gate never opens
+    never = DeviceYaw(np.ones((1, 3), bool), np.broadcast_to(np.eye(3), (1, 3, 3, 3)), np.zeros(1), 0.01, 3.0)
+    for _ in range(5):
+        never.count(0, np.array([False]), np.array([True]))
+    assert never.gate_sigmas.tolist() == [3.0]
+    with pytest.raises(ValueError, match="yaw_aid_recover_after"):
+        FilterConfig(yaw_aid_recover_after=-1)
 
 
 def test_device_yaw_rows_and_config():

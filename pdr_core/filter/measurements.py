@@ -150,7 +150,7 @@ class BodyVelocityPseudo:
         return push_speed_memory(memory, state.p_w, t_s)
 
 
-def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarray, at: np.ndarray, gate_sigmas: float):
+def row_gain(P: np.ndarray, H: np.ndarray, innovation: np.ndarray, var: np.ndarray, at: np.ndarray, gate_sigmas: "float | np.ndarray"):
     """One scalar row's update from P (B, 18, 18): the gain ``K`` (B, 18) and ``S`` (B,) (both zero where not taken), the
     recordings that take it (``at``, finite, inside the gate) and those it gates (B,) bool."""
     PH = (P @ H[:, :, None])[:, :, 0]

@@ -73,25 +73,52 @@ class DeviceYaw(_Aid):
     yaw0_rad : (B,) the yaw of ``R_wi R_di^T`` at the run's first sample.
     var_rad2 : its variance; gate_sigmas : the gate (inf: none).
     disturbed : (B, E) bool, the updates the disturbance test refused (counted, never measured).
+    recover_after : after this many heading updates in a row outside the gate, the next as many are taken whatever
+        their innovation (the filter's heading, which the network's direction also turns, is then taken as lost, not
+        the phone's: the disturbance test, not the gate, is what refuses a disturbed compass); 0: never.
+    gated_run : (B,) where each recording stands in that count (:attr:`gated_run` of the previous piece's aid).
     """
 
     name = "heading"
 
-    def __init__(self, at, R_di, yaw0_rad, var_rad2: float, gate_sigmas: float, disturbed=None) -> None:
+    def __init__(self, at, R_di, yaw0_rad, var_rad2: float, gate_sigmas: float, disturbed=None, recover_after: int = 0, gated_run=None) -> None:
         at = np.asarray(at, dtype=bool)
         self.R_di = np.asarray(R_di, dtype=float)
         self.yaw0_rad = np.asarray(yaw0_rad, dtype=float)
         if at.ndim != 2 or self.R_di.shape != at.shape + (3, 3) or self.yaw0_rad.shape != at.shape[:1]:
             raise ValueError(f"at must be (B, E), R_di (B, E, 3, 3) and yaw0_rad (B,), not {at.shape}, {self.R_di.shape}, {self.yaw0_rad.shape}")
         self.at = at[:, :, None]
-        self.var_rad2, self.gate_sigmas = float(var_rad2), float(gate_sigmas)
+        self.var_rad2, self._gate = float(var_rad2), float(gate_sigmas)
         self.disturbed = np.zeros(at.shape, dtype=bool) if disturbed is None else np.asarray(disturbed, dtype=bool)
+        self.recover_after = int(recover_after)
+        self.gated_run = np.zeros(at.shape[0], dtype=np.int64) if gated_run is None else np.array(gated_run, dtype=np.int64)
+        if self.gated_run.shape != at.shape[:1]:
+            raise ValueError(f"gated_run must be (B,) = {at.shape[:1]}, not {self.gated_run.shape}")
         self._init_counts()
 
     @classmethod
-    def from_config(cls, at, R_di, yaw0_rad, cfg, disturbed=None) -> "DeviceYaw":
-        """With the variance and gate of ``cfg`` (``yaw_aid_std_deg``, ``yaw_aid_gate_sigmas``)."""
-        return cls(at, R_di, yaw0_rad, np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas, disturbed)
+    def from_config(cls, at, R_di, yaw0_rad, cfg, disturbed=None, gated_run=None) -> "DeviceYaw":
+        """With the variance, gate and recovery of ``cfg`` (``yaw_aid_std_deg``, ``yaw_aid_gate_sigmas``,
+        ``yaw_aid_recover_after``)."""
+        return cls(at, R_di, yaw0_rad, np.radians(cfg.yaw_aid_std_deg) ** 2, cfg.yaw_aid_gate_sigmas, disturbed, cfg.yaw_aid_recover_after, gated_run)
+
+    @property
+    def gate_sigmas(self) -> np.ndarray:
+        """The gate of each recording's next update (B,): none while it recovers."""
+        k = self.recover_after
+        return np.where((k > 0) & (self.gated_run >= k), np.inf, self._gate)
+
+    def count(self, j: int, take: np.ndarray, gated: np.ndarray) -> None:
+        """The counts, and the recovery's: a gated update adds one, a taken one inside the gate ends the count; the
+        ``recover_after`` updates taken while it recovers add one each, and the count starts again after them."""
+        super().count(j, take, gated)
+        k = self.recover_after
+        if k <= 0:
+            return
+        r = self.gated_run
+        recovering = r >= k
+        r = np.where(gated, r + 1, np.where(take & ~recovering, 0, np.where(take & recovering, r + 1, r)))
+        self.gated_run = np.where(r >= 2 * k, 0, r)
 
     def predict(self, R_wi: np.ndarray, v_w: np.ndarray | None, e: int, j: int = 0):
         M = R_wi @ self.R_di[:, e].mT

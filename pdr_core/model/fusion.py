@@ -204,18 +204,19 @@ def recording_updates(
     return ends, RecordingUpdates(y, noise, R_il, steps, lost, net, yaw_at, disturbed, R_di, history or SpeedHistory(), R_dir, dir_ok)
 
 
-def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.ndarray, valid: np.ndarray, n_samples: int, cfg, heading: np.ndarray, noise_ends: np.ndarray | None = None) -> tuple[LearnedVelocity, np.ndarray]:
+def velocity_model(ends: np.ndarray, recs: list[RecordingUpdates], yaw0_rad: np.ndarray, valid: np.ndarray, n_samples: int, cfg, heading: np.ndarray, noise_ends: np.ndarray | None = None, yaw_gated_run: np.ndarray | None = None) -> tuple[LearnedVelocity, np.ndarray]:
     """The :class:`LearnedVelocity` of B recordings run together (their updates at the same ``ends``) with its aids,
     and the per-sample variances (B, n_samples, 3). ``valid`` (B, E): the updates inside each recording (not its
     padding); ``yaw0_rad`` (B,) the heading aid's measured value; ``heading`` (B,) bool: which fuse the heading;
-    ``noise_ends``: the rows of the variances' array that the updates fall on (default ``ends``; a piece's own)."""
+    ``noise_ends``: the rows of the variances' array that the updates fall on (default ``ends``; a piece's own);
+    ``yaw_gated_run``: the heading gate's recovery count (:attr:`DeviceYaw.gated_run`) the previous piece left."""
     y = np.stack([r.y_l for r in recs])
     noise_e = np.stack([r.noise for r in recs])
     R_il = np.stack([r.R_il for r in recs])
     aids = []
     if np.any(heading):
         at = np.stack([r.yaw_at for r in recs]) & valid & np.asarray(heading)[:, None]
-        aids.append(DeviceYaw.from_config(at, np.stack([r.R_di for r in recs]), np.asarray(yaw0_rad, dtype=float), cfg, np.stack([r.yaw_disturbed for r in recs]) & valid))
+        aids.append(DeviceYaw.from_config(at, np.stack([r.R_di for r in recs]), np.asarray(yaw0_rad, dtype=float), cfg, np.stack([r.yaw_disturbed for r in recs]) & valid, yaw_gated_run))
     if cfg.speed_source != "network":
         st = [r.steps for r in recs]
         aids.append(StepSpeed(

@@ -179,7 +179,7 @@ def stream_run(
         use_heading = velocity and fusion.uses_heading(cfg, ref)
         yaw0 = 0.0 if head.q_device_wxyz is None else device_yaw_offset(ini.R_wi, head.q_device_wxyz[i0])
         counts = fusion.FusionCounts(ref, use_heading, cfg.speed_source, fusion.update_interval_s(adapter, None, rd.rate_hz)) if velocity else None
-        history = None
+        history, yaw_run = None, None
         del head  # (memory: the pieces are read on their own)
         ctx = (max(adapter.contract.window_samples, _step_context(cfg, rd.rate_hz)) if velocity else getattr(getattr(adapter, "contract", None), "receptive_field", 1)) - 1
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
@@ -207,9 +207,10 @@ def stream_run(
                 k = len(ctx_seq) - len(cur)  # context rows in front
                 gyro, acc, t = _run_samples(cur, cfg, 0)
                 if velocity:
-                    model, noise, rec, valid = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (use_heading, yaw0), history)
+                    model, noise, rec, valid = _velocity_piece(adapter, ctx_seq, k, a - i0, i0, cfg, ini.bg_rad_s, (use_heading, yaw0), history, yaw_run)
                     out_piece = ff.advance(gyro[None], acc[None], t, noise[None], velocity=model)
                     history = rec.history
+                    yaw_run = model.yaw.gated_run if model.yaw is not None else yaw_run
                     counts.add_updates(rec, valid)
                     counts.add_aids(model, 0)
                     counts.add_samples(len(cur), clipped_count(cur))
@@ -275,14 +276,14 @@ def _keep_context(ctx_seq: Sequence, ctx: int) -> Sequence:
     return _rows(ctx_seq, slice(max(0, len(ctx_seq) - ctx), None))
 
 
-def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig, bg0_rad_s: np.ndarray, heading=None, history=None):
+def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: FilterConfig, bg0_rad_s: np.ndarray, heading=None, history=None, yaw_run=None):
     """The velocity measurements of one piece (:mod:`pdr_core.model.fusion`, as the batch run): a LearnedVelocity
     with the run's sample numbers, the per-sample variances (L, 3), the piece's
     :class:`~pdr_core.model.fusion.RecordingUpdates` and its valid updates. ``ctx_seq`` holds ``k`` context rows, then
     the piece, whose first row is sample ``r0`` of the run (the run starts at row ``i0`` of the file: windows never
     reach before it). ``bg0_rad_s``: the gyro bias the run starts with. ``heading``: ``(use, yaw0)``, whether the
     run fuses the phone's heading and its measured value. ``history``: the consistency test's, from the previous
-    piece."""
+    piece; ``yaw_run``: the heading gate's recovery count it left."""
     L = len(ctx_seq) - k
     # the run's rows only: context rows before the run's first sample are not part of its windows
     k_run = min(k, r0)
@@ -297,7 +298,7 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
         q_device_wxyz=s.q_device_wxyz, heading=use, n_e=int(ends_run[0] // ue) - 1 if len(ends_run) else 0, history=history,
     )
     valid = np.ones(len(ends_run), dtype=bool)
-    model, noise = fusion.velocity_model(ends_run, [rec], np.array([yaw0]), valid[None], L, cfg, np.array([use]), noise_ends=ends_run - r0)
+    model, noise = fusion.velocity_model(ends_run, [rec], np.array([yaw0]), valid[None], L, cfg, np.array([use]), noise_ends=ends_run - r0, yaw_gated_run=yaw_run)
     return model, noise[0], rec, valid
 
 
