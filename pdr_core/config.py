@@ -260,7 +260,8 @@ class FilterConfig:
 # orientation; and a start of unknown velocity (device, waypoints) with 1 (m/s)^2 horizontally, so that a walk that
 # starts in motion is believed at once
 # and the fusion (pdr_core.model.fusion): the network's velocity, the steps and, where the recording's orientation is
-# referenced to north, the phone's heading (5 deg, gated, with the magnetic-disturbance test)
+# referenced to north, the phone's heading (5 deg, gated, with the magnetic-disturbance test; after 3 refusals in a
+# row the next 3 are taken: docs/results.md, "The heading gate")
 VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
     "acc_mode": "raw",
     "q_acc": (1e-1, 1e-1, 1e-1),
@@ -268,6 +269,7 @@ VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
     "p0_vel_assumed_m2_s2": (1.0, 1.0, 1e-5),
     "speed_source": "fused",
     "yaw_aid_std_deg": 5.0,
+    "yaw_aid_recover_after": 3,
 }
 
 

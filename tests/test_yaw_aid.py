@@ -104,7 +104,8 @@ def _yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
 def test_a_right_phone_orientation_stops_the_heading_drift_and_a_wrong_one_is_gated():
     """A gyro bias about the vertical (nothing else observes it) turns the heading steadily; with a phone
     orientation that is right up to a constant yaw, the aiding holds the heading; with one that jumps by 60 deg
-    for a while (a magnetic disturbance), the gate refuses those updates and the heading stays close."""
+    for a while (a magnetic disturbance), the gate refuses those updates and the heading stays close; with the gate's
+    recovery (the default) the heading follows the wrong phone after 3 refusals and comes back once it is right."""
     from pdr_core.pipeline.init import initial_state
     from pdr_core.pipeline.run import run_sequences
     from pdr_core.sim import SimConfig, simulate_walk
@@ -134,9 +135,15 @@ def test_a_right_phone_orientation_stops_the_heading_drift_and_a_wrong_one_is_ga
     R_bad = R_dev.copy()
     R_bad[bad] = so3_exp(np.array([[0.0, 0.0, np.radians(60.0)]])) @ R_dev[bad]
     seq.q_device_wxyz = rot_to_quat(R_bad)
-    res = run_sequences([seq], adapter, replace(cfg, yaw_aid_std_deg=3.0))[0]
+    res = run_sequences([seq], adapter, replace(cfg, yaw_aid_std_deg=3.0, yaw_aid_recover_after=0))[0]
     err = _yaw_error_deg(quat_to_rot(res.est["q_wi"]), R_true[i0:])
     assert res.n_gated >= 25 and err.max() < 8.0, (res.n_gated, err.max(), n)
+    # the default gate recovers after 3 refusals: a phone heading that stays wrong for 30 s without a change the
+    # disturbance test sees is then followed, and left again once it is right (the price of not locking out)
+    res = run_sequences([seq], adapter, replace(cfg, yaw_aid_std_deg=3.0))[0]
+    err = _yaw_error_deg(quat_to_rot(res.est["q_wi"]), R_true[i0:])
+    t = seq.t_s[i0:] - seq.t_s[0]
+    assert err[(t > 40) & (t < 60)].max() > 20.0 and err[t > 75].max() < 8.0, (err[(t > 40) & (t < 60)].max(), err[t > 75].max())
 
 
 class _ExactVelocity:
