@@ -8,6 +8,7 @@ the field names; an unknown key or a value of the wrong shape is an :class:`~pdr
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 import tomllib
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ IMU_UNITS = ("rad/s",) * 3 + ("m/s^2",) * 3
 
 ACC_MODES = ("linear", "raw")
 SPEED_SOURCES = ("fused", "network", "steps")
+BACKENDS = ("auto", "numpy", "numba")
 
 
 def _triple(x: Any, name: str) -> tuple[float, float, float]:
@@ -148,6 +150,11 @@ class FilterConfig:
     speed_check_min_walk_s: float = 4.0
     speed_check_ratio: float = 1.3
     speed_lost_var_m2_s2: float = 100.0
+    # the filter loop's implementation (pdr_core.filter.fast): "numpy" (the reference), "numba" (the velocity mode's
+    # per-sample propagation and updates compiled, pdr_core.filter.compiled; needs the fast extra,
+    # pip install 'pdr-iekf[fast]'), "auto" (numba where it is installed, else numpy); the same numbers to rounding
+    # error (1e-12). The paper mode runs the NumPy loop under every backend.
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -199,6 +206,10 @@ class FilterConfig:
         if not isinstance(self.yaw_aid_needs_north, (bool, np.bool_)):
             raise ValueError("yaw_aid_needs_north must be true or false")
         object.__setattr__(self, "yaw_aid_needs_north", bool(self.yaw_aid_needs_north))
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, not {self.backend!r}")
+        if self.backend == "numba" and importlib.util.find_spec("numba") is None:
+            raise ValueError("backend 'numba' needs numba, which is not installed (the fast extra: pip install 'pdr-iekf[fast]'; or backend 'auto')")
         if not isinstance(self.velocity_start_from_first_window, (bool, np.bool_)):
             raise ValueError("velocity_start_from_first_window must be true or false")
         object.__setattr__(self, "velocity_start_from_first_window", bool(self.velocity_start_from_first_window))

@@ -74,6 +74,20 @@ _BLOCK_MAX_B = 4
 _PREINTEGRATE = True
 
 
+def compiled_module(cfg: FilterConfig):
+    """The compiled loop (:mod:`pdr_core.filter.compiled`) where ``cfg.backend`` asks for it ("numba", or "auto"
+    with numba installed), else None (the NumPy loop of this module)."""
+    if cfg.backend == "numpy":
+        return None
+    try:
+        from pdr_core.filter import compiled
+    except ImportError:
+        if cfg.backend == "numba":
+            raise
+        return None
+    return compiled
+
+
 # --- the filter step ---------------------------------------------------------------------------------------------
 class _Work:
     """State and work arrays of one run (B recordings), allocated once and updated in place.
@@ -326,6 +340,26 @@ def _aid_updates(w: _Work, aids, e: int) -> np.ndarray | None:
     return gated_any
 
 
+def _aid_updates_compiled(w: _Work, aids, e: int, compiled) -> np.ndarray | None:
+    """:func:`_aid_updates` with each row's gain, covariance and retraction compiled (:func:`pdr_core.filter.compiled.aid_row`);
+    the aids' ``predict`` stays Python. ``w``'s arrays are updated in place (contiguous, as the compiled loop needs)."""
+    gated_any = None
+    B = w.P.shape[0]
+    for aid in aids:
+        if not aid.any_at[e]:
+            continue
+        for j in range(aid.rows):
+            _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
+            take, gated = np.empty(B, dtype=bool), np.empty(B, dtype=bool)
+            f64 = np.float64
+            compiled.aid_row(w.X, w.bias, w.R_bi, w.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
+                             np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(aid.at[:, e, j]), float(aid.gate_sigmas), take, gated)
+            aid.count(j, take, gated)
+            if np.any(gated):
+                gated_any = gated if gated_any is None else gated_any | gated
+    return gated_any
+
+
 def _retract(w: _Work, dx: np.ndarray) -> None:
     """Correction ``dx`` (B, 18) on the manifold, as :func:`pdr_core.filter.iekf.retract`, in place."""
     B = dx.shape[0]
@@ -388,6 +422,8 @@ class FastFilter:
         self._preint: dict[int, PreintWork] = {}
         self._inner_buffers: dict = {}  # the work arrays of inner_diagonals, kept between pieces (freed with the filter)
         self._p_anchor: np.ndarray | None = None  # P_diag after the last update (cfg.p_diag_every_sample False)
+        # the velocity mode's loop compiled (cfg.backend; pdr_core.filter.compiled), or None: the NumPy loop
+        self._compiled = compiled_module(cfg) if velocity else None
 
     @property
     def health(self) -> FilterHealth:
@@ -462,6 +498,55 @@ class FastFilter:
         if codes is not None:
             for b in np.flatnonzero(codes):
                 self._fail(int(b), n, float(t_n[b]), int(codes[b]))
+
+    def _compiled_piece(self, i0, n0, velocity, y_T, R_il_T, y_bad, gyro_T, acc_T, dt_T, noise_T, t_T, outs, check, record) -> None:
+        """The velocity mode's steps i0.. of a piece by the compiled loop (:func:`pdr_core.filter.compiled.velocity_steps`),
+        in place: where it hands over (an update's non-finite measured values, aids, failures or gating, a failed covariance
+        check) the same bookkeeping as the NumPy loop's, then on."""
+        C, w = self._compiled, self._w
+        L, B = gyro_T.shape[:2]
+        ends = np.ascontiguousarray(velocity.ends - n0, dtype=np.int64)
+        aids = velocity.aids
+        hand_over = np.zeros(len(ends), dtype=bool)
+        for aid in aids:
+            hand_over |= aid.any_at
+        y_clean = np.where(np.isfinite(y_T), y_T, 0.0)
+        y_bad_any = np.array([len(x) > 0 for x in y_bad], dtype=bool)
+        dt2 = np.ascontiguousarray(dt_T[:, :, 0])
+        gyro_T, acc_T, noise_T, R_il_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T, R_il_T))
+        g_w = np.ascontiguousarray(self.cfg.gravity_w, dtype=float)
+        q6, q_walk = np.ascontiguousarray(w.q6.ravel()), np.ascontiguousarray(w.q_walk.ravel())
+        codes, gated = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
+        floor, gate, scalar = float(self.cfg.p_floor), float(self.cfg.gate_chi2), B <= _SCALAR_MAX_B
+        R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas = outs
+        i, phase, e = i0, 0, 0
+        while i < L and not self._all_stopped:
+            w.X, w.bias, w.R_bi = np.ascontiguousarray(w.X), np.ascontiguousarray(w.bias), np.ascontiguousarray(w.R_bi)
+            status, i, e = C.velocity_steps(
+                i, phase, e, w.X, w.bias, w.R_bi, w.P, gyro_T, acc_T, dt2, noise_T, ends, y_clean, R_il_T, y_bad_any, hand_over,
+                g_w, q6, q_walk, floor, gate, scalar, R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated,
+            )
+            phase = 0
+            if status == C.DONE:
+                break
+            if status == C.Y_BAD:  # stop those recordings (they go on from their initial state), then the update
+                for b in y_bad[e]:
+                    self._fail(int(b), n0 + i, float(t_T[i, b]), BAD_INNOVATION)
+                phase = 1
+                continue
+            if status == C.AFTER_UPDATE:
+                c_e = codes.copy() if codes.any() else None
+                g_e = gated.copy() if gated.any() else None
+                if aids:
+                    aid_gated = _aid_updates_compiled(w, aids, e - 1, C)
+                    if aid_gated is not None:
+                        g_e = aid_gated if g_e is None else g_e | aid_gated
+                if c_e is not None or g_e is not None:
+                    self._after_update(c_e, g_e, n0 + i, t_T[i])
+                y_meas[i] = y_T[e - 1]
+            check(i)
+            record(i)
+            i += 1
 
     # --- one piece ----------------------------------------------------------------------------------------------
     def advance(self, gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity=None):
@@ -649,7 +734,14 @@ class FastFilter:
                         P_diag[idx[keep] - m] = rows
                     return True
 
-                if B <= _BLOCK_MAX_B and _PREINTEGRATE and not self._stepwise:
+                if self._compiled is not None:
+                    self._open = None
+                    self._compiled_piece(
+                        i0, n0, velocity, y_T, R_il_T, y_bad, gyro_T, acc_T, dt_T, noise_T, t_T,
+                        (R_out, v_out, p_ext[K:], R_bi_out, bias_out, P_diag, y_meas), check, record,
+                    )
+                    i = L  # done
+                elif B <= _BLOCK_MAX_B and _PREINTEGRATE and not self._stepwise:
                     snap = self._snapshot()
                     if preintegrated():
                         i = L  # done

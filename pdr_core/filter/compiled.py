@@ -1,0 +1,397 @@
+"""The velocity mode's filter step compiled with numba (the ``fast`` extra), beside the NumPy loop of
+:mod:`pdr_core.filter.fast`, which stays the reference.
+
+Why numba: the filter is sequential by nature (each step's exponentials depend on the bias the last update set,
+each gain on the covariance the last step left), and in NumPy every one of its ~60 small calls a block costs 1-5 us
+whatever it computes. Compiled, the per-sample recursion costs its arithmetic.
+
+Same recursions, step by step, as :func:`pdr_core.filter.fast._propagate` and :func:`pdr_core.filter.fast._update`
+(``docs/method.md``, "Propagation"; the structure of F and G is used the same way: F differs from I only in its
+first nine rows, ``G Q G^T dt = G9 Q6 G9^T dt`` plus the random walks, S (3 x 3) by its closed-form Cholesky
+factor, ``P - Wt^T Wt`` for the Joseph form with the optimal gain). The numbers agree with the NumPy path to
+rounding error (the parity tests: 1e-12 over whole recordings). Recordings of a batch are computed one after the
+other in the compiled loop, so a recording gives the same numbers alone and in a batch.
+
+:func:`velocity_steps` runs a piece's samples and returns to Python where Python has work: after an update that
+has aid rows (:mod:`pdr_core.model.aids`, whose ``predict`` stays Python, generic), whose update failed or was gated,
+before an update whose measured values are not finite, and after a step whose covariance check fails; the caller
+(:class:`pdr_core.filter.fast.FastFilter`) does that work with the NumPy path's own bookkeeping and resumes.
+:func:`aid_row` applies one aid row (its gain, covariance and retraction) compiled.
+
+Every function is jitted with ``cache=True``: the first call after an install compiles them (a few seconds, stated
+in ``benchmarks/README.md``) and stores the machine code beside this module (or in numba's user cache where that is
+not writable); later processes load it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from pdr_core.filter.iekf import BAD_INNOVATION, NONFINITE, NOT_PD, OK
+
+# what velocity_steps stopped for
+DONE = 0  # the piece's last sample is recorded
+Y_BAD = 1  # step i is propagated; its update's measured values are not finite for some recording (not updated yet)
+AFTER_UPDATE = 2  # step i is propagated and updated; its aids, failures or gating are Python's (not checked, not recorded)
+CHECK = 3  # step i is done; its covariance check failed for some recording (not recorded)
+
+_TINY = 1e-300  # floor of a pivot under the square root (failed recordings only)
+_INF = math.inf
+
+
+@njit(cache=True)
+def _rotation(x, y, z, c1, c2, out):
+    """``I + c1 K + c2 K^2`` into out (3, 3), ``K = skew((x, y, z))``."""
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    out[0, 0] = 1.0 - c2 * (yy + zz)
+    out[0, 1] = c2 * xy - c1 * z
+    out[0, 2] = c2 * xz + c1 * y
+    out[1, 0] = c2 * xy + c1 * z
+    out[1, 1] = 1.0 - c2 * (xx + zz)
+    out[1, 2] = c2 * yz - c1 * x
+    out[2, 0] = c2 * xz - c1 * y
+    out[2, 1] = c2 * yz + c1 * x
+    out[2, 2] = 1.0 - c2 * (xx + yy)
+
+
+@njit(cache=True)
+def _coefficients(x, y, z):
+    """``a = sin t / t``, ``b = (1 - cos t) / t^2`` (as ``2 (sin(t/2) / t)^2``) and t of the rotation vector, t floored
+    at 1e-150 (:func:`pdr_core.filter.fast_kernels._so3_exp_jacobian`); an overflowed t gives NaN."""
+    th = math.sqrt(max(x * x + y * y + z * z, 1e-300))
+    if not th < _INF:
+        th = math.nan
+    half_sinc = math.sin(0.5 * th) / th
+    return math.sin(th) / th, 2.0 * half_sinc * half_sinc, th
+
+
+@njit(cache=True)
+def _orthonormalise(R, out):
+    """``R (1.5 I - 0.5 R^T R)`` into out (3, 3) (one Newton step towards the nearest rotation)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += R[k, i] * R[k, j]
+            C[i, j] = -0.5 * s
+        C[i, i] += 1.5
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += R[i, k] * C[k, j]
+            out[i, j] = s
+
+
+@njit(cache=True)
+def _retract(X, bias, R_bi, b, dx):
+    """Correction dx (18) of recording b on the manifold, in place (:func:`pdr_core.filter.iekf.retract`):
+    ``(R, v, p) <- exp(xi_R) (R, v, p) + (0, J xi_v, J xi_p)``, ``R_bi <- R_bi exp(xi_c)``, both re-orthonormalised,
+    the biases added."""
+    Exp, J, Ec, Xn, rot = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 5)), np.empty((3, 3))
+    x, y, z = dx[0], dx[1], dx[2]
+    a, bb, th = _coefficients(x, y, z)
+    _rotation(x, y, z, a, bb, Exp)
+    _rotation(x, y, z, bb, (1.0 - a) / (th * th), J)
+    a, bb, th = _coefficients(dx[15], dx[16], dx[17])
+    _rotation(dx[15], dx[16], dx[17], a, bb, Ec)
+    for i in range(3):
+        for j in range(5):
+            s = 0.0
+            for k in range(3):
+                s += Exp[i, k] * X[b, k, j]
+            Xn[i, j] = s
+        sv, sp = 0.0, 0.0
+        for k in range(3):
+            sv += J[i, k] * dx[3 + k]
+            sp += J[i, k] * dx[6 + k]
+        Xn[i, 3] += sv
+        Xn[i, 4] += sp
+    _orthonormalise(Xn[:, :3], rot)
+    for i in range(3):
+        for j in range(3):
+            X[b, i, j] = rot[i, j]
+        X[b, i, 3] = Xn[i, 3]
+        X[b, i, 4] = Xn[i, 4]
+    Rc = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += R_bi[b, i, k] * Ec[k, j]
+            Rc[i, j] = s
+    _orthonormalise(Rc, rot)
+    for i in range(3):
+        for j in range(3):
+            R_bi[b, i, j] = rot[i, j]
+    for k in range(6):
+        bias[b, k] += dx[9 + k]
+
+
+@njit(cache=True)
+def _propagate(X, bias, P, b, gyro, acc, dt, g_w, q6, q_walk, G9, M, P9):
+    """One step of recording b, in place (:func:`pdr_core.filter.fast._propagate`): the state ``X = [R | v | p]`` and
+    ``P = F P F^T + G Q G^T dt``. gyro, acc (3,) of the previous sample; G9 (9, 6), M (9, 18), P9 (9, 9) work arrays."""
+    # 1. noise Jacobian at the prior state: G9 = [[R, 0], [skew(v) R, R], [skew(p) R, 0]]
+    for j in range(3):
+        r0, r1, r2 = X[b, 0, j], X[b, 1, j], X[b, 2, j]
+        for blk in range(2):
+            c = 3 + blk
+            u0, u1, u2 = X[b, 0, c], X[b, 1, c], X[b, 2, c]
+            G9[3 + 3 * blk, j] = u1 * r2 - u2 * r1
+            G9[4 + 3 * blk, j] = u2 * r0 - u0 * r2
+            G9[5 + 3 * blk, j] = u0 * r1 - u1 * r0
+        for i in range(3):
+            G9[i, j] = X[b, i, j]
+            G9[i, 3 + j] = 0.0
+            G9[3 + i, 3 + j] = X[b, i, j]
+            G9[6 + i, 3 + j] = 0.0
+    # 2. state: R+ = R exp((w - bg) dt), v+ = v + R (a - ba) dt + g dt, p+ = p + v dt
+    px, py, pz = (gyro[0] - bias[b, 0]) * dt, (gyro[1] - bias[b, 1]) * dt, (gyro[2] - bias[b, 2]) * dt
+    a, bb, th = _coefficients(px, py, pz)
+    Exp = np.empty((3, 3))
+    _rotation(px, py, pz, a, bb, Exp)
+    u0, u1, u2 = (acc[0] - bias[b, 3]) * dt, (acc[1] - bias[b, 4]) * dt, (acc[2] - bias[b, 5]) * dt
+    Rn = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Rn[i, j] = X[b, i, 0] * Exp[0, j] + X[b, i, 1] * Exp[1, j] + X[b, i, 2] * Exp[2, j]
+    for i in range(3):
+        v = X[b, i, 3]
+        X[b, i, 4] = X[b, i, 4] + v * dt
+        X[b, i, 3] = v + (X[b, i, 0] * u0 + X[b, i, 1] * u1 + X[b, i, 2] * u2) + g_w[i] * dt
+        for j in range(3):
+            X[b, i, j] = Rn[i, j]
+    # 3. M = rows 0:9 of F P: P + A9 P dt, A9 = [A_nav | -G9 | 0] (A_nav: skew(g) in (V, R), I in (P, V))
+    g0, g1, g2 = g_w[0], g_w[1], g_w[2]
+    for c in range(18):
+        for r in range(9):
+            s = 0.0
+            for k in range(6):
+                s += G9[r, k] * P[b, 9 + k, c]
+            M[r, c] = P[b, r, c] - s * dt
+        q0, q1, q2 = P[b, 0, c], P[b, 1, c], P[b, 2, c]
+        M[3, c] += (g1 * q2 - g2 * q1) * dt  # skew(g) rows: [0, -g2, g1], [g2, 0, -g0], [-g1, g0, 0]
+        M[4, c] += (g2 * q0 - g0 * q2) * dt
+        M[5, c] += (g0 * q1 - g1 * q0) * dt
+        for r in range(3):
+            M[6 + r, c] += P[b, 3 + r, c] * dt
+    # 4. P9 = M F9^T + G9 Q6 G9^T dt on the top-left block, symmetrised; the bias and misalignment rows: M's
+    for r in range(9):
+        for s_ in range(9):
+            s = 0.0
+            for k in range(6):
+                s += M[r, 9 + k] * G9[s_, k]
+            n = 0.0
+            for k in range(6):
+                n += G9[r, k] * q6[k] * G9[s_, k]
+            P9[r, s_] = M[r, s_] - s * dt + n * dt
+        m0, m1, m2 = M[r, 0], M[r, 1], M[r, 2]
+        P9[r, 3] += (g1 * m2 - g2 * m1) * dt
+        P9[r, 4] += (g2 * m0 - g0 * m2) * dt
+        P9[r, 5] += (g0 * m1 - g1 * m0) * dt
+        for s_ in range(3):
+            P9[r, 6 + s_] += M[r, 3 + s_] * dt
+    for r in range(9):
+        for s_ in range(9):
+            P[b, r, s_] = 0.5 * (P9[r, s_] + P9[s_, r])
+        for c in range(9, 18):
+            P[b, r, c] = M[r, c]
+            P[b, c, r] = M[r, c]
+    for k in range(9):
+        P[b, 9 + k, 9 + k] += q_walk[k] * dt
+
+
+@njit(cache=True)
+def _cholesky_inverse(S, noise, scalar, Linv):
+    """``L^-1`` into Linv (3, 3), ``S + diag(noise) = L L^T`` (lower triangle of S read), and the failure code (``OK``,
+    ``NOT_PD``, ``NONFINITE``) of :func:`pdr_core.filter.fast_kernels._cholesky_inverse_checked`: with ``scalar`` the
+    first pivot that is not a positive finite number decides (its per-recording form), else all three pivots
+    (its batched form)."""
+    p0 = S[0, 0] + noise[0]
+    l00 = math.sqrt(max(p0, _TINY))
+    l10, l20 = S[1, 0] / l00, S[2, 0] / l00
+    p1 = S[1, 1] + noise[1] - l10 * l10
+    l11 = math.sqrt(max(p1, _TINY))
+    l21 = (S[2, 1] - l20 * l10) / l11
+    p2 = S[2, 2] + noise[2] - l20 * l20 - l21 * l21
+    l22 = math.sqrt(max(p2, _TINY))
+    m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    m10 = -l10 * m00 * m11
+    Linv[0, 0], Linv[0, 1], Linv[0, 2] = m00, 0.0, 0.0
+    Linv[1, 0], Linv[1, 1], Linv[1, 2] = m10, m11, 0.0
+    Linv[2, 0], Linv[2, 1], Linv[2, 2] = -(l20 * m00 + l21 * m10) * m22, -l21 * m11 * m22, m22
+    if scalar:
+        for p in (p0, p1, p2):
+            if not (0.0 < p < _INF):
+                return NOT_PD if -_INF < p <= 0.0 else NONFINITE
+        return OK
+    if not (math.isfinite(p0) and math.isfinite(p1) and math.isfinite(p2)):
+        return NONFINITE
+    if p0 > 0.0 and p1 > 0.0 and p2 > 0.0:
+        return OK
+    return NOT_PD
+
+
+@njit(cache=True)
+def _velocity_update(X, bias, R_bi, P, y, R_il, noise, gate_chi2, scalar, codes, gated):
+    """The velocity measurement's update of every recording, in place (:func:`pdr_core.filter.fast._update` with
+    ``R_il``): ``h = (R R_il)^T v``, ``H[V] = (R R_il)^T``. codes, gated (B,) out; a recording whose S fails, whose
+    innovation is not finite (with a gate) or that is gated keeps its propagated state and P. Returns whether any
+    failed or was gated."""
+    B = X.shape[0]
+    Rwb, HP, S, Linv, Wt = np.empty((3, 3)), np.empty((3, 18)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 18))
+    z, dxs = np.empty(3), np.zeros((B, 18))
+    reject = np.zeros(B, dtype=np.bool_)
+    event = False
+    for b in range(B):
+        for i in range(3):  # 1. R_wb = R R_il, h = R_wb^T v, H P = R_wb^T P[V]
+            for j in range(3):
+                Rwb[i, j] = X[b, i, 0] * R_il[b, 0, j] + X[b, i, 1] * R_il[b, 1, j] + X[b, i, 2] * R_il[b, 2, j]
+        for j in range(3):
+            for c in range(18):
+                HP[j, c] = Rwb[0, j] * P[b, 3, c] + Rwb[1, j] * P[b, 4, c] + Rwb[2, j] * P[b, 5, c]
+        for j in range(3):  # 2. S = H P H^T (+ N in the factor)
+            for l in range(3):
+                S[j, l] = HP[j, 3] * Rwb[0, l] + HP[j, 4] * Rwb[1, l] + HP[j, 5] * Rwb[2, l]
+        code = _cholesky_inverse(S, noise[b], scalar, Linv)
+        r = np.empty(3)
+        for j in range(3):
+            r[j] = y[b, j] - (Rwb[0, j] * X[b, 0, 3] + Rwb[1, j] * X[b, 1, 3] + Rwb[2, j] * X[b, 2, 3])
+        d2 = 0.0
+        for j in range(3):
+            z[j] = Linv[j, 0] * r[0] + Linv[j, 1] * r[1] + Linv[j, 2] * r[2]
+            d2 += z[j] * z[j]
+        g = False
+        if gate_chi2 < _INF and code == OK:  # 3. the gate on z^T z
+            if not math.isfinite(d2):
+                code = BAD_INNOVATION
+            elif d2 > gate_chi2:
+                g = True
+        codes[b], gated[b] = code, g
+        if code != OK or g:
+            reject[b] = True
+            event = True
+            continue
+        for j in range(3):  # Wt = L^-1 H P, dx = z^T Wt
+            for c in range(18):
+                Wt[j, c] = Linv[j, 0] * HP[0, c] + Linv[j, 1] * HP[1, c] + Linv[j, 2] * HP[2, c]
+        for c in range(18):
+            dxs[b, c] = z[0] * Wt[0, c] + z[1] * Wt[1, c] + z[2] * Wt[2, c]
+        for i in range(18):  # 4. P - K S K^T = P - Wt^T Wt
+            for j in range(18):
+                P[b, i, j] -= Wt[0, i] * Wt[0, j] + Wt[1, i] * Wt[1, j] + Wt[2, i] * Wt[2, j]
+    if event:
+        all_rejected = True
+        for b in range(B):
+            all_rejected = all_rejected and reject[b]
+        if all_rejected:  # nothing retracted (as the NumPy path)
+            return True
+    for b in range(B):  # the rejected recordings are retracted by zero (re-orthonormalised), as in the NumPy path
+        _retract(X, bias, R_bi, b, dxs[b])
+    return event
+
+
+@njit(cache=True)
+def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
+    """One scalar aid row (:mod:`pdr_core.model.aids`) of every recording, in place: the arithmetic of
+    :func:`pdr_core.filter.measurements.row_gain`, then ``P -= S K K^T`` and the retraction by ``K (y - h)`` where
+    taken (every recording is retracted, by zero where not taken, when any takes it). H (B, 18), innovation, var
+    (B,), at (B,) bool; take, gated (B,) bool out."""
+    B = X.shape[0]
+    K, Ss = np.zeros((B, 18)), np.zeros(B)
+    any_take = False
+    for b in range(B):
+        s = 0.0
+        PH = np.empty(18)
+        for i in range(18):
+            t = 0.0
+            for j in range(18):
+                t += P[b, i, j] * H[b, j]
+            PH[i] = t
+            s += t * H[b, i]
+        s += var[b]
+        inn = innovation[b]
+        ok = at[b] and math.isfinite(inn) and math.isfinite(s) and s > 0.0
+        inside = inn * inn <= gate_sigmas * gate_sigmas * s
+        take[b] = ok and inside
+        gated[b] = ok and not inside
+        if take[b]:
+            any_take = True
+            Ss[b] = s
+            for i in range(18):
+                K[b, i] = PH[i] / s
+    if not any_take:
+        return False
+    dx = np.empty(18)
+    for b in range(B):
+        for i in range(18):
+            ks = K[b, i] * Ss[b]
+            for j in range(18):
+                P[b, i, j] -= ks * K[b, j]
+        inn = innovation[b] if take[b] else 0.0
+        for i in range(18):
+            dx[i] = K[b, i] * inn
+        _retract(X, bias, R_bi, b, dx)
+    return True
+
+
+@njit(cache=True)
+def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, ends, y_T, R_il_T, y_bad, hand_over,
+                   g_w, q6, q_walk, floor, gate_chi2, scalar, R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas,
+                   codes, gated):
+    """The velocity mode's samples ``i..L-1`` of a piece, in place, until Python has work. Returns ``(status, i, e)``:
+    the status (``DONE``, ``Y_BAD``, ``AFTER_UPDATE``, ``CHECK``), the step it stopped at and the next update.
+
+    phase 0 starts at step i's propagation; 1 at its update (propagated, its non-finite measured values dealt
+    with). State X (B, 3, 5), bias (B, 6), R_bi (B, 3, 3), P (B, 18, 18); inputs of each step gyro_T, acc_T
+    (L, B, 3), dt_T (L, B), noise_T (L, B, 3); the updates at steps ``ends`` (E,) with y_T (E, B, 3) (finite),
+    R_il_T (E, B, 3, 3), y_bad (E,) (some recording's measured values not finite), hand_over (E,) (aid rows after
+    it); the outputs (L, B, ...) of the piece; codes, gated (B,): the last update's.
+    """
+    L, B = gyro_T.shape[0], gyro_T.shape[1]
+    E = ends.shape[0]
+    G9, M, P9 = np.zeros((9, 6)), np.empty((9, 18)), np.empty((9, 9))
+    next_end = ends[e] if e < E else -1
+    while i < L:
+        if phase == 0:
+            for b in range(B):
+                _propagate(X, bias, P, b, gyro_T[i, b], acc_T[i, b], dt_T[i, b], g_w, q6, q_walk, G9, M, P9)
+        if i == next_end:
+            if phase == 0 and y_bad[e]:
+                return Y_BAD, i, e
+            event = _velocity_update(X, bias, R_bi, P, y_T[e], R_il_T[e], noise_T[i], gate_chi2, scalar, codes, gated)
+            e += 1
+            if event or hand_over[e - 1]:
+                return AFTER_UPDATE, i, e
+            for b in range(B):
+                for j in range(3):
+                    y_meas[i, b, j] = y_T[e - 1, b, j]
+            next_end = ends[e] if e < E else -1
+        phase = 0
+        for b in range(B):  # the covariance check: every diagonal entry at least the floor, their sum finite
+            s, low = 0.0, False
+            for k in range(18):
+                d = P[b, k, k]
+                s += d
+                if not d >= floor:
+                    low = True
+            if low or not s < _INF:
+                return CHECK, i, e
+        for b in range(B):
+            for r in range(3):
+                for c in range(3):
+                    R_out[i, b, r, c] = X[b, r, c]
+                    R_bi_out[i, b, r, c] = R_bi[b, r, c]
+                v_out[i, b, r] = X[b, r, 3]
+                p_out[i, b, r] = X[b, r, 4]
+            for k in range(6):
+                bias_out[i, b, k] = bias[b, k]
+            for k in range(18):
+                P_diag[i, b, k] = P[b, k, k]
+        i += 1
+    return DONE, L, e
