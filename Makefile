@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[learn,test,plot,report,export]'
+	$(BIN)/python -m pip install --quiet -e '.[learn,test,plot,report,export,fast]'
 	touch $(STAMP)
 
 demo: setup

@@ -8,6 +8,7 @@ of the machine). Inputs are simulated walks (``pdr_core.sim``) started from thei
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
 import time
 
@@ -20,6 +21,8 @@ from pdr_core.filter.loop import run_filter
 from pdr_core.filter.iekf import make_state
 from pdr_core.pipeline.init import initial_state
 from pdr_core.sim import PLACEMENTS, SimConfig, simulate_walk
+
+COMPILED = False  # the velocity table's compiled column (set by --backend)
 
 
 def make_batch(B: int, n: int, cfg: FilterConfig, seed0: int = 0, raw: bool = False):
@@ -56,7 +59,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps and repeats (a smoke run)")
     ap.add_argument("--velocity-only", action="store_true", help="only the velocity mode's table")
+    ap.add_argument("--backend", choices=("both", "numpy"), default="both",
+                    help="the velocity mode's table: the NumPy paths and, with 'both' (where numba is installed), the compiled one beside them")
     args = ap.parse_args()
+    global COMPILED
+    COMPILED = args.backend == "both" and importlib.util.find_spec("numba") is not None
     cfg = FilterConfig()
     repeats = 3 if args.quick else 5
     n_single = 2000 if args.quick else 8000
@@ -97,16 +104,20 @@ def main() -> None:
 
 def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
     """The velocity mode (an update every 20 samples): the fast path with its preintegrated blocks, the previous block
-    path (inner steps checked as computed), the same path step by step (as before the blocks), the reference loop; the unit is the velocity mode's own dense yardstick (the
+    path (inner steps checked as computed), the same path step by step (as before the blocks), the reference loop, and
+    (``COMPILED``) the compiled loop (``backend = "numba"``); the unit is the velocity mode's own dense yardstick (the
     same updates, checked against the reference loop first), the paper-mode yardstick is printed beside it."""
     from pdr_core.filter import fast as fastfilter
     from pdr_core.config import mode_defaults
     from pdr_core.model.velocity import LearnedVelocity, dense_noise, window_ends
 
-    cfg = mode_defaults("velocity")
+    cfg = mode_defaults("velocity").replace(backend="numpy")
     print("velocity mode (update every 20 samples), cost per recording-step (us), speed-up over its yardstick")
-    print(f"  {'B':>4s} {'steps':>6s} {'paper yardstick':>16s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'checked blocks':>16s} {'preintegrated':>16s}")
-    for B, n in ((1, n_single), (64, 1200)) if not quick else ((1, 2000), (64, 300)):
+    print(f"  {'B':>4s} {'steps':>6s} {'paper yardstick':>16s} {'yardstick':>10s} {'reference':>16s} {'fast, per step':>16s} {'checked blocks':>16s} {'preintegrated':>16s}"
+          + (f" {'compiled':>16s}" if COMPILED else ""))
+    if COMPILED:  # compiled (or loaded from numba's cache) before the timings
+        from pdr_core.filter import compiled  # noqa: F401
+    for B, n in ((1, n_single), (4, 2000), (64, 1200), (256, 600)) if not quick else ((1, 2000), (64, 300)):
         gyro, acc, t, _, state0 = make_batch(B, n, cfg, seed0=200, raw=True)
         rng = np.random.default_rng(0)
         ends = window_ends(n, 20)
@@ -136,8 +147,13 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
             t_c = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
         finally:
             fastfilter._PREINTEGRATE = True
+        paths = [t_r, t_s, t_c, t_b]
+        if COMPILED:
+            cfg_c = cfg.replace(backend="numba")
+            run_filter_fast(gyro[:, :50], acc[:, :50], t[:50], noise[:, :50], state0, P0, cfg_c, velocity=LearnedVelocity(ends[:0], y[:, :0], R_il[:, :0]))
+            paths.append(timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg_c, velocity=model), repeats) / B)
         per = 1e6 / (n - 1)
-        cols = " ".join(f"{x * per:9.2f} ({t_y / x:4.1f}x)" for x in (t_r, t_s, t_c, t_b))
+        cols = " ".join(f"{x * per:9.2f} ({t_y / x:4.1f}x)" for x in paths)
         print(f"  {B:4d} {n:6d} {t_p * per:16.2f} {t_y * per:10.2f} {cols}")
 
 

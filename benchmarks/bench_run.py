@@ -1,11 +1,14 @@
 """``pdr-run`` end to end on a one-hour 200 Hz simulated recording: wall time and peak memory.
 
-Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--rate HZ] [--runs no-model,paper,velocity] [--stages]``.
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--rate HZ] [--runs no-model,paper,velocity] [--backend numpy,numba] [--yardstick] [--stages]``.
 Writes the recording with :func:`pdr_core.io.sequence.write_sequence` into a temporary folder, then runs the
 ``pdr-run`` console script in a subprocess with ``--no-model``, with an (untrained) paper-mode ONNX model and with
 the shipped default ``models/velocity.onnx`` (velocity mode), under
 ``/usr/bin/time -v`` when present. ``--stages`` also runs the pipeline in this process (the calls of
-``pdr-run``) and prints the peak memory after each stage.
+``pdr-run``) and prints the peak memory after each stage. The velocity run is made once per ``--backend``
+(``FilterConfig.backend`` through ``--config``: the NumPy loop and the compiled one, side by side); ``--yardstick``
+times the velocity mode's dense yardstick on the recording's first steps and scales it to all of them (the unit
+of the targets).
 """
 
 from __future__ import annotations
@@ -42,6 +45,36 @@ def velocity_model_at(folder: Path, rate_hz: float) -> tuple[Path, Path]:
     return model, cfg
 
 
+def yardstick_seconds(rec: Path, n_steps: int = 20000) -> tuple[float, int]:
+    """The velocity mode's dense yardstick (:func:`benchmarks.yardstick.yardstick_filter`, an update every 20 samples)
+    on the first ``n_steps`` steps of the recording, scaled to all its steps: (seconds, steps of the run)."""
+    import time
+
+    import numpy as np
+
+    from benchmarks.yardstick import yardstick_filter
+    from pdr_core.config import mode_defaults
+    from pdr_core.io.sequence import read_sequence
+    from pdr_core.model.velocity import window_ends
+    from pdr_core.pipeline.init import initial_state
+
+    cfg = mode_defaults("velocity")
+    seq = read_sequence(rec)
+    ini = initial_state(seq, "gt")
+    n = min(n_steps + 1, len(seq) - ini.index)
+    sl = slice(ini.index, ini.index + n)
+    ends = window_ends(n, 20)
+    rng = np.random.default_rng(0)
+    y = np.concatenate([rng.normal(0, 1, (len(ends), 2)), np.zeros((len(ends), 1))], axis=-1)
+    R_il = np.broadcast_to(np.eye(3), (len(ends), 3, 3)).copy()
+    noise = np.broadcast_to(cfg.N0, (n, 3)).copy()
+    t0 = time.perf_counter()
+    yardstick_filter(seq.gyro_rad_s[sl], seq.acc_m_s2[sl], seq.t_s[sl], noise, ini.R_wi, ini.v_w, ini.p_w, ini.R_bi, cfg, velocity=(ends, y, R_il))
+    per_step = (time.perf_counter() - t0) / (n - 1)
+    steps = len(seq) - ini.index - 1
+    return per_step * steps, steps
+
+
 def stage_memory(rec: Path, out: Path) -> None:
     """The pipeline of ``pdr-run --no-model`` in this process, stage by stage: the peak resident memory after each.
 
@@ -74,6 +107,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=200.0, help="sample rate of the recording, Hz; at other rates than 200 the velocity mode runs an untrained network made for that rate")
     ap.add_argument("--runs", default="no-model,paper,velocity", help="which of no-model, paper, velocity to run (comma-separated)")
     ap.add_argument("--repeat", type=int, default=1, help="run each this many times")
+    ap.add_argument("--backend", default=None, help="the velocity run's FilterConfig.backend values, comma-separated (default numpy,numba where numba is installed, else numpy)")
+    ap.add_argument("--yardstick", action="store_true", help="also the velocity yardstick's time on the same steps (from its first 20 000)")
     ap.add_argument("--stages", action="store_true", help="also the peak memory after each stage, in a fresh process")
     ap.add_argument("--stages-of", type=Path, default=None, help=argparse.SUPPRESS)  # the fresh process
     args = ap.parse_args()
@@ -86,27 +121,40 @@ def main() -> None:
         print(f"pdr-run on {rec.stat().st_size / 2**20:.0f} MB of sequence file ({args.hours:g} h at {args.rate:g} Hz)")
         from benchmarks.bench_adapter import build_model
 
+        import importlib.util
+
         wanted = set(args.runs.split(","))
-        rate_cfg = []
+        backends = args.backend.split(",") if args.backend else (["numpy", "numba"] if importlib.util.find_spec("numba") else ["numpy"])
+        rate_line = ""
         if args.rate != 200.0:
             vel_model, cfg_path = velocity_model_at(tmp, args.rate)
-            rate_cfg = ["--config", str(cfg_path)]
+            rate_line = cfg_path.read_text()
             vel_label = f"velocity {args.rate:g} Hz"
         else:
             vel_model = Path(__file__).resolve().parents[1] / "models" / "velocity.onnx"
             vel_label = "velocity.onnx"
+
+        def config(backend: str) -> list[str]:
+            path = tmp / f"run_{backend}.toml"
+            path.write_text(rate_line + f"backend = {backend!r}\n".replace("'", '"'))
+            return ["--config", str(path)]
+
         runs = []
         if "no-model" in wanted:
-            runs.append(("--no-model", ["--no-model"]))
+            runs.append(("--no-model", ["--no-model", *config("numpy")]))
         if "paper" in wanted:
-            runs.append(("paper model", ["--model", str(build_model(tmp / "adapter.onnx", args.rate))]))
+            runs.append(("paper model", ["--model", str(build_model(tmp / "adapter.onnx", args.rate)), *config("numpy")]))
         if "velocity" in wanted and vel_model.exists():  # the shipped default (velocity mode), or its like at this rate
-            runs.append((vel_label, ["--model", str(vel_model)]))
+            for backend in backends:
+                runs.append((f"{vel_label}, {backend}", ["--model", str(vel_model), *config(backend)]))
+        if args.yardstick:
+            secs, steps = yardstick_seconds(rec)
+            print(f"  velocity yardstick on the same {steps} steps: {secs:6.1f} s (timed on the first 20 000)", flush=True)
         for label, opts in runs:
-            cmd = console_script("pdr-run") + [str(rec), *opts, *rate_cfg, "--out-dir", str(tmp / "out"), "--force", "-q"]
+            cmd = console_script("pdr-run") + [str(rec), *opts, "--out-dir", str(tmp / "out"), "--force", "-q"]
             for _ in range(args.repeat):
                 wall, peak, _ = run_measured(cmd)
-                print(f"  {label:16s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB", flush=True)
+                print(f"  {label:24s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB", flush=True)
         if args.stages:
             import subprocess
             import sys

@@ -99,7 +99,7 @@ def test_inner_diagonals_equal_step_by_step(mode, monkeypatch):
 def test_recovered_per_sample_estimates_equal_the_reference(B):
     """A whole run by blocks on a jittered clock: every per-sample output (the states and covariance inside the
     blocks included) equals the step-by-step reference loop to 1e-9."""
-    cfg = mode_defaults("velocity")
+    cfg = mode_defaults("velocity").replace(backend="numpy")  # the NumPy loop's preintegrated blocks
     gyro, acc, t, s0 = walks(["swinging", "hand"][:B], "raw", seed0=21)
     t = t + np.random.default_rng(1).uniform(-1e-4, 1e-4, t.shape) * (np.arange(len(t)) > 0)
     model, noise_e = _velocity_inputs(gyro, acc, B, 4)
@@ -113,7 +113,7 @@ def test_recovered_per_sample_estimates_equal_the_reference(B):
 def test_pieces_that_cut_blocks_equal_one_run():
     """Pieces of 1 to 45 samples (shorter than a block, ending inside blocks at every offset and on update samples):
     the open block is carried and recomputed whole, every output equals the one-piece run bit for bit."""
-    cfg = mode_defaults("velocity")
+    cfg = mode_defaults("velocity").replace(backend="numpy")  # the NumPy loop's preintegrated blocks
     gyro, acc, t, s0 = walks(["pocket"], "raw", seed0=23)
     gyro, acc, t = gyro[:, :1400], acc[:, :1400], t[:1400]
     model, noise_e = _velocity_inputs(gyro, acc, 1, 5)
@@ -156,7 +156,7 @@ def test_covariance_at_the_updates_only(B):
     them; B = 6: the per-step path, which computes it and holds it the same way): every estimate, the state and the
     last P are those of the default run bit for bit, P_diag equals the default's at the first sample and at the
     updates, and between them holds the last update's."""
-    cfg = mode_defaults("velocity")
+    cfg = mode_defaults("velocity").replace(backend="numpy")  # the NumPy loop's preintegrated blocks
     kinds = ["swinging", "hand", "pocket"] * 2
     gyro, acc, t, s0 = walks(kinds[:B], "raw", seed0=31)
     model, noise_e = _velocity_inputs(gyro, acc, B, 6)
@@ -176,7 +176,7 @@ def test_covariance_at_the_updates_only(B):
 def test_covariance_at_the_updates_only_in_pieces():
     """The same in pieces that cut blocks and hold no update (1 to 45 samples): the rows before a piece's first
     update take the last update of an earlier piece; the pieces give the one-piece run bit for bit."""
-    cfg = mode_defaults("velocity").replace(p_diag_every_sample=False)
+    cfg = mode_defaults("velocity").replace(p_diag_every_sample=False, backend="numpy")
     gyro, acc, t, s0 = walks(["pocket"], "raw", seed0=23)
     gyro, acc, t = gyro[:, :900], acc[:, :900], t[:900]
     model, noise_e = _velocity_inputs(gyro, acc, 1, 5)

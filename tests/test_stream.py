@@ -51,12 +51,15 @@ def cut_points(n: int, sizes) -> list[int]:
     return pts + [n]
 
 
-@pytest.mark.parametrize("velocity", [False, True])
-def test_fast_filter_in_pieces_equals_one_run(velocity):
+@pytest.mark.parametrize("velocity, backend", [(False, "numpy"), (True, "numpy"), (True, "numba")])
+def test_fast_filter_in_pieces_equals_one_run(velocity, backend):
     """Pieces of 1, 2, 999, 1000, 1001 samples and more (the 1000-sample speed window cut before, at and after
-    its length; velocity updates every 20 samples cut anywhere): every output equals the one-piece run."""
+    its length; velocity updates every 20 samples cut anywhere): every output equals the one-piece run (the NumPy
+    loop, and the velocity mode's compiled loop where numba is installed)."""
+    if backend == "numba":
+        pytest.importorskip("numba", reason="the compiled backend needs numba (the fast extra)")
     mode = "raw" if velocity else "linear"
-    cfg = FilterConfig(acc_mode=mode)
+    cfg = FilterConfig(acc_mode=mode, backend=backend)
     gyro, acc, t, s0 = walks(("hand", "pocket"), mode, seed0=90)
     B, n = gyro.shape[:2]
     noise = varying_noise(cfg, B, n, seed=9)

@@ -190,7 +190,7 @@ def test_block_propagation_equals_step_by_step(p_floor, absurd, monkeypatch):
     from pdr_core.filter import fast as fastfilter
     from pdr_core.filter.loop import run_filter_checked
 
-    cfg = replace(mode_defaults("velocity"), p_floor=p_floor)
+    cfg = replace(mode_defaults("velocity"), p_floor=p_floor, backend="numpy")  # the NumPy loop's block paths
     gyro, acc, t, s0 = walks(["hand", "pocket", "swinging"], "raw")
     B, N = gyro.shape[:2]
     model, noise_e = _velocity_inputs(gyro, acc, B, 2)

@@ -87,7 +87,7 @@ def test_fast_loop_matches_reference(mode):
 def test_block_propagation_equals_step_by_step(monkeypatch):
     from pdr_core.filter import fast as fastfilter
 
-    cfg = mode_defaults("velocity")
+    cfg = mode_defaults("velocity").replace(backend="numpy")  # the NumPy loop's block paths
     gyro, acc, t, s0, nd, P0, _, model = _three_walks(cfg, 2, every=2, std_deg=3.0, gate=3.0, jump_rad=0.8)
     out_block, h_block = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
     monkeypatch.setattr(fastfilter, "_BLOCK_MAX_B", 0)
