@@ -53,7 +53,10 @@ def _linear_rows(v_w: np.ndarray, a_w: np.ndarray) -> np.ndarray:
     """H (B, 18) of ``h = a^T v_w`` for a fixed world direction ``a`` (B, 3): with the right-invariant error
     ``v = exp(xi_R) v_hat + J xi_v``, ``H[R] = (v x a)^T``, ``H[V] = a^T``."""
     H = np.zeros((v_w.shape[0], STATE_DIM))
-    H[:, E.R] = np.cross(v_w, a_w)
+    (v0, v1, v2), (a0, a1, a2) = v_w.T, a_w.T  # v x a by components: np.cross's numbers at a tenth of its cost
+    H[:, E.R.start] = v1 * a2 - v2 * a1
+    H[:, E.R.start + 1] = v2 * a0 - v0 * a2
+    H[:, E.R.start + 2] = v0 * a1 - v1 * a0
     H[:, E.V] = a_w
     return H
 
