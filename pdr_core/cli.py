@@ -20,7 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core import DISTRIBUTION, install_hint, strict_json
+from pdr_core import DISTRIBUTION, install_hint
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 from pdr_core.model.fusion import describe
 
@@ -712,7 +712,8 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         r.input_path = back.get(Path(r.input_path), Path(r.input_path))
     rows.sort(key=lambda r: position[Path(r.input_path)])
     if not quiet and rows:
-        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | output | at waypoints: RMSE al. (m) / dist err |")
+        # Inter: the integral of the filter's velocity; the last column against waypoints, landmarks or GPS fixes
+        click.echo("| recording | duration (s) | init | ATE (m) | RTE over 60 s (m) | Inter ATE (m) | output | at the reference points: RMSE yaw fitted (m) / distance error |")
         click.echo("|---|---:|---|---:|---:|---:|---|---:|")
         for r in rows:
             m, mi = r.metrics or {}, r.metrics_inter or {}
@@ -835,12 +836,10 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
 
 
 def eval_report_text(rows: list[dict], fmt: str) -> str:
-    """pdr-eval's report: Markdown or CSV by :func:`pdr_core.pipeline.evaluate.format_report`; JSON strict, its
-    missing figures null (:mod:`pdr_core.strict_json`), an object ``{"recordings": rows, "averages": means}``."""
-    from pdr_core.pipeline.evaluate import averages, format_report
+    """pdr-eval's report: :func:`pdr_core.pipeline.evaluate.format_report` (Markdown, CSV, or strict JSON, its
+    missing figures null, an object ``{"recordings": rows, "averages": means}``)."""
+    from pdr_core.pipeline.evaluate import format_report
 
-    if fmt == "json":
-        return strict_json.dumps({"recordings": rows, "averages": averages(rows)}, indent=1, default=float)
     return format_report(rows, fmt)
 
 

@@ -79,7 +79,14 @@ def test_evaluate_sequences_on_waypoint_recordings(tmp_path):
     assert avg["still"]["wp_p75_aligned"] == pytest.approx(np.percentile(errs, 75))
     assert avg["still"]["dist_err"] == pytest.approx(1.0)  # the mean |dist err|
     md = format_report(rows)
-    assert "at the waypoints" in md and "p75 al. (m)" in md
+    assert "### Per recording, at the waypoints" in md and "| 75th percentile at the waypoints, yaw fitted (m) |" in md
+    assert "Inter the integral of its velocity" in md  # the table's words explained below it
+    # the same rows as GPS fixes: the columns say so, not "waypoints"
+    gps = format_report([{**r, "gt_kind": "gps"} for r in rows])
+    assert "### Per recording, at the GPS fixes" in gps and "| RMSE at the GPS fixes, yaw fitted (m) |" in gps and "waypoint" not in gps
+    # strict JSON for library callers too: no bare NaN (the dense figures of a sparse recording are missing)
+    text = format_report(rows, "json")
+    assert "NaN" not in text and json.loads(text)["recordings"][0]["ate"] is None
     header = format_report(rows, "csv").splitlines()[0].split(",")
     assert {"gt_kind", "wp_rmse_aligned", "seg_vel_rmse", "wp_p75_abs"} <= set(header)
 

@@ -223,13 +223,14 @@ def test_dense_reference_page(tmp_path):
     raw = next(tr for tr in ts if tr["name"] == "IEKF speed, raw")
     assert raw["visible"] == "legendonly"
     assert layout["yaxis"]["scaleanchor"] == "x"  # metres are metres on both axes
-    # the ellipses: semi-axes sqrt(P) of x and y at the chosen samples, every 5 s
+    # the ellipses: semi-axes sqrt(P) of x and y at the chosen samples, every second, filled without outline
     ell = next(tr for tr in traces if tr["name"].startswith("1-sigma position"))
+    assert ell["fill"] == "toself" and ell["line"]["width"] == 0 and ell["fillcolor"] == rp.SIGMA_FILL
     x, y = _arr(ell["x"]), _arr(ell["y"])
     rings = np.split(np.column_stack([x, y]), np.flatnonzero(np.isnan(x)) + 1)
     rings = [r for r in rings if len(r) and np.isfinite(r[0, 0])]
-    assert len(rings) == 6  # t = 0, 5, ..., 25 s of a 30-s run
-    ring = rings[3][:-2]  # t = 15 s, less the NaN after it and the closing vertex
+    assert len(rings) == 30  # t = 0, 1, ..., 29 s of a 30-s run
+    ring = rings[15][:-2]  # t = 15 s, less the NaN after it and the closing vertex
     c = ring.mean(axis=0)
     t15, est = walk_piece(3000, 1)
     np.testing.assert_allclose(c, est["p_w"][0, :2], atol=1e-3)
@@ -258,7 +259,7 @@ def test_gps_page_has_accuracy_circles_and_the_floor_plan(tmp_path):
     s, res = _small_run(tmp_path, gt, floor_plan=(img, 40.0, 20.0))
     traces, layout = _figure_json(s.path.read_text(), "trajectory")
     names = [tr["name"] for tr in traces]
-    assert names[:2] == ["GPS accuracy (1 sigma)", "GPS fixes (the reference's frame)"]
+    assert names[:2] == ["GPS accuracy (1 sigma)", "GPS fixes"]
     circ = traces[0]
     x, y = _arr(circ["x"]), _arr(circ["y"])
     ok = np.isfinite(x)
@@ -273,6 +274,114 @@ def test_gps_page_has_accuracy_circles_and_the_floor_plan(tmp_path):
         ReportSink(tmp_path / "x.html", floor_plan=(tmp_path / "plan.txt", 1, 1))
     with pytest.raises(rp.InputError, match="positive metres"):
         ReportSink(tmp_path / "x.html", floor_plan=(img, 0, 1))
+
+
+def _feed(sink, res, t, est, piece: int = 1000) -> None:
+    sink.open(res)
+    for a in range(0, len(t), piece):
+        sink.append(t[a : a + piece], {k: v[a : a + piece] for k, v in est.items()})
+    sink.close(res)
+
+
+def _turned_reference(kind: str, n: int = 6000):
+    """The synthetic walk's first ``n`` samples and a reference that is that walk turned by 140 deg and moved by
+    (30, -12) m: motion capture at 10 Hz, waypoints or GPS fixes every 2 s. Returns t, est, gt, the map (R, t) and
+    the samples of the reference. The positions are the integral of the velocity here (feed with :func:`_feed`)."""
+    t, est = walk_piece(0, n)
+    est["p_w"] = np.cumsum(est["v_w"], axis=0) / 200.0
+    th = np.radians(140.0)
+    R, shift = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]), np.array([30.0, -12.0])
+    k = np.arange(0, n, 20 if kind == "dense" else 400)
+    p_ref = np.column_stack([est["p_w"][k, :2] @ R.T + shift, np.zeros(len(k)) if kind == "dense" else np.full(len(k), np.nan)])
+    if kind == "dense":
+        gt = Reference(t[k], p_ref, np.tile([1.0, 0, 0, 0], (len(k), 1)), np.ones(len(k), bool))
+    else:
+        gt = Reference(t[k], p_ref, None, np.ones(len(k), bool), kind=kind, accuracy_m=np.full(len(k), 3.0) if kind == "gps" else None)
+    return t, est, gt, (R, shift), k
+
+
+@pytest.mark.parametrize("kind", ["dense", "waypoints", "gps"])
+def test_the_reference_is_drawn_in_the_runs_frame_after_the_metrics_fit(tmp_path, kind):
+    """The picture matches the number: the reference is drawn through the inverse of the fit that the yaw-fitted
+    metrics use (here the whole turn of 140 deg), so a reference that is the track turned lies on the track; the
+    button 'as run' holds it as recorded."""
+    from pdr_core.evaluation.metrics import evaluate
+
+    t, est, gt, (R, shift), k = _turned_reference(kind)
+    res = run_header("turned")
+    res.metrics = evaluate(t, est["p_w"], gt)
+    assert res.metrics["ate_aligned" if kind == "dense" else "wp_rmse_aligned"] < 1e-2  # (10 Hz interpolated)
+    assert np.degrees(res.metrics["fit_yaw_rad"]) == pytest.approx(140.0, abs=1e-6)
+    s = _sink(tmp_path, gt=gt)
+    _feed(s, res, t, est)
+    traces, layout = _figure_json(s.path.read_text(), "trajectory")
+    name = {"dense": "reference (motion capture)", "waypoints": "waypoints", "gps": "GPS fixes"}[kind]
+    i_ref = next(i for i, tr in enumerate(traces) if tr["name"] == name)
+    drawn = np.column_stack([_arr(traces[i_ref]["x"]), _arr(traces[i_ref]["y"])])
+    np.testing.assert_allclose(drawn, est["p_w"][k, :2], atol=1e-3)  # on the track, at the reference's times
+    iekf = next(tr for tr in traces if tr["name"] == "IEKF")
+    np.testing.assert_allclose(_arr(iekf["x"]), est["p_w"][:, 0], atol=1e-4)  # the track as run
+    aligned, as_run = layout["updatemenus"][0]["buttons"]
+    assert aligned["label"].startswith("aligned") and as_run["label"].startswith("as run")
+    j = as_run["args"][2].index(i_ref)
+    np.testing.assert_allclose(np.column_stack([as_run["args"][0]["x"][j], as_run["args"][0]["y"][j]]), gt.p_m[:, :2], atol=1e-3)
+    np.testing.assert_allclose(np.column_stack([aligned["args"][0]["x"][j], aligned["args"][0]["y"][j]]), drawn, atol=2e-3)
+    if kind == "gps":  # the accuracy circles move with their fixes
+        circles = np.column_stack([_arr(traces[0]["x"]), _arr(traces[0]["y"])])
+        ok = np.isfinite(circles[:, 0])
+        np.testing.assert_allclose(np.hypot(*(circles[ok] - est["p_w"][k, :2][np.cumsum(~ok)[ok]]).T), 3.0, rtol=1e-4)
+    ts, _ = _figure_json(s.path.read_text(), "timeseries")
+    if kind == "dense":  # the reference's walking direction turned with it: the track's own
+        ref_dir = next(tr for tr in ts if tr["name"].startswith("reference walking direction"))
+        iekf_dir = next(tr for tr in ts if tr["name"] == "IEKF walking direction")
+        a, b = _arr(ref_dir["y"])[20:-20], _arr(iekf_dir["y"])[k][20:-20]
+        ok = np.isfinite(a) & np.isfinite(b)
+        assert ok.sum() > 100 and np.max(np.abs((a[ok] - b[ok] + 180) % 360 - 180)) < 2.0
+    assert f"a turn of 140.0 deg" in s.path.read_text()
+
+
+def test_on_a_floor_plan_the_track_is_turned_onto_the_plan_and_the_view_opens_on_the_walk(tmp_path):
+    """A floor plan is in the reference's frame and cannot be turned: the aligned view moves the run's tracks onto
+    it by the metrics' fit; the axes open on the walk (about 40 m), not on the 300 m x 200 m plan."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pdr_core.evaluation.metrics import evaluate
+
+    img = tmp_path / "plan.png"
+    plt.imsave(img, np.tile(np.linspace(0, 1, 60), (40, 1)), cmap="gray")
+    t, est, gt, (R, shift), k = _turned_reference("waypoints")
+    res = run_header("plan")
+    res.metrics = evaluate(t, est["p_w"], gt)
+    s = _sink(tmp_path, gt=gt, floor_plan=(img, 300.0, 200.0))
+    _feed(s, res, t, est)
+    traces, layout = _figure_json(s.path.read_text(), "trajectory")
+    wp = next(tr for tr in traces if tr["name"] == "waypoints")
+    np.testing.assert_allclose(np.column_stack([_arr(wp["x"]), _arr(wp["y"])]), gt.p_m[:, :2], atol=1e-3)  # on the plan
+    iekf = next(tr for tr in traces if tr["name"] == "IEKF")
+    np.testing.assert_allclose(np.column_stack([_arr(iekf["x"]), _arr(iekf["y"])]), est["p_w"][:, :2] @ R.T + shift, atol=1e-3)
+    xr, yr = layout["xaxis"]["range"], layout["yaxis"]["range"]
+    lo, hi = gt.p_m[:, :2].min(axis=0), gt.p_m[:, :2].max(axis=0)
+    assert xr[0] < lo[0] and xr[1] > hi[0] and yr[0] < lo[1] and yr[1] > hi[1]
+    span = float(np.max(hi - lo))
+    assert xr[1] - xr[0] < 1.3 * span + 5 and yr[1] - yr[0] < 1.3 * span + 5 < 100  # the walk, not the plan
+    aligned, as_run = layout["updatemenus"][0]["buttons"]
+    assert "xaxis.range" in as_run["args"][1]
+    j = as_run["args"][2].index(next(i for i, tr in enumerate(traces) if tr["name"] == "IEKF"))
+    np.testing.assert_allclose(as_run["args"][0]["x"][j], est["p_w"][:, 0], atol=1e-3)
+
+
+def test_without_metrics_the_reference_is_drawn_as_recorded_and_no_switch(tmp_path):
+    t, est, gt, _, k = _turned_reference("waypoints")
+    s = _sink(tmp_path, gt=gt)
+    _feed(s, run_header("nometrics"), t, est)
+    page = s.path.read_text()
+    traces, layout = _figure_json(page, "trajectory")
+    wp = next(tr for tr in traces if tr["name"] == "waypoints")
+    np.testing.assert_allclose(np.column_stack([_arr(wp["x"]), _arr(wp["y"])]), gt.p_m[:, :2], atol=1e-3)
+    assert "updatemenus" not in layout and "drawn in its own frame (no fit" in page
 
 
 def test_page_top_says_the_verdict_and_the_summary(tmp_path):
@@ -299,19 +408,28 @@ def test_waypoint_page_metrics_warnings_and_abort(tmp_path):
     tw = np.arange(0, 30, 5.0)
     gt = Reference(tw, np.column_stack([tw, tw, np.full(len(tw), np.nan)]), None, np.ones(len(tw), bool), kind="waypoints", floor=np.full(len(tw), 2.0))
     res = run_header("wp", status="diverged at sample 4000 (t = 20 s): non-finite state", stop_sample=4000, n_gated=3)
-    res.metrics, res.metrics_inter = {"ate": float("nan"), "wp_rmse_aligned": 1.234, "per_waypoint": [1, 2]}, {"wp_rmse_aligned": 2.0}
+    res.metrics = {"ate": float("nan"), "wp_rmse_aligned": 1.234, "per_waypoint": [1, 2], "n_wp": 168.0, "dist_est_m": 123.456, "fit_yaw_rad": 0.5, "fit_t_m": [1.0, 2.0]}
+    res.metrics_inter = {"wp_rmse_aligned": 2.0}
     s = _sink(tmp_path, gt=gt, baselines={"PDR": {"wp_rmse_aligned": 3.5, "dist_err": -0.25}}, notes=["/imu/gyro: 2 non-finite sample(s) repaired"])
     feed_pieces([s], res, 6000, 1000)
     page = s.path.read_text()
     traces, _ = _figure_json(page, "trajectory")
-    wp = next(tr for tr in traces if tr["name"] == "waypoints (the reference's frame)")
+    wp = next(tr for tr in traces if tr["name"] == "waypoints")
     assert wp["mode"] == "lines+markers" and "floor" in wp["hovertemplate"]
     assert 'class="status bad"' in page and "the run stopped: diverged at sample 4000" in page
     assert "3 update(s) skipped by the gate" in page and "2 non-finite sample(s) repaired" in page
-    table = page.split('<table class="metrics">')[1].split("</table>")[0]
-    assert "<td>IEKF</td>" in table and "<td>PDR</td>" in table and "1.23" in table and "3.50" in table and "25%" in table
-    assert "per_waypoint" not in table  # only scalar figures
-    assert "ATE (m)" not in table and "<td class=\"num\">n/a</td>" in table  # no column of n/a only; a missing figure
+    table = page.split('<table class="metrics" id="metrics">')[1].split("</table>")[0]
+    rows = dict(re.findall(r"<tr><th>([^<]*)</th>(.*?)</tr>", table))
+    assert rows["figure"] == "<th>IEKF</th><th>Inter</th><th>PDR</th>"  # a column per method
+    cells = {k: re.findall(r'<td class="num">([^<]*)</td>', v) for k, v in rows.items() if k != "figure"}
+    # words with units, counts as integers, angles in degrees; no raw key, no list
+    assert cells["RMSE at the waypoints, yaw fitted (m)"] == ["1.23", "2.00", "3.50"]
+    assert cells["distance error (%, absolute)"] == ["n/a", "n/a", "25%"]
+    assert cells["waypoints used"][0] == "168" and cells["distance estimated (m)"][0] == "123.46" and cells["yaw of the fit (deg)"][0] == "28.6"
+    assert not re.search(r"\b[a-z]+_[a-z_]+\b", table), table  # no key like dist_est_m or per_waypoint
+    assert "ATE (m)" not in rows  # no row of n/a only
+    assert "Inter: the integral of the filter's velocity" in page.split('id="metrics"')[1]
+    assert '<details class="how" id="how-to-read"><summary>How to read this</summary>' in page  # the long notes folded
     # a sink that is aborted leaves nothing
     s2 = _sink(tmp_path, "gone.html")
     s2.open(res)
@@ -372,7 +490,7 @@ def test_pdr_eval_report(walks, tmp_path):
     page = (rep / "walk1.html").read_text()
     traces, _ = _figure_json(page, "trajectory")
     assert {"standing still", "PDR", "double integration"} <= {tr["name"] for tr in traces}
-    assert "<td>PDR</td>" in page.split('<table class="metrics">')[1]
+    assert "<th>PDR</th>" in page.split('<table class="metrics" id="metrics">')[1]
     # an existing report is kept unless --force
     assert_clean_error(run_cli("pdr-eval", walks, "--no-model", "--report", rep), "index.html: exists (use --force to overwrite)")
     assert run_cli("pdr-eval", walks / "walk0.h5", "--no-model", "--report", rep, "--force").returncode == 0

@@ -25,19 +25,74 @@ RTE_SHORT_WINDOW_S = 10.0
 VEL_HALF_WINDOW_S = 0.5
 DIST_SAMPLE_S = 1.0
 
-# the metrics' names in tables and reports (pdr-eval's Markdown, the HTML pages), one place for both
-METRIC_LABELS = {
-    "ate": "ATE (m)",
-    "rte": "RTE (m)",
-    "ate_aligned": "ATE al. (m)",
-    "rte_aligned": "RTE al. (m)",
-    "rte_10s": "RTE 10s (m)",
-    "vel_rmse": "vel RMSE (m/s)",
-    "dist_err": "|dist err|",
+# How each figure is shown in tables and reports (pdr-eval's Markdown, the HTML pages; one place for both): its
+# label, with its unit, and how its number is written (FORMATS). "{points}" is what the reference's positions are
+# (points_word: waypoints, GPS fixes).
+METRIC_TEXT = {
+    "ate": ("ATE (m)", "m"),
+    "rte": ("RTE over 60 s (m)", "m"),
+    "ate_aligned": ("ATE after a 2-D fit (m)", "m"),
+    "rte_aligned": ("RTE over 60 s after a 2-D fit (m)", "m"),
+    "rte_10s": ("RTE over 10 s (m)", "m"),
+    "vel_rmse": ("velocity RMSE (m/s)", "m/s"),
+    "dist_err": ("distance error (%, absolute)", "abs_pct"),
+    "wp_rmse_aligned": ("RMSE at the {points}, yaw fitted (m)", "m"),
+    "wp_rmse_abs": ("RMSE at the {points}, not rotated (m)", "m"),
+    "seg_vel_rmse": ("velocity RMSE between {points} (m/s)", "m/s"),
+    "wp_p75_aligned": ("75th percentile at the {points}, yaw fitted (m)", "m"),
+    "wp_p75_abs": ("75th percentile at the {points}, not rotated (m)", "m"),
+    "fit_yaw_rad": ("yaw of the fit (deg)", "deg"),
+    "n_wp": ("{points} used", "int"),
+    "dist_est_m": ("distance estimated (m)", "m"),
+    "dist_ref_m": ("distance of the reference (m)", "m"),
+    "duration_s": ("duration (s)", "s"),
+    "wp_duration_s": ("first to last of the {points} (s)", "s"),
+    "valid_fraction": ("reference valid (%)", "pct"),
 }
-WP_LABELS = {"wp_rmse_aligned": "wp RMSE al. (m)", "wp_rmse_abs": "wp RMSE abs (m)", "dist_err": "|dist err|", "seg_vel_rmse": "seg vel RMSE (m/s)"}
-WP_P75_LABELS = {"wp_p75_aligned": "p75 al. (m)", "wp_p75_abs": "p75 abs (m)"}
+DENSE_KEYS = ("ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse", "dist_err")
+SPARSE_KEYS = ("wp_rmse_aligned", "wp_rmse_abs", "dist_err", "seg_vel_rmse")
+POINTS_WORDS = {"waypoints": "waypoints", "gps": "GPS fixes"}
 
+
+def points_word(gt_kinds="waypoints") -> str:
+    """What a sparse reference's positions are called in a label: "waypoints", "GPS fixes", or for several kinds
+    (or an unknown one) "reference points"."""
+    kinds = {gt_kinds} if isinstance(gt_kinds, str) else set(gt_kinds)
+    words = {POINTS_WORDS.get(k, "reference points") for k in kinds}
+    return words.pop() if len(words) == 1 else "reference points"
+
+
+def metric_label(key: str, points: str = "reference points") -> str:
+    """The label of a figure, with its unit (:data:`METRIC_TEXT`); the key itself for an unknown one."""
+    return METRIC_TEXT.get(key, (key, ""))[0].format(points=points)
+
+
+def format_metric(value, key: str) -> str:
+    """A figure as a table shows it: metres and m/s with 2 decimals, seconds with 1, counts as integers, angles
+    in degrees, fractions in percent (``dist_err`` as its absolute value); "n/a" for a missing one."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return "n/a"
+    if value is None or isinstance(value, (bool, np.bool_)) or not np.isfinite(v):
+        return "n/a"
+    how = METRIC_TEXT.get(key, ("", "m"))[1]
+    if how == "abs_pct":
+        return f"{100 * abs(v):.0f}%"
+    if how == "pct":
+        return f"{100 * v:.0f}%"
+    if how == "int":
+        return f"{int(round(v))}"
+    if how == "deg":
+        return f"{np.degrees(v):.1f}"
+    if how == "s":
+        return f"{v:.1f}"
+    return f"{v:.2f}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+METRIC_LABELS = {k: metric_label(k) for k in DENSE_KEYS}
+WP_LABELS = {k: metric_label(k) for k in SPARSE_KEYS}
+WP_P75_LABELS = {k: metric_label(k) for k in ("wp_p75_aligned", "wp_p75_abs")}
 
 def _h(p: np.ndarray) -> np.ndarray:
     """Horizontal part (N, 2) of positions (N, 2|3)."""
@@ -238,7 +293,8 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     Returns
     -------
     dict with ``ate, rte, ate_aligned, rte_aligned, rte_10s`` (m), ``vel_rmse`` (m/s), ``dist_err``
-    (signed, relative), ``dist_ref_m`` (m), ``duration_s`` (s), ``valid_fraction``. Against a sparse reference
+    (signed, relative), ``dist_ref_m`` (m), ``duration_s`` (s), ``valid_fraction``, and the fit that the
+    yaw-fitted figures apply (:func:`frame_fit`): ``fit_yaw_rad``, ``fit_t_m`` ([x, y] m). Against a sparse reference
     (waypoints or GPS fixes: no motion capture to compare every sample with) those figures are NaN but
     ``duration_s``, and the metrics at the reference's positions of :func:`sparse_metrics` are given instead
     (``dist_err`` is then theirs).
@@ -267,6 +323,8 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
         "dist_ref_m": distance_travelled(t_s, p_ref, valid),
         "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) > 1 else 0.0,
         "valid_fraction": float(np.mean(valid)) if len(valid) else 0.0,
+        "fit_yaw_rad": float(np.arctan2(R2[1, 0], R2[0, 0])) if valid.sum() >= 2 else float("nan"),
+        "fit_t_m": [float(t2[0]), float(t2[1])],
     }
 
 
@@ -369,6 +427,8 @@ def waypoint_metrics(
     ``e_0 = w_0``) and weights ``c_k``:
 
     - ``yaw_rad``: the yaw about ``w_0`` minimising ``sum_k c_k |R(yaw) a_k - b_k|^2`` (:func:`fit_yaw_2d`);
+      as a map of the estimate's frame onto the reference's, ``p -> R(yaw) p + fit_t_m`` with
+      ``fit_t_m = w_0 - R(yaw) e_0`` (m);
     - ``wp_rmse_aligned`` (m): ``sqrt(sum_{k>=1} c_k |R a_k - b_k|^2 / sum_{k>=1} c_k)``;
     - ``wp_rmse_abs`` (m): the same with the estimate translated only, ``|a_k - b_k|``;
     - ``dist_err``: ``sum_k |e_k - e_{k-1}| / sum_k |w_k - w_{k-1}| - 1`` (signed, unweighted);
@@ -389,7 +449,7 @@ def waypoint_metrics(
     Returns
     -------
     dict with ``wp_rmse_aligned, wp_rmse_abs`` (m), ``dist_err``, ``seg_vel_rmse`` (m/s), ``yaw_rad``,
-    ``n_wp`` (waypoints used), ``dist_ref_m, dist_est_m`` (the two sums of ``dist_err``, m), ``duration_s``
+    ``fit_t_m`` (2,) m, ``n_wp`` (waypoints used), ``dist_ref_m, dist_est_m`` (the two sums of ``dist_err``, m), ``duration_s``
     (from the first to the last used waypoint), ``wp_index`` (n_wp,) indices of the used waypoints in the
     input, ``err_aligned_m, err_abs_m`` (n_wp - 1,) the errors at ``wp_index[1:]`` (k >= 1), m.
     With fewer than :data:`MIN_WP_INTERVALS` intervals (3 waypoints) used, every figure is NaN and the errors
@@ -408,7 +468,7 @@ def waypoint_metrics(
     nan = float("nan")
     out = {
         "wp_rmse_aligned": nan, "wp_rmse_abs": nan, "dist_err": nan, "seg_vel_rmse": nan, "yaw_rad": nan,
-        "n_wp": int(len(idx)), "dist_ref_m": nan, "dist_est_m": nan, "duration_s": nan,
+        "fit_t_m": np.full(2, nan), "n_wp": int(len(idx)), "dist_ref_m": nan, "dist_est_m": nan, "duration_s": nan,
         "wp_index": idx, "err_aligned_m": np.zeros(0), "err_abs_m": np.zeros(0),
     }
     if len(idx) < MIN_WP_INTERVALS + 1:
@@ -430,6 +490,7 @@ def waypoint_metrics(
         dist_err=float(dist_est / dist_ref - 1.0) if dist_ref > 0 else nan,
         seg_vel_rmse=_wrms(v_err, c_seg),
         yaw_rad=yaw,
+        fit_t_m=w[0] - _rot2(yaw, e[:1])[0],
         dist_ref_m=dist_ref,
         dist_est_m=dist_est,
         duration_s=float(tw[-1] - tw[0]),
@@ -491,7 +552,35 @@ def sparse_metrics(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict:
     out = {k: (float(x) if np.isscalar(x) else x) for k, x in m.items()}
     out["n_wp"] = int(m["n_wp"])
     out["wp_duration_s"] = out.pop("duration_s")  # the estimate's duration_s is evaluate()'s
-    for k in ("err_aligned_m", "err_abs_m", "wp_index"):
+    out["fit_yaw_rad"] = out["yaw_rad"]
+    for k in ("err_aligned_m", "err_abs_m", "wp_index", "fit_t_m"):
         if k in out:
             out[k] = [float(x) if k != "wp_index" else int(x) for x in np.asarray(out[k]).ravel()]
     return out
+
+
+def frame_fit(metrics: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The 2-D rigid map of the estimate's frame onto the reference's that the yaw-fitted figures of
+    :func:`evaluate` use, ``p_ref ~ R2 p_est + t2``: ``(R2 (2, 2), t2 (2,) m)``; None when the metrics hold none
+    (no reference, too few waypoints, an older result file).
+
+    Dense reference: :func:`align_2d` (the least-squares rotation and translation). Sparse reference: the yaw of
+    :func:`waypoint_metrics` about the first used waypoint, the estimate translated onto it there."""
+    if not metrics:
+        return None
+    yaw, t = metrics.get("fit_yaw_rad"), metrics.get("fit_t_m")
+    try:
+        yaw, t = float(yaw), np.asarray(t, dtype=float).reshape(2)
+    except (TypeError, ValueError):
+        return None
+    if not (np.isfinite(yaw) and np.all(np.isfinite(t))):
+        return None
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]]), t
+
+
+def unfit_2d(fit: tuple[np.ndarray, np.ndarray], p_ref: np.ndarray) -> np.ndarray:
+    """Reference positions (N, 2|3) in the estimate's frame: the inverse of :func:`frame_fit`'s map,
+    ``R2^T (p - t2)`` (z kept)."""
+    R2, t2 = fit
+    return apply_2d(R2.T, -R2.T @ t2, p_ref)

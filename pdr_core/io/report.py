@@ -26,7 +26,7 @@ import numpy as np
 from pdr_core import install_hint, strict_json
 from pdr_core.config import ErrorState as E
 from pdr_core.errors import InputError
-from pdr_core.evaluation.metrics import METRIC_LABELS as _METRIC_LABELS, WP_LABELS as _WP_LABELS
+from pdr_core.evaluation.metrics import apply_2d, format_metric, frame_fit, metric_label, points_word, unfit_2d
 from pdr_core.model.fusion import describe
 from pdr_core.io.sequence import atomic_output
 from pdr_core.io.display import MIN_WALK_SPEED_M_S, SPEED_WINDOW_S, CentredMean, Decimator, reference_display, speed_h, window_samples, yaw_deg_of_q
@@ -35,21 +35,20 @@ MAX_POINTS = 12_000  # samples per series on a page (trajectories, time series),
 MAX_REFERENCE_POINTS = 12_000  # samples of a dense reference drawn; waypoints / GPS fixes drawn
 MAX_FIXES = 3_000  # waypoints or GPS fixes drawn (every k-th beyond)
 MAX_CIRCLES = 600  # GPS accuracy circles drawn (every k-th fix beyond)
-MAX_ELLIPSES = 150  # uncertainty ellipses on the map
-ELLIPSE_EVERY_S = 5.0  # an ellipse every this many seconds, or sparser to stay within MAX_ELLIPSES
+MAX_ELLIPSES = 400  # uncertainty ellipses on the map (filled, one trace: a band)
+ELLIPSE_EVERY_S = 1.0  # an ellipse every this many seconds, or sparser to stay within MAX_ELLIPSES
 PAGE_DATA_MAX_BYTES = 3_000_000  # a page without Plotly's JavaScript and without a floor plan image stays below this
 TRAJECTORY_HEIGHT_PX = 640
 TIMESERIES_HEIGHT_PX = 720
-METRIC_LABELS = {  # the metrics' names (pdr_core.evaluation.metrics) and the reference's figures on a page
-    **_METRIC_LABELS,
-    **_WP_LABELS,
-    "dist_ref_m": "ref. distance (m)",
-    "duration_s": "duration (s)",
-    "valid_fraction": "ref. valid",
-}
+# the figures of a page's metrics table, in this order (pdr_core.evaluation.metrics.METRIC_TEXT: labels, formats)
+PAGE_METRICS = ("ate", "ate_aligned", "rte", "rte_aligned", "rte_10s", "vel_rmse", "wp_rmse_aligned", "wp_rmse_abs", "seg_vel_rmse", "dist_err",
+                "dist_est_m", "dist_ref_m", "n_wp", "fit_yaw_rad", "duration_s", "wp_duration_s", "valid_fraction")
 # attributes listed first on a page (the others follow by name)
 ATTR_ORDER = ("name", "source_format", "device", "platform", "app_version", "person", "placement", "motion", "rate_hz", "acc_lin_source", "gt_kind", "gt_frame", "gt_time_offset_s", "sync_report")
-COLORS = {"iekf": "#1f77b4", "inter": "#ff7f0e", "ref": "#111111", "sigma": "#1f77b4", "yaw": "#9467bd", "gps": "#2ca02c"}
+# one colour per quantity: the IEKF's track and speed blue, its walking direction red, its position uncertainty brown
+COLORS = {"iekf": "#1f77b4", "walk": "#d62728", "inter": "#ff7f0e", "ref": "#111111", "sigma": "#8c564b", "yaw": "#9467bd", "gps": "#2ca02c"}
+SIGMA_FILL = "rgba(140,86,75,0.16)"  # the 1-sigma band on the map: COLORS["sigma"], light
+VIEW_LABELS = {"ref": "aligned: the reference onto the run (the metrics' fit)", "track": "aligned: the run onto the plan (the metrics' fit)"}
 
 
 def require_plotly():
@@ -92,6 +91,11 @@ def _wrap_gaps(deg: np.ndarray) -> np.ndarray:
 
 def _f32(a) -> np.ndarray:
     return np.asarray(a, dtype=np.float32)
+
+
+def _jlist(a) -> list:
+    """An array as a JSON list for a Plotly button's arguments (where typed arrays are not read): mm, null for NaN."""
+    return [round(float(v), 3) if np.isfinite(v) else None for v in np.asarray(a, dtype=float)]
 
 
 def _every(n: int, at_most: int) -> int:
@@ -212,10 +216,19 @@ class ReportSink:
         gt = self.gt
         fmap = go.Figure()
         hover_t = "t = %{customdata:.1f} s<br>x = %{x:.2f} m<br>y = %{y:.2f} m"
+        # every trace of the map with its role: "ref" (the reference) or "track" (the run's estimates); the view
+        # "aligned" draws one of the two through the metrics' fit (frame_fit), "as run" each in its own frame
+        roles: list[str] = []
+
+        def add(role: str, trace) -> None:
+            roles.append(role)
+            fmap.add_trace(trace)
+
         ref = None
+        points = points_word(gt.kind) if gt is not None else "reference points"
         if gt is not None and gt.kind == "dense" and np.any(gt.valid):
             ref = reference_display(gt, t0, MAX_REFERENCE_POINTS)
-            fmap.add_trace(go.Scatter(x=_f32(ref["x"]), y=_f32(ref["y"]), customdata=_f32(ref["t"]), mode="lines", name="reference (motion capture)", line=dict(color=COLORS["ref"], width=2), hovertemplate="reference<br>" + hover_t + "<extra></extra>"))
+            add("ref", go.Scatter(x=_f32(ref["x"]), y=_f32(ref["y"]), customdata=_f32(ref["t"]), mode="lines", name="reference (motion capture)", line=dict(color=COLORS["ref"], width=2), hovertemplate="reference<br>" + hover_t + "<extra></extra>"))
         elif gt is not None and np.any(gt.valid):
             ok = np.asarray(gt.valid, bool)
             t_w, p_w = gt.t_s[ok] - t0, gt.p_m[ok]
@@ -224,9 +237,8 @@ class ReportSink:
                 k = _every(len(t_w), MAX_CIRCLES)
                 m = np.isfinite(acc[::k])
                 cx, cy = _polygons(p_w[::k, 0][m], p_w[::k, 1][m], acc[::k][m], acc[::k][m], 32)
-                fmap.add_trace(go.Scatter(x=_f32(cx), y=_f32(cy), mode="lines", fill="toself", name="GPS accuracy (1 sigma)", line=dict(color=COLORS["gps"], width=0.5), fillcolor="rgba(44,160,44,0.10)", hoverinfo="skip"))
+                add("ref", go.Scatter(x=_f32(cx), y=_f32(cy), mode="lines", fill="toself", name="GPS accuracy (1 sigma)", line=dict(color=COLORS["gps"], width=0.5), fillcolor="rgba(44,160,44,0.10)", hoverinfo="skip"))
             k = _every(len(t_w), MAX_FIXES)
-            label = {"gps": "GPS fixes", "waypoints": "waypoints"}.get(gt.kind, gt.kind) + " (the reference's frame)"
             extra = [t_w[::k]]
             tmpl = "t = %{customdata[0]:.1f} s<br>x = %{x:.2f} m<br>y = %{y:.2f} m"
             if acc is not None:
@@ -236,8 +248,9 @@ class ReportSink:
                 extra.append(np.asarray(gt.floor, float)[ok][::k])
                 tmpl += f"<br>floor %{{customdata[{len(extra) - 1}]}}"
             mode = "markers" if gt.kind == "gps" else "lines+markers"
-            fmap.add_trace(go.Scatter(x=_f32(p_w[::k, 0]), y=_f32(p_w[::k, 1]), customdata=np.column_stack(extra).astype(np.float32), mode=mode, name=label, marker=dict(color=COLORS["gps"] if gt.kind == "gps" else COLORS["ref"], size=6, symbol="square" if gt.kind == "waypoints" else "circle"), line=dict(color=COLORS["ref"], width=1, dash="dash"), hovertemplate=f"{gt.kind}<br>" + tmpl + "<extra></extra>"))
-        # the uncertainty ellipses: at most MAX_ELLIPSES, every ELLIPSE_EVERY_S or sparser
+            add("ref", go.Scatter(x=_f32(p_w[::k, 0]), y=_f32(p_w[::k, 1]), customdata=np.column_stack(extra).astype(np.float32), mode=mode, name=points, marker=dict(color=COLORS["gps"] if gt.kind == "gps" else COLORS["ref"], size=6, symbol="square" if gt.kind == "waypoints" else "circle"), line=dict(color=COLORS["ref"], width=1, dash="dash"), hovertemplate=f"{gt.kind}<br>" + tmpl + "<extra></extra>"))
+        # the 1-sigma uncertainty: filled ellipses every ELLIPSE_EVERY_S (or sparser, at most MAX_ELLIPSES) in one
+        # light trace without outlines, under the tracks: they join into a band of one tint (overlaps not darker)
         t = d["t"]
         if len(t):
             span = float(t[-1] - t[0]) if len(t) > 1 else 0.0
@@ -247,15 +260,15 @@ class ReportSink:
             ok = np.all(np.isfinite(d["sig_xy"][picks]), axis=1) & np.all(np.isfinite(d["p"][picks]), axis=1)
             picks = picks[ok]
             ex, ey = _polygons(d["p"][picks, 0], d["p"][picks, 1], d["sig_xy"][picks, 0], d["sig_xy"][picks, 1])
-            fmap.add_trace(go.Scatter(x=_f32(ex), y=_f32(ey), mode="lines", fill="toself", name=f"1-sigma position (every {every_s:.0f} s)", line=dict(color=COLORS["sigma"], width=0.5), fillcolor="rgba(31,119,180,0.07)", opacity=0.6, hoverinfo="skip"))
+            add("track", go.Scatter(x=_f32(ex), y=_f32(ey), mode="lines", fill="toself", name="1-sigma position", line=dict(width=0, color=COLORS["sigma"]), fillcolor=SIGMA_FILL, hoverinfo="skip"))
         for label, (tb, pb) in self.baseline_tracks.items():
             tb, pb = np.asarray(tb, float), np.asarray(pb, float)
             k = _every(len(tb), self.max_points)
-            fmap.add_trace(go.Scatter(x=_f32(pb[::k, 0]), y=_f32(pb[::k, 1]), mode="lines", name=label, line=dict(width=1, dash="dot"), visible="legendonly", hoverinfo="skip"))
-        fmap.add_trace(go.Scatter(x=_f32(d["pi"][:, 0]), y=_f32(d["pi"][:, 1]), customdata=_f32(t), mode="lines", name="Inter (integral of v)", line=dict(color=COLORS["inter"], width=1, dash="dash"), hovertemplate="Inter<br>" + hover_t + "<extra></extra>"))
-        fmap.add_trace(go.Scatter(x=_f32(d["p"][:, 0]), y=_f32(d["p"][:, 1]), customdata=_f32(t), mode="lines", name="IEKF", line=dict(color=COLORS["iekf"], width=2), hovertemplate="IEKF<br>" + hover_t + "<extra></extra>"))
+            add("track", go.Scatter(x=_f32(pb[::k, 0]), y=_f32(pb[::k, 1]), mode="lines", name=label, line=dict(width=1, dash="dot"), visible="legendonly", hoverinfo="skip"))
+        add("track", go.Scatter(x=_f32(d["pi"][:, 0]), y=_f32(d["pi"][:, 1]), customdata=_f32(t), mode="lines", name="Inter (integral of v)", line=dict(color=COLORS["inter"], width=1, dash="dash"), hovertemplate="Inter<br>" + hover_t + "<extra></extra>"))
+        add("track", go.Scatter(x=_f32(d["p"][:, 0]), y=_f32(d["p"][:, 1]), customdata=_f32(t), mode="lines", name="IEKF", line=dict(color=COLORS["iekf"], width=2), hovertemplate="IEKF<br>" + hover_t + "<extra></extra>"))
         if len(t):
-            fmap.add_trace(go.Scatter(x=_f32(d["p"][:1, 0]), y=_f32(d["p"][:1, 1]), mode="markers", name="start", marker=dict(color="black", size=9, symbol="circle-open", line=dict(width=2)), hovertemplate="start<extra></extra>"))
+            add("track", go.Scatter(x=_f32(d["p"][:1, 0]), y=_f32(d["p"][:1, 1]), mode="markers", name="start", marker=dict(color="black", size=9, symbol="circle-open", line=dict(width=2)), hovertemplate="start<extra></extra>"))
         images = []
         if self.floor_plan is not None:
             uri, w_m, h_m = self.floor_plan
@@ -265,7 +278,8 @@ class ReportSink:
             xaxis=dict(title="x (m)", zeroline=False), yaxis=dict(title="y (m)", scaleanchor="x", scaleratio=1, zeroline=False),
             legend=dict(orientation="h", y=-0.12), images=images, hovermode="closest",
         )
-        # --- the time series
+        self.frame = self._frames(fmap, roles, res)
+        # --- the time series        # --- the time series
         fts = make_subplots(rows=3, cols=1, shared_xaxes=True, vertical_spacing=0.06, specs=[[{}], [{}], [{"secondary_y": True}]],
                             subplot_titles=(f"Horizontal speed (smoothed over {SPEED_WINDOW_S:g} s)", "Heading (deg, from x towards y)", "1-sigma uncertainty"))
         tt = _f32(t)
@@ -274,12 +288,14 @@ class ReportSink:
         fts.add_trace(go.Scatter(x=tt, y=_f32(d["speed_raw"]), name="IEKF speed, raw", line=dict(color=COLORS["iekf"], width=0.6), opacity=0.5, visible="legendonly", hovertemplate=ts + "%{y:.2f} m/s<extra>raw</extra>"), row=1, col=1)
         if ref is not None:
             fts.add_trace(go.Scatter(x=_f32(ref["t"]), y=_f32(ref["speed"]), name="reference speed", line=dict(color=COLORS["ref"], width=1.2), hovertemplate=ts + "%{y:.2f} m/s<extra>reference</extra>"), row=1, col=1)
-        fts.add_trace(go.Scatter(x=tt, y=_f32(_wrap_gaps(d["walk_deg"])), name="IEKF walking direction", line=dict(color=COLORS["iekf"], width=1.5), hovertemplate=ts + "%{y:.0f} deg<extra>walking</extra>"), row=2, col=1)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(_wrap_gaps(d["walk_deg"])), name="IEKF walking direction", line=dict(color=COLORS["walk"], width=1.5), hovertemplate=ts + "%{y:.0f} deg<extra>walking</extra>"), row=2, col=1)
         if ref is not None:
-            fts.add_trace(go.Scatter(x=_f32(ref["t"]), y=_f32(_wrap_gaps(ref["walk_deg"])), name="reference walking direction", line=dict(color=COLORS["ref"], width=1.2), hovertemplate=ts + "%{y:.0f} deg<extra>reference</extra>"), row=2, col=1)
+            # in the frame the map opens in: the run's, after the metrics' fit when the reference was moved into it
+            turn, name = (float(np.degrees(np.arctan2(self.frame["fit"][0][1, 0], self.frame["fit"][0][0, 0]))), "reference walking direction (after the fit)") if self.frame["moved"] == "ref" else (0.0, "reference walking direction")
+            fts.add_trace(go.Scatter(x=_f32(ref["t"]), y=_f32(_wrap_gaps(ref["walk_deg"] - turn)), name=name, line=dict(color=COLORS["ref"], width=1.2), hovertemplate=ts + "%{y:.0f} deg<extra>reference</extra>"), row=2, col=1)
         fts.add_trace(go.Scatter(x=tt, y=_f32(_wrap_gaps(d["yaw_deg"])), name="IEKF phone yaw (x axis)", line=dict(color=COLORS["yaw"], width=1), visible="legendonly", hovertemplate=ts + "%{y:.0f} deg<extra>phone yaw</extra>"), row=2, col=1)
         fts.add_trace(go.Scatter(x=tt, y=_f32(np.hypot(d["sig_xy"][:, 0], d["sig_xy"][:, 1])), name="position (m)", line=dict(color=COLORS["sigma"], width=1.5), hovertemplate=ts + "%{y:.2f} m<extra>position</extra>"), row=3, col=1, secondary_y=False)
-        fts.add_trace(go.Scatter(x=tt, y=_f32(d["sig_yaw_deg"]), name="heading (deg)", line=dict(color=COLORS["yaw"], width=1.5, dash="dot"), hovertemplate=ts + "%{y:.1f} deg<extra>heading</extra>"), row=3, col=1, secondary_y=True)
+        fts.add_trace(go.Scatter(x=tt, y=_f32(d["sig_yaw_deg"]), name="heading (deg)", line=dict(color=COLORS["walk"], width=1.5, dash="dot"), hovertemplate=ts + "%{y:.1f} deg<extra>heading</extra>"), row=3, col=1, secondary_y=True)
         fts.update_yaxes(title_text="m/s", row=1, col=1, rangemode="tozero")
         fts.update_yaxes(title_text="deg", row=2, col=1, range=[-180, 180], tickvals=[-180, -90, 0, 90, 180])
         fts.update_yaxes(title_text="position (m)", row=3, col=1, secondary_y=False, rangemode="tozero")
@@ -287,6 +303,59 @@ class ReportSink:
         fts.update_xaxes(title_text="time since start (s)", row=3, col=1)
         fts.update_layout(template="plotly_white", height=TIMESERIES_HEIGHT_PX, margin=dict(l=60, r=60, t=40, b=50), hovermode="x", legend=dict(orientation="h", y=-0.08))
         return fmap, fts
+
+    def _frames(self, fmap, roles: list[str], res) -> dict:
+        """Put the map in its opening view and add the switch between the views (a Plotly button).
+
+        With the metrics' fit (:func:`pdr_core.evaluation.metrics.frame_fit`, the run's frame onto the reference's)
+        the view "aligned" draws the reference in the run's frame through the inverse of that fit, or, over a floor
+        plan (an image in the reference's frame, which cannot be turned), the run's tracks onto the plan through the
+        fit; "as run" draws each in its own frame. A floor plan's view opens on the walk (the tracks and the
+        reference), not the whole plan. Returns what was drawn: ``view`` ("aligned" or "as run"), ``moved``
+        ("ref", "track" or None), ``fit`` (or None) and ``points`` (the reference's first point as drawn)."""
+        fit = frame_fit(res.metrics) if res.status == "ok" else None
+        on_plan = self.floor_plan is not None
+        moved = None if fit is None else ("track" if on_plan else "ref")
+        as_run = [(np.asarray(tr.x, float), np.asarray(tr.y, float)) for tr in fmap.data]
+
+        def view(aligned: bool):
+            out = []
+            for (x, y), role in zip(as_run, roles):
+                if aligned and role == moved:
+                    q = np.column_stack([x, y])
+                    q = apply_2d(*fit, q) if moved == "track" else unfit_2d(fit, q)
+                    x, y = q[:, 0], q[:, 1]
+                out.append((x, y))
+            return out
+
+        def ranges(xy) -> dict:
+            """The axis ranges on the walk: the tracks and the reference with a margin (not hidden traces)."""
+            keep = [i for i, tr in enumerate(fmap.data) if tr.visible != "legendonly"]
+            xs = np.concatenate([xy[i][0] for i in keep] or [np.zeros(1)])
+            ys = np.concatenate([xy[i][1] for i in keep] or [np.zeros(1)])
+            ok = np.isfinite(xs) & np.isfinite(ys)
+            if not ok.any():
+                return {"xaxis.autorange": True, "yaxis.autorange": True}
+            lo, hi = np.array([xs[ok].min(), ys[ok].min()]), np.array([xs[ok].max(), ys[ok].max()])
+            pad = 0.08 * float(np.max(hi - lo)) + 2.0
+            return {"xaxis.range": [float(lo[0] - pad), float(hi[0] + pad)], "yaxis.range": [float(lo[1] - pad), float(hi[1] + pad)]}
+
+        opening = view(fit is not None)
+        for tr, (x, y) in zip(fmap.data, opening):
+            tr.x, tr.y = _f32(x), _f32(y)
+        if on_plan:
+            r = ranges(opening)
+            fmap.update_layout({k.replace(".", "_"): v for k, v in r.items()})
+        if fit is not None:
+            idx = [i for i, role in enumerate(roles) if role == moved]
+            buttons = []
+            for label, xy in ((VIEW_LABELS[moved], opening), ("as run: each in its own frame", view(False))):
+                lay = ranges(xy) if on_plan else {"xaxis.autorange": True, "yaxis.autorange": True}
+                buttons.append(dict(label=label, method="update", args=[{"x": [_jlist(xy[i][0]) for i in idx], "y": [_jlist(xy[i][1]) for i in idx]}, lay, idx]))
+            fmap.update_layout(updatemenus=[dict(type="buttons", direction="right", buttons=buttons, showactive=True, active=0, x=0.2, xanchor="left", y=1.01, yanchor="bottom", pad=dict(r=0, t=0), font=dict(size=11))])
+        # the reference's positions (not the GPS accuracy circles) as drawn at the opening
+        first = next((i for i, (role, tr) in enumerate(zip(roles, fmap.data)) if role == "ref" and not tr.fill), None)
+        return {"view": "aligned" if fit is not None else "as run", "moved": moved, "fit": fit, "ref_xy": None if first is None else np.column_stack(opening[first])}
 
     def render(self, res) -> str:
         """The page's HTML (needs :meth:`close`'s display data)."""
@@ -307,11 +376,25 @@ class ReportSink:
         ]
         if warnings:
             parts.append('<div class="warnings"><b>Warnings</b><ul>' + "".join(f"<li>{html.escape(w)}</li>" for w in warnings) + "</ul></div>")
-        parts += [div_map, _NOTE_MAP.format(window=SPEED_WINDOW_S), div_ts, _NOTE_TS.format(window=SPEED_WINDOW_S, stride=self._stride_note())]
+        how = _NOTE_HOW.format(window=SPEED_WINDOW_S, stride=self._stride_note())
+        parts += [div_map, _NOTE_SHORT.format(frame=html.escape(self._frame_note())), div_ts,
+                  f'<details class="how" id="how-to-read"><summary>How to read this</summary><p class="note">{html.escape(how)}</p></details>']
         parts.append("<h2>Metrics</h2>" + self._metrics_table(res))
         parts.append("<h2>Recording</h2>" + _kv_table(self._attr_rows()))
         parts.append("<h2>Run</h2>" + _kv_table(self._run_rows(res)))
         return _page(f"pdr report: {title}", "\n".join(parts), self._script_tag())
+
+    def _frame_note(self) -> str:
+        """One sentence on the frame the map is drawn in (:meth:`_frames`)."""
+        f = self.frame
+        if self.gt is None or not np.any(self.gt.valid):
+            return ""
+        if f["fit"] is None:
+            return " The reference is drawn in its own frame (no fit: the run has no metrics), which may differ from the run's by a rotation."
+        deg = float(np.degrees(np.arctan2(f["fit"][0][1, 0], f["fit"][0][0, 0])))
+        what = "the run's tracks are turned onto the floor plan" if f["moved"] == "track" else "the reference is drawn in the run's frame"
+        return (f" Aligned view: {what} by the fit that the yaw-fitted metrics use (from the run's frame to the reference's: a turn "
+                f"of {deg:.1f} deg and a shift); the button 'as run' draws each in its own frame.")
 
     def _script_tag(self) -> str:
         if self.plotlyjs == "directory":
@@ -339,27 +422,31 @@ class ReportSink:
         return w
 
     def _metrics_table(self, res) -> str:
-        rows = {}
+        """The metrics against the reference: a row per figure (its label with its unit), a column per method."""
+        cols = {}
         if res.metrics:
-            rows["IEKF"] = res.metrics
+            cols["IEKF"] = res.metrics
         if res.metrics_inter:
-            rows["Inter"] = res.metrics_inter
-        rows.update(self.baselines)
-        if not rows:
+            cols["Inter"] = res.metrics_inter
+        cols.update(self.baselines)
+        if not cols:
             return "<p>No metrics: the recording has no reference, or none were computed.</p>"
+
         def finite(m, k):
             v = _scalar(m.get(k))
             return v is not None and bool(np.isfinite(v))
 
-        # the figures that are known for at least one method, in the usual order, then any others by name
-        keys = [k for k in METRIC_LABELS if any(finite(m, k) for m in rows.values())]
-        keys += sorted({k for m in rows.values() for k in m if k not in METRIC_LABELS and finite(m, k)})
+        # the figures known for at least one method
+        keys = [k for k in PAGE_METRICS if any(finite(m, k) for m in cols.values())]
         if not keys:
             kind = "" if self.gt is None else f" (the metrics of a dense reference are not defined against {self.gt.kind})"
             return f"<p>No metric could be computed against this reference{kind}.</p>"
-        head = "<tr><th>method</th>" + "".join(f"<th>{html.escape(METRIC_LABELS.get(k, k))}</th>" for k in keys) + "</tr>"
-        body = "".join("<tr><td>" + html.escape(str(name)) + "</td>" + "".join(f'<td class="num">{_fmt_metric(_scalar(m.get(k)), k)}</td>' for k in keys) + "</tr>" for name, m in rows.items())
-        return f'<table class="metrics">{head}{body}</table>'
+        points = points_word(self.gt.kind) if self.gt is not None else "reference points"
+        head = "<tr><th>figure</th>" + "".join(f"<th>{html.escape(str(name))}</th>" for name in cols) + "</tr>"
+        body = "".join(f"<tr><th>{html.escape(metric_label(k, points))}</th>" + "".join(f'<td class="num">{format_metric(_scalar(m.get(k)), k)}</td>' for m in cols.values()) + "</tr>" for k in keys)
+        note = ('<p class="note">IEKF: the filter\'s position. Inter: the integral of the filter\'s velocity, a second '
+                "estimate from the same run." + (" The others are baselines from the same start." if self.baselines else "") + "</p>")
+        return f'<table class="metrics" id="metrics">{head}{body}</table>{note}'
 
     def _attr_rows(self) -> list[tuple[str, str]]:
         a = {k: v for k, v in self.attrs.items() if not str(k).startswith("_") and k not in ("format", "format_version")}
@@ -390,14 +477,6 @@ def _scalar(v):
     if isinstance(v, (int, float, np.integer, np.floating)):
         return float(v)
     return None
-
-
-def _fmt_metric(v: float | None, k: str) -> str:
-    if v is None or not np.isfinite(v):
-        return "n/a"
-    if k == "dist_err":
-        return f"{100 * abs(v):.0f}%"
-    return f"{v:.2f}" if abs(v) < 1000 else f"{v:.0f}"
 
 
 def _attr_text(v) -> str:
@@ -443,22 +522,19 @@ def _long(text: str, limit: int = 300) -> str:
     return f"<details><summary>{html.escape(s[:120])} ...</summary><pre>{html.escape(s)}</pre></details>"
 
 
-_NOTE_MAP = (
-    '<p class="note">Drag to zoom, double-click to reset, click a legend entry to show or hide it. The ellipses have '
-    "the filter's 1-sigma of x and y for semi-axes (the diagonal of P, docs/outputs.md: the result keeps no "
+_NOTE_SHORT = '<p class="note">Drag to zoom, double-click to reset, click a legend entry to show or hide it.{frame}</p>'
+_NOTE_HOW = (
+    "The shaded band is the filter's 1-sigma position uncertainty: filled ellipses every second or so (at most "
+    f"{MAX_ELLIPSES}) whose semi-axes are its 1-sigma of x and y (the diagonal of P, docs/outputs.md: the result keeps no "
     "correlation, so they are drawn axis-aligned, inside the same box as the 1-sigma ellipse). They are the spread "
     "of the filter's invariant position error: the position error once the orientation error has been undone as a "
     "rotation about the world origin, which is the position's own spread near the origin and differs from it far "
-    "from it (docs/outputs.md). A sparse reference is drawn in its own frame, which may differ from the run's by a "
-    "rotation.</p>"
-)
-_NOTE_TS = (
-    '<p class="note">Speed: the centred moving average of the horizontal speed over {window:g} s (one stride); the '
+    "from it (docs/outputs.md). "
+    "Speed: the centred moving average of the horizontal speed over {window:g} s (one stride); the "
     "raw speed is a legend entry. Walking direction: the direction of the velocity averaged likewise, shown while "
     "the averaged speed is above 0.2 m/s. Heading uncertainty: the filter's 1-sigma of the orientation error about "
-    "the vertical. Samples: {stride}.</p>"
+    "the vertical. Samples: {stride}. Metrics: docs/metrics.md."
 )
-
 _CSS = """
 body { font-family: system-ui, -apple-system, Segoe UI, Roboto, sans-serif; margin: 1.2em auto; max-width: 1300px; padding: 0 1em; color: #222; }
 h1 { font-size: 1.5em; margin-bottom: 0.2em; } h2 { font-size: 1.15em; margin-top: 1.6em; }
@@ -525,7 +601,7 @@ def _index_table(rows: list[dict], columns: list[tuple[str, str]], link_key: str
             if sv is not None:
                 metric = k.split(":")[-1]
                 dv = "" if not np.isfinite(sv) else repr(abs(sv) if metric == "dist_err" else sv)
-                text = str(int(v)) if isinstance(v, (int, np.integer)) else f"{sv:.1f}" if metric == "duration_s" and np.isfinite(sv) else _fmt_metric(sv, metric)
+                text = str(int(v)) if isinstance(v, (int, np.integer)) else format_metric(sv, metric)
                 cells.append(f'<td class="num" data-v="{dv}">{text}</td>')
             elif k == link_key and r.get("page"):
                 cells.append(f'<td><a href="{html.escape(r["page"])}">{html.escape(str(v))}</a></td>')

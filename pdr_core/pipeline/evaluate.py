@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from typing import Callable, Iterable
 
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core.evaluation.metrics import METRIC_LABELS, WP_LABELS, WP_P75_LABELS, evaluate as eval_metrics
+from pdr_core import strict_json
+from pdr_core.evaluation.metrics import METRIC_LABELS, WP_LABELS, WP_P75_LABELS, evaluate as eval_metrics, format_metric, metric_label, points_word
 from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 from pdr_core.io.sequence import Sequence
 
@@ -144,21 +144,13 @@ def averages(rows: list[dict], by: str = "dataset") -> list[dict]:
     return out
 
 
-def _fmt(v: float, k: str) -> str:
-    if not np.isfinite(v):
-        return "n/a"
-    if k == "dist_err":
-        return f"{100 * abs(v):.0f}%"
-    return f"{v:.2f}" if abs(v) < 1000 else f"{v:.0f}"
-
-
 def markdown_table(rows: list[dict], key_cols: list[str], labels: dict[str, str] = METRIC_LABELS) -> str:
     keys_m = list(labels)
     head = [*key_cols, *(labels[k] for k in keys_m)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(key_cols) + "---:|" * len(keys_m)]
     for r in rows:
         keys = [METHOD_LABELS.get(r[c], r[c]) if c == "method" else str(r[c]) for c in key_cols]
-        lines.append("| " + " | ".join(keys + [_fmt(r.get(k, float("nan")), k) for k in keys_m]) + " |")
+        lines.append("| " + " | ".join(keys + [format_metric(r.get(k), k) for k in keys_m]) + " |")
     return "\n".join(lines)
 
 
@@ -175,11 +167,22 @@ def _counted(a: dict) -> str:
     return f"{a['dataset']} ({_count_text(a)})"
 
 
+HOW_TO_READ = (
+    "How to read this: IEKF is the filter's position, Inter the integral of its velocity (a second estimate from the "
+    "same run). ATE: the RMS of the horizontal position error over the run; RTE: the RMS error of the displacement "
+    "over every 60 s (or 10 s) window; a 2-D fit first turns and moves the whole track onto the reference (least "
+    "squares), as a yaw fit does about the first reference point. Distance error: the distance travelled against "
+    "the reference's, in percent (a mean is of its absolute value). p75: the 75th percentile of the errors at the "
+    "reference points of all recordings pooled (docs/metrics.md)."
+)
+
+
 def format_report(rows: list[dict], fmt: str = "markdown") -> str:
-    """The per-recording table and the averages per dataset, as Markdown, CSV or JSON."""
+    """The per-recording table and the averages per dataset, as Markdown, CSV or JSON (strict: a missing figure
+    is ``null``, never ``NaN``)."""
     avg = averages(rows)
     if fmt == "json":
-        return json.dumps({"recordings": rows, "averages": avg}, indent=1, default=float)
+        return strict_json.dumps({"recordings": rows, "averages": avg}, indent=1, default=float)
     wp_avg = [a for a in avg if _is_sparse(a)]
     avg = [a for a in avg if not _is_sparse(a)]
     if fmt == "csv":
@@ -200,9 +203,12 @@ def format_report(rows: list[dict], fmt: str = "markdown") -> str:
         mean = markdown_table([{**a, "dataset": _counted(a)} for a in avg], ["dataset", "method"])
         parts.append(f"### Per recording\n\n{per}\n\n### Mean per dataset\n\n{mean}\n")
     if wp_rows:
-        per = markdown_table(wp_rows, ["recording", "method"], WP_LABELS)
-        mean = markdown_table([{**a, "dataset": _counted(a)} for a in wp_avg], ["dataset", "method"], {**WP_LABELS, **WP_P75_LABELS})
-        parts.append(f"### Per recording, at the waypoints\n\n{per}\n\n### Mean per dataset, at the waypoints\n\n{mean}\n")
+        points = points_word({r["gt_kind"] for r in wp_rows})
+        labels = {k: metric_label(k, points) for k in (*WP_LABELS, *WP_P75_LABELS)}
+        per = markdown_table(wp_rows, ["recording", "method"], {k: labels[k] for k in WP_LABELS})
+        mean = markdown_table([{**a, "dataset": _counted(a)} for a in wp_avg], ["dataset", "method"], labels)
+        parts.append(f"### Per recording, at the {points}\n\n{per}\n\n### Mean per dataset, at the {points}\n\n{mean}\n")
+    parts.append(HOW_TO_READ + "\n")
     return "\n".join(parts)
 
 
