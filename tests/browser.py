@@ -4,7 +4,8 @@ The pages are never changed: :func:`probe_page` opens a copy beside the page (sa
 beside it is found) with two additions, a hook at the top of ``<head>`` that records every JavaScript error,
 failed resource load, unhandled promise rejection and ``console.error`` call, and a script at the end of
 ``<body>`` that, once the page has loaded, writes what it finds (the errors, each Plotly graph's traces, the size of
-its SVG, ...) into a ``<pre id="pdr-probe">`` as JSON; Chromium's ``--dump-dom`` prints the DOM after the page's
+its SVG, each trace's first point as drawn, the same after pressing each of a graph's buttons (last to first), the
+verdict, summary and metrics text, ...) into a ``<pre id="pdr-probe">`` as JSON; Chromium's ``--dump-dom`` prints the DOM after the page's
 scripts ran, and the test reads that JSON back.
 """
 
@@ -37,8 +38,15 @@ window.addEventListener("unhandledrejection", function (e) { window.__pdrErrors.
 
 _PROBE = """<script>
 window.addEventListener("load", function () { setTimeout(function () {
-  var out = {errors: window.__pdrErrors, plots: [], tables: [], sorted: {}};
+  var out = {errors: window.__pdrErrors, plots: [], tables: [], sorted: {}, text: {}};
+  // each trace's first finite point as Plotly holds it after drawing (its full data, typed arrays decoded)
+  var firsts = function (gd) { return gd._fullData.map(function (t) {
+    var x = t.x || [], y = t.y || [];
+    for (var i = 0; i < x.length; i++) { if (x[i] !== null && y[i] !== null && isFinite(x[i]) && isFinite(y[i])) return [x[i], y[i]]; }
+    return null; }); };
+  var pending = [];
   try {
+    ["verdict", "summary", "metrics"].forEach(function (id) { var el = document.getElementById(id); if (el) out.text[id] = el.innerText; });
     document.querySelectorAll(".js-plotly-plot").forEach(function (gd) {
       var svg = gd.querySelector("svg.main-svg"), box = svg ? svg.getBoundingClientRect() : {width: 0, height: 0};
       var lines = Array.prototype.filter.call(gd.querySelectorAll("g.trace path.js-line, g.trace path.js-fill"),
@@ -51,7 +59,21 @@ window.addEventListener("load", function () { setTimeout(function () {
         image_px: Array.prototype.map.call(gd.querySelectorAll("g.imagelayer image"), function (im) {
           var b = im.getBoundingClientRect(); return [b.width, b.height]; }),
         svg_width: box.width, svg_height: box.height, div_width: gd.clientWidth,
-        layout_width: gd._fullLayout.width, layout_height: gd._fullLayout.height});
+        layout_width: gd._fullLayout.width, layout_height: gd._fullLayout.height,
+        first_points: firsts(gd), buttons: [], x_range: gd._fullLayout.xaxis ? gd._fullLayout.xaxis.range.slice() : null});
+      var rec = out.plots[out.plots.length - 1], menus = gd.layout.updatemenus || [];
+      if (menus.length) {
+        // press each button of the first menu in turn, as a click does, and record what is drawn then
+        var bs = menus[0].buttons;
+        rec.buttons = bs.map(function (b) { return {label: b.label}; });
+        var chain = Promise.resolve();
+        bs.slice().reverse().forEach(function (b, j) {
+          var k = bs.length - 1 - j;
+          chain = chain.then(function () { return Plotly.update(gd, b.args[0], b.args[1], b.args[2]); })
+                       .then(function () { rec.buttons[k].first_points = firsts(gd); rec.buttons[k].x_range = gd._fullLayout.xaxis.range.slice(); });
+        });
+        pending.push(chain);
+      }
     });
     document.querySelectorAll("table.index").forEach(function (table, i) {
       var heads = Array.prototype.map.call(table.querySelectorAll("th"), function (h) { return h.textContent; });
@@ -65,8 +87,10 @@ window.addEventListener("load", function () { setTimeout(function () {
       }
     });
   } catch (err) { out.errors.push("probe: " + err); }
-  var pre = document.createElement("pre"); pre.id = "pdr-probe"; pre.textContent = JSON.stringify(out);
-  document.body.appendChild(pre);
+  Promise.all(pending).catch(function (err) { out.errors.push("probe: " + err); }).then(function () {
+    var pre = document.createElement("pre"); pre.id = "pdr-probe"; pre.textContent = JSON.stringify(out);
+    document.body.appendChild(pre);
+  });
 }, 1000); });
 </script>"""
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from pdr_core.config import ErrorState as E
 from pdr_core.config import FilterConfig
+from pdr_core.io.sequence import Reference
 from pdr_core.io.sinks import EST_WIDTHS
 from pdr_core.pipeline.init import InitialState
 from pdr_core.pipeline.run import RunResult
@@ -52,3 +53,28 @@ def feed_pieces(sinks, res, n_total: int, piece: int, rate_hz: float = 200.0) ->
             s.append(t, est)
     for s in sinks:
         s.close(res)
+
+
+def feed_estimates(sink, res, t, est, piece: int = 1000) -> None:
+    """Open ``sink``, append the estimates ``est`` at times ``t`` in pieces of ``piece`` samples, close."""
+    sink.open(res)
+    for a in range(0, len(t), piece):
+        sink.append(t[a : a + piece], {k: v[a : a + piece] for k, v in est.items()})
+    sink.close(res)
+
+
+def turned_reference(kind: str, n: int = 6000):
+    """The synthetic walk's first ``n`` samples and a reference that is that walk turned by 140 deg and moved by
+    (30, -12) m: motion capture at 10 Hz, waypoints or GPS fixes every 2 s. Returns t, est, gt, the map (R, t) and
+    the samples of the reference. The positions are the integral of the velocity here (feed with :func:`feed_estimates`)."""
+    t, est = walk_piece(0, n)
+    est["p_w"] = np.cumsum(est["v_w"], axis=0) / 200.0
+    th = np.radians(140.0)
+    R, shift = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]), np.array([30.0, -12.0])
+    k = np.arange(0, n, 20 if kind == "dense" else 400)
+    p_ref = np.column_stack([est["p_w"][k, :2] @ R.T + shift, np.zeros(len(k)) if kind == "dense" else np.full(len(k), np.nan)])
+    if kind == "dense":
+        gt = Reference(t[k], p_ref, np.tile([1.0, 0, 0, 0], (len(k), 1)), np.ones(len(k), bool))
+    else:
+        gt = Reference(t[k], p_ref, None, np.ones(len(k), bool), kind=kind, accuracy_m=np.full(len(k), 3.0) if kind == "gps" else None)
+    return t, est, gt, (R, shift), k

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cli_helpers import REPO, assert_clean_error, run_cli
-from report_helpers import feed_pieces, run_header, walk_piece
+from report_helpers import feed_estimates as _feed, feed_pieces, run_header, turned_reference as _turned_reference, walk_piece
 
 from pdr_core.config import ErrorState as E
 from pdr_core.io.display import SPEED_WINDOW_S, CentredMean, Decimator, centred_mean, speed_h, window_samples
@@ -220,6 +220,8 @@ def test_dense_reference_page(tmp_path):
     ts, _ = _figure_json(page, "timeseries")
     ref_speed = next(tr for tr in ts if tr["name"] == "reference speed")
     assert np.nanmax(np.abs(_arr(ref_speed["y"])[5:-5] - 1.3)) < 1e-4  # a walk at 1.3 m/s straight along x
+    colour = {tr["name"]: tr["line"]["color"] for tr in ts}
+    assert len({colour["IEKF speed"], colour["IEKF walking direction"], colour["position (m)"]}) == 3  # not one blue
     raw = next(tr for tr in ts if tr["name"] == "IEKF speed, raw")
     assert raw["visible"] == "legendonly"
     assert layout["yaxis"]["scaleanchor"] == "x"  # metres are metres on both axes
@@ -274,30 +276,6 @@ def test_gps_page_has_accuracy_circles_and_the_floor_plan(tmp_path):
         ReportSink(tmp_path / "x.html", floor_plan=(tmp_path / "plan.txt", 1, 1))
     with pytest.raises(rp.InputError, match="positive metres"):
         ReportSink(tmp_path / "x.html", floor_plan=(img, 0, 1))
-
-
-def _feed(sink, res, t, est, piece: int = 1000) -> None:
-    sink.open(res)
-    for a in range(0, len(t), piece):
-        sink.append(t[a : a + piece], {k: v[a : a + piece] for k, v in est.items()})
-    sink.close(res)
-
-
-def _turned_reference(kind: str, n: int = 6000):
-    """The synthetic walk's first ``n`` samples and a reference that is that walk turned by 140 deg and moved by
-    (30, -12) m: motion capture at 10 Hz, waypoints or GPS fixes every 2 s. Returns t, est, gt, the map (R, t) and
-    the samples of the reference. The positions are the integral of the velocity here (feed with :func:`_feed`)."""
-    t, est = walk_piece(0, n)
-    est["p_w"] = np.cumsum(est["v_w"], axis=0) / 200.0
-    th = np.radians(140.0)
-    R, shift = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]), np.array([30.0, -12.0])
-    k = np.arange(0, n, 20 if kind == "dense" else 400)
-    p_ref = np.column_stack([est["p_w"][k, :2] @ R.T + shift, np.zeros(len(k)) if kind == "dense" else np.full(len(k), np.nan)])
-    if kind == "dense":
-        gt = Reference(t[k], p_ref, np.tile([1.0, 0, 0, 0], (len(k), 1)), np.ones(len(k), bool))
-    else:
-        gt = Reference(t[k], p_ref, None, np.ones(len(k), bool), kind=kind, accuracy_m=np.full(len(k), 3.0) if kind == "gps" else None)
-    return t, est, gt, (R, shift), k
 
 
 @pytest.mark.parametrize("kind", ["dense", "waypoints", "gps"])

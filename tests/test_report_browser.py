@@ -6,6 +6,7 @@ skip, unless ``PDR_REQUIRE_BROWSER=1`` (as .ci/run sets), where they fail."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import pytest
 
 from browser import CHROMIUM, NO_CHROMIUM, probe_page, screenshot
 from cli_helpers import run_cli
-from report_helpers import feed_pieces, run_header
+from report_helpers import feed_estimates, feed_pieces, run_header, turned_reference
 
 from pdr_core.io.sequence import Reference, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
@@ -47,7 +48,7 @@ def pages(tmp_path_factory):
         s, _ = simulate_walk(SimConfig(duration_s=30.0, placement=pl, n_turns=2, n_stops=1, seed=20 + i))
         s.name = f"walk{i}"
         write_sequence(s, d / f"walk{i}.h5")
-    res = run_cli("pdr-run", d / "walk0.h5", "--no-model", "--out-dir", d / "run", "--report")
+    res = run_cli("pdr-run", d / "walk0.h5", "--out-dir", d / "run", "--report")  # the default model: a summary
     assert res.returncode == 0, res.stderr
     res = run_cli("pdr-eval", d / "walk0.h5", d / "walk1.h5", "--no-model", "--report", d / "eval")
     assert res.returncode == 0, res.stderr
@@ -65,6 +66,14 @@ def pages(tmp_path_factory):
     from pdr_core.io.report import ReportSink
 
     feed_pieces([ReportSink(d / "gps.html", gt=gt, floor_plan=(plan, 40.0, 20.0))], run_header("gps"), 6000, 1500)
+    # waypoints that are the track turned by 140 deg, scored by the real metrics: alone, and on a 300 m x 150 m plan
+    from pdr_core.evaluation.metrics import evaluate
+
+    t, est, wp, _, _ = turned_reference("waypoints")
+    for name, plan_m in (("turned", None), ("turned-plan", (plan, 300.0, 150.0))):
+        res = run_header(name)
+        res.metrics = evaluate(t, est["p_w"], wp)
+        feed_estimates(ReportSink(d / f"{name}.html", gt=wp, floor_plan=plan_m), res, t, est)
     return d
 
 
@@ -100,6 +109,12 @@ def test_pdr_run_page_in_the_browser(pages, artefacts):
     # map: reference, ellipses, Inter, IEKF, start; time series: speed (smoothed, raw), reference speed, walking
     # direction (IEKF, reference), phone yaw, position and heading uncertainty
     _check_graphs(probe, {"trajectory": (5, 640), "timeseries": (8, 720)})
+    # the page's top: the verdict and the summary of what a person asks first
+    assert probe["text"]["verdict"].startswith("verdict: ")
+    assert re.search(r"walked\s+\d+ m in [\d.]+ s, mean speed [\d.]+ m/s", probe["text"]["summary"]), probe["text"]["summary"]
+    assert "ATE (m)" in probe["text"]["metrics"] and "dist_err" not in probe["text"]["metrics"]
+    traj = next(p for p in probe["plots"] if p["id"] == "trajectory")
+    assert [b["label"].split(":")[0] for b in traj["buttons"]] == ["aligned", "as run"]
     _check_screenshot(screenshot(page, artefacts / "report-pdr-run.png", WINDOW))
 
 
@@ -125,6 +140,43 @@ def test_gps_page_on_a_floor_plan_in_the_browser(pages, artefacts):
     w, h = traj["image_px"][0]
     assert w > 200 and abs(w / h - 2.0) < 0.02, traj["image_px"]
     _check_screenshot(screenshot(pages / "gps.html", artefacts / "report-gps-floor-plan.png", WINDOW))
+
+
+def _trace_point(plot: dict, name: str, where=None):
+    return np.asarray((where or plot)["first_points"][plot["names"].index(name)], dtype=float)
+
+
+def test_the_reference_is_drawn_where_the_metrics_put_it_in_the_browser(pages, artefacts):
+    """The waypoints are the track turned by 140 deg: drawn after the metrics' fit, the first one lies on the track
+    (its first point, the anchor of the fit); the button 'as run' moves it back to where it was recorded."""
+    from report_helpers import turned_reference
+
+    t, est, wp, _, k = turned_reference("waypoints")
+    probe = probe_page(pages / "turned.html", window=WINDOW)
+    assert probe["errors"] == [], probe["errors"]
+    traj = next(p for p in probe["plots"] if p["id"] == "trajectory")
+    np.testing.assert_allclose(_trace_point(traj, "waypoints"), est["p_w"][k[0], :2], atol=1e-3)  # drawn on the track
+    np.testing.assert_allclose(_trace_point(traj, "IEKF"), est["p_w"][0, :2], atol=1e-3)
+    aligned, as_run = traj["buttons"]
+    np.testing.assert_allclose(_trace_point(traj, "waypoints", as_run), wp.p_m[0, :2], atol=1e-3)  # as recorded
+    np.testing.assert_allclose(_trace_point(traj, "waypoints", aligned), est["p_w"][k[0], :2], atol=1e-3)  # and back
+    _check_screenshot(screenshot(pages / "turned.html", artefacts / "report-turned.png", WINDOW))
+
+
+def test_on_a_floor_plan_the_view_opens_on_the_walk_in_the_browser(pages, artefacts):
+    from report_helpers import turned_reference
+
+    t, est, wp, (R, shift), k = turned_reference("waypoints")
+    probe = probe_page(pages / "turned-plan.html", window=WINDOW)
+    assert probe["errors"] == [], probe["errors"]
+    traj = next(p for p in probe["plots"] if p["id"] == "trajectory")
+    assert traj["n_images"] == 1
+    np.testing.assert_allclose(_trace_point(traj, "waypoints"), wp.p_m[0, :2], atol=1e-3)  # on the plan
+    np.testing.assert_allclose(_trace_point(traj, "IEKF"), R @ est["p_w"][0, :2] + shift, atol=1e-3)  # the run onto it
+    x0, x1 = traj["x_range"]
+    walk = np.ptp(wp.p_m[:, 0])
+    assert x0 < wp.p_m[:, 0].min() and x1 > wp.p_m[:, 0].max() and x1 - x0 < 3 * walk + 10 < 300, traj["x_range"]
+    _check_screenshot(screenshot(pages / "turned-plan.html", artefacts / "report-turned-plan.png", WINDOW))
 
 
 def test_the_probe_sees_errors(pages, tmp_path):
