@@ -137,7 +137,7 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
         summary = import_recordings(fmt, src, out, rate_hz=rate_hz, force=force, progress=lambda it: progress_bar(it, "importing"), executor=None if isinstance(ex, InProcess) else ex)
     if not quiet:
         for n in summary.notices:
-            click.echo(f"notice: {n}", err=True)
+            click.echo(notice_line("pdr-import", n), err=True)
         click.echo(summary.table())
     for r in summary.failed:
         click.echo(f"pdr-import: error: {r.error}", err=True)
@@ -146,6 +146,11 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
         click.echo(f"\n{ok} of {len(summary.rows)} recording(s) imported into {out}", err=True)
     if summary.failed:
         sys.exit(EXIT_BAD_INPUT)
+
+
+def notice_line(prog: str, text: str) -> str:
+    """A notice as every command prints it: ``PROG: notice: TEXT``."""
+    return f"{prog}: notice: {text}"
 
 
 # --- shared options -------------------------------------------------------------------------------------
@@ -271,24 +276,10 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | No
             if not quiet:
                 click.echo("notice: no shipped model found; running with the constant adapter (N = N0)", err=True)
             return load_adapter(None)
-    try:
-        adapter = load_adapter(model)
-    except InputError as e:
-        if e.path == str(model) and e.problem.startswith("not a loadable ONNX model"):  # onnxruntime's text in brackets
-            raise InputError(model, f"not a loadable ONNX model ({_why_not_onnx(model)})") from None
-        raise
+    adapter = load_adapter(model)  # a file onnxruntime cannot load: one plain sentence (OnnxAdapter)
     if mode is not None and adapter.mode != mode:
         raise InputError(model, f"is a {adapter.mode} model but --mode {mode} was asked for")
     return adapter
-
-
-def _why_not_onnx(model: Path) -> str:
-    """A plain reason for a model file that onnxruntime cannot load."""
-    if model.is_dir():
-        return "it is a folder"
-    if model.stat().st_size == 0:
-        return "the file is empty"
-    return "the file is damaged, truncated or of another kind"
 
 
 def _stderr(line: str) -> None:
@@ -302,7 +293,7 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr)
     Runs of non-finite IMU samples up to :data:`pdr_core.io.sequence.REPAIR_MAX_S` are interpolated, with a
     notice naming the file, the dataset and the samples (unless ``quiet``).
     """
-    from pdr_core.io.importing import load_recording
+    from pdr_core.io.importing import load_recording, recording_notices
     from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 
     raw = getattr(files, "raw", {})
@@ -322,8 +313,11 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr)
             echo(f"{prog}: error: {e}")
             continue
         if not quiet:
+            if f in raw:  # imported in memory: what pdr-import would have said of it
+                for n in recording_notices(s):
+                    echo(notice_line(prog, n))
             for rep in s.repairs:
-                echo(f"{prog}: notice: {f}: {rep.describe()}")
+                echo(notice_line(prog, f"{f}: {rep.describe()}"))
     return seqs, errors
 
 

@@ -358,3 +358,36 @@ def test_an_invalid_model_file_is_one_plain_sentence(tmp_path, short_walk, conte
     for cmd, prog in (("run_cmd", "pdr-run"), ("eval_cmd", "pdr-eval")):
         res = _invoke(cmd, short_walk, "--model", model)
         assert res.exit_code == 2 and res.stderr == f"{prog}: error: {model}: not a loadable ONNX model ({why})\n", res.output
+
+
+def test_the_library_says_an_invalid_model_in_one_plain_sentence(tmp_path):
+    """The adapter itself, not only the commands: no protobuf text from onnxruntime."""
+    pytest.importorskip("onnxruntime")
+    from pdr_core.model.adapter import load_adapter
+
+    model = tmp_path / "garbage.onnx"
+    model.write_bytes(b"\x08\x07garbage that protobuf cannot parse\n")
+    with pytest.raises(pdr_core.InputError) as e:
+        load_adapter(model)
+    assert str(e.value) == f"{model}: not a loadable ONNX model (the file is damaged, truncated or of another kind)"
+
+
+# --- what the importer said: pdr-run on a raw recording prints pdr-import's notices -----------------------------
+
+
+def test_pdr_run_on_a_raw_export_prints_the_importers_notices(tmp_path):
+    from test_import_sensorlogger import synthetic_export
+
+    export = synthetic_export(tmp_path / "export", duration_s=20.0, gyro_hole_s=(4.0, 6.0))
+    (export / "Orientation.csv").unlink()  # an export without the phone's orientation
+    imp = _invoke("import_cmd", "sensorlogger", export, tmp_path / "seq.h5")
+    assert imp.exit_code == 0, imp.output
+    said = [ln.split(": notice: ", 1)[1] for ln in imp.stderr.splitlines() if ": notice: " in ln]
+    assert any("synchronised: Gyroscope: 1 gap(s), longest 2.0" in n for n in said), said  # a repair
+    assert any("no phone orientation" in n and "yaw 0" in n for n in said), said  # the start it implies
+    run = _invoke("run_cmd", export, "--no-model", "--out-dir", tmp_path / "o")
+    assert run.exit_code == 0, run.output
+    for n in said:  # the same lines, each once
+        assert run.stderr.count(f"pdr-run: notice: {n}\n") == 1, (n, run.stderr)
+    quiet = _invoke("run_cmd", export, "--no-model", "--out-dir", tmp_path / "q", "-q")
+    assert "notice" not in quiet.stderr

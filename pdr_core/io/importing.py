@@ -29,7 +29,7 @@ class ImportRow:
     error: str | None = None
     gt_kind: str = ""  # "" without a reference
     n_waypoints: int = 0  # valid samples of a sparse reference
-    notices: list[str] = field(default_factory=list)  # the importer's repairs (``import_notices``)
+    notices: list[str] = field(default_factory=list)  # what the importer said of it (:func:`recording_notices`)
 
 
 @dataclass
@@ -71,6 +71,25 @@ def reference_path_length_m(seq: Sequence) -> float:
     v = g.valid
     p = np.stack([np.interp(t, g.t_s[v], g.p_m[v, j]) for j in range(2)], axis=1)
     return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+
+
+NO_SYNC_REPAIR = "no duplicate stamps or gaps"  # the importers' sync_report when synchronising repaired nothing
+
+
+def recording_notices(seq: Sequence) -> list[str]:
+    """What the importer has to say about a recording it read, one line each (what ``pdr-import`` prints as
+    notices, and ``pdr-run`` on a raw recording): its own notices (``import_notices``: the spans where the phone's
+    orientation was judged off in tilt, a folder name read loosely, ...), the repairs of synchronisation
+    (``sync_report``: duplicate stamps removed, gaps) and, for a recording without the phone's orientation, that a
+    run from the phone alone starts level with yaw 0. Each line begins with the recording's name."""
+    name = seq.name or str(seq.attrs.get("name", "recording"))
+    out = [str(n) if str(n).startswith(f"{name}:") else f"{name}: {n}" for n in seq.attrs.get("import_notices", []) or []]
+    sync = str(seq.attrs.get("sync_report", "") or "")
+    if sync and sync != NO_SYNC_REPAIR:
+        out.append(f"{name}: synchronised: {sync}")
+    if seq.q_device_wxyz is None:
+        out.append(f"{name}: no phone orientation in the recording: a run from the phone alone (--init device, or no reference) starts level with yaw 0, its heading relative to the start")
+    return out
 
 
 def summarise(seq: Sequence, path: Path | None) -> ImportRow:
@@ -215,7 +234,7 @@ def import_one(fmt: str, rec: "str | os.PathLike[str]", name: str, dest: "str | 
     except OSError as e:
         return ImportRow(name, None, error=f"{dest}: cannot write ({e.strerror or e})")
     row = summarise(seq, dest)
-    row.notices = list(seq.attrs.get("import_notices", []))
+    row.notices = recording_notices(seq)
     return row
 
 

@@ -177,9 +177,9 @@ class OnnxAdapter:
             opts.intra_op_num_threads = threads
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise InputError(self.path, f"not a loadable ONNX model ({first[:200]})") from None
+        except Exception:  # onnxruntime raises its own exception types, with protobuf's text: one plain reason instead
+            why = "the file is empty" if self.path.stat().st_size == 0 else "the file is damaged, truncated or of another kind"
+            raise InputError(self.path, f"not a loadable ONNX model ({why})") from None
         md = self.session.get_modelmeta().custom_metadata_map
         self.contract = parse_contract(md, self.path)
         self.mode = self.contract.mode
