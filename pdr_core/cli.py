@@ -20,7 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core import DISTRIBUTION, install_hint
+from pdr_core.about import DISTRIBUTION, install_hint
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 from pdr_core.model.fusion import describe
 
@@ -155,20 +155,11 @@ def notice_line(prog: str, text: str) -> str:
 
 # --- shared options -------------------------------------------------------------------------------------
 
-REPO_MODELS = Path(__file__).resolve().parents[1] / "models"
-# the shipped models, the default first; per filter mode
-DEFAULT_MODEL_NAMES = ("velocity.onnx", "paper.onnx")
-MODE_MODEL_NAMES = {"velocity": "velocity.onnx", "paper": "paper.onnx"}
-
-
 def default_model(mode: str | None = None) -> Path | None:
-    """The shipped model (``models/`` beside the package, or ``$PDR_MODEL_DIR``) of a filter mode, or the
-    default one for ``mode`` None, if present."""
-    root = Path(os.environ.get("PDR_MODEL_DIR", REPO_MODELS))
-    for n in (MODE_MODEL_NAMES[mode],) if mode else DEFAULT_MODEL_NAMES:
-        if (root / n).is_file():
-            return root / n
-    return None
+    """The shipped model of a filter mode, or the default one (:func:`pdr_core.model.adapter.shipped_model`)."""
+    from pdr_core.model.adapter import shipped_model
+
+    return shipped_model(mode)
 
 
 class Inputs(list):
@@ -244,13 +235,9 @@ def read_config(reader, config: Path):
 def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper"):
     """The filter configuration: the defaults of the filter ``mode`` (:func:`pdr_core.config.mode_defaults`),
     then the keys of the ``config`` file, then ``acc_mode``."""
-    from pdr_core.config import FilterConfig, dataclass_from_dict, mode_defaults, toml_section
+    from pdr_core.pipeline.track import filter_config
 
-    base = mode_defaults(mode).to_dict()
-    if config is not None:
-        cfg = read_config(lambda p: dataclass_from_dict(FilterConfig, {**base, **toml_section(p, "filter")}, p), config)
-    else:
-        cfg = FilterConfig.from_dict(base)
+    cfg = read_config(lambda p: filter_config(p, mode), config) if config is not None else filter_config(None, mode)
     if acc_mode is not None:
         cfg = cfg.replace(acc_mode=acc_mode)
     if mode != "velocity" and np.isfinite(cfg.yaw_aid_std_deg):

@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from pdr_core import strict_json
+import pdr_core.strict_json as strict_json
 from pdr_core.model.adapter import INPUT_NAME, OUTPUT_NAME, contract_metadata
 from pdr_core.io.sequence import atomic_output
 

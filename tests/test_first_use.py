@@ -391,3 +391,43 @@ def test_pdr_run_on_a_raw_export_prints_the_importers_notices(tmp_path):
         assert run.stderr.count(f"pdr-run: notice: {n}\n") == 1, (n, run.stderr)
     quiet = _invoke("run_cmd", export, "--no-model", "--out-dir", tmp_path / "q", "-q")
     assert "notice" not in quiet.stderr
+
+
+# --- one library call: pdr_core.track, and the README's example run as written ------------------------------------
+
+
+def _readme_python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+
+
+def test_the_readme_library_example_runs_as_written(monkeypatch, capsys):
+    """The README's Python block, extracted and run from the checkout's root (as in a fresh clone): it tracks the
+    bundled recording and prints what its comments say."""
+    pytest.importorskip("onnxruntime")
+    [block] = _readme_python_blocks()
+    monkeypatch.chdir(REPO)
+    scope: dict = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("ok | ") and re.fullmatch(r"ok \| \d+ m in [\d.]+ s, mean speed [\d.]+ m/s", out[0]), out
+    assert re.fullmatch(r"ATE \d+\.\d\d m", out[1]), out
+    walk = scope["walk"]
+    assert scope["p_w"].shape == (len(scope["t_s"]), 3) and np.all(np.isfinite(scope["p_w"]))
+    assert walk.metrics["ate"] < 3.0 and walk.status == "ok"
+
+
+def test_track_takes_a_raw_recording_and_says_what_the_importer_said(tmp_path):
+    from pdr_core.model.adapter import load_adapter
+    from test_import_sensorlogger import synthetic_export
+
+    export = synthetic_export(tmp_path / "export", duration_s=20.0, gyro_hole_s=(4.0, 6.0))
+    (export / "Orientation.csv").unlink()
+    walk = pdr_core.track(export, model=load_adapter(None))
+    assert walk.status == "ok" and walk.metrics is None and walk.p_w.shape == (len(walk.t_s), 3)
+    assert walk.summary["verdict"].startswith(("ok", "suspect"))
+    assert any("no phone orientation" in n for n in walk.notices) and any("Gyroscope: 1 gap(s)" in n for n in walk.notices)
+    with pytest.raises(pdr_core.InputError, match="no such file or folder"):
+        pdr_core.track(tmp_path / "missing.zip")
+    (tmp_path / "notes.txt").write_text("shopping list\n")
+    with pytest.raises(pdr_core.InputError, match="notes.txt: not an indoor-location-competition path file"):
+        pdr_core.track(tmp_path / "notes.txt", model=load_adapter(None))

@@ -10,7 +10,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 # lower layers first; a module may import its own layer and those below it
 LAYERS = [
-    {"errors", "config", "strict_json"},
+    {"errors", "config", "strict_json", "about"},
     {"filter"},
     {"model"},
     {"evaluation"},

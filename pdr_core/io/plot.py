@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core import install_hint
+from pdr_core.about import install_hint
 from pdr_core.errors import InputError
 from pdr_core.io.sequence import atomic_output
 

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core import install_hint, strict_json
+import pdr_core.strict_json as strict_json
+from pdr_core.about import install_hint
 from pdr_core.config import ErrorState as E
 from pdr_core.errors import InputError
 from pdr_core.evaluation.metrics import apply_2d, format_metric, frame_fit, metric_label, points_word, unfit_2d

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pdr_core import strict_json
+import pdr_core.strict_json as strict_json
 
 
 RESULT_FORMAT = "pdr-result"

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from pdr_core import strict_json
+import pdr_core.strict_json as strict_json
 from pdr_core.errors import InputError
 
 FORMAT_NAME = "pdr-sequence"

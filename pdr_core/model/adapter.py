@@ -283,6 +283,20 @@ class OnnxAdapter:
         return cfg.N0 * 10.0 ** np.clip(z, -Z_MAX, Z_MAX)
 
 
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"  # models/ beside the package (a source checkout)
+SHIPPED_MODEL_NAMES = {"velocity": "velocity.onnx", "paper": "paper.onnx"}  # per filter mode; the default first
+
+
+def shipped_model(mode: str | None = None) -> Path | None:
+    """The shipped model (``models/`` beside the package, or ``$PDR_MODEL_DIR``) of a filter mode, or for ``mode``
+    None the default one (the velocity model, else the paper one), if present."""
+    root = Path(os.environ.get("PDR_MODEL_DIR", SHIPPED_MODELS))
+    for n in (SHIPPED_MODEL_NAMES[mode],) if mode else tuple(SHIPPED_MODEL_NAMES.values()):
+        if (root / n).is_file():
+            return root / n
+    return None
+
+
 def load_adapter(model: "str | os.PathLike[str] | None") -> "ConstantAdapter | OnnxAdapter":
     """An :class:`OnnxAdapter` for a model path, or the :class:`ConstantAdapter` for ``None``."""
     return ConstantAdapter() if model is None else OnnxAdapter(model)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-from pdr_core import install_hint
+from pdr_core.about import install_hint
 from pdr_core.errors import InputError
 
 ENV_ADDRESS = "DASK_SCHEDULER_ADDRESS"  # the scheduler used when --scheduler is not given (and --workers is not)
@@ -286,10 +286,10 @@ def _connect(address: str) -> DaskExecutor:
             version = client.submit(_pdr_version, pure=False).result(timeout=60)
         except Exception as e:  # noqa: BLE001 - the function cannot be unpickled there: no pdr_core
             raise InputError(address, f"the workers cannot run pdr ({type(e).__name__}: {str(e)[:120]}); install the same pdr on them") from None
-        import pdr_core
+        from pdr_core.about import __version__
 
-        if version != pdr_core.__version__:
-            raise InputError(address, f"the workers run pdr {version}, this is {pdr_core.__version__}; install the same version on them")
+        if version != __version__:
+            raise InputError(address, f"the workers run pdr {version}, this is {__version__}; install the same version on them")
     except BaseException:
         ex.close()
         raise
@@ -297,9 +297,9 @@ def _connect(address: str) -> DaskExecutor:
 
 
 def _pdr_version() -> str:
-    import pdr_core
+    from pdr_core.about import __version__
 
-    return pdr_core.__version__
+    return __version__
 
 
 # --- the model, once per worker ----------------------------------------------------------------------------------

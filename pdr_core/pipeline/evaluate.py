@@ -20,7 +20,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core import strict_json
+import pdr_core.strict_json as strict_json
 from pdr_core.evaluation.metrics import METRIC_LABELS, WP_LABELS, WP_P75_LABELS, evaluate as eval_metrics, format_metric, metric_label, points_word
 from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 from pdr_core.io.sequence import Sequence

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core import strict_json
+import pdr_core.strict_json as strict_json
 from pdr_core.errors import InputError
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
