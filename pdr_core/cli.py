@@ -20,7 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core import DISTRIBUTION, install_hint, strict_json
+from pdr_core.about import DISTRIBUTION, install_hint
 from pdr_core.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, InputError
 from pdr_core.model.fusion import describe
 
@@ -137,7 +137,7 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
         summary = import_recordings(fmt, src, out, rate_hz=rate_hz, force=force, progress=lambda it: progress_bar(it, "importing"), executor=None if isinstance(ex, InProcess) else ex)
     if not quiet:
         for n in summary.notices:
-            click.echo(f"notice: {n}", err=True)
+            click.echo(notice_line("pdr-import", n), err=True)
         click.echo(summary.table())
     for r in summary.failed:
         click.echo(f"pdr-import: error: {r.error}", err=True)
@@ -148,22 +148,18 @@ def import_cmd(fmt: str, src: Path, out: Path, rate_hz: float, force: bool, quie
         sys.exit(EXIT_BAD_INPUT)
 
 
+def notice_line(prog: str, text: str) -> str:
+    """A notice as every command prints it: ``PROG: notice: TEXT``."""
+    return f"{prog}: notice: {text}"
+
+
 # --- shared options -------------------------------------------------------------------------------------
 
-REPO_MODELS = Path(__file__).resolve().parents[1] / "models"
-# the shipped models, the default first; per filter mode
-DEFAULT_MODEL_NAMES = ("velocity.onnx", "paper.onnx")
-MODE_MODEL_NAMES = {"velocity": "velocity.onnx", "paper": "paper.onnx"}
-
-
 def default_model(mode: str | None = None) -> Path | None:
-    """The shipped model (``models/`` beside the package, or ``$PDR_MODEL_DIR``) of a filter mode, or the
-    default one for ``mode`` None, if present."""
-    root = Path(os.environ.get("PDR_MODEL_DIR", REPO_MODELS))
-    for n in (MODE_MODEL_NAMES[mode],) if mode else DEFAULT_MODEL_NAMES:
-        if (root / n).is_file():
-            return root / n
-    return None
+    """The shipped model of a filter mode, or the default one (:func:`pdr_core.model.adapter.shipped_model`)."""
+    from pdr_core.model.adapter import shipped_model
+
+    return shipped_model(mode)
 
 
 class Inputs(list):
@@ -239,13 +235,9 @@ def read_config(reader, config: Path):
 def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper"):
     """The filter configuration: the defaults of the filter ``mode`` (:func:`pdr_core.config.mode_defaults`),
     then the keys of the ``config`` file, then ``acc_mode``."""
-    from pdr_core.config import FilterConfig, dataclass_from_dict, mode_defaults, toml_section
+    from pdr_core.pipeline.track import filter_config
 
-    base = mode_defaults(mode).to_dict()
-    if config is not None:
-        cfg = read_config(lambda p: dataclass_from_dict(FilterConfig, {**base, **toml_section(p, "filter")}, p), config)
-    else:
-        cfg = FilterConfig.from_dict(base)
+    cfg = read_config(lambda p: filter_config(p, mode), config) if config is not None else filter_config(None, mode)
     if acc_mode is not None:
         cfg = cfg.replace(acc_mode=acc_mode)
     if mode != "velocity" and np.isfinite(cfg.yaw_aid_std_deg):
@@ -271,24 +263,10 @@ def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | No
             if not quiet:
                 click.echo("notice: no shipped model found; running with the constant adapter (N = N0)", err=True)
             return load_adapter(None)
-    try:
-        adapter = load_adapter(model)
-    except InputError as e:
-        if e.path == str(model) and e.problem.startswith("not a loadable ONNX model"):  # onnxruntime's text in brackets
-            raise InputError(model, f"not a loadable ONNX model ({_why_not_onnx(model)})") from None
-        raise
+    adapter = load_adapter(model)  # a file onnxruntime cannot load: one plain sentence (OnnxAdapter)
     if mode is not None and adapter.mode != mode:
         raise InputError(model, f"is a {adapter.mode} model but --mode {mode} was asked for")
     return adapter
-
-
-def _why_not_onnx(model: Path) -> str:
-    """A plain reason for a model file that onnxruntime cannot load."""
-    if model.is_dir():
-        return "it is a folder"
-    if model.stat().st_size == 0:
-        return "the file is empty"
-    return "the file is damaged, truncated or of another kind"
 
 
 def _stderr(line: str) -> None:
@@ -302,7 +280,7 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr)
     Runs of non-finite IMU samples up to :data:`pdr_core.io.sequence.REPAIR_MAX_S` are interpolated, with a
     notice naming the file, the dataset and the samples (unless ``quiet``).
     """
-    from pdr_core.io.importing import load_recording
+    from pdr_core.io.importing import load_recording, recording_notices
     from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 
     raw = getattr(files, "raw", {})
@@ -322,8 +300,11 @@ def read_inputs(files: list[Path], prog: str, quiet: bool = False, echo=_stderr)
             echo(f"{prog}: error: {e}")
             continue
         if not quiet:
+            if f in raw:  # imported in memory: what pdr-import would have said of it
+                for n in recording_notices(s):
+                    echo(notice_line(prog, n))
             for rep in s.repairs:
-                echo(f"{prog}: notice: {f}: {rep.describe()}")
+                echo(notice_line(prog, f"{f}: {rep.describe()}"))
     return seqs, errors
 
 
@@ -712,7 +693,8 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
         r.input_path = back.get(Path(r.input_path), Path(r.input_path))
     rows.sort(key=lambda r: position[Path(r.input_path)])
     if not quiet and rows:
-        click.echo("| recording | duration (s) | init | ATE (m) | RTE (m) | Inter ATE (m) | output | at waypoints: RMSE al. (m) / dist err |")
+        # Inter: the integral of the filter's velocity; the last column against waypoints, landmarks or GPS fixes
+        click.echo("| recording | duration (s) | init | ATE (m) | RTE over 60 s (m) | Inter ATE (m) | output | at the reference points: RMSE yaw fitted (m) / distance error |")
         click.echo("|---|---:|---|---:|---:|---:|---|---:|")
         for r in rows:
             m, mi = r.metrics or {}, r.metrics_inter or {}
@@ -835,12 +817,10 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
 
 
 def eval_report_text(rows: list[dict], fmt: str) -> str:
-    """pdr-eval's report: Markdown or CSV by :func:`pdr_core.pipeline.evaluate.format_report`; JSON strict, its
-    missing figures null (:mod:`pdr_core.strict_json`), an object ``{"recordings": rows, "averages": means}``."""
-    from pdr_core.pipeline.evaluate import averages, format_report
+    """pdr-eval's report: :func:`pdr_core.pipeline.evaluate.format_report` (Markdown, CSV, or strict JSON, its
+    missing figures null, an object ``{"recordings": rows, "averages": means}``)."""
+    from pdr_core.pipeline.evaluate import format_report
 
-    if fmt == "json":
-        return strict_json.dumps({"recordings": rows, "averages": averages(rows)}, indent=1, default=float)
     return format_report(rows, fmt)
 
 

@@ -358,3 +358,76 @@ def test_an_invalid_model_file_is_one_plain_sentence(tmp_path, short_walk, conte
     for cmd, prog in (("run_cmd", "pdr-run"), ("eval_cmd", "pdr-eval")):
         res = _invoke(cmd, short_walk, "--model", model)
         assert res.exit_code == 2 and res.stderr == f"{prog}: error: {model}: not a loadable ONNX model ({why})\n", res.output
+
+
+def test_the_library_says_an_invalid_model_in_one_plain_sentence(tmp_path):
+    """The adapter itself, not only the commands: no protobuf text from onnxruntime."""
+    pytest.importorskip("onnxruntime")
+    from pdr_core.model.adapter import load_adapter
+
+    model = tmp_path / "garbage.onnx"
+    model.write_bytes(b"\x08\x07garbage that protobuf cannot parse\n")
+    with pytest.raises(pdr_core.InputError) as e:
+        load_adapter(model)
+    assert str(e.value) == f"{model}: not a loadable ONNX model (the file is damaged, truncated or of another kind)"
+
+
+# --- what the importer said: pdr-run on a raw recording prints pdr-import's notices -----------------------------
+
+
+def test_pdr_run_on_a_raw_export_prints_the_importers_notices(tmp_path):
+    from test_import_sensorlogger import synthetic_export
+
+    export = synthetic_export(tmp_path / "export", duration_s=20.0, gyro_hole_s=(4.0, 6.0))
+    (export / "Orientation.csv").unlink()  # an export without the phone's orientation
+    imp = _invoke("import_cmd", "sensorlogger", export, tmp_path / "seq.h5")
+    assert imp.exit_code == 0, imp.output
+    said = [ln.split(": notice: ", 1)[1] for ln in imp.stderr.splitlines() if ": notice: " in ln]
+    assert any("synchronised: Gyroscope: 1 gap(s), longest 2.0" in n for n in said), said  # a repair
+    assert any("no phone orientation" in n and "yaw 0" in n for n in said), said  # the start it implies
+    run = _invoke("run_cmd", export, "--no-model", "--out-dir", tmp_path / "o")
+    assert run.exit_code == 0, run.output
+    for n in said:  # the same lines, each once
+        assert run.stderr.count(f"pdr-run: notice: {n}\n") == 1, (n, run.stderr)
+    quiet = _invoke("run_cmd", export, "--no-model", "--out-dir", tmp_path / "q", "-q")
+    assert "notice" not in quiet.stderr
+
+
+# --- one library call: pdr_core.track, and the README's example run as written ------------------------------------
+
+
+def _readme_python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+
+
+def test_the_readme_library_example_runs_as_written(monkeypatch, capsys):
+    """The README's Python block, extracted and run from the checkout's root (as in a fresh clone): it tracks the
+    bundled recording and prints what its comments say."""
+    pytest.importorskip("onnxruntime")
+    [block] = _readme_python_blocks()
+    monkeypatch.chdir(REPO)
+    scope: dict = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("ok | ") and re.fullmatch(r"ok \| \d+ m in [\d.]+ s, mean speed [\d.]+ m/s", out[0]), out
+    assert re.fullmatch(r"ATE \d+\.\d\d m", out[1]), out
+    walk = scope["walk"]
+    assert scope["p_w"].shape == (len(scope["t_s"]), 3) and np.all(np.isfinite(scope["p_w"]))
+    assert walk.metrics["ate"] < 3.0 and walk.status == "ok"
+
+
+def test_track_takes_a_raw_recording_and_says_what_the_importer_said(tmp_path):
+    from pdr_core.model.adapter import load_adapter
+    from test_import_sensorlogger import synthetic_export
+
+    export = synthetic_export(tmp_path / "export", duration_s=20.0, gyro_hole_s=(4.0, 6.0))
+    (export / "Orientation.csv").unlink()
+    walk = pdr_core.track(export, model=load_adapter(None))
+    assert walk.status == "ok" and walk.metrics is None and walk.p_w.shape == (len(walk.t_s), 3)
+    assert walk.summary["verdict"].startswith(("ok", "suspect"))
+    assert any("no phone orientation" in n for n in walk.notices) and any("Gyroscope: 1 gap(s)" in n for n in walk.notices)
+    with pytest.raises(pdr_core.InputError, match="no such file or folder"):
+        pdr_core.track(tmp_path / "missing.zip")
+    (tmp_path / "notes.txt").write_text("shopping list\n")
+    with pytest.raises(pdr_core.InputError, match="notes.txt: not an indoor-location-competition path file"):
+        pdr_core.track(tmp_path / "notes.txt", model=load_adapter(None))

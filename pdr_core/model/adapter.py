@@ -177,9 +177,9 @@ class OnnxAdapter:
             opts.intra_op_num_threads = threads
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime raises its own exception types
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise InputError(self.path, f"not a loadable ONNX model ({first[:200]})") from None
+        except Exception:  # onnxruntime raises its own exception types, with protobuf's text: one plain reason instead
+            why = "the file is empty" if self.path.stat().st_size == 0 else "the file is damaged, truncated or of another kind"
+            raise InputError(self.path, f"not a loadable ONNX model ({why})") from None
         md = self.session.get_modelmeta().custom_metadata_map
         self.contract = parse_contract(md, self.path)
         self.mode = self.contract.mode
@@ -281,6 +281,20 @@ class OnnxAdapter:
         imu = np.concatenate([np.asarray(gyro_rad_s), np.asarray(acc)], axis=-1)  # (B, N, 6)
         z = self.z(np.ascontiguousarray(np.swapaxes(imu, 1, 2)))
         return cfg.N0 * 10.0 ** np.clip(z, -Z_MAX, Z_MAX)
+
+
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"  # models/ beside the package (a source checkout)
+SHIPPED_MODEL_NAMES = {"velocity": "velocity.onnx", "paper": "paper.onnx"}  # per filter mode; the default first
+
+
+def shipped_model(mode: str | None = None) -> Path | None:
+    """The shipped model (``models/`` beside the package, or ``$PDR_MODEL_DIR``) of a filter mode, or for ``mode``
+    None the default one (the velocity model, else the paper one), if present."""
+    root = Path(os.environ.get("PDR_MODEL_DIR", SHIPPED_MODELS))
+    for n in (SHIPPED_MODEL_NAMES[mode],) if mode else tuple(SHIPPED_MODEL_NAMES.values()):
+        if (root / n).is_file():
+            return root / n
+    return None
 
 
 def load_adapter(model: "str | os.PathLike[str] | None") -> "ConstantAdapter | OnnxAdapter":
