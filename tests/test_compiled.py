@@ -117,7 +117,7 @@ def _aid_rows(aid, k):
     """The heading aid of recording k alone."""
     from pdr_core.model.velocity import DeviceYaw
 
-    return DeviceYaw(aid.at[k : k + 1, :, 0], aid.R_di[k : k + 1], aid.yaw0_rad[k : k + 1], aid.var_rad2, aid.gate_sigmas)
+    return DeviceYaw(aid.at[k : k + 1, :, 0], aid.R_di[k : k + 1], aid.yaw0_rad[k : k + 1], aid.var_rad2, aid.gate)
 
 
 @needs_numba

@@ -136,7 +136,9 @@ def test_stream_equals_run_sequences_paper(recording, tmp_path, adapter_kind, in
     assert res.status == "ok" and res.extra["n_samples"] == len(ref.t_s)
     assert res.init.index == ref.init.index and (init_mode == "device" or ref.init.index > 0)
     if ref.metrics is not None:
-        assert res.metrics == pytest.approx(ref.metrics, rel=1e-9, nan_ok=True)
+        assert res.metrics.keys() == ref.metrics.keys()
+        for k, v in ref.metrics.items():  # the yaw fit's translation is a pair
+            assert np.asarray(res.metrics[k], dtype=float) == pytest.approx(np.asarray(v, dtype=float), rel=1e-9, nan_ok=True), k
     assert attrs["gated_updates"] == 0 and attrs["floor_events"] == 0 and attrs["stop_sample"] == -1
     assert not [p for p in tmp_path.iterdir() if p.name != "out.h5"]  # no temporary left
 

@@ -300,8 +300,8 @@ def _velocity_update(X, bias, R_bi, P, y, R_il, noise, gate_chi2, scalar, codes,
 def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
     """One scalar aid row (:mod:`pdr_core.model.aids`) of every recording, in place: the arithmetic of
     :func:`pdr_core.filter.measurements.row_gain`, then ``P -= S K K^T`` and the retraction by ``K (y - h)`` where
-    taken (every recording is retracted, by zero where not taken, when any takes it). H (B, 18), innovation, var
-    (B,), at (B,) bool; take, gated (B,) bool out."""
+    taken (every recording is retracted, by zero where not taken, when any takes it). H (B, 18), innovation, var,
+    gate_sigmas (B,), at (B,) bool; take, gated (B,) bool out."""
     B = X.shape[0]
     K, Ss = np.zeros((B, 18)), np.zeros(B)
     any_take = False
@@ -317,7 +317,7 @@ def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
         s += var[b]
         inn = innovation[b]
         ok = at[b] and math.isfinite(inn) and math.isfinite(s) and s > 0.0
-        inside = inn * inn <= gate_sigmas * gate_sigmas * s
+        inside = inn * inn <= gate_sigmas[b] * gate_sigmas[b] * s
         take[b] = ok and inside
         gated[b] = ok and not inside
         if take[b]:

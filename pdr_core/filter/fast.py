@@ -353,7 +353,7 @@ def _aid_updates_compiled(w: _Work, aids, e: int, compiled) -> np.ndarray | None
             take, gated = np.empty(B, dtype=bool), np.empty(B, dtype=bool)
             f64 = np.float64
             compiled.aid_row(w.X, w.bias, w.R_bi, w.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
-                             np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(aid.at[:, e, j]), float(aid.gate_sigmas), take, gated)
+                             np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(aid.at[:, e, j]), np.ascontiguousarray(np.broadcast_to(aid.gate_sigmas, (B,)), dtype=f64), take, gated)
             aid.count(j, take, gated)
             if np.any(gated):
                 gated_any = gated if gated_any is None else gated_any | gated

@@ -91,7 +91,7 @@ class DeviceYaw(_Aid):
         if at.ndim != 2 or self.R_di.shape != at.shape + (3, 3) or self.yaw0_rad.shape != at.shape[:1]:
             raise ValueError(f"at must be (B, E), R_di (B, E, 3, 3) and yaw0_rad (B,), not {at.shape}, {self.R_di.shape}, {self.yaw0_rad.shape}")
         self.at = at[:, :, None]
-        self.var_rad2, self._gate = float(var_rad2), float(gate_sigmas)
+        self.var_rad2, self.gate = float(var_rad2), float(gate_sigmas)  # the configured gate
         self.disturbed = np.zeros(at.shape, dtype=bool) if disturbed is None else np.asarray(disturbed, dtype=bool)
         self.recover_after = int(recover_after)
         self.gated_run = np.zeros(at.shape[0], dtype=np.int64) if gated_run is None else np.array(gated_run, dtype=np.int64)
@@ -109,7 +109,7 @@ class DeviceYaw(_Aid):
     def gate_sigmas(self) -> np.ndarray:
         """The gate of each recording's next update (B,): none while it recovers."""
         k = self.recover_after
-        return np.where((k > 0) & (self.gated_run >= k), np.inf, self._gate)
+        return np.where((k > 0) & (self.gated_run >= k), np.inf, self.gate)
 
     def count(self, j: int, take: np.ndarray, gated: np.ndarray) -> None:
         """The counts, and the recovery's: a gated update adds one, a taken one inside the gate ends the count; the
