@@ -383,7 +383,7 @@ def test_pdr_import_auto_reads_every_variant(raw, tmp_path):
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
         "Thibaud_Nexus5_NoDist_Backpocket.h5", f"{IOS}.h5", "oxiod_handheld_data1_3.h5"
     ]
-    notices = [ln for ln in res.stderr.splitlines() if ln.startswith("notice: ")]
+    notices = [ln.removeprefix("pdr-import: ") for ln in res.stderr.splitlines() if ln.startswith("pdr-import: notice: ")]
     assert "notice: Thibaud_Nexus5_NoDist_Backpocket: folder name read case-insensitively (NoDist, BackPocket)" in notices
     assert any(ln.startswith(f"notice: {IOS}: the phone's orientation is off in tilt") for ln in notices)
     assert any(ln.startswith("notice: oxiod_handheld_data1_3: vi3.csv header column rounded") for ln in notices)

@@ -210,12 +210,14 @@ def test_evaluate_on_a_reference():
     out = M.evaluate(t, est, gt)
     assert set(out) == {
         "ate", "rte", "ate_aligned", "rte_aligned", "rte_10s", "vel_rmse",
-        "dist_err", "dist_ref_m", "duration_s", "valid_fraction",
+        "dist_err", "dist_ref_m", "duration_s", "valid_fraction", "fit_yaw_rad", "fit_tx_m", "fit_ty_m",
     }  # fmt: skip
     assert out["ate"] == pytest.approx(1.0, abs=1e-9)
     assert out["rte"] == pytest.approx(0.0, abs=1e-9)
     assert out["rte_10s"] == pytest.approx(0.0, abs=1e-9)
     assert out["ate_aligned"] == pytest.approx(0.0, abs=1e-9)
+    # the fit the aligned figures apply: the estimate moved 1 m back along y, not turned
+    assert (out["fit_yaw_rad"], out["fit_tx_m"], out["fit_ty_m"]) == pytest.approx((0.0, 0.0, -1.0), abs=1e-9)
     assert out["vel_rmse"] == pytest.approx(0.0, abs=1e-9)
     assert out["dist_err"] == pytest.approx(0.0, abs=1e-9)
     assert out["duration_s"] == pytest.approx(100.0)

@@ -386,7 +386,7 @@ def test_waypoint_page_metrics_warnings_and_abort(tmp_path):
     tw = np.arange(0, 30, 5.0)
     gt = Reference(tw, np.column_stack([tw, tw, np.full(len(tw), np.nan)]), None, np.ones(len(tw), bool), kind="waypoints", floor=np.full(len(tw), 2.0))
     res = run_header("wp", status="diverged at sample 4000 (t = 20 s): non-finite state", stop_sample=4000, n_gated=3)
-    res.metrics = {"ate": float("nan"), "wp_rmse_aligned": 1.234, "per_waypoint": [1, 2], "n_wp": 168.0, "dist_est_m": 123.456, "fit_yaw_rad": 0.5, "fit_t_m": [1.0, 2.0]}
+    res.metrics = {"ate": float("nan"), "wp_rmse_aligned": 1.234, "per_waypoint": [1, 2], "n_wp": 168.0, "dist_est_m": 123.456, "fit_yaw_rad": 0.5, "fit_tx_m": 1.0, "fit_ty_m": 2.0}
     res.metrics_inter = {"wp_rmse_aligned": 2.0}
     s = _sink(tmp_path, gt=gt, baselines={"PDR": {"wp_rmse_aligned": 3.5, "dist_err": -0.25}}, notes=["/imu/gyro: 2 non-finite sample(s) repaired"])
     feed_pieces([s], res, 6000, 1000)

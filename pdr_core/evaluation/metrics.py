@@ -294,7 +294,7 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     -------
     dict with ``ate, rte, ate_aligned, rte_aligned, rte_10s`` (m), ``vel_rmse`` (m/s), ``dist_err``
     (signed, relative), ``dist_ref_m`` (m), ``duration_s`` (s), ``valid_fraction``, and the fit that the
-    yaw-fitted figures apply (:func:`frame_fit`): ``fit_yaw_rad``, ``fit_t_m`` ([x, y] m). Against a sparse reference
+    yaw-fitted figures apply (:func:`frame_fit`): ``fit_yaw_rad``, ``fit_tx_m``, ``fit_ty_m``. Against a sparse reference
     (waypoints or GPS fixes: no motion capture to compare every sample with) those figures are NaN but
     ``duration_s``, and the metrics at the reference's positions of :func:`sparse_metrics` are given instead
     (``dist_err`` is then theirs).
@@ -324,7 +324,8 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
         "duration_s": float(t_s[-1] - t_s[0]) if len(t_s) > 1 else 0.0,
         "valid_fraction": float(np.mean(valid)) if len(valid) else 0.0,
         "fit_yaw_rad": float(np.arctan2(R2[1, 0], R2[0, 0])) if valid.sum() >= 2 else float("nan"),
-        "fit_t_m": [float(t2[0]), float(t2[1])],
+        "fit_tx_m": float(t2[0]),
+        "fit_ty_m": float(t2[1]),
     }
 
 
@@ -427,8 +428,8 @@ def waypoint_metrics(
     ``e_0 = w_0``) and weights ``c_k``:
 
     - ``yaw_rad``: the yaw about ``w_0`` minimising ``sum_k c_k |R(yaw) a_k - b_k|^2`` (:func:`fit_yaw_2d`);
-      as a map of the estimate's frame onto the reference's, ``p -> R(yaw) p + fit_t_m`` with
-      ``fit_t_m = w_0 - R(yaw) e_0`` (m);
+      as a map of the estimate's frame onto the reference's, ``p -> R(yaw) p + t`` with
+      ``t = (fit_tx_m, fit_ty_m) = w_0 - R(yaw) e_0`` (m);
     - ``wp_rmse_aligned`` (m): ``sqrt(sum_{k>=1} c_k |R a_k - b_k|^2 / sum_{k>=1} c_k)``;
     - ``wp_rmse_abs`` (m): the same with the estimate translated only, ``|a_k - b_k|``;
     - ``dist_err``: ``sum_k |e_k - e_{k-1}| / sum_k |w_k - w_{k-1}| - 1`` (signed, unweighted);
@@ -449,7 +450,7 @@ def waypoint_metrics(
     Returns
     -------
     dict with ``wp_rmse_aligned, wp_rmse_abs`` (m), ``dist_err``, ``seg_vel_rmse`` (m/s), ``yaw_rad``,
-    ``fit_t_m`` (2,) m, ``n_wp`` (waypoints used), ``dist_ref_m, dist_est_m`` (the two sums of ``dist_err``, m), ``duration_s``
+    ``fit_tx_m, fit_ty_m`` (m), ``n_wp`` (waypoints used), ``dist_ref_m, dist_est_m`` (the two sums of ``dist_err``, m), ``duration_s``
     (from the first to the last used waypoint), ``wp_index`` (n_wp,) indices of the used waypoints in the
     input, ``err_aligned_m, err_abs_m`` (n_wp - 1,) the errors at ``wp_index[1:]`` (k >= 1), m.
     With fewer than :data:`MIN_WP_INTERVALS` intervals (3 waypoints) used, every figure is NaN and the errors
@@ -468,7 +469,7 @@ def waypoint_metrics(
     nan = float("nan")
     out = {
         "wp_rmse_aligned": nan, "wp_rmse_abs": nan, "dist_err": nan, "seg_vel_rmse": nan, "yaw_rad": nan,
-        "fit_t_m": np.full(2, nan), "n_wp": int(len(idx)), "dist_ref_m": nan, "dist_est_m": nan, "duration_s": nan,
+        "fit_tx_m": nan, "fit_ty_m": nan, "n_wp": int(len(idx)), "dist_ref_m": nan, "dist_est_m": nan, "duration_s": nan,
         "wp_index": idx, "err_aligned_m": np.zeros(0), "err_abs_m": np.zeros(0),
     }
     if len(idx) < MIN_WP_INTERVALS + 1:
@@ -490,7 +491,8 @@ def waypoint_metrics(
         dist_err=float(dist_est / dist_ref - 1.0) if dist_ref > 0 else nan,
         seg_vel_rmse=_wrms(v_err, c_seg),
         yaw_rad=yaw,
-        fit_t_m=w[0] - _rot2(yaw, e[:1])[0],
+        fit_tx_m=float(w[0, 0] - _rot2(yaw, e[:1])[0, 0]),
+        fit_ty_m=float(w[0, 1] - _rot2(yaw, e[:1])[0, 1]),
         dist_ref_m=dist_ref,
         dist_est_m=dist_est,
         duration_s=float(tw[-1] - tw[0]),
@@ -553,7 +555,7 @@ def sparse_metrics(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict:
     out["n_wp"] = int(m["n_wp"])
     out["wp_duration_s"] = out.pop("duration_s")  # the estimate's duration_s is evaluate()'s
     out["fit_yaw_rad"] = out["yaw_rad"]
-    for k in ("err_aligned_m", "err_abs_m", "wp_index", "fit_t_m"):
+    for k in ("err_aligned_m", "err_abs_m", "wp_index"):
         if k in out:
             out[k] = [float(x) if k != "wp_index" else int(x) for x in np.asarray(out[k]).ravel()]
     return out
@@ -568,9 +570,8 @@ def frame_fit(metrics: dict | None) -> tuple[np.ndarray, np.ndarray] | None:
     :func:`waypoint_metrics` about the first used waypoint, the estimate translated onto it there."""
     if not metrics:
         return None
-    yaw, t = metrics.get("fit_yaw_rad"), metrics.get("fit_t_m")
     try:
-        yaw, t = float(yaw), np.asarray(t, dtype=float).reshape(2)
+        yaw, t = float(metrics.get("fit_yaw_rad")), np.array([float(metrics.get("fit_tx_m")), float(metrics.get("fit_ty_m"))])
     except (TypeError, ValueError):
         return None
     if not (np.isfinite(yaw) and np.all(np.isfinite(t))):
