@@ -1,6 +1,7 @@
-"""Filter cost per step: the dense yardstick, the per-step reference ``run_filter(fast=False)`` and the fast path.
+"""Filter cost per step: the dense yardstick, the per-step reference ``run_filter(fast=False)``, the fast path and
+the compiled loop (``FilterConfig.backend = "numba"``, where numba is installed) side by side.
 
-Run from the repository root: ``.venv/bin/python -m benchmarks.bench_filter [--quick]``. Prints medians of
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_filter [--quick] [--velocity-only] [--backend both|numpy]``. Prints medians of
 several repeats and the ratios to the yardstick measured in the same run (absolute speeds drift with the load
 of the machine). Inputs are simulated walks (``pdr_core.sim``) started from their reference state.
 """
@@ -22,7 +23,7 @@ from pdr_core.filter.iekf import make_state
 from pdr_core.pipeline.init import initial_state
 from pdr_core.sim import PLACEMENTS, SimConfig, simulate_walk
 
-COMPILED = False  # the velocity table's compiled column (set by --backend)
+COMPILED = False  # the tables' compiled column (set by --backend)
 
 
 def make_batch(B: int, n: int, cfg: FilterConfig, seed0: int = 0, raw: bool = False):
@@ -60,11 +61,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer steps and repeats (a smoke run)")
     ap.add_argument("--velocity-only", action="store_true", help="only the velocity mode's table")
     ap.add_argument("--backend", choices=("both", "numpy"), default="both",
-                    help="the velocity mode's table: the NumPy paths and, with 'both' (where numba is installed), the compiled one beside them")
+                    help="the NumPy paths and, with 'both' (where numba is installed), the compiled one (backend numba) beside them")
     args = ap.parse_args()
     global COMPILED
     COMPILED = args.backend == "both" and importlib.util.find_spec("numba") is not None
-    cfg = FilterConfig()
+    cfg = FilterConfig(backend="numpy")
+    cfg_c = cfg.replace(backend="numba") if COMPILED else None
     repeats = 3 if args.quick else 5
     n_single = 2000 if args.quick else 8000
     if args.velocity_only:
@@ -79,15 +81,19 @@ def main() -> None:
     t_y = timed(lambda: yardstick_filter(gyro[0], acc[0], t, noise[0], *s, cfg), repeats)
     t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, fast=False), repeats)
     t_f = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg), repeats)
+    rows = [("yardstick (dense)", t_y), ("reference (fast=False)", t_r), ("fast path", t_f)]
+    if COMPILED:
+        run_filter_fast(gyro[:, :50], acc[:, :50], t[:50], noise[:, :50], state0, P0, cfg_c)  # compiled or loaded first
+        rows.append(("compiled", timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg_c), repeats)))
     steps = n_single - 1
     print(f"one recording, {steps} steps, median of {repeats} (yardstick = run_filter to {worst:.1e})")
     print(f"  {'':22s} {'us/step':>9s} {'speed-up':>9s}")
-    for name, dt in (("yardstick (dense)", t_y), ("reference (fast=False)", t_r), ("fast path", t_f)):
+    for name, dt in rows:
         print(f"  {name:22s} {dt / steps * 1e6:9.1f} {t_y / dt:8.1f}x")
 
     # batches: cost per recording-step; the yardstick runs the recordings one after the other
     print("batches, cost per recording-step (us), speed-up over the yardstick in brackets")
-    print(f"  {'B':>4s} {'steps':>6s} {'yardstick':>10s} {'reference':>16s} {'fast path':>16s}")
+    print(f"  {'B':>4s} {'steps':>6s} {'yardstick':>10s} {'reference':>16s} {'fast path':>16s}" + (f" {'compiled':>16s}" if COMPILED else ""))
     for B, n in ((16, 1500), (64, 1200), (256, 1100)) if not args.quick else ((16, 300), (64, 300), (256, 300)):
         gyro, acc, t, noise, state0 = make_batch(B, n, cfg, seed0=100)
         P0 = np.tile(cfg.P0, (B, 1, 1))
@@ -97,7 +103,11 @@ def main() -> None:
         t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, fast=False), max(1, repeats - 2)) / B
         t_f = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg), repeats) / B
         per = 1e6 / (n - 1)
-        print(f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_f * per:9.2f} ({t_y / t_f:4.1f}x)")
+        line = f"  {B:4d} {n:6d} {t_y * per:10.2f} {t_r * per:9.2f} ({t_y / t_r:4.1f}x) {t_f * per:9.2f} ({t_y / t_f:4.1f}x)"
+        if COMPILED:
+            t_c = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg_c), repeats) / B
+            line += f" {t_c * per:9.2f} ({t_y / t_c:4.1f}x)"
+        print(line)
 
     velocity_mode(repeats, n_single, args.quick)
 
@@ -107,7 +117,6 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
     path (inner steps checked as computed), the same path step by step (as before the blocks), the reference loop, and
     (``COMPILED``) the compiled loop (``backend = "numba"``); the unit is the velocity mode's own dense yardstick (the
     same updates, checked against the reference loop first), the paper-mode yardstick is printed beside it."""
-    from pdr_core.filter import fast as fastfilter
     from pdr_core.config import mode_defaults
     from pdr_core.model.velocity import LearnedVelocity, dense_noise, window_ends
 
@@ -136,17 +145,10 @@ def velocity_mode(repeats: int, n_single: int, quick: bool) -> None:
         t_y = timed(lambda: [yardstick_filter(gyro[b], acc[b], t, noise[b], *s(b), cfg, velocity=vel(b)) for b in range(k)], repeats) / k
         t_r = timed(lambda: run_filter(gyro, acc, t, noise, state0, P0, cfg, model=model, fast=False), max(1, repeats - 2)) / B
         t_b = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
-        max_b = fastfilter._BLOCK_MAX_B
-        fastfilter._BLOCK_MAX_B = 0  # every step on its own
-        try:
-            t_s = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
-        finally:
-            fastfilter._BLOCK_MAX_B = max_b
-        fastfilter._PREINTEGRATE = False  # the previous block path (each inner step checked as it is computed)
-        try:
-            t_c = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg, velocity=model), repeats) / B
-        finally:
-            fastfilter._PREINTEGRATE = True
+        cfg_s = cfg.replace(numpy_block_max_b=0)  # every step on its own
+        t_s = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg_s, velocity=model), repeats) / B
+        cfg_k = cfg.replace(numpy_preintegrate=False)  # the previous block path (each inner step checked as it is computed)
+        t_c = timed(lambda: run_filter_fast(gyro, acc, t, noise, state0, P0, cfg_k, velocity=model), repeats) / B
         paths = [t_r, t_s, t_c, t_b]
         if COMPILED:
             cfg_c = cfg.replace(backend="numba")

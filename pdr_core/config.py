@@ -150,11 +150,16 @@ class FilterConfig:
     speed_check_min_walk_s: float = 4.0
     speed_check_ratio: float = 1.3
     speed_lost_var_m2_s2: float = 100.0
-    # the filter loop's implementation (pdr_core.filter.fast): "numpy" (the reference), "numba" (the velocity mode's
-    # per-sample propagation and updates compiled, pdr_core.filter.compiled; needs the fast extra,
+    # the filter loop's implementation (pdr_core.filter.fast): "numpy" (the reference), "numba" (the per-sample
+    # propagation and updates of both modes compiled, pdr_core.filter.compiled; needs the fast extra,
     # pip install 'pdr-iekf[fast]'), "auto" (numba where it is installed, else numpy); the same numbers to rounding
-    # error (1e-12). The paper mode runs the NumPy loop under every backend.
+    # error (1e-12)
     backend: str = "auto"
+    # the NumPy loop's velocity-mode paths (backend "numpy"): the steps between two updates propagated as one block
+    # where at most numpy_block_max_b recordings run together (0: step by step), by preintegration where
+    # numpy_preintegrate (false: each inner step in turn, checked as computed); the same numbers to 1e-12
+    numpy_block_max_b: int = 4
+    numpy_preintegrate: bool = True
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -206,6 +211,12 @@ class FilterConfig:
         if not isinstance(self.yaw_aid_needs_north, (bool, np.bool_)):
             raise ValueError("yaw_aid_needs_north must be true or false")
         object.__setattr__(self, "yaw_aid_needs_north", bool(self.yaw_aid_needs_north))
+        if isinstance(self.numpy_block_max_b, (bool, np.bool_)) or int(self.numpy_block_max_b) != self.numpy_block_max_b or self.numpy_block_max_b < 0:
+            raise ValueError("numpy_block_max_b must be a whole number >= 0 (recordings; 0: step by step)")
+        object.__setattr__(self, "numpy_block_max_b", int(self.numpy_block_max_b))
+        if not isinstance(self.numpy_preintegrate, (bool, np.bool_)):
+            raise ValueError("numpy_preintegrate must be true or false")
+        object.__setattr__(self, "numpy_preintegrate", bool(self.numpy_preintegrate))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, not {self.backend!r}")
         if self.backend == "numba" and importlib.util.find_spec("numba") is None:

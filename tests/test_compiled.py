@@ -1,8 +1,8 @@
-"""The compiled velocity-mode loop (``backend = "numba"``, :mod:`pdr_core.filter.compiled`) against the NumPy loop
-(``backend = "numpy"``, the reference): every output to 1e-12 over whole recordings, simulated and real, whole and
-streamed, one recording and batches, with the aids (the heading, the steps) and through the failure paths (a stop,
-the floor, the gate, measured values that are not finite). Without numba these tests skip and say why; the
-backend's configuration is tested either way."""
+"""The compiled loop (``backend = "numba"``, :mod:`pdr_core.filter.compiled`) against the NumPy loop (``backend =
+"numpy"``, the reference), both modes: every output to 1e-12 over whole recordings, simulated and real, whole and
+streamed, one recording and batches, with the velocity mode's aids (the heading, the steps) and through the failure
+paths (a stop, the floor, the gate, measured values that are not finite). Without numba these tests skip and say
+why; the backend's configuration is tested either way."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from pdr_core.model.velocity import LearnedVelocity, dense_noise
 from pdr_core.pipeline.run import run_sequences
 from pdr_core.pipeline.stream import stream_run
 from pdr_core.sim import SimConfig, simulate_walk
-from tests.test_fastfilter import assert_same, walks
+from tests.test_fastfilter import assert_same, varying_noise, walks
 from tests.test_stream import concat, cut_points
 from tests.test_velocity import _velocity_inputs
 from tests.test_yaw_aid import _three_walks
@@ -60,9 +60,13 @@ def test_backend_is_configuration(monkeypatch, tmp_path):
     assert FilterConfig().backend == "auto" and mode_defaults("velocity").backend == "auto"
     with pytest.raises(ValueError, match="backend must be one of"):
         FilterConfig(backend="cuda")
+    for bad in ({"numpy_block_max_b": -1}, {"numpy_block_max_b": 1.5}, {"numpy_preintegrate": "yes"}):
+        with pytest.raises(ValueError, match="numpy_"):
+            FilterConfig(**bad)
     toml = tmp_path / "c.toml"
-    toml.write_text('[filter]\nbackend = "numpy"\n')
-    assert FilterConfig.from_toml(toml).backend == "numpy"
+    toml.write_text('[filter]\nbackend = "numpy"\nnumpy_block_max_b = 0\nnumpy_preintegrate = false\n')
+    c = FilterConfig.from_toml(toml)
+    assert (c.backend, c.numpy_block_max_b, c.numpy_preintegrate) == ("numpy", 0, False)
     assert fastfilter.compiled_module(FilterConfig(backend="numpy")) is None
     # without numba: "auto" runs the NumPy loop, "numba" is refused with the way to get it
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "numba" else find_spec(name, *a))
@@ -82,7 +86,8 @@ def test_auto_picks_the_compiled_loop_where_numba_is_installed():
 
     assert fastfilter.compiled_module(FilterConfig()) is compiled
     assert FastFilter(*_single_start(), FilterConfig(), velocity=True)._compiled is compiled
-    assert FastFilter(*_single_start(), FilterConfig(), velocity=False)._compiled is None  # the paper mode: NumPy
+    assert FastFilter(*_single_start(), FilterConfig(), velocity=False)._compiled is compiled
+    assert FastFilter(*_single_start(), FilterConfig(backend="numpy"), velocity=True)._compiled is None
 
 
 def _single_start():
@@ -165,6 +170,44 @@ def test_compiled_failure_paths_equal_numpy():
         _assert_health(h_a, h_b)
         assert h_a.stop_sample.tolist() == [-1, 1007, int(model.ends[70])]
         assert (h_a.n_floored.max() > 0) if cfg.p_floor > 1e-6 else (h_a.n_gated.max() > 0)
+
+
+@needs_numba
+@pytest.mark.parametrize("mode, placements, v_fw0", [
+    ("linear", ("pocket",), None),
+    ("raw", ("phoning", "pocket", "hand", "texting", "swinging"), np.array([0.0, 0.5, 1.0, 1.5, 2.5])),
+])
+def test_compiled_paper_mode_equals_numpy(mode, placements, v_fw0):
+    """The paper mode (an update at every sample by the body-velocity pseudo-measurement, the speed from the positions
+    a window back): one recording and a batch of five, whole and in pieces that cut the 1000-sample window."""
+    cfg = FilterConfig(acc_mode=mode)
+    gyro, acc, t, s0 = walks(placements, mode, seed0=len(placements) + 40)
+    B, n = gyro.shape[:2]
+    noise = varying_noise(cfg, B, n, seed=B)
+    P0 = np.tile(cfg.P0, (B, 1, 1))
+    (a, h_a), (b, h_b) = _both(lambda c: run_filter_fast_checked(gyro, acc, t, noise, s0, P0, c, v_fw0_m_s=v_fw0), cfg)
+    assert_same(b, a, tol=PARITY)
+    _assert_health(h_a, h_b)
+    assert np.all(np.ptp(b.y_meas[:, 1500:, 0], axis=1) > 0.01)  # the speed measurement moved
+    ff = FastFilter(s0, P0, cfg.replace(backend="numba"), v_fw0_m_s=v_fw0)
+    pts = cut_points(n, [1, 2, 999, 1000, 1001, 17])
+    outs = [ff.advance(gyro[:, p:q], acc[:, p:q], t[p:q], noise[:, p:q]) for p, q in zip(pts[:-1], pts[1:])]
+    assert_same(concat(outs), b, tol=0.0)
+
+
+@needs_numba
+def test_compiled_paper_mode_stops_and_gates_as_numpy():
+    """An update whose S is not positive definite stops that recording, a finite gate skips updates: as the NumPy loop."""
+    cfg = FilterConfig(gate_chi2=1.0)
+    gyro, acc, t, s0 = walks(("hand", "pocket", "texting"), "linear", seed0=91)
+    gyro, acc, t = gyro[:, :3000], acc[:, :3000], t[:3000]
+    noise = varying_noise(cfg, 3, 3000, seed=1)
+    noise[1, 2100] = -100.0
+    P0 = np.tile(cfg.P0, (3, 1, 1))
+    (a, h_a), (b, h_b) = _both(lambda c: run_filter_fast_checked(gyro, acc, t, noise, s0, P0, c), cfg)
+    assert_same(b, a, tol=PARITY)
+    _assert_health(h_a, h_b)
+    assert h_a.stop_sample.tolist() == [-1, 2100, -1] and h_a.n_gated.min() > 0
 
 
 # --- whole runs through the pipeline: the shipped model, the fusion's aids, whole and streamed ------------------------

@@ -67,9 +67,13 @@ CASES = [
 ]
 
 
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("mode, placements, v_fw0", CASES)
-def test_fast_path_equals_reference(mode, placements, v_fw0):
-    cfg = FilterConfig(acc_mode=mode)
+def test_fast_path_equals_reference(mode, placements, v_fw0, backend):
+    """The fast loop (NumPy; and compiled, where numba is installed) against the per-step reference."""
+    if backend == "numba":
+        pytest.importorskip("numba", reason="the compiled backend needs numba (the fast extra)")
+    cfg = FilterConfig(acc_mode=mode, backend=backend)
     gyro, acc, t, state0 = walks(placements, mode, seed0=len(placements))
     B, n = gyro.shape[:2]
     assert n >= N_STEPS
@@ -89,7 +93,7 @@ def test_fast_path_equals_reference(mode, placements, v_fw0):
 def test_recordings_of_a_batch_are_independent():
     """Recording b of a batch of five gives the numbers of its own run (the vectorised and the per-recording
     Python-float algebra agree)."""
-    cfg = FilterConfig()
+    cfg = FilterConfig(backend="numpy")
     gyro, acc, t, state0 = walks(("hand", "pocket", "texting", "swinging", "phoning"), "linear", seed0=20)
     gyro, acc, t = gyro[:, :1500], acc[:, :1500], t[:1500]
     noise = varying_noise(cfg, 5, 1500, seed=3)

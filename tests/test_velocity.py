@@ -204,8 +204,7 @@ def test_block_propagation_equals_step_by_step(p_floor, absurd, monkeypatch):
     monkeypatch.setattr(fastfilter, "_propagate_block", lambda *a: calls.append(1) or block(*a))
     out_block, h_block = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
     assert len(calls) >= len(model.ends) - 1  # the block path did run
-    monkeypatch.setattr(fastfilter, "_BLOCK_MAX_B", 0)
-    out_step, h_step = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
+    out_step, h_step = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg.replace(numpy_block_max_b=0), model, True)
     assert_same(out_block, out_step, tol=1e-12)
     assert h_block.n_floored.tolist() == h_step.n_floored.tolist()
     assert (max(h_step.n_floored) > 0) == (p_floor > 1e-6)

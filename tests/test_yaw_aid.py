@@ -84,14 +84,11 @@ def test_fast_loop_matches_reference(mode):
     assert np.abs(ref.q_wi_wxyz[0] - plain.q_wi_wxyz[0]).max() > 1e-4
 
 
-def test_block_propagation_equals_step_by_step(monkeypatch):
-    from pdr_core.filter import fast as fastfilter
-
+def test_block_propagation_equals_step_by_step():
     cfg = mode_defaults("velocity").replace(backend="numpy")  # the NumPy loop's block paths
     gyro, acc, t, s0, nd, P0, _, model = _three_walks(cfg, 2, every=2, std_deg=3.0, gate=3.0, jump_rad=0.8)
     out_block, h_block = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
-    monkeypatch.setattr(fastfilter, "_BLOCK_MAX_B", 0)
-    out_step, h_step = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg, model, True)
+    out_step, h_step = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg.replace(numpy_block_max_b=0), model, True)
     assert_same(out_block, out_step, tol=1e-12)
     assert h_block.n_gated.tolist() == h_step.n_gated.tolist()
 

@@ -1,4 +1,4 @@
-"""The velocity mode's filter step compiled with numba (the ``fast`` extra), beside the NumPy loop of
+"""The filter step of both modes compiled with numba (the ``fast`` extra), beside the NumPy loop of
 :mod:`pdr_core.filter.fast`, which stays the reference.
 
 Why numba: the filter is sequential by nature (each step's exponentials depend on the bias the last update set,
@@ -12,11 +12,12 @@ factor, ``P - Wt^T Wt`` for the Joseph form with the optimal gain). The numbers 
 rounding error (the parity tests: 1e-12 over whole recordings). Recordings of a batch are computed one after the
 other in the compiled loop, so a recording gives the same numbers alone and in a batch.
 
-:func:`velocity_steps` runs a piece's samples and returns to Python where Python has work: after an update that
-has aid rows (:mod:`pdr_core.model.aids`, whose ``predict`` stays Python, generic), whose update failed or was gated,
-before an update whose measured values are not finite, and after a step whose covariance check fails; the caller
-(:class:`pdr_core.filter.fast.FastFilter`) does that work with the NumPy path's own bookkeeping and resumes.
-:func:`aid_row` applies one aid row (its gain, covariance and retraction) compiled.
+:func:`velocity_steps` (the velocity mode) and :func:`paper_steps` (the paper mode: the body-velocity
+pseudo-measurement at every sample) run a piece's samples and return to Python where Python has work: after an
+update that has aid rows (:mod:`pdr_core.model.aids`, whose ``predict`` stays Python, generic), whose update failed
+or was gated, before an update whose measured values are not finite, and after a step whose covariance check fails;
+the caller (:class:`pdr_core.filter.fast.FastFilter`) does that work with the NumPy path's own bookkeeping and
+resumes. :func:`aid_row` applies one aid row (its gain, covariance and retraction) compiled.
 
 Every function is jitted with ``cache=True``: the first call after an install compiles them (a few seconds, stated
 in ``benchmarks/README.md``) and stores the machine code beside this module (or in numba's user cache where that is
@@ -238,30 +239,41 @@ def _cholesky_inverse(S, noise, scalar, Linv):
 
 
 @njit(cache=True)
-def _velocity_update(X, bias, R_bi, P, y, R_il, noise, gate_chi2, scalar, codes, gated):
-    """The velocity measurement's update of every recording, in place (:func:`pdr_core.filter.fast._update` with
-    ``R_il``): ``h = (R R_il)^T v``, ``H[V] = (R R_il)^T``. codes, gated (B,) out; a recording whose S fails, whose
-    innovation is not finite (with a gate) or that is gated keeps its propagated state and P. Returns whether any
-    failed or was gated."""
+def _update(X, bias, R_bi, P, y, R_rel, pseudo, noise, gate_chi2, scalar, codes, gated):
+    """The update of every recording by a 3-dim measurement ``h = (R R_rel)^T v``, in place
+    (:func:`pdr_core.filter.fast._update`). Velocity mode: ``R_rel = R_il`` (B, 3, 3), ``H[V] = (R R_il)^T``; the
+    paper's pseudo-measurement (``pseudo``): ``R_rel = R_bi``, and ``H[RBI] = skew(h)``. codes, gated (B,) out; a
+    recording whose S fails, whose innovation is not finite (with a gate) or that is gated keeps its propagated state
+    and P. Returns whether any failed or was gated."""
     B = X.shape[0]
     Rwb, HP, S, Linv, Wt = np.empty((3, 3)), np.empty((3, 18)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 18))
-    z, dxs = np.empty(3), np.zeros((B, 18))
+    h, r, z, dxs = np.empty(3), np.empty(3), np.empty(3), np.zeros((B, 18))
+    Kh = np.zeros((3, 3))  # skew(h): H[RBI] of the pseudo-measurement
     reject = np.zeros(B, dtype=np.bool_)
     event = False
     for b in range(B):
-        for i in range(3):  # 1. R_wb = R R_il, h = R_wb^T v, H P = R_wb^T P[V]
+        for i in range(3):  # 1. R_wb = R R_rel, h = R_wb^T v, H P = R_wb^T P[V] (+ skew(h) P[RBI])
             for j in range(3):
-                Rwb[i, j] = X[b, i, 0] * R_il[b, 0, j] + X[b, i, 1] * R_il[b, 1, j] + X[b, i, 2] * R_il[b, 2, j]
+                Rwb[i, j] = X[b, i, 0] * R_rel[b, 0, j] + X[b, i, 1] * R_rel[b, 1, j] + X[b, i, 2] * R_rel[b, 2, j]
+        for j in range(3):
+            h[j] = Rwb[0, j] * X[b, 0, 3] + Rwb[1, j] * X[b, 1, 3] + Rwb[2, j] * X[b, 2, 3]
         for j in range(3):
             for c in range(18):
                 HP[j, c] = Rwb[0, j] * P[b, 3, c] + Rwb[1, j] * P[b, 4, c] + Rwb[2, j] * P[b, 5, c]
+        if pseudo:
+            Kh[0, 1], Kh[0, 2], Kh[1, 0], Kh[1, 2], Kh[2, 0], Kh[2, 1] = -h[2], h[1], h[2], -h[0], -h[1], h[0]
+            for j in range(3):
+                for c in range(18):
+                    HP[j, c] += Kh[j, 0] * P[b, 15, c] + Kh[j, 1] * P[b, 16, c] + Kh[j, 2] * P[b, 17, c]
         for j in range(3):  # 2. S = H P H^T (+ N in the factor)
             for l in range(3):
-                S[j, l] = HP[j, 3] * Rwb[0, l] + HP[j, 4] * Rwb[1, l] + HP[j, 5] * Rwb[2, l]
+                s = HP[j, 3] * Rwb[0, l] + HP[j, 4] * Rwb[1, l] + HP[j, 5] * Rwb[2, l]
+                if pseudo:
+                    s += HP[j, 15] * Kh[l, 0] + HP[j, 16] * Kh[l, 1] + HP[j, 17] * Kh[l, 2]
+                S[j, l] = s
         code = _cholesky_inverse(S, noise[b], scalar, Linv)
-        r = np.empty(3)
         for j in range(3):
-            r[j] = y[b, j] - (Rwb[0, j] * X[b, 0, 3] + Rwb[1, j] * X[b, 1, 3] + Rwb[2, j] * X[b, 2, 3])
+            r[j] = y[b, j] - h[j]
         d2 = 0.0
         for j in range(3):
             z[j] = Linv[j, 0] * r[0] + Linv[j, 1] * r[1] + Linv[j, 2] * r[2]
@@ -294,6 +306,34 @@ def _velocity_update(X, bias, R_bi, P, y, R_il, noise, gate_chi2, scalar, codes,
     for b in range(B):  # the rejected recordings are retracted by zero (re-orthonormalised), as in the NumPy path
         _retract(X, bias, R_bi, b, dxs[b])
     return event
+
+
+@njit(cache=True)
+def _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+    """The covariance check after step i (every diagonal entry at least the floor, their sum finite); where it passes
+    for every recording, the step's outputs recorded. Returns whether it passed."""
+    B = X.shape[0]
+    for b in range(B):
+        s, low = 0.0, False
+        for k in range(18):
+            d = P[b, k, k]
+            s += d
+            if not d >= floor:
+                low = True
+        if low or not s < _INF:
+            return False
+    for b in range(B):
+        for r in range(3):
+            for c in range(3):
+                R_out[i, b, r, c] = X[b, r, c]
+                R_bi_out[i, b, r, c] = R_bi[b, r, c]
+            v_out[i, b, r] = X[b, r, 3]
+            p_out[i, b, r] = X[b, r, 4]
+        for k in range(6):
+            bias_out[i, b, k] = bias[b, k]
+        for k in range(18):
+            P_diag[i, b, k] = P[b, k, k]
+    return True
 
 
 @njit(cache=True)
@@ -364,7 +404,7 @@ def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, 
         if i == next_end:
             if phase == 0 and y_bad[e]:
                 return Y_BAD, i, e
-            event = _velocity_update(X, bias, R_bi, P, y_T[e], R_il_T[e], noise_T[i], gate_chi2, scalar, codes, gated)
+            event = _update(X, bias, R_bi, P, y_T[e], R_il_T[e], False, noise_T[i], gate_chi2, scalar, codes, gated)
             e += 1
             if event or hand_over[e - 1]:
                 return AFTER_UPDATE, i, e
@@ -373,25 +413,40 @@ def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, 
                     y_meas[i, b, j] = y_T[e - 1, b, j]
             next_end = ends[e] if e < E else -1
         phase = 0
-        for b in range(B):  # the covariance check: every diagonal entry at least the floor, their sum finite
-            s, low = 0.0, False
-            for k in range(18):
-                d = P[b, k, k]
-                s += d
-                if not d >= floor:
-                    low = True
-            if low or not s < _INF:
-                return CHECK, i, e
-        for b in range(B):
-            for r in range(3):
-                for c in range(3):
-                    R_out[i, b, r, c] = X[b, r, c]
-                    R_bi_out[i, b, r, c] = R_bi[b, r, c]
-                v_out[i, b, r] = X[b, r, 3]
-                p_out[i, b, r] = X[b, r, 4]
-            for k in range(6):
-                bias_out[i, b, k] = bias[b, k]
-            for k in range(18):
-                P_diag[i, b, k] = P[b, k, k]
+        if not _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+            return CHECK, i, e
         i += 1
     return DONE, L, e
+
+
+@njit(cache=True)
+def paper_steps(i, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, p_ext, span_T, y0_initial, n0, K, speed_cap, g_w, q6,
+                q_walk, floor, gate_chi2, scalar, R_out, v_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated):
+    """The paper mode's samples ``i..L-1`` of a piece, in place, until Python has work: each step propagated, then
+    updated by the body-velocity pseudo-measurement ``[v_fw, 0, 0]`` (v_fw: the horizontal distance to the position
+    recorded K samples back over the time between them, capped at speed_cap; ``y0_initial`` (B,) while the run has
+    fewer than K samples, n0 the run's sample of the piece's first). Returns ``(status, i)``: ``DONE``,
+    ``AFTER_UPDATE`` (step i updated, some recording failed or was gated; not checked, not recorded) or ``CHECK``.
+
+    p_ext (K + L, B, 3): the K positions before the piece, then the piece's (written here); span_T (L, B) the time
+    from sample n - K to n; y_meas[i, :, 0] is written at every step (the measured speed).
+    """
+    L, B = gyro_T.shape[0], gyro_T.shape[1]
+    G9, M, P9 = np.zeros((9, 6)), np.empty((9, 18)), np.empty((9, 9))
+    y = np.zeros((B, 3))
+    p_out = p_ext[K:]
+    while i < L:
+        for b in range(B):
+            _propagate(X, bias, P, b, gyro_T[i, b], acc_T[i, b], dt_T[i, b], g_w, q6, q_walk, G9, M, P9)
+            if n0 + i >= K:
+                d0, d1 = X[b, 0, 4] - p_ext[i, b, 0], X[b, 1, 4] - p_ext[i, b, 1]
+                y[b, 0] = min(math.hypot(d0, d1) / span_T[i, b], speed_cap)
+            else:
+                y[b, 0] = y0_initial[b]
+            y_meas[i, b, 0] = y[b, 0]
+        if _update(X, bias, R_bi, P, y, R_bi, True, noise_T[i], gate_chi2, scalar, codes, gated):
+            return AFTER_UPDATE, i
+        if not _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+            return CHECK, i
+        i += 1
+    return DONE, L

@@ -29,6 +29,10 @@ matrices instead of dense products (equations of ``docs/method.md``):
   sample's inputs, the velocity and Inter position cross the boundary; in the velocity mode the block still open
   at a piece's end, recomputed whole from its start in the next piece), with the same numbers as one piece.
 
+``cfg.backend`` chooses the loop of both modes: this module's NumPy loop (``"numpy"``, the reference) or the compiled
+one of :mod:`pdr_core.filter.compiled` (``"numba"``; ``"auto"``: where numba is installed), which this module drives
+(:meth:`FastFilter._compiled_piece`, :meth:`FastFilter._compiled_paper_piece`) with the same bookkeeping.
+
 Numerical safety (``docs/errors.md``, "Divergence"), the checks of :func:`pdr_core.filter.loop.filter_step`
 without extra products: a pivot of the closed-form Cholesky factor of S that is not a positive finite number
 refuses the update; with a finite ``cfg.gate_chi2`` the Mahalanobis distance squared is ``z^T z`` of the
@@ -64,14 +68,12 @@ _MEAS_IDX = np.r_[np.arange(STATE_DIM)[E.V], np.arange(STATE_DIM)[E.RBI]]
 _ROT_IDX = np.r_[np.arange(STATE_DIM)[E.R], np.arange(STATE_DIM)[E.RBI]]
 # samples converted at once at the end (bounds the temporaries of rot_to_quat)
 _CHUNK = 65536
-# velocity mode: every run of steps between two updates is propagated as a block (all of them, so that a piece
-# boundary inside a run changes no number) for up to _BLOCK_MAX_B recordings (0: never): the block's products are
-# larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43 us; B = 4:
-# 12 against 16; B = 8: 10 against 9; B = 16: 9.5 against 7.7)
-_BLOCK_MAX_B = 4
-# the blocks by preintegration (pdr_core.filter.preintegration; False: the previous block path, each inner step
-# checked as it is computed, which is also the fallback; benchmarks compare the two)
-_PREINTEGRATE = True
+# velocity mode, NumPy loop: every run of steps between two updates is propagated as a block (all of them, so that a
+# piece boundary inside a run changes no number) for up to cfg.numpy_block_max_b recordings (0: never): the block's
+# products are larger, which pays where NumPy's per-call cost dominates (per recording-step, B = 1: 14 against 43
+# us; B = 4: 12 against 16; B = 8: 10 against 9; B = 16: 9.5 against 7.7); by preintegration where
+# cfg.numpy_preintegrate (pdr_core.filter.preintegration; false: the previous block path, each inner step checked as
+# it is computed, which is also the fallback; benchmarks compare the two)
 
 
 def compiled_module(cfg: FilterConfig):
@@ -329,6 +331,8 @@ def _aid_updates(w: _Work, aids, e: int) -> np.ndarray | None:
         if not aid.any_at[e]:
             continue
         for j in range(aid.rows):
+            if not aid.at[:, e, j].any():  # no recording measures this row here: nothing taken, gated or counted
+                continue
             _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
             K, S, take, gated = row_gain(w.P, H, innovation, var, aid.at[:, e, j], aid.gate_sigmas)
             aid.count(j, take, gated)
@@ -349,11 +353,14 @@ def _aid_updates_compiled(w: _Work, aids, e: int, compiled) -> np.ndarray | None
         if not aid.any_at[e]:
             continue
         for j in range(aid.rows):
+            at = aid.at[:, e, j]
+            if not at.any():  # no recording measures this row here: nothing taken, gated or counted
+                continue
             _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
             take, gated = np.empty(B, dtype=bool), np.empty(B, dtype=bool)
             f64 = np.float64
             compiled.aid_row(w.X, w.bias, w.R_bi, w.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
-                             np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(aid.at[:, e, j]), float(aid.gate_sigmas), take, gated)
+                             np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(at), float(aid.gate_sigmas), take, gated)
             aid.count(j, take, gated)
             if np.any(gated):
                 gated_any = gated if gated_any is None else gated_any | gated
@@ -422,8 +429,8 @@ class FastFilter:
         self._preint: dict[int, PreintWork] = {}
         self._inner_buffers: dict = {}  # the work arrays of inner_diagonals, kept between pieces (freed with the filter)
         self._p_anchor: np.ndarray | None = None  # P_diag after the last update (cfg.p_diag_every_sample False)
-        # the velocity mode's loop compiled (cfg.backend; pdr_core.filter.compiled), or None: the NumPy loop
-        self._compiled = compiled_module(cfg) if velocity else None
+        # the loop compiled (cfg.backend; pdr_core.filter.compiled), or None: the NumPy loop
+        self._compiled = compiled_module(cfg)
 
     @property
     def health(self) -> FilterHealth:
@@ -544,6 +551,35 @@ class FastFilter:
                 if c_e is not None or g_e is not None:
                     self._after_update(c_e, g_e, n0 + i, t_T[i])
                 y_meas[i] = y_T[e - 1]
+            check(i)
+            record(i)
+            i += 1
+
+    def _compiled_paper_piece(self, i0, n0, gyro_T, acc_T, dt_T, noise_T, t_T, p_ext, span_T, outs, check, record) -> None:
+        """The paper mode's steps i0.. of a piece by the compiled loop (:func:`pdr_core.filter.compiled.paper_steps`), in
+        place: where it hands over (a failed or gated update, a failed covariance check) the NumPy loop's bookkeeping,
+        then on."""
+        C, w, cfg = self._compiled, self._w, self.cfg
+        L, B = gyro_T.shape[:2]
+        dt2 = np.ascontiguousarray(dt_T[:, :, 0])
+        gyro_T, acc_T, noise_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T))
+        g_w = np.ascontiguousarray(cfg.gravity_w, dtype=float)
+        q6, q_walk = np.ascontiguousarray(w.q6.ravel()), np.ascontiguousarray(w.q_walk.ravel())
+        y0_initial = np.ascontiguousarray(self._y0_initial, dtype=float)
+        codes, gated = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
+        floor, gate, scalar = float(cfg.p_floor), float(cfg.gate_chi2), B <= _SCALAR_MAX_B
+        R_out, v_out, R_bi_out, bias_out, P_diag, y_meas = outs
+        i = i0
+        while i < L and not self._all_stopped:
+            w.X, w.bias, w.R_bi = np.ascontiguousarray(w.X), np.ascontiguousarray(w.bias), np.ascontiguousarray(w.R_bi)
+            status, i = C.paper_steps(
+                i, w.X, w.bias, w.R_bi, w.P, gyro_T, acc_T, dt2, noise_T, p_ext, span_T, y0_initial, n0, self.K,
+                float(cfg.speed_cap_m_s), g_w, q6, q_walk, floor, gate, scalar, R_out, v_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated,
+            )
+            if status == C.DONE:
+                break
+            if status == C.AFTER_UPDATE:
+                self._after_update(codes.copy() if codes.any() else None, gated.copy() if gated.any() else None, n0 + i, t_T[i])
             check(i)
             record(i)
             i += 1
@@ -741,7 +777,7 @@ class FastFilter:
                         (R_out, v_out, p_ext[K:], R_bi_out, bias_out, P_diag, y_meas), check, record,
                     )
                     i = L  # done
-                elif B <= _BLOCK_MAX_B and _PREINTEGRATE and not self._stepwise:
+                elif B <= cfg.numpy_block_max_b and cfg.numpy_preintegrate and not self._stepwise:
                     snap = self._snapshot()
                     if preintegrated():
                         i = L  # done
@@ -758,7 +794,7 @@ class FastFilter:
                     # the steps up to the next update (or the piece's end) at once; step by step where a check
                     # fails inside the block (a floor or a stop changes P there)
                     j = min(next_end, L - 1)
-                    if B <= _BLOCK_MAX_B:
+                    if B <= cfg.numpy_block_max_b:
                         X0, P0 = w.X.copy(), w.P.copy()
                         sl = slice(i, j + 1)
                         _propagate_block_checked(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
@@ -776,6 +812,10 @@ class FastFilter:
                         if self._all_stopped:
                             break
                     i = j + 1
+            elif self._compiled is not None:
+                span_T = np.ascontiguousarray(t_ext[K:] - t_ext[:L])  # t[n] - t[n - K], read for n >= K only
+                self._compiled_paper_piece(i0, n0, gyro_T, acc_T, dt_T, noise_T, t_T, p_ext, span_T, (R_out, v_out, R_bi_out, bias_out, P_diag, y_meas), check, record)
+                y_meas[i0:, :, 1:] = 0.0
             else:
                 span_T = t_ext[K:] - t_ext[:L]  # t[n] - t[n - K], read for n >= K only
                 y = np.zeros((B, 3))
