@@ -518,7 +518,7 @@ class FastFilter:
         for aid in aids:
             hand_over |= aid.any_at
         y_clean = np.where(np.isfinite(y_T), y_T, 0.0)
-        y_bad_any = np.array([len(x) > 0 for x in y_bad], dtype=bool)
+        y_bad_any = y_bad.any(axis=1)
         dt2 = np.ascontiguousarray(dt_T[:, :, 0])
         gyro_T, acc_T, noise_T, R_il_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T, R_il_T))
         g_w = np.ascontiguousarray(self.cfg.gravity_w, dtype=float)
@@ -537,7 +537,7 @@ class FastFilter:
             if status == C.DONE:
                 break
             if status == C.Y_BAD:  # stop those recordings (they go on from their initial state), then the update
-                for b in y_bad[e]:
+                for b in np.flatnonzero(y_bad[e]):
                     self._fail(int(b), n0 + i, float(t_T[i, b]), BAD_INNOVATION)
                 phase = 1
                 continue
@@ -671,15 +671,16 @@ class FastFilter:
                 aids = velocity.aids
                 y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
                 R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
-                y_bad = [np.flatnonzero(~np.all(np.isfinite(y), axis=-1)) for y in y_T]  # measured values not finite
+                y_bad = ~np.all(np.isfinite(y_T), axis=-1)  # (E, B): measured values not finite
+                y_bad_any = y_bad.any(axis=1)
                 ends = ends.tolist()
                 e, next_end = 0, (ends[0] if ends else L)
 
                 def finish(i: int) -> None:  # after step i's propagation: its update (at a window end), check, record
                     nonlocal e, next_end
                     if i == next_end:
-                        if len(y_bad[e]):
-                            for b in y_bad[e]:
+                        if y_bad_any[e]:
+                            for b in np.flatnonzero(y_bad[e]):
                                 self._fail(int(b), n0 + i, float(t_T[i, b]), BAD_INNOVATION)
                             y_e = np.where(np.isfinite(y_T[e]), y_T[e], 0.0)
                         else:

@@ -157,7 +157,8 @@ class StepSpeed(_Aid):
                     a = np.where(along_net[:, None], a_net, a)
             else:
                 a[:, 1] = 1.0
-        a = np.nan_to_num(a)
+        if not np.isfinite(a).all():  # (nan_to_num costs tens of microseconds even where there is nothing to replace)
+            a = np.nan_to_num(a)
         h = np.einsum("bi,bi->b", a, v_w)
         y = np.where(still, 0.0, self.speed_m_s[:, e])
         innovation = y - h
