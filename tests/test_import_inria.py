@@ -89,9 +89,10 @@ def test_attributes(seqs, root):
         time_diff = float((rec / "timeAlignment.txt").read_text())
         boot = float((rec / "description.txt").read_text().split("=")[1]) if ios else 0.0
         assert a["gt_time_offset_s"] == pytest.approx(boot - time_diff, abs=1e-9), name
+        assert a["acc_lin_source"] == "derived: acc - R_own^T g", name  # the importer's own tilt throughout
         if ios:
-            assert a["acc_lin_source"].startswith("derived"), name
-    sources = {s.attrs["acc_lin_source"] for s in seqs.values() if "Nexus5" in s.name}
+            assert a["acc_lin_phone_source"].startswith("derived"), name
+    sources = {s.attrs["acc_lin_phone_source"] for s in seqs.values() if "Nexus5" in s.name}
     assert sources == {"device", "derived: acc - R_device^T g"}  # both kinds occur on Android
 
 
@@ -187,7 +188,7 @@ def test_device_orientation_frames(seqs):
 
 def test_synthetic_recording_loads(tmp_path):
     s = inria.load(synthetic_inria_recording(tmp_path))
-    assert s.attrs["acc_lin_source"] == "device"
+    assert s.attrs["acc_lin_source"] == "derived: acc - R_own^T g" and s.attrs["acc_lin_phone_source"] == "device"
     assert s.attrs["gt_time_offset_s"] == pytest.approx(-0.5)
     k = (s.gt.t_s + 0.5) * 60.0  # mocap frame numbers: reference time = k / 60 - timeDiff
     assert np.allclose(k, np.round(k), atol=1e-6) and k[-1] == pytest.approx(239)

@@ -255,7 +255,7 @@ def test_drifting_orientation_is_judged_and_replaced(drifted, clean_ios):
     s, c = drifted, clean_ios
     a = s.attrs
     # bad but where the drift has turned the phone's world a whole turn (t = 72 s) and at the very start
-    assert a["acc_lin_source"] == "derived: acc - R_device^T g; derived: acc - R_own^T g in 3 span(s), 124.8 s"
+    assert a["acc_lin_source"] == "derived: acc - R_own^T g" and a["acc_lin_phone_source"] == "derived: acc - R_device^T g"
     assert a["q_device_good"] is False and a["q_device_bad_fraction"] > 0.95
     assert a["q_device_tilt_drift_deg_s"] == pytest.approx(5.0, abs=0.3)  # the rate it was given
     assert c.attrs["q_device_tilt_drift_deg_s"] < 0.1 and c.attrs["q_device_tilt_vs_own_deg"] < 2.0
@@ -263,7 +263,7 @@ def test_drifting_orientation_is_judged_and_replaced(drifted, clean_ios):
     # bias of pdr_core.pipeline.init.device_gyro_bias, which has no drift term, is 0.7 deg/s off on this one)
     assert np.allclose(a["own_gyro_bias_rad_s"], c.attrs["own_gyro_bias_rad_s"], atol=np.radians(1.0))
     (notice,) = a["import_notices"]
-    assert notice.startswith(f"{IOS}: the phone's orientation is off in tilt") and notice.endswith("in 3 span(s), 124.8 s): acc_lin from the importer's own orientation there")
+    assert notice.startswith(f"{IOS}: the phone's orientation is off in tilt") and notice.endswith("in 3 span(s), 124.8 s): judged bad there")
     # the fallback acc_lin agrees with the clean import's, where the clean phone orientation is good
     good = ~_bad_rows(c)
     rms = np.sqrt(np.mean(np.sum((s.acc_lin_m_s2 - c.acc_lin_m_s2)[good] ** 2, axis=1)))

@@ -125,9 +125,13 @@ def test_device_attitude_tilt_matches_reference(sequences, name):
     up_ref = quat_to_rot(seq.gt.q_wxyz[v])[:, 2, :]
     ang = np.degrees(np.arccos(np.clip(np.sum(up_dev * up_ref, axis=1), -1, 1)))
     assert np.median(ang) < 6.0
-    # gravity-free + gravity = specific force, consistent with the device attitude
-    g_i = quat_to_rot(seq.q_device_wxyz)[:, 2, :] * 9.81
-    assert np.allclose(seq.acc_m_s2 - seq.acc_lin_m_s2, g_i, atol=0.05)
+    # gravity-free + gravity = specific force, the gravity from the importer's own tilt: closer to the reference's
+    # than CoreMotion's (median per recording 1.4-1.6 deg against 1.6-3.4)
+    g_i = seq.acc_m_s2 - seq.acc_lin_m_s2
+    assert np.allclose(np.linalg.norm(g_i, axis=1), 9.81, atol=1e-6)
+    up_own = g_i[idx[v]] / 9.81
+    ang_own = np.degrees(np.arccos(np.clip(np.sum(up_own * up_ref, axis=1), -1, 1)))
+    assert np.median(ang_own) < 2.0 and np.median(ang_own) <= np.median(ang) + 0.1, (np.median(ang_own), np.median(ang))
 
 
 @pytest.mark.parametrize("name", EXPECTED)
@@ -154,7 +158,7 @@ def test_attributes(sequences):
     assert a["source_format"] == "oxiod" and a["device"] == "iPhone (OxIOD)"
     assert a["placement"] == "multi_users" and a["person"] == "user2" and a["motion"] == "walking"
     assert a["original_files"] == ["multi_users/user2/syn/imu4.csv", "multi_users/user2/syn/vi4.csv"]
-    assert a["acc_lin_source"] == "device: CoreMotion userAcceleration"
+    assert a["acc_lin_source"] == "derived: acc - R_own^T g" and a["acc_lin_phone_source"] == "device: CoreMotion userAcceleration"
     assert a["rate_hz"] == 200.0
     assert isinstance(a["sync_report"], str)
     h = sequences["oxiod_handheld_data1_2"].attrs
@@ -233,8 +237,9 @@ def test_simulated_recording_known_answers(tmp_path):
     bias = np.array([0.01, -0.02, 0.015])
     for j in range(3):
         assert np.allclose(seq.gyro_rad_s[:, j], np.interp(seq.t_s, t, w_p[:, j] + bias[j]), atol=1e-6)
-        assert np.allclose(seq.acc_lin_m_s2[:, j], np.interp(seq.t_s, t, a_p[:, j]), atol=1e-6)
     assert np.allclose(seq.acc_m_s2[::2], a_p + R[:, 2, :] * 9.81, atol=1e-6)
+    # acc_lin from the importer's own tilt: the true gravity-free acceleration within 0.1 m/s^2 RMS (0.07-0.09)
+    assert np.sqrt(np.mean((seq.acc_lin_m_s2[::2] - a_p) ** 2, axis=0)).max() < 0.1
     # q_device from the attitude is the simulated world-from-phone orientation
     err = np.linalg.norm(so3_log(np.einsum("nji,njk->nik", quat_to_rot(seq.q_device_wxyz[::2]), R)), axis=1)
     assert err.max() < 1e-6
@@ -251,6 +256,25 @@ def test_simulated_recording_known_answers(tmp_path):
     assert np.sum(~v & ~glitch) <= 3
     counts = seq.attrs["gt_glitches"]
     assert counts["stale"] == 3
+
+
+def test_acc_lin_from_the_own_tilt_where_coremotion_is_tilted(tmp_path):
+    """CoreMotion's gravity (and its attitude) 4 deg off in tilt, below the 9 deg that judge the phone's orientation
+    bad, as on the OxIOD user2 recordings (3.3 deg median against the Vicon): its userAcceleration carries
+    9.81 sin(4 deg) = 0.68 m/s^2 of gravity, which the paper mode integrates; the importer's acc_lin, from its own
+    tilt, stays within 0.1 m/s^2 RMS of the true gravity-free acceleration."""
+    t, R, w_p, a_p, R_bp, imu, vi = _simulate()
+    R_cm = np.einsum("ij,njk->nik", so3_exp(np.array([np.radians(4.0), 0.0, 0.0])), R)  # CoreMotion's world-from-phone
+    grav_cm = np.einsum("nji,j->ni", R_cm, np.array([0.0, 0.0, -1.0]))
+    imu[:, 10:13] += imu[:, 7:10] - grav_cm  # the specific force -(gravity + user) 9.81 unchanged
+    imu[:, 7:10] = grav_cm
+    imu[:, 1:4] = _attitude_from_rot(R_cm)
+    seq = oxiod.load(_write(tmp_path / "multi_users" / "user9" / "syn", 1, imu, vi), rate_hz=200.0)
+    assert seq.attrs["q_device_good"] and 3.5 < seq.attrs["q_device_tilt_vs_own_deg"] < 4.5
+    assert np.allclose(seq.acc_m_s2[::2], a_p + R[:, 2, :] * 9.81, atol=1e-6)
+    rms_cm = np.sqrt(np.mean((-9.81 * imu[:, 10:13] - a_p) ** 2, axis=0))
+    assert rms_cm.min() > 0.3  # what CoreMotion's userAcceleration gives
+    assert np.sqrt(np.mean((seq.acc_lin_m_s2[::2] - a_p) ** 2, axis=0)).max() < 0.1
 
 
 def test_default_rate_and_other_rate(tmp_path):

@@ -22,9 +22,15 @@ gyro does not corrupt it; without a phone orientation it is zero.
 
 The judgement (:func:`judge_device`): the angle between the phone's own up direction ``R_device^T e_z`` and
 the importer's, averaged over 1 s. Where it exceeds :data:`TILT_MAX_DEG` for at least :data:`MIN_SPAN_S`, the
-phone's orientation is judged bad there and the importer's own is used for ``acc_lin``
-(:func:`blend_acc_lin`). The rate agreement (the drift of :func:`gyro_agreement`) is recorded too; it does not
-decide, because the phones of the development data that are wrong are wrong by an offset that follows the gyro.
+phone's orientation is judged bad there (``--init device`` starts from the importer's own orientation there). The
+rate agreement (the drift of :func:`gyro_agreement`) is recorded too; it does not decide, because the phones of
+the development data that are wrong are wrong by an offset that follows the gyro.
+
+``acc_lin`` of the motion-capture importers is the importer's own ``acc - g up_own`` throughout
+(:func:`own_acc_lin`), whatever the judgement: below the threshold the phone's tilt is still 2-6 deg off the motion
+capture on many recordings (the OxIOD user2 ones, the iPhones in pockets) where the importer's is 1-2.5 deg off,
+and ``g sin(3 deg)`` is 0.5 m/s^2, which the paper mode integrates (``docs/results.md``, "The paper mode, held
+out, 2026-12-24").
 """
 
 from __future__ import annotations
@@ -52,7 +58,6 @@ HALF_WINDOW_S = 5.0  # half-width of the triangular window of the own gravity es
 TILT_MAX_DEG = 9.0  # disagreement above which the phone's orientation is judged bad (the own estimate: at most 5.0 deg off the mocap)
 SMOOTH_S = 1.0  # the disagreement is averaged over this long before the threshold
 MIN_SPAN_S = 1.0  # a bad span must last this long
-FADE_S = 0.25  # linear crossfade between the phone's acc_lin and the own one at the ends of a span
 AGREE_SPAN_S = 0.1  # the phone's rotation rate against the gyro's mean rate over spans this long
 AGREE_MIN_SPANS = 30
 AGREE_RIDGE = 0.05  # on the drift, relative to the weight of the bias: a drift must explain clearly more than a bias
@@ -294,35 +299,18 @@ def judge_device(t_s: np.ndarray, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, 
     )
 
 
-def blend_weight(n: int, spans: list[tuple[int, int]], fade: int) -> np.ndarray:
-    """(n,) weight of the own estimate: 1 inside the spans, ramping linearly to 0 over ``fade`` rows outside them."""
-    w = np.zeros(n)
-    k = np.arange(n)
-    for a, z in spans:
-        d = np.maximum(a - k, k - (z - 1))  # rows outside the span, 0 inside
-        w = np.maximum(w, np.clip(1.0 - d / max(fade, 1), 0.0, 1.0))
-    return w
+def own_acc_lin(acc_m_s2: np.ndarray, judgement: DeviceJudgement, g_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
+    """The gravity-free acceleration (N, 3) m/s^2 from the importer's own tilt, ``acc - g up_own``: what the importers
+    of the motion-capture recordings (Inria, OxIOD) write as ``acc_lin`` throughout (module docstring)."""
+    return np.asarray(acc_m_s2, dtype=float) - g_m_s2 * judgement.up_own
 
 
-def blend_acc_lin(acc_lin_device_m_s2: np.ndarray, acc_m_s2: np.ndarray, judgement: DeviceJudgement, rate_hz: float, g_m_s2: float = GRAVITY_M_S2) -> np.ndarray:
-    """``acc_lin`` (N, 3): the phone's where its orientation is good, ``acc - g up_own`` in the bad spans, a linear
-    crossfade of :data:`FADE_S` at their ends. Unchanged (the same array) when there is no bad span."""
+def bad_spans_notice(judgement: DeviceJudgement, n: int, rate_hz: float) -> str:
+    """The import notice for the spans where the phone's orientation is judged bad ("" without one): there
+    ``--init device`` starts from the importer's own orientation (``pdr_core.pipeline.init``)."""
     if not judgement.spans:
-        return acc_lin_device_m_s2
-    w = blend_weight(len(acc_m_s2), judgement.spans, int(round(FADE_S * rate_hz)))[:, None]
-    own = np.asarray(acc_m_s2, dtype=float) - g_m_s2 * judgement.up_own
-    return (1.0 - w) * acc_lin_device_m_s2 + w * own
-
-
-def acc_lin_source_with_own(source: str, own: str, judgement: DeviceJudgement, n: int, rate_hz: float) -> tuple[str, str]:
-    """The ``acc_lin_source`` attribute after :func:`blend_acc_lin` and a notice ("" when nothing changed):
-    ``source`` unchanged without a bad span, ``own`` when the spans cover the whole recording, else
-    ``"<source>; <own> in K span(s), S s"``."""
-    if not judgement.spans:
-        return source, ""
-    secs = sum(z - a for a, z in judgement.spans) / rate_hz
+        return ""
+    rows = sum(z - a for a, z in judgement.spans)
     why = f"the phone's orientation is off in tilt from the gyro and accelerometer (median {judgement.tilt_median_deg:.1f} deg; over {TILT_MAX_DEG:g} deg"
-    if sum(z - a for a, z in judgement.spans) >= n:
-        return own, f"{why} throughout): acc_lin from the importer's own orientation"
-    k = len(judgement.spans)
-    return f"{source}; {own} in {k} span(s), {secs:.1f} s", f"{why} in {k} span(s), {secs:.1f} s): acc_lin from the importer's own orientation there"
+    where = "throughout" if rows >= n else f"in {len(judgement.spans)} span(s), {rows / rate_hz:.1f} s"
+    return f"{why} {where}): judged bad there"

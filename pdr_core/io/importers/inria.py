@@ -28,6 +28,9 @@ Conventions applied here (see ``shared/data/README.md``, section "inria-attitude
   +90 degree yaw: ``R_enu_phone = Rz(+90 deg) R_nwu_phone``.
 - The mocap rigid body is the phone frame (within about 1.5 degrees): the reference orientation is
   world(mocap)-from-phone. Mocap world is z up, with a yaw of its own relative to east-north-up.
+- ``/imu/acc_lin`` is ``acc - 9.81 up_own`` from the importer's own tilt (``_attitude.py``), not the phone's
+  linear acceleration nor ``acc - R_device^T g``: the phone's tilt is 2-6 deg off the mocap on many recordings
+  (the iPhones in pockets) where the importer's is 1-2.5 deg off.
 """
 
 from __future__ import annotations
@@ -40,13 +43,12 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
+from pdr_core.io.importers._attitude import bad_spans_notice, judge_device, own_acc_lin
 from pdr_core.io.importers._sync import (
     GRAVITY_M_S2,
     SyncReport,
     clean_stream,
     clipped_samples,
-    derive_acc_lin,
     gap_free_span,
     interp_linear,
     interp_quat,
@@ -72,7 +74,7 @@ NAME_RE = re.compile(r"^(?P<person>[A-Za-z]+)_(?P<device>[A-Za-z0-9]+)_(?P<dist>
 DEVICES = {"nexus5": "Nexus 5", "iphone5": "iPhone 5", "iphone4s": "iPhone 4S"}
 UNKNOWN = "unknown"
 
-# the phone's linear acceleration is used as is only at full rate: median interval below this (s) ...
+# the phone's linear acceleration counts as offered (attrs acc_lin_phone_source) only at full rate: median interval below this (s) ...
 LIN_ACC_MAX_DT_S = 0.015
 # ... and covering the uniform clock to within this (s) at both ends
 LIN_ACC_COVER_TOL_S = 0.05
@@ -553,17 +555,13 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         and t_l[-1] >= t[-1] - LIN_ACC_COVER_TOL_S
         and not np.any(np.diff(t_l[(t_l >= t[0] - MAX_GAP_S) & (t_l <= t[-1] + MAX_GAP_S)]) > MAX_GAP_S)
     )
-    if full_rate:
-        acc_lin = interp_linear(t, t_l, la)
-        acc_lin_source = ACC_LIN_DEVICE
-    else:
-        acc_lin = derive_acc_lin(acc_m_s2, q_dev)
-        acc_lin_source = ACC_LIN_DERIVED
-        if platform == "android":
-            report.gaps.pop("linear-acceleration", None)  # not used
+    # what the phone offers (its gravity-free output at full rate, else acc - R_device^T g): recorded, not used
+    acc_lin_source = ACC_LIN_DEVICE if full_rate else ACC_LIN_DERIVED
+    if not full_rate and platform == "android":
+        report.gaps.pop("linear-acceleration", None)  # not used
     judged = judge_device(t, gyro, acc_m_s2, q_dev)
-    acc_lin = blend_acc_lin(acc_lin, acc_m_s2, judged, rate_hz)
-    acc_lin_source, note = acc_lin_source_with_own(acc_lin_source, ACC_LIN_OWN, judged, len(t), rate_hz)
+    acc_lin = own_acc_lin(acc_m_s2, judged)  # the phone's (above) is not written: _attitude.py, module docstring
+    note = bad_spans_notice(judged, len(t), rate_hz)
     if note:
         notices.append(f"{rec.name}: {note}")
 
@@ -591,7 +589,8 @@ def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
         **info,
         "original_files": [p.relative_to(root).as_posix() for p in files],
         "gt_time_offset_s": float(gt_offset),
-        "acc_lin_source": acc_lin_source,
+        "acc_lin_source": ACC_LIN_OWN,
+        "acc_lin_phone_source": acc_lin_source,  # what the phone offers, not used
         "rate_hz": float(rate_hz),
         "sync_report": report.summary(),
         "imu_span_s": [float(t[0]), float(t[-1])],

@@ -14,9 +14,13 @@ recorded in ``attrs["gt_time_offset_s"]``; ``align_clock=False`` keeps ``row / 1
 gravity x y z (g), user acceleration x y z (g), magnetic field x y z (uT). CoreMotion signs:
 
 - specific force ``acc = -(gravity + user) 9.81``;
-- gravity-free acceleration ``acc_lin = -9.81 user``. Checked on the five development recordings: the
+- CoreMotion's gravity-free acceleration is ``-9.81 user``. Checked on the five development recordings: the
   Vicon position, smoothed and differentiated twice, rotated into the phone frame, correlates with
-  ``-9.81 user`` at +0.66 to +0.88 (stacked axes), and with ``+9.81 user`` at the opposite value;
+  ``-9.81 user`` at +0.66 to +0.88 (stacked axes), and with ``+9.81 user`` at the opposite value. It is not
+  written: ``/imu/acc_lin`` is ``acc - 9.81 up_own`` from the importer's own tilt
+  (:func:`~pdr_core.io.importers._attitude.own_acc_lin`), because CoreMotion's gravity is 3.3-3.4 deg off the
+  Vicon's in tilt (median) on the user2 recordings, against 1.5-1.6 deg for the importer's, and the paper mode
+  integrates the 0.5 m/s^2 that leaks into the horizontal (``attrs["acc_lin_phone_source"]`` names it);
 - attitude: ``R_world_phone = Rz(yaw) Rx(pitch) Ry(roll)`` (CoreMotion's frame, z up, arbitrary
   heading). Checked: ``R^T [0, 0, -1]`` reproduces the gravity columns within 1e-4 g, the opposite
   yaw sign does not reproduce the gyro; against the Vicon orientation the tilt agrees within a few
@@ -58,7 +62,7 @@ from pdr_core.io.importers._reference_fix import (
     flag_glitches,
     relative_rates,
 )
-from pdr_core.io.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
+from pdr_core.io.importers._attitude import bad_spans_notice, judge_device, own_acc_lin
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
@@ -236,7 +240,6 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
     gyro = cols[:, 4:7]
     grav_g, user_g = cols[:, 7:10], cols[:, 10:13]
     acc = -(grav_g + user_g) * GRAVITY_M_S2
-    acc_lin = -user_g * GRAVITY_M_S2
     q_dev = attitude_to_quat(cols[:, 1], cols[:, 2], cols[:, 3])
 
     t = uniform_clock(rec, {"imu": (float(t_imu[0]), float(t_imu[-1]))}, rate_hz)
@@ -290,10 +293,9 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
     acc_clipped = mask_on_clock(t, t_imu, clip_raw)
     acc_u = interp_linear(t, t_imu, acc)
     q_dev_u = interp_quat(t, t_imu, q_dev)
-    acc_lin_u = interp_linear(t, t_imu, acc_lin)
     judged = judge_device(t, gyro_u, acc_u, q_dev_u)
-    acc_lin_u = blend_acc_lin(acc_lin_u, acc_u, judged, rate_hz)
-    acc_lin_source, note = acc_lin_source_with_own(ACC_LIN_DEVICE, ACC_LIN_OWN, judged, len(t), rate_hz)
+    acc_lin_u = own_acc_lin(acc_u, judged)  # not CoreMotion's userAcceleration (module docstring)
+    note = bad_spans_notice(judged, len(t), rate_hz)
 
     root, between = _layout(rec, None)
     name = name_for(rec, root)
@@ -311,7 +313,8 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ, *, align_clock: bool = Tru
         "person": _norm(person),
         "motion": "walking",
         "original_files": rel,
-        "acc_lin_source": acc_lin_source,
+        "acc_lin_source": ACC_LIN_OWN,
+        "acc_lin_phone_source": ACC_LIN_DEVICE,  # what the file offers, not used
         "rate_hz": float(rate_hz),
         "sync_report": summary if summary else "no duplicate stamps or gaps",
         "gt_time_offset_s": offset_s,
