@@ -182,7 +182,7 @@ def overhead(tmp: Path, workers: int, n_noop: int, n_trivial: int) -> tuple[floa
     """The cluster's own costs, measured with warm workers through the executor the commands use: its start-up
     (start, the workers' first task: their imports, close), a no-op task, and ``pdr-run``'s task on a trivial
     recording (8 s, one per task) against the same tasks in this process. Returns (one-off s, per task s)."""
-    from pdr_core.cli import Job, run_task
+    from pdr_core.pipeline.tasks import Job, run_task
     from pdr_core.config import mode_defaults
     from pdr_core.io.sequence import write_sequence
     from pdr_core.model.adapter import ConstantAdapter
@@ -200,7 +200,7 @@ def overhead(tmp: Path, workers: int, n_noop: int, n_trivial: int) -> tuple[floa
     cfg = mode_defaults("paper")
 
     def tasks(ex, out, fs):
-        job = Job(ConstantAdapter(), ex, cfg=cfg, init_mode="auto", out_dir=str(tmp / out), tum=False, plot=False, report=False, floor_plans=None, compress=False, quiet=True, batch=1, exports=())
+        job = Job.of(ConstantAdapter(), ex, cfg=cfg, init_mode="auto", out_dir=str(tmp / out), tum=False, plot=False, report=False, floor_plans=None, compress=False, quiet=True, batch=1, exports=())
         return [(job, "batch", [f], {}) for f in fs]
 
     warm, timed = files[: 2 * workers], files[2 * workers :]

@@ -63,7 +63,7 @@ def run_only(rec: Path, out: Path, piece_s: float, backend: str) -> None:
     import h5py
 
     from pdr_core.model.adapter import load_adapter
-    from pdr_core.cli import default_model, load_config
+    from pdr_core.pipeline.inputs import default_model, load_config
     from pdr_core.pipeline.stream import stream_run
 
     adapter = load_adapter(default_model(None))

@@ -85,7 +85,7 @@ def raw_pages(raw: Path, docs: Path, tmp: Path) -> None:
 def main() -> None:
     from dataclasses import replace
 
-    from pdr_core.cli import default_model, load_config
+    from pdr_core.pipeline.inputs import default_model, load_config
     from pdr_core.evaluation.reference import gt_on_clock
     from pdr_core.io.report import ReportSink
     from pdr_core.io.sequence import Reference, read_sequence

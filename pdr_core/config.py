@@ -18,6 +18,8 @@ import numpy as np
 
 from pdr_core.errors import InputError
 
+DEFAULT_RATE_HZ = 200.0  # the IMU rate of the sequence files the importers write and the filter runs at (Hz)
+
 # --- the 18-dim error state, declared once -------------------------------------------------------
 STATE_DIM = 18
 NOISE_DIM = 15
@@ -90,7 +92,7 @@ class FilterConfig:
     speed_window_s: float = 5.0
     speed_cap_m_s: float = 2.0
     # sampling
-    rate_hz: float = 200.0
+    rate_hz: float = DEFAULT_RATE_HZ
     # acceleration input: "linear" (gravity-free, g = 0) or "raw" (with gravity, g in the propagation)
     acc_mode: str = "linear"
     gravity_m_s2: float = 9.81

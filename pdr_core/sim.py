@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pdr_core.config import FilterConfig
+from pdr_core.config import DEFAULT_RATE_HZ, FilterConfig
 from pdr_core.filter.lie import rot_to_quat, so3_exp, so3_log
 from pdr_core.io.sequence import Reference, Sequence, validate
 
@@ -51,7 +51,7 @@ class SimConfig:
     """Parameters of a simulated walk. Angles in the names' units; noise densities are one-sided PSD roots."""
 
     duration_s: float = 120.0
-    rate_hz: float = 200.0
+    rate_hz: float = DEFAULT_RATE_HZ
     placement: str = "hand"  # one of PLACEMENTS
     # --- walker: speed and path --------------------------------------------------------------------
     speed_m_s: float = 1.3  # mean walking speed while walking (stops and ramps excluded)

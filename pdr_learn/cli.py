@@ -10,8 +10,10 @@ from pathlib import Path
 import click
 import numpy as np
 
-from pdr_core.cli import CLUSTER_OPTIONS, Command, check_output_file, guarded, load_config, read_config, read_inputs, version_option, with_options
+from pdr_core.clikit import CLUSTER_OPTIONS, Command, guarded, progress_factory, stderr_line, version_option, with_options
 from pdr_core.errors import EXIT_BAD_INPUT, InputError
+from pdr_core.io.sequence import check_preconditions
+from pdr_core.pipeline.inputs import Inputs, check_output_file, expand_inputs, load_config, read_config, read_inputs
 
 
 def _bar(items, desc):
@@ -48,7 +50,7 @@ def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resum
         return _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, workers, scheduler)
     check_output_file(out, force or resume is not None)
     tcfg = _settings(TrainConfig, config, epochs, max_minutes, seed, val)
-    cfg = load_config(config, acc_mode)
+    cfg = load_config(config, acc_mode, echo=stderr_line)
     if resume is not None:
         check_checkpoint(resume, tcfg, cfg)
     _make_parent(out)
@@ -94,7 +96,7 @@ def _settings(cls, config, epochs, max_minutes, seed, val):
 
 def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, workers=None, scheduler=None) -> None:
     """``pdr-train --mode velocity``: supervised training of the velocity network, then a validation table (the
-    NumPy filter's runs on the validation recordings by :func:`pdr_core.cli.evaluate_files`, on a cluster with
+    NumPy filter's runs on the validation recordings by :func:`pdr_core.pipeline.tasks.evaluate_files`, on a cluster with
     ``workers`` / ``scheduler``)."""
     import numpy as np
 
@@ -105,18 +107,18 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
         raise InputError(resume, "--resume is not available with --mode velocity (training takes minutes: run it again)")
     check_output_file(out, force)
     vcfg = _settings(VelocityTrainConfig, config, epochs, max_minutes, seed, val)
-    cfg = load_config(config, acc_mode, "velocity")
+    cfg = load_config(config, acc_mode, "velocity", echo=stderr_line)
     _make_parent(out)
     with tempfile.TemporaryDirectory(prefix="pdr-train-") as tmp, open_executor(workers, scheduler) as ex:
         paths, refused = training_files(data, cfg, "raw", Path(tmp), waypoints_ok=True)
         report = train_velocity(paths, out, vcfg, cfg, progress=_bar, echo=lambda m: click.echo(m, err=True))
         if report.val_names:
-            from pdr_core.cli import Inputs, evaluate_files
             from pdr_core.model.adapter import load_adapter
+            from pdr_core.pipeline.tasks import evaluate_files
 
             files = Inputs()
             files.extend(Path(p) for p in report.val_paths)
-            done = evaluate_files(files, load_adapter(out), cfg, ex, quiet=True, methods=("iekf", "still", "pdr"), prog="pdr-train")
+            done = evaluate_files(files, load_adapter(out), cfg, ex, quiet=True, methods=("iekf", "still", "pdr"), prog="pdr-train", progress=progress_factory(), echo=stderr_line)
             rows = done.rows
             click.echo("\nValidation recordings, velocity mode against standing still and PDR (ATE m / horizontal velocity RMSE m/s):\n")
             click.echo("| recording | velocity mode | standing still | PDR |")
@@ -143,12 +145,11 @@ def training_files(data, cfg, acc_input: str, tmp: Path, waypoints_ok: bool = Fa
     notice) and such a file is handed to training as a repaired copy under ``tmp``; a file that cannot be
     read, has no reference, or does not fit the configuration is reported and left out.
     """
-    from pdr_core.cli import expand_inputs
     from pdr_core.io.sequence import write_sequence
     from pdr_learn.data import prepare
 
     files = expand_inputs(tuple(Path(d) for d in data))
-    seqs, errors = read_inputs(files, "pdr-train")
+    seqs, errors = read_inputs(files, "pdr-train", echo=stderr_line)
     refused = len(errors)
     paths: list[Path] = []
     for i, s in enumerate(seqs):
@@ -178,10 +179,7 @@ def check_waypoint_recording(seq, cfg) -> None:
     """What velocity training needs of a recording with waypoints: the rate, the accelerometer with gravity, the
     phone's orientation and two valid waypoints (:class:`InputError` otherwise)."""
     path = seq.attrs.get("_path", seq.name)
-    if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
-        raise InputError(path, f"is at {seq.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
-    if seq.acc_m_s2 is None:
-        raise InputError(path, "has no /imu/acc, which the velocity mode needs")
+    check_preconditions(seq, cfg.rate_hz, "velocity", path=path)
     if seq.q_device_wxyz is None:
         raise InputError(path, f"has a {seq.gt.kind} reference but no phone orientation (/imu/q_device): its targets cannot be brought into the phone's frame")
     if int(np.sum(seq.gt.valid)) < 2:

@@ -17,7 +17,7 @@ import numpy as np
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.evaluation.reference import ReferenceInit, body_velocity_target, gt_on_clock, reference_initial_state, velocity_w
-from pdr_core.io.sequence import Sequence, read_sequence, sequence_files
+from pdr_core.io.sequence import Sequence, check_preconditions, read_sequence, sequence_files
 
 
 @dataclass(eq=False)
@@ -55,11 +55,7 @@ def prepare(seq: Sequence, cfg: FilterConfig, acc_input: str) -> TrainRecording:
         raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
     if not seq.gt.is_dense:
         raise InputError(seq.attrs.get("_path", seq.name), f"has a {seq.gt.kind} reference: training needs a dense (motion-capture) one")
-    if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
-        raise InputError(seq.attrs.get("_path", seq.name), f"is at {seq.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
-    need_raw = cfg.acc_mode == "raw" or acc_input == "raw"
-    if need_raw and seq.acc_m_s2 is None:
-        raise InputError(seq.attrs.get("_path", seq.name), "has no /imu/acc, which raw acceleration needs")
+    check_preconditions(seq, cfg.rate_hz, "paper", cfg.acc_mode, acc_input=acc_input, path=seq.attrs.get("_path", seq.name))
     v, ok = velocity_w(seq.gt, seq.t_s)
     target = body_velocity_target(v)
     return TrainRecording(

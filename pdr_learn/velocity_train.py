@@ -42,7 +42,7 @@ from pdr_core.pipeline.init import significant_device_gyro_bias
 from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.metrics import fit_yaw_2d
 from pdr_core.evaluation.reference import gt_on_clock, velocity_w
-from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, read_sequence
+from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, check_preconditions, read_sequence
 from pdr_core.model.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
 from pdr_learn.velocity_net import CHANNEL_SCALINGS, HEADS, VelocityNet
 
@@ -211,8 +211,7 @@ def recording_examples(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 
         raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
     if not seq.gt.is_dense:
         raise InputError(seq.attrs.get("_path", seq.name), f"has a {seq.gt.kind} reference: training needs a dense (motion-capture) one")
-    if seq.acc_m_s2 is None:
-        raise InputError(seq.attrs.get("_path", seq.name), "has no /imu/acc, which the velocity mode needs")
+    check_preconditions(seq, None, "velocity", path=seq.attrs.get("_path", seq.name))
     gyro, acc, grav, t_orig, s = _resampled(seq, tempo)
     ends, imu, R_il = recording_windows(gyro, acc, seq.rate_hz, vcfg.window, vcfg.train_every, gravity_i=grav)
     if len(ends) == 0:
@@ -238,8 +237,7 @@ def waypoint_windows(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 1.
     ``(imu (E, 6, W), R_wl (E, 3, 3) from the phone's orientation, u_map (E, 2) the interval's mean velocity in the
     map's frame (m/s, scaled by the tempo), segment (E,) the interval's index)``."""
     path = seq.attrs.get("_path", seq.name)
-    if seq.acc_m_s2 is None:
-        raise InputError(path, "has no /imu/acc, which the velocity mode needs")
+    check_preconditions(seq, None, "velocity", path=path)
     if seq.q_device_wxyz is None:
         raise InputError(path, "has waypoints but no phone orientation (/imu/q_device): its targets cannot be brought into the phone's frame")
     t_wp, p_wp = _waypoint_segments(seq)
@@ -678,8 +676,7 @@ def train_velocity(
     torch.manual_seed(vcfg.seed)
     seqs = [read_sequence(p, repair_max_s=REPAIR_MAX_S) for p in paths]
     for s in seqs:
-        if abs(s.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
-            raise InputError(s.name, f"is at {s.rate_hz:g} Hz, training runs at {cfg.rate_hz:g} Hz")
+        check_preconditions(s, cfg.rate_hz, path=s.name)
     seqs = [gyro_bias_removed(s, cfg, echo) for s in seqs]
     is_val = [any(fnmatch.fnmatch(s.name, p) for p in vcfg.val_patterns) for s in seqs]
     train_seqs = [s for s, v in zip(seqs, is_val) if not v]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core.cli import default_model, load_config
+from pdr_core.pipeline.inputs import default_model, load_config
 from pdr_core.config import ErrorState as E
 from pdr_core.config import FilterConfig
 from pdr_core.filter.iekf import make_state

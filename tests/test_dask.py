@@ -287,7 +287,7 @@ def test_raw_recordings_import_and_run_on_a_cluster(raw_data_dir, cluster, tmp_p
 
 def test_a_lost_task_is_one_error_line_per_recording(monkeypatch):
     """A task whose workers all died (Dask's KilledWorker): each of its recordings gets an error line and counts."""
-    from pdr_core.cli import _run_tasks
+    from pdr_core.pipeline.tasks import run_tasks
     from pdr_core.pipeline.cluster import Lost
 
     class Fake:
@@ -295,8 +295,7 @@ def test_a_lost_task_is_one_error_line_per_recording(monkeypatch):
             yield 0, Lost("its worker died each time it ran it")
 
     lines = []
-    monkeypatch.setattr("click.echo", lambda m, err=False: lines.append(m))
-    reps = list(_run_tasks(Fake(), None, [("job", "batch", ["a.h5", "b.h5"], {})], lambda t: t[2], None, "pdr-run"))
+    reps = list(run_tasks(Fake(), None, [("job", "batch", ["a.h5", "b.h5"], {})], lambda t: t[2], None, "pdr-run", echo=lines.append))
     assert reps[0].failures == 2 and reps[0].n == 2
     assert lines == ["pdr-run: error: a.h5: its worker died each time it ran it; skipped", "pdr-run: error: b.h5: its worker died each time it ran it; skipped"]
 
@@ -304,7 +303,7 @@ def test_a_lost_task_is_one_error_line_per_recording(monkeypatch):
 def test_train_validation_runs_on_the_cluster(walks, cluster):
     """pdr-train's validation runs of the NumPy filter (learned and constant adapter on whole recordings) on a
     cluster: the numbers of the run in this process, bit for bit."""
-    from pdr_core.cli import load_config
+    from pdr_core.pipeline.inputs import load_config
     from pdr_core.pipeline.cluster import DaskExecutor
     from pdr_learn import data as D
     from pdr_learn.train import compare_on_validation

@@ -13,6 +13,7 @@ from rate_checks import orientation_rate_error
 
 from pdr_core.errors import InputError
 from pdr_core.io.importers import gsd
+from pdr_core.io.importers._geo import tangent_plane_enu
 from pdr_core.io.sequence import read_sequence, write_sequence
 
 # a ground-floor walk and the one that goes down two floors and back twice
@@ -89,13 +90,13 @@ def test_landmarks_in_metres():
     M = 6378137.0 * (1 - e2) / (1 - e2 * s * s) ** 1.5  # meridian radius of curvature, m
     N = 6378137.0 / np.sqrt(1 - e2 * s * s)  # prime vertical radius, m
     d = 1e-4  # degrees: about 11 m north, 7 m east
-    enu = gsd.geodetic_to_enu(np.array([lat0 + d, lat0, lat0]), np.array([lon0, lon0 + d, lon0]), lat0, lon0)
+    enu = tangent_plane_enu(np.array([lat0 + d, lat0, lat0]), np.array([lon0, lon0 + d, lon0]), lat0, lon0)
     np.testing.assert_allclose(enu[0, :2], [0.0, M * np.radians(d)], atol=2e-6)
     # east along the parallel, which curves north of the plane: x^2 tan(lat) / 2N = 5 um
     np.testing.assert_allclose(enu[1, :2], [N * np.cos(np.radians(lat0)) * np.radians(d), 4.8e-6], atol=2e-7)
     np.testing.assert_array_equal(enu[2], 0.0)
     # 300 m away the plane's horizontal distance is the ellipsoid's within 1 mm (the drop below the plane is 7 mm)
-    far = gsd.geodetic_to_enu(np.array([lat0 + 300 / M * 180 / np.pi]), np.array([lon0]), lat0, lon0)[0]
+    far = tangent_plane_enu(np.array([lat0 + 300 / M * 180 / np.pi]), np.array([lon0]), lat0, lon0)[0]
     assert abs(far[1] - 300.0) < 1e-3 and -0.008 < far[2] < -0.006
 
 

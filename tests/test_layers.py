@@ -1,5 +1,7 @@
 """The package layout is the architecture (docs/architecture.md): imports point one way, from the entry points
-down to the maths, with no circle between modules, and pdr_learn imports pdr_core, never the other way."""
+down to the maths, with no circle between modules; pdr_learn imports pdr_core, never the other way; and nothing
+outside the commands (pdr_learn, benchmarks, scripts, examples) imports the command module pdr_core.cli: they call
+the pipeline."""
 
 from __future__ import annotations
 
@@ -16,8 +18,11 @@ LAYERS = [
     {"evaluation"},
     {"io", "sim"},
     {"pipeline"},
-    {"cli", "demo"},
+    {"cli", "clikit", "demo"},
 ]
+
+# the code beside pdr_core that uses it as a library
+USERS = ("pdr_learn", "benchmarks", "scripts", "examples")
 
 
 def _module_name(path: Path) -> str:
@@ -93,6 +98,23 @@ def test_pdr_core_never_imports_pdr_learn():
         assert not any(d.startswith("pdr_learn") for d in _imports(f)), f
 
 
+def _reaches_the_commands(path: Path) -> list[str]:
+    return sorted(d for d in _imports(path) if d == "pdr_core.cli" or d.startswith("pdr_core.cli."))
+
+
+def test_no_user_of_the_package_imports_the_command_module():
+    files = [f for pkg in USERS for f in sorted((REPO / pkg).rglob("*.py"))]
+    assert any(f.parts[-2] == "benchmarks" for f in files) and any(f.parts[-2] == "scripts" for f in files)
+    bad = {str(f.relative_to(REPO)): d for f in files if (d := _reaches_the_commands(f))}
+    assert not bad, bad
+
+
+def test_pdr_learn_imports_pdr_core_and_has_no_import_circle():
+    graph = _graph("pdr_learn")
+    assert _find_circle(graph) is None, " -> ".join(_find_circle(graph))
+    assert any(d.startswith("pdr_core.") for f in sorted((REPO / "pdr_learn").rglob("*.py")) for d in _imports(f))
+
+
 def test_the_checks_see_a_circle_and_an_upward_import(tmp_path):
     """The checks above would fail on a real circle or an upward import (they are not vacuous)."""
     circle = {"pdr_core.filter.a": {"pdr_core.filter.b"}, "pdr_core.filter.b": {"pdr_core.filter.c"}, "pdr_core.filter.c": {"pdr_core.filter.a"}}
@@ -103,3 +125,5 @@ def test_the_checks_see_a_circle_and_an_upward_import(tmp_path):
     f = tmp_path / "m.py"
     f.write_text("def g():\n    from pdr_core.pipeline.run import run_sequences\n")
     assert "pdr_core.pipeline.run" in _imports(f)
+    f.write_text("from pdr_core import cli\nfrom pdr_core.clikit import Command\n")
+    assert _reaches_the_commands(f) == ["pdr_core.cli"]

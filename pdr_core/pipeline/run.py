@@ -21,7 +21,7 @@ from pdr_core.filter.loop import run_filter_checked
 from pdr_core.filter.iekf import make_state
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
 from pdr_core.filter.measurements import BodyVelocityPseudo
-from pdr_core.io.sequence import Sequence
+from pdr_core.io.sequence import Sequence, check_preconditions
 from pdr_core.model import fusion
 from pdr_core.model.velocity import device_yaw_offset
 
@@ -57,24 +57,15 @@ class RunResult:
 
 
 def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
-    """The acceleration the filter propagates with: ``acc_lin`` (linear mode) or ``acc`` (raw mode)."""
-    if cfg.acc_mode == "raw":
-        if seq.acc_m_s2 is None:
-            raise InputError(seq.name or None, "raw acceleration mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
-        return seq.acc_m_s2
-    return seq.acc_lin_m_s2
+    """The acceleration the filter propagates with: ``acc_lin`` (linear mode) or ``acc`` (raw mode; present once
+    :func:`pdr_core.io.sequence.check_preconditions` passed)."""
+    return seq.acc_m_s2 if cfg.acc_mode == "raw" else seq.acc_lin_m_s2
 
 
 def velocity_acc(seq: Sequence) -> np.ndarray:
-    """The accelerometer with gravity, which the velocity mode needs (its network's input and its gravity)."""
-    if seq.acc_m_s2 is None:
-        raise InputError(seq.name or None, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
+    """The accelerometer with gravity, which the velocity mode needs (its network's input and its gravity;
+    present once :func:`pdr_core.io.sequence.check_preconditions` passed)."""
     return seq.acc_m_s2
-
-
-def _check_rate(seq: Sequence, cfg: FilterConfig) -> None:
-    if abs(seq.rate_hz - cfg.rate_hz) > 1e-6 * cfg.rate_hz:
-        raise InputError(seq.name or None, f"recording is at {seq.rate_hz:g} Hz but the filter is configured for {cfg.rate_hz:g} Hz (re-import with --rate {cfg.rate_hz:g} or set rate_hz)")
 
 
 def _pad(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
@@ -206,8 +197,7 @@ def run_sequences(
 
     inits, noises = [], []
     for s in seqs:
-        _check_rate(s, cfg)
-        filter_acc(s, cfg)
+        check_preconditions(s, cfg.rate_hz, getattr(adapter, "mode", "paper"), cfg.acc_mode)
         inits.append(with_device_gyro_bias(initial_state(s, init_mode), s, cfg.device_gyro_bias_min_z))
         if getattr(adapter, "mode", "paper") == "paper":
             noises.append(adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0])

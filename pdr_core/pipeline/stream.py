@@ -29,7 +29,7 @@ import numpy as np
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.filter.iekf import make_state
-from pdr_core.io.sequence import REPAIR_MAX_S, Reference, Sequence, _repair_imu, validate
+from pdr_core.io.sequence import REPAIR_MAX_S, Reference, Sequence, _repair_imu, check_preconditions, validate
 from pdr_core.model import fusion
 
 STREAM_MIN_S = 600.0  # pdr-run streams recordings longer than this (s)
@@ -160,7 +160,7 @@ def stream_run(
     from pdr_core.pipeline.init import initial_covariance, initial_state, with_device_gyro_bias
     from pdr_core.io.sinks import ResultSink, Sinks, TrajectorySink
     from pdr_core.model.velocity import device_yaw_offset
-    from pdr_core.pipeline.run import RunResult, _check_rate, clipped_count, filter_acc
+    from pdr_core.pipeline.run import RunResult, clipped_count
 
     velocity = getattr(adapter, "mode", "paper") == "velocity"
     with SequenceReader(path) as rd:
@@ -168,10 +168,7 @@ def stream_run(
             raise InputError(rd.path, f"attribute 'rate_hz' must be a positive number of Hz, found {rd.attrs.get('rate_hz')!r}")
         n_piece = max(2, int(round(piece_s * rd.rate_hz)))
         head = rd.piece(0, min(rd.n, max(n_piece, int(round(INIT_HEAD_S * rd.rate_hz)))), repair_max_s, units=True, gt=True)
-        _check_rate(head, cfg)
-        filter_acc(head, cfg)
-        if velocity and head.acc_m_s2 is None:
-            raise InputError(rd.name, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
+        check_preconditions(head, cfg.rate_hz, "velocity" if velocity else "paper", cfg.acc_mode)
         ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
         i0 = ini.index
         # the heading aid: whether the run fuses it and its measured value (velocity mode)

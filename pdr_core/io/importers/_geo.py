@@ -53,10 +53,26 @@ def enu_from_geodetic(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float, h_m=No
         h = np.broadcast_to(np.asarray(h_m, dtype=float), shape)
         h_plane, h0_plane, up = np.where(np.isfinite(h), h, h0_m), float(h0_m), h - h0_m
     d = geodetic_to_ecef(lat, lon, h_plane) - geodetic_to_ecef(lat0_deg, lon0_deg, h0_plane)
+    east, north, _ = _enu_axes(lat0_deg, lon0_deg)
+    return np.stack([d @ east, d @ north, up], axis=-1)
+
+
+def _enu_axes(lat0_deg: float, lon0_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The east, north and up unit vectors (ECEF) of the plane tangent to the ellipsoid at the origin."""
     phi, lam = np.radians(lat0_deg), np.radians(lon0_deg)
     east = np.array([-np.sin(lam), np.cos(lam), 0.0])
     north = np.array([-np.sin(phi) * np.cos(lam), -np.sin(phi) * np.sin(lam), np.cos(phi)])
-    return np.stack([d @ east, d @ north, up], axis=-1)
+    up = np.array([np.cos(phi) * np.cos(lam), np.cos(phi) * np.sin(lam), np.sin(phi)])
+    return east, north, up
+
+
+def tangent_plane_enu(lat_deg, lon_deg, lat0_deg: float, lon0_deg: float) -> np.ndarray:
+    """East, north, up (..., 3) m of WGS84 points at zero height in the plane tangent to the ellipsoid at the
+    origin (zero height): east and north as :func:`enu_from_geodetic`, up the point's height over that plane
+    (below it: negative, the ellipsoid's drop)."""
+    d = geodetic_to_ecef(lat_deg, lon_deg) - geodetic_to_ecef(lat0_deg, lon0_deg)
+    east, north, up = _enu_axes(lat0_deg, lon0_deg)
+    return np.stack([d @ east, d @ north, d @ up], axis=-1)
 
 
 def ecef_to_geodetic(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

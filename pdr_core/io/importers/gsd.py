@@ -39,6 +39,7 @@ import numpy as np
 from pdr_core.errors import InputError
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
+    MAX_GAP_S,
     SyncReport,
     clean_stream,
     derive_acc_lin,
@@ -47,17 +48,15 @@ from pdr_core.io.importers._sync import (
     interp_quat,
     uniform_clock,
 )
+from pdr_core.io.importers._geo import enu_from_geodetic
 from pdr_core.io.importers.xyz10 import rotation_vector_to_quat
 from pdr_core.io.sequence import Reference, Sequence, validate
 
-MAX_GAP_S = 0.5  # a hole in a sensor stream longer than this is not bridged by interpolation
 # line type -> (stream name, number of values after the two time stamps)
 IMU_LINES = {"ACCE": ("accelerometer", 3), "GYRO": ("gyroscope", 3), "AHRS": ("AHRS", 6)}
 POSI = "POSI"
 ACC_LIN_DERIVED = "derived: acc - R_device^T g"
 GT_FRAME = "east-north-up of the first landmark (WGS84 tangent plane), m; true north"
-WGS84_A_M = 6378137.0
-WGS84_F = 1.0 / 298.257223563
 _HEAD_BYTES = 8192
 _SIGNATURE = "GetSensorData"
 _DATA_LINE = re.compile(r"^(ACCE|GYRO|AHRS|MAGN|POSI);[-+0-9.eE]+;", re.MULTILINE)
@@ -155,28 +154,6 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, s
     return out, posi[:, [0, 2, 3, 4, 5]], head
 
 
-def geodetic_to_enu(lat_deg: np.ndarray, lon_deg: np.ndarray, lat0_deg: float, lon0_deg: float) -> np.ndarray:
-    """East, north, up (n, 3) m of points at zero height on the WGS84 ellipsoid, in the tangent plane at
-    (``lat0_deg``, ``lon0_deg``): geodetic -> ECEF -> east-north-up."""
-
-    def ecef(lat, lon):
-        lat, lon = np.radians(lat), np.radians(lon)
-        e2 = WGS84_F * (2.0 - WGS84_F)
-        n = WGS84_A_M / np.sqrt(1.0 - e2 * np.sin(lat) ** 2)
-        return np.stack([n * np.cos(lat) * np.cos(lon), n * np.cos(lat) * np.sin(lon), n * (1.0 - e2) * np.sin(lat)], axis=-1)
-
-    d = ecef(np.asarray(lat_deg, float), np.asarray(lon_deg, float)) - ecef(np.float64(lat0_deg), np.float64(lon0_deg))
-    la, lo = np.radians(lat0_deg), np.radians(lon0_deg)
-    R = np.array(
-        [
-            [-np.sin(lo), np.cos(lo), 0.0],
-            [-np.sin(la) * np.cos(lo), -np.sin(la) * np.sin(lo), np.cos(la)],
-            [np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)],
-        ]
-    )
-    return d @ R.T
-
-
 def sensor_clock(path: Path, name: str, app_s: np.ndarray, sensor_s: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Sample times on the AppTimestamp clock: ``SensorTimestamp + median(AppTimestamp - SensorTimestamp)``; also
     the offset (s) and the spread of the app's stamps about it (1.4826 MAD, s)."""
@@ -221,7 +198,7 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         report.duplicates["landmarks"] = int(np.sum(~keep))
     posi = posi[keep]
     lat0, lon0 = float(posi[0, 1]), float(posi[0, 2])
-    enu = geodetic_to_enu(posi[:, 1], posi[:, 2], lat0, lon0)
+    enu = enu_from_geodetic(posi[:, 1], posi[:, 2], lat0, lon0)
     m = len(posi)
     gt = Reference(
         t_s=posi[:, 0],

@@ -42,7 +42,9 @@ import numpy as np
 from pdr_core.errors import InputError
 from pdr_core.io.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
 from pdr_core.io.importers._sync import (
+    DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
+    MAX_GAP_S,
     SyncReport,
     clean_stream,
     clipped_samples,
@@ -77,7 +79,6 @@ LIN_ACC_MAX_DT_S = 0.015
 # ... and covering the uniform clock to within this (s) at both ends
 LIN_ACC_COVER_TOL_S = 0.05
 # a stream hole longer than this (s) is not interpolated over: the longest span without one is kept
-MAX_GAP_S = 0.5
 # the reference is kept this far (s) beyond the IMU span at both ends
 GT_MARGIN_S = 0.5
 # glitch rules for the reference (see :func:`reference_glitches`)
@@ -458,7 +459,7 @@ def _yaw_quat(angle_rad: float) -> np.ndarray:
     return np.array([np.cos(angle_rad / 2), 0.0, 0.0, np.sin(angle_rad / 2)])
 
 
-def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
+def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     """Load one Inria recording into a validated :class:`Sequence` (not written).
 
     The IMU is interpolated onto a uniform clock at ``rate_hz`` over the span where gyro,

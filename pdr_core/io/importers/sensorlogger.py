@@ -36,7 +36,7 @@ import numpy as np
 
 from pdr_core.errors import InputError
 from pdr_core.io.importers._geo import enu_from_geodetic
-from pdr_core.io.importers._sync import DEFAULT_RATE_HZ, SyncReport, clean_stream, interp_linear, interp_quat, uniform_clock
+from pdr_core.io.importers._sync import DEFAULT_RATE_HZ, MAX_GAP_S, SyncReport, clean_stream, gap_free_span, interp_linear, interp_quat, uniform_clock
 from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot
 from pdr_core.io.sequence import Reference, Sequence, validate
 
@@ -63,7 +63,6 @@ QUAT = ("qw", "qx", "qy", "qz")
 # the filter needs the IMU sampled at least this fast (Hz, median rate of the gyroscope and accelerometer files)
 MIN_RATE_HZ = 25.0
 # a hole in a stream longer than this (s) is not interpolated over: the longest span without one is kept
-MAX_GAP_S = 0.5
 # GPS fixes are kept this far (s) outside the IMU span (a cached fix from long before the start is dropped)
 GPS_MARGIN_S = 1.0
 # Orientation.csv and Gravity.csv must agree on the phone's up axis to within this angle (deg, median)
@@ -376,22 +375,6 @@ def _median_rate_hz(t_s: np.ndarray) -> float:
     return float(1.0 / np.median(np.diff(t_s)))
 
 
-def _gap_free_span(streams: dict[str, np.ndarray]) -> tuple[float, float]:
-    """The longest interval inside the common span of ``streams`` (name -> times, s) in which no stream has a
-    hole longer than :data:`MAX_GAP_S`."""
-    lo = max(float(t[0]) for t in streams.values())
-    hi = min(float(t[-1]) for t in streams.values())
-    holes = sorted((float(t[i]), float(t[i + 1])) for t in streams.values() for i in np.nonzero(np.diff(t) > MAX_GAP_S)[0])
-    pieces, start = [], lo
-    for a, b in holes:
-        if b <= start or a >= hi:
-            continue
-        pieces.append((start, max(a, start)))
-        start = b
-    pieces.append((start, hi))
-    return max(pieces, key=lambda ab: ab[1] - ab[0])
-
-
 def _check_needs(exp: _Export, meta: dict[str, str]) -> None:
     """Refuse, in one line, an export without what the filter needs: the gyroscope and the accelerometer."""
     missing = []
@@ -538,7 +521,7 @@ def _load(exp: _Export, rate_hz: float) -> Sequence:
     for k, t in streams.items():
         rates.setdefault(k.title().replace(" ", ""), _median_rate_hz(t))
 
-    span = _gap_free_span(streams)
+    span = gap_free_span(streams, MAX_GAP_S)
     full = (max(float(t[0]) for t in streams.values()), min(float(t[-1]) for t in streams.values()))
     t = uniform_clock(rec, {**{k: (float(v[0]), float(v[-1])) for k, v in streams.items()}, "gap-free span": span}, rate_hz)
 

@@ -44,6 +44,7 @@ import pdr_core.strict_json as strict_json
 from pdr_core.errors import InputError
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
+    MAX_GAP_S,
     SyncReport,
     clean_stream,
     bridge_held_orientation,
@@ -57,7 +58,6 @@ from pdr_core.io.importers._sync import (
 from pdr_core.filter.lie import quat_normalize
 from pdr_core.io.sequence import Reference, Sequence, validate
 
-MAX_GAP_S = 0.5  # a hole in a sensor stream longer than this is not bridged by interpolation
 IMU_TYPES = {"TYPE_ACCELEROMETER": "accelerometer", "TYPE_GYROSCOPE": "gyroscope", "TYPE_ROTATION_VECTOR": "rotation vector"}
 WAYPOINT = "TYPE_WAYPOINT"
 ACC_LIN_DERIVED = "derived: acc - R_device^T g"
