@@ -23,7 +23,8 @@ from pdr_core.io.sequence import atomic_output
 from pdr_core.model.fusion import describe
 from pdr_core.pipeline.cluster import InProcess, open_executor
 from pdr_core.pipeline.evaluate import METHODS, EvalReport, format_report
-from pdr_core.pipeline.inputs import check_output_dir, check_output_file, default_model, expand_inputs, load_config as _load_config, notice_line, pick_adapter as _pick_adapter, remove_if_left_empty
+from pdr_core.pipeline.inputs import default_model  # noqa: F401 - the shipped model, as the commands' help names it
+from pdr_core.pipeline.inputs import check_output_dir, check_output_file, expand_inputs, load_config as _load_config, notice_line, pick_adapter as _pick_adapter, remove_if_left_empty
 from pdr_core.pipeline.tasks import evaluate_files, run_files
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from pdr_core.errors import InputError
 
+GRAVITY_M_S2 = 9.81  # the gravity the importers and the filter take (m/s^2)
 DEFAULT_RATE_HZ = 200.0  # the IMU rate of the sequence files the importers write and the filter runs at (Hz)
 
 # --- the 18-dim error state, declared once -------------------------------------------------------
@@ -95,7 +96,7 @@ class FilterConfig:
     rate_hz: float = DEFAULT_RATE_HZ
     # acceleration input: "linear" (gravity-free, g = 0) or "raw" (with gravity, g in the propagation)
     acc_mode: str = "linear"
-    gravity_m_s2: float = 9.81
+    gravity_m_s2: float = GRAVITY_M_S2
     # velocity mode: factor on the network's velocity variances (overlapping windows give correlated errors)
     velocity_noise_scale: float = 1.0
     # velocity mode: the updates of the run's first window length (whose windows would reach before the first

@@ -32,7 +32,8 @@ from scipy.spatial.transform import Rotation
 from cli_helpers import assert_clean_error, run_cli
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers import _attitude, inria, oxiod
+from pdr_core.io import attitude
+from pdr_core.io.importers import inria, oxiod
 from pdr_core.io.importers._sync import clipped_samples, derive_acc_lin, mask_on_clock
 from pdr_core.io.sequence import read_sequence, write_sequence
 
@@ -424,7 +425,7 @@ def test_own_tilt_on_a_simulated_phone():
     rate = 200.0
     t = np.arange(12000) / rate
     w = np.stack([0.6 * np.sin(0.9 * t), 0.5 * np.cos(0.7 * t + 1.0), 0.3 + 0.2 * np.sin(0.4 * t)], axis=1)
-    G = _attitude.gyro_attitude(t, w)
+    G = attitude.gyro_attitude(t, w)
     q = np.array([1.0, 0.0, 0.0, 0.0])
     inc = rotvec_to_quat(0.5 * (w[1:] + w[:-1]) / rate)
     seq_q = [q]
@@ -436,10 +437,10 @@ def test_own_tilt_on_a_simulated_phone():
     # the true orientation: R0 then the gyro; the accelerometer reads gravity only
     R = Rotation.from_rotvec([0.3, -0.2, 0.5]) * G
     acc = R.inv().apply([0.0, 0.0, 9.81])
-    up = _attitude.gravity_up(t, w, acc, np.zeros(3))
+    up = attitude.gravity_up(t, w, acc, np.zeros(3))
     assert np.degrees(np.arccos(np.clip(np.sum(up * R.inv().apply([0, 0, 1.0]), axis=1), -1, 1))).max() < 1e-3
     b = np.radians([2.0, -1.0, 0.5])
-    fit = _attitude.gyro_agreement(t, w + b, R.as_quat()[:, [3, 0, 1, 2]])
+    fit = attitude.gyro_agreement(t, w + b, R.as_quat()[:, [3, 0, 1, 2]])
     assert np.allclose(fit.bias_rad_s, b, atol=np.radians(0.05)) and np.degrees(np.abs(fit.drift_rad_s)).max() < 0.05
-    j = _attitude.judge_device(t, w + b, acc, R.as_quat()[:, [3, 0, 1, 2]])
+    j = attitude.judge_device(t, w + b, acc, R.as_quat()[:, [3, 0, 1, 2]])
     assert not j.spans and j.tilt_median_deg < 0.05

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pdr_core.config import GRAVITY_M_S2
+
 from pdr_core.evaluation.heading import phone_yaw, walking_direction
 from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.metrics import waypoint_metrics, waypoints_in_span
@@ -29,7 +31,6 @@ from pdr_core.model.steps import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_P
 # step (about 0.7 m) swings the low-passed specific-force magnitude by about 4 m/s^2 peak to peak:
 # 0.7 / 4^(1/4) = 0.495.
 WEINBERG_K = 0.5
-GRAVITY_M_S2 = 9.81
 HEADING_WINDOW_S = 10.0  # walking used for the walking-direction offset, from the first step
 STEP_MODELS = ("weinberg", "constant")  # step length K (a_max - a_min)^(1/4), or a constant length
 

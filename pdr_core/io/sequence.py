@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 import pdr_core.strict_json as strict_json
@@ -500,6 +501,87 @@ def _repair_imu(seq: Sequence, path: Path, max_s: float) -> None:
 
 
 # --- writing -----------------------------------------------------------------------------------------
+
+
+# --- reading in pieces -------------------------------------------------------------------------------
+
+_IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"), ("acc_clipped", "/imu/acc_clipped"))
+
+
+def recording_duration_s(path: "str | os.PathLike[str]") -> float | None:
+    """Duration (s) of a sequence file from its ``/imu/t`` and ``rate_hz`` without reading its data; None when the
+    file cannot be read that way (the regular reader then reports why)."""
+    try:
+        with h5py.File(path, "r") as fh:
+            n = int(fh["/imu/t"].shape[0])
+            return (n - 1) / float(fh.attrs["rate_hz"])
+    except Exception:  # noqa: BLE001 - any problem is for read_sequence to report
+        return None
+
+
+class SequenceReader:
+    """Slices of one sequence file, for a run in pieces: its attributes, the IMU by rows (:meth:`piece`), the
+    reference (``with`` closes the file)."""
+
+    def __init__(self, path: "str | os.PathLike[str]") -> None:
+        self.path = Path(path)
+        try:
+            self.fh = h5py.File(self.path, "r")
+        except OSError:
+            raise InputError(self.path, "not an HDF5 file (or truncated)") from None
+        try:
+            self.attrs = {k: _attr_value(v) for k, v in self.fh.attrs.items()}
+            self.n = int(self.fh["/imu/t"].shape[0])
+        except Exception as e:  # noqa: BLE001
+            self.fh.close()
+            raise InputError(self.path, f"cannot be read as a sequence file ({type(e).__name__}: {e})") from None
+        self.rate_hz = float(self.attrs.get("rate_hz", np.nan))
+        self.name = str(self.attrs.get("name") or self.path.stem)
+
+    def __enter__(self) -> "SequenceReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.fh.close()
+
+    def reference(self, orientations: bool = True) -> Reference | None:
+        """The whole reference (``/gt``), or None; ``orientations=False`` leaves its orientations unread (None: the
+        metrics need positions only)."""
+        return self._reference(None, orientations)
+
+    def _reference(self, t_end_s: float | None, orientations: bool = True) -> Reference | None:
+        """The reference up to ``t_end_s`` (all of it when None, and always all of a sparse one: a few samples a
+        minute), or None when the file has none."""
+        if "/gt" not in self.fh:
+            return None
+        g = self.fh["/gt"]
+        kind = self.attrs.get("gt_kind", "dense")
+        m = None if t_end_s is None or kind != "dense" else int(np.searchsorted(g["t"][()], t_end_s, side="right"))
+        part = lambda name: g[name][:m] if name in g else None  # noqa: E731
+        return Reference(part("t"), part("p"), part("q") if orientations else None, np.asarray(part("valid")), kind, part("floor"), part("accuracy_m"))
+
+    def piece(self, a: int, b: int, repair_max_s: float = 0.0, units: bool = False, gt: bool = False) -> Sequence:
+        """Rows ``a:b`` as a validated :class:`Sequence` (short non-finite runs repaired up to ``repair_max_s``);
+        ``gt``: with the reference samples up to 2 s after the piece's end."""
+        kw = {}
+        try:
+            for attr, name in _IMU:
+                kw[attr] = self.fh[name][a:b] if name in self.fh else None
+        except (OSError, RuntimeError, ValueError):
+            raise InputError(self.path, f"{name} cannot be read (file truncated or corrupt)") from None
+        if kw["t_s"] is None or kw["gyro_rad_s"] is None or kw["acc_lin_m_s2"] is None:
+            raise InputError(self.path, "missing dataset /imu/t, /imu/gyro or /imu/acc_lin")
+        seq = Sequence(**kw, attrs=dict(self.attrs), name=self.name)
+        if gt:
+            seq.gt = self._reference(float(seq.t_s[-1]) + 2.0)
+        try:
+            if repair_max_s > 0:
+                _repair_imu(seq, self.path, repair_max_s)
+            return validate(seq, self.path, units=units)
+        except InputError as e:
+            if a == 0:
+                raise
+            raise InputError(self.path, f"{e.problem} (in the rows from {a}; row numbers above count from there)") from None
 
 
 def atomic_output(path: "str | os.PathLike[str]"):

@@ -12,7 +12,7 @@ linearly interpolated between the waypoints around it, or the first waypoint whe
 
 ``init="device"``: no reference. Orientation from the phone's own orientation (``/imu/q_device``) where the
 importer's judgement finds it good over the samples used (:func:`device_orientation_bad`); where it is judged
-bad there, from the importer's own gyro + accelerometer orientation (``pdr_core.io.importers._attitude``; heading
+bad there, from the importer's own gyro + accelerometer orientation (``pdr_core.io.attitude``; heading
 turned to the phone's at the first sample); from gravity (mean specific force over the first second; yaw 0)
 when the recording has no phone orientation; velocity zero (most
 recordings start at rest); position at the origin; the walking direction relative to the phone from the first
@@ -32,7 +32,7 @@ import numpy as np
 
 from pdr_core.config import ErrorState, FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.io.importers._attitude import device_gyro_bias
+from pdr_core.io.attitude import device_gyro_bias
 from pdr_core.filter.lie import quat_to_rot
 from pdr_core.evaluation.reference import reference_initial_state, rot_z, waypoint_position_at
 from pdr_core.io.sequence import Sequence
@@ -131,7 +131,7 @@ def motion_onset(acc_lin_m_s2: np.ndarray, rate_hz: float, threshold: float = MO
 def device_orientation_bad(seq: Sequence, k1: int) -> bool:
     """Whether the phone's orientation is judged bad anywhere in samples ``0 .. k1 - 1``: from the importer's
     attribute ``q_device_bad_spans_s`` where the file has it, otherwise by the importer's judgement
-    (``pdr_core.io.importers._attitude.judge_device``) on those samples and :data:`OWN_MARGIN_S` beyond them.
+    (``pdr_core.io.attitude.judge_device``) on those samples and :data:`OWN_MARGIN_S` beyond them.
     False without a phone orientation, or without the accelerometer to judge it by."""
     if seq.q_device_wxyz is None:
         return False
@@ -142,7 +142,7 @@ def device_orientation_bad(seq: Sequence, k1: int) -> bool:
         return any(float(a) <= t_end for a, _ in spans)
     if seq.acc_m_s2 is None or len(seq) < 2:
         return False
-    from pdr_core.io.importers._attitude import judge_device
+    from pdr_core.io.attitude import judge_device
 
     n = min(len(seq), k1 + int(OWN_MARGIN_S * seq.rate_hz))
     j = judge_device(seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n])
@@ -152,7 +152,7 @@ def device_orientation_bad(seq: Sequence, k1: int) -> bool:
 def own_orientation_series(seq: Sequence, k1: int) -> np.ndarray:
     """The importer's own gyro + accelerometer orientation over samples ``0 .. k1 - 1`` (computed on
     :data:`OWN_MARGIN_S` more), (k1, 3, 3) world-from-phone, heading turned to the phone's at the first sample."""
-    from pdr_core.io.importers._attitude import own_orientation, own_up
+    from pdr_core.io.attitude import own_orientation, own_up
 
     n = min(len(seq), max(int(k1), 2) + int(OWN_MARGIN_S * seq.rate_hz))
     t, w, f, q = seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n]

@@ -16,7 +16,6 @@ from typing import Callable, Iterable
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core.errors import InputError
 from pdr_core.filter.loop import run_filter_checked
 from pdr_core.filter.iekf import make_state
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias

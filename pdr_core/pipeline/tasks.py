@@ -18,7 +18,7 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.io.sequence import check_preconditions
+from pdr_core.io.sequence import SequenceReader, check_preconditions, recording_duration_s
 from pdr_core.io.sinks import feed, output_paths, run_outputs
 from pdr_core.pipeline import stream
 from pdr_core.pipeline.cluster import InProcess, Lost, cached_adapter, model_of
@@ -88,7 +88,7 @@ def plan_batches(files: list[Path], raw: dict, batch: int) -> list[list[Path]]:
     """Short inputs in batches of up to ``batch``: sequence files sorted by duration (little padding in the
     lockstep run), raw recordings (length unknown until imported) after them in the order given. The batches depend
     on the inputs only, never on where they run."""
-    dur = {f: (stream.recording_duration_s(f) if f not in raw else None) for f in files}
+    dur = {f: (recording_duration_s(f) if f not in raw else None) for f in files}
     order = sorted(range(len(files)), key=lambda i: (dur[files[i]] is None, dur[files[i]] or 0.0, i))
     ranked = [files[i] for i in order]
     return [ranked[k : k + batch] for k in range(0, len(ranked), batch)]
@@ -159,7 +159,7 @@ def run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool
     try:
         gt, rate_hz, n, attrs = None, None, None, None
         if plot or report or exports:
-            with stream.SequenceReader(f) as rd:
+            with SequenceReader(f) as rd:
                 gt, rate_hz, n, attrs = rd.reference(), rd.rate_hz, rd.n, rd.attrs
         sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, report=report, gt=gt, attrs=attrs, notes=notices, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress, exports=exports, notices=said)
         r = stream.stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress)
@@ -301,7 +301,7 @@ def run_files(files: Inputs, adapter, cfg: FilterConfig, executor, *, out_dir: P
         todo.append(f)
     position = {f: i for i, f in enumerate(todo)}  # the table lists the recordings in the order given
     # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream), one task each
-    long = [f for f in todo if f not in files.raw and (d := stream.recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
+    long = [f for f in todo if f not in files.raw and (d := recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
     short = [f for f in todo if f not in set(long)]
     rows = []
     ex = executor

@@ -17,13 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core.config import DEFAULT_RATE_HZ  # noqa: F401 - the importers' default rate, imported from here
+from pdr_core.config import DEFAULT_RATE_HZ, GRAVITY_M_S2  # noqa: F401 - the importers take them from here
 from pdr_core.errors import InputError
 from pdr_core.filter.lie import quat_slerp, quat_to_rot
 
 GAP_S = 0.1  # a hole in a stream longer than this is reported
 MAX_GAP_S = 0.5  # a hole in a sensor stream longer than this is not bridged by interpolation (gap_free_span)
-GRAVITY_M_S2 = 9.81
 MAX_SPAN_S = 2 * 86400.0  # a longer recording means a time column that is not in seconds (ms, ns)
 
 

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
+from pdr_core.io.attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
@@ -92,7 +92,7 @@ GT_BURST_BREAKS = 3
 
 ACC_LIN_DEVICE = "device"
 ACC_LIN_DERIVED = "derived: acc - R_device^T g"
-ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
+ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (pdr_core/io/attitude.py)
 
 
 # --- finding recordings ------------------------------------------------------------------------------

@@ -58,7 +58,7 @@ from pdr_core.io.importers._reference_fix import (
     flag_glitches,
     relative_rates,
 )
-from pdr_core.io.importers._attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
+from pdr_core.io.attitude import acc_lin_source_with_own, blend_acc_lin, judge_device
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
@@ -78,7 +78,7 @@ RATE_RAW_HZ = 100.0
 IMU_COLUMNS = 16
 VI_COLUMNS = 9
 ACC_LIN_DEVICE = "device: CoreMotion userAcceleration"
-ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
+ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (pdr_core/io/attitude.py)
 # top-level folders of the published dataset (spaces as on the download, underscores as unpacked here)
 PLACEMENTS = ("handheld", "pocket", "handbag", "trolley", "slow_walking", "running", "multi_devices", "multi_users", "large_scale")
 COUNTER_MIN_STEPS = 0.9  # a column counts rows when this fraction of its steps increase

@@ -1,4 +1,5 @@
-"""The importer's own tilt from the gyro and the accelerometer, and its judgement of the phone's own orientation.
+"""The phone's tilt estimated from its gyro and accelerometer, its gyro bias from its own orientation, and the
+judgement of that orientation (maths, no files: the importers and the initial state, ``pdr_core.pipeline.init``, use it).
 
 A phone's own orientation (``/imu/q_device``) is the output of its operating system's fusion, and it can be
 wrong: on the Inria iPhone 4S recordings it starts tens of degrees off and converges only slowly, or not at
@@ -34,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pdr_core.io.importers._sync import GRAVITY_M_S2
+from pdr_core.config import GRAVITY_M_S2
 from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot, rotvec_to_quat
 
 if TYPE_CHECKING:
