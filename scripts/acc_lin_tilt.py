@@ -4,7 +4,7 @@ the importer's own are from the reference's, and how much velocity each acc_lin 
     python scripts/acc_lin_tilt.py SEQ.h5 ...
 
 Per recording: the median angle (deg) between the reference's up direction in the phone frame and the phone's
-(``/imu/q_device``), the importer's own (``pdr_core.io.importers._attitude.own_up``) and the one the file's acc_lin
+(``/imu/q_device``), the importer's own (``pdr_core.io.attitude.own_up``) and the one the file's acc_lin
 implies (``acc - acc_lin``); then, over 5-s spans where the reference is valid, the median horizontal length of
 ``sum(R_ref acc_lin) dt - (v_ref(end) - v_ref(start))`` (m/s) for the file's acc_lin, the phone's
 ``acc - g R_device^T e_z`` and the own ``acc - g up_own`` (``docs/results.md``, "The paper mode, held out, 2026-12-24").
@@ -18,7 +18,7 @@ import numpy as np
 
 from pdr_core.evaluation.reference import gt_on_clock, velocity_w
 from pdr_core.filter.lie import quat_to_rot
-from pdr_core.io.importers._attitude import device_up, own_up
+from pdr_core.io.attitude import device_up, own_up
 from pdr_core.io.sequence import read_sequence
 
 G_M_S2 = 9.81

@@ -43,9 +43,11 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers._attitude import bad_spans_notice, judge_device, own_acc_lin
+from pdr_core.io.attitude import bad_spans_notice, judge_device, own_acc_lin
 from pdr_core.io.importers._sync import (
+    DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
+    MAX_GAP_S,
     SyncReport,
     clean_stream,
     clipped_samples,
@@ -79,7 +81,6 @@ LIN_ACC_MAX_DT_S = 0.015
 # ... and covering the uniform clock to within this (s) at both ends
 LIN_ACC_COVER_TOL_S = 0.05
 # a stream hole longer than this (s) is not interpolated over: the longest span without one is kept
-MAX_GAP_S = 0.5
 # the reference is kept this far (s) beyond the IMU span at both ends
 GT_MARGIN_S = 0.5
 # glitch rules for the reference (see :func:`reference_glitches`)
@@ -93,7 +94,7 @@ GT_BURST_BREAKS = 3
 
 ACC_LIN_DEVICE = "device"
 ACC_LIN_DERIVED = "derived: acc - R_device^T g"
-ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
+ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (pdr_core/io/attitude.py)
 
 
 # --- finding recordings ------------------------------------------------------------------------------
@@ -460,7 +461,7 @@ def _yaw_quat(angle_rad: float) -> np.ndarray:
     return np.array([np.cos(angle_rad / 2), 0.0, 0.0, np.sin(angle_rad / 2)])
 
 
-def load(rec: Path, rate_hz: float = 200.0) -> Sequence:
+def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     """Load one Inria recording into a validated :class:`Sequence` (not written).
 
     The IMU is interpolated onto a uniform clock at ``rate_hz`` over the span where gyro,

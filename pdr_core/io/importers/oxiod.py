@@ -18,7 +18,7 @@ gravity x y z (g), user acceleration x y z (g), magnetic field x y z (uT). CoreM
   Vicon position, smoothed and differentiated twice, rotated into the phone frame, correlates with
   ``-9.81 user`` at +0.66 to +0.88 (stacked axes), and with ``+9.81 user`` at the opposite value. It is not
   written: ``/imu/acc_lin`` is ``acc - 9.81 up_own`` from the importer's own tilt
-  (:func:`~pdr_core.io.importers._attitude.own_acc_lin`), because CoreMotion's gravity is 3.3-3.4 deg off the
+  (:func:`~pdr_core.io.attitude.own_acc_lin`), because CoreMotion's gravity is 3.3-3.4 deg off the
   Vicon's in tilt (median) on the user2 recordings, against 1.5-1.6 deg for the importer's, and the paper mode
   integrates the 0.5 m/s^2 that leaks into the horizontal (``attrs["acc_lin_phone_source"]`` names it);
 - attitude: ``R_world_phone = Rz(yaw) Rx(pitch) Ry(roll)`` (CoreMotion's frame, z up, arbitrary
@@ -62,7 +62,7 @@ from pdr_core.io.importers._reference_fix import (
     flag_glitches,
     relative_rates,
 )
-from pdr_core.io.importers._attitude import bad_spans_notice, judge_device, own_acc_lin
+from pdr_core.io.attitude import bad_spans_notice, judge_device, own_acc_lin
 from pdr_core.io.importers._sync import (
     DEFAULT_RATE_HZ,
     GRAVITY_M_S2,
@@ -82,7 +82,7 @@ RATE_RAW_HZ = 100.0
 IMU_COLUMNS = 16
 VI_COLUMNS = 9
 ACC_LIN_DEVICE = "device: CoreMotion userAcceleration"
-ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (_attitude.py)
+ACC_LIN_OWN = "derived: acc - R_own^T g"  # the importer's own gyro + accelerometer tilt (pdr_core/io/attitude.py)
 # top-level folders of the published dataset (spaces as on the download, underscores as unpacked here)
 PLACEMENTS = ("handheld", "pocket", "handbag", "trolley", "slow_walking", "running", "multi_devices", "multi_users", "large_scale")
 COUNTER_MIN_STEPS = 0.9  # a column counts rows when this fraction of its steps increase
