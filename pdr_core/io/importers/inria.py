@@ -28,7 +28,7 @@ Conventions applied here (see ``shared/data/README.md``, section "inria-attitude
   +90 degree yaw: ``R_enu_phone = Rz(+90 deg) R_nwu_phone``.
 - The mocap rigid body is the phone frame (within about 1.5 degrees): the reference orientation is
   world(mocap)-from-phone. Mocap world is z up, with a yaw of its own relative to east-north-up.
-- ``/imu/acc_lin`` is ``acc - 9.81 up_own`` from the importer's own tilt (``_attitude.py``), not the phone's
+- ``/imu/acc_lin`` is ``acc - 9.81 up_own`` from the importer's own tilt (``pdr_core.io.attitude``), not the phone's
   linear acceleration nor ``acc - R_device^T g``: the phone's tilt is 2-6 deg off the mocap on many recordings
   (the iPhones in pockets) where the importer's is 1-2.5 deg off.
 """
