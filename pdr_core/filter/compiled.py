@@ -70,9 +70,8 @@ def _coefficients(x, y, z):
 
 
 @njit(cache=True)
-def _orthonormalise(R, out):
-    """``R (1.5 I - 0.5 R^T R)`` into out (3, 3) (one Newton step towards the nearest rotation)."""
-    C = np.empty((3, 3))
+def _orthonormalise(R, out, C):
+    """``R (1.5 I - 0.5 R^T R)`` into out (3, 3) (one Newton step towards the nearest rotation); C (3, 3) work."""
     for i in range(3):
         for j in range(3):
             s = 0.0
@@ -89,11 +88,12 @@ def _orthonormalise(R, out):
 
 
 @njit(cache=True)
-def _retract(X, bias, R_bi, b, dx):
+def _retract(X, bias, R_bi, b, dx, ws):
     """Correction dx (18) of recording b on the manifold, in place (:func:`pdr_core.filter.iekf.retract`):
     ``(R, v, p) <- exp(xi_R) (R, v, p) + (0, J xi_v, J xi_p)``, ``R_bi <- R_bi exp(xi_c)``, both re-orthonormalised,
-    the biases added."""
-    Exp, J, Ec, Xn, rot = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 5)), np.empty((3, 3))
+    the biases added. ws: the work arrays of :func:`work_arrays`."""
+    m33, Xn = ws[0], ws[1]
+    Exp, J, Ec, rot, C, Rc = m33[0], m33[1], m33[2], m33[3], m33[4], m33[5]
     x, y, z = dx[0], dx[1], dx[2]
     a, bb, th = _coefficients(x, y, z)
     _rotation(x, y, z, a, bb, Exp)
@@ -112,20 +112,19 @@ def _retract(X, bias, R_bi, b, dx):
             sp += J[i, k] * dx[6 + k]
         Xn[i, 3] += sv
         Xn[i, 4] += sp
-    _orthonormalise(Xn[:, :3], rot)
+    _orthonormalise(Xn[:, :3], rot, C)
     for i in range(3):
         for j in range(3):
             X[b, i, j] = rot[i, j]
         X[b, i, 3] = Xn[i, 3]
         X[b, i, 4] = Xn[i, 4]
-    Rc = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             s = 0.0
             for k in range(3):
                 s += R_bi[b, i, k] * Ec[k, j]
             Rc[i, j] = s
-    _orthonormalise(Rc, rot)
+    _orthonormalise(Rc, rot, C)
     for i in range(3):
         for j in range(3):
             R_bi[b, i, j] = rot[i, j]
@@ -134,9 +133,10 @@ def _retract(X, bias, R_bi, b, dx):
 
 
 @njit(cache=True)
-def _propagate(X, bias, P, b, gyro, acc, dt, g_w, q6, q_walk, G9, M, P9):
+def _propagate(X, bias, P, b, gyro, acc, dt, g_w, q6, q_walk, ws):
     """One step of recording b, in place (:func:`pdr_core.filter.fast._propagate`): the state ``X = [R | v | p]`` and
-    ``P = F P F^T + G Q G^T dt``. gyro, acc (3,) of the previous sample; G9 (9, 6), M (9, 18), P9 (9, 9) work arrays."""
+    ``P = F P F^T + G Q G^T dt``. gyro, acc (3,) of the previous sample; ws: the work arrays of :func:`work_arrays`."""
+    G9, M, P9, Exp, Rn = ws[2], ws[3], ws[4], ws[0][6], ws[0][7]
     # 1. noise Jacobian at the prior state: G9 = [[R, 0], [skew(v) R, R], [skew(p) R, 0]]
     for j in range(3):
         r0, r1, r2 = X[b, 0, j], X[b, 1, j], X[b, 2, j]
@@ -154,10 +154,8 @@ def _propagate(X, bias, P, b, gyro, acc, dt, g_w, q6, q_walk, G9, M, P9):
     # 2. state: R+ = R exp((w - bg) dt), v+ = v + R (a - ba) dt + g dt, p+ = p + v dt
     px, py, pz = (gyro[0] - bias[b, 0]) * dt, (gyro[1] - bias[b, 1]) * dt, (gyro[2] - bias[b, 2]) * dt
     a, bb, th = _coefficients(px, py, pz)
-    Exp = np.empty((3, 3))
     _rotation(px, py, pz, a, bb, Exp)
     u0, u1, u2 = (acc[0] - bias[b, 3]) * dt, (acc[1] - bias[b, 4]) * dt, (acc[2] - bias[b, 5]) * dt
-    Rn = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             Rn[i, j] = X[b, i, 0] * Exp[0, j] + X[b, i, 1] * Exp[1, j] + X[b, i, 2] * Exp[2, j]
@@ -239,17 +237,16 @@ def _cholesky_inverse(S, noise, scalar, Linv):
 
 
 @njit(cache=True)
-def _update(X, bias, R_bi, P, y, R_rel, pseudo, noise, gate_chi2, scalar, codes, gated):
+def _update(X, bias, R_bi, P, y, R_rel, pseudo, noise, gate_chi2, scalar, codes, gated, ws):
     """The update of every recording by a 3-dim measurement ``h = (R R_rel)^T v``, in place
     (:func:`pdr_core.filter.fast._update`). Velocity mode: ``R_rel = R_il`` (B, 3, 3), ``H[V] = (R R_il)^T``; the
     paper's pseudo-measurement (``pseudo``): ``R_rel = R_bi``, and ``H[RBI] = skew(h)``. codes, gated (B,) out; a
     recording whose S fails, whose innovation is not finite (with a gate) or that is gated keeps its propagated state
-    and P. Returns whether any failed or was gated."""
+    and P. Returns whether any failed or was gated. ws: the work arrays of :func:`work_arrays`."""
     B = X.shape[0]
-    Rwb, HP, S, Linv, Wt = np.empty((3, 3)), np.empty((3, 18)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 18))
-    h, r, z, dxs = np.empty(3), np.empty(3), np.empty(3), np.zeros((B, 18))
-    Kh = np.zeros((3, 3))  # skew(h): H[RBI] of the pseudo-measurement
-    reject = np.zeros(B, dtype=np.bool_)
+    m33, m318, v3, dxs, reject = ws[0], ws[5], ws[6], ws[7], ws[8]
+    Rwb, S, Linv, Kh = m33[8], m33[9], m33[10], m33[11]  # Kh: skew(h), H[RBI] of the pseudo-measurement (diagonal 0)
+    HP, Wt, h, r, z = m318[0], m318[1], v3[0], v3[1], v3[2]
     event = False
     for b in range(B):
         for i in range(3):  # 1. R_wb = R R_rel, h = R_wb^T v, H P = R_wb^T P[V] (+ skew(h) P[RBI])
@@ -285,9 +282,11 @@ def _update(X, bias, R_bi, P, y, R_rel, pseudo, noise, gate_chi2, scalar, codes,
             elif d2 > gate_chi2:
                 g = True
         codes[b], gated[b] = code, g
-        if code != OK or g:
-            reject[b] = True
+        reject[b] = code != OK or g
+        if reject[b]:
             event = True
+            for c in range(18):
+                dxs[b, c] = 0.0
             continue
         for j in range(3):  # Wt = L^-1 H P, dx = z^T Wt
             for c in range(18):
@@ -304,8 +303,16 @@ def _update(X, bias, R_bi, P, y, R_rel, pseudo, noise, gate_chi2, scalar, codes,
         if all_rejected:  # nothing retracted (as the NumPy path)
             return True
     for b in range(B):  # the rejected recordings are retracted by zero (re-orthonormalised), as in the NumPy path
-        _retract(X, bias, R_bi, b, dxs[b])
+        _retract(X, bias, R_bi, b, dxs[b], ws)
     return event
+
+
+@njit(cache=True)
+def work_arrays(B):
+    """The work arrays of one loop over B recordings (allocated once; every entry read is written first, but for the
+    zero diagonal of the skew matrix ws[0][11])."""
+    return (np.zeros((12, 3, 3)), np.empty((3, 5)), np.zeros((9, 6)), np.empty((9, 18)), np.empty((9, 9)),
+            np.empty((2, 3, 18)), np.empty((3, 3)), np.zeros((B, 18)), np.zeros(B, dtype=np.bool_))
 
 
 @njit(cache=True)
@@ -368,6 +375,7 @@ def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
     if not any_take:
         return False
     dx = np.empty(18)
+    ws = work_arrays(B)
     for b in range(B):
         for i in range(18):
             ks = K[b, i] * Ss[b]
@@ -376,7 +384,7 @@ def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
         inn = innovation[b] if take[b] else 0.0
         for i in range(18):
             dx[i] = K[b, i] * inn
-        _retract(X, bias, R_bi, b, dx)
+        _retract(X, bias, R_bi, b, dx, ws)
     return True
 
 
@@ -395,16 +403,16 @@ def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, 
     """
     L, B = gyro_T.shape[0], gyro_T.shape[1]
     E = ends.shape[0]
-    G9, M, P9 = np.zeros((9, 6)), np.empty((9, 18)), np.empty((9, 9))
+    ws = work_arrays(B)
     next_end = ends[e] if e < E else -1
     while i < L:
         if phase == 0:
             for b in range(B):
-                _propagate(X, bias, P, b, gyro_T[i, b], acc_T[i, b], dt_T[i, b], g_w, q6, q_walk, G9, M, P9)
+                _propagate(X, bias, P, b, gyro_T[i, b], acc_T[i, b], dt_T[i, b], g_w, q6, q_walk, ws)
         if i == next_end:
             if phase == 0 and y_bad[e]:
                 return Y_BAD, i, e
-            event = _update(X, bias, R_bi, P, y_T[e], R_il_T[e], False, noise_T[i], gate_chi2, scalar, codes, gated)
+            event = _update(X, bias, R_bi, P, y_T[e], R_il_T[e], False, noise_T[i], gate_chi2, scalar, codes, gated, ws)
             e += 1
             if event or hand_over[e - 1]:
                 return AFTER_UPDATE, i, e
@@ -432,21 +440,69 @@ def paper_steps(i, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, p_ext, span_T
     from sample n - K to n; y_meas[i, :, 0] is written at every step (the measured speed).
     """
     L, B = gyro_T.shape[0], gyro_T.shape[1]
-    G9, M, P9 = np.zeros((9, 6)), np.empty((9, 18)), np.empty((9, 9))
+    ws = work_arrays(B)
     y = np.zeros((B, 3))
     p_out = p_ext[K:]
     while i < L:
         for b in range(B):
-            _propagate(X, bias, P, b, gyro_T[i, b], acc_T[i, b], dt_T[i, b], g_w, q6, q_walk, G9, M, P9)
+            _propagate(X, bias, P, b, gyro_T[i, b], acc_T[i, b], dt_T[i, b], g_w, q6, q_walk, ws)
             if n0 + i >= K:
                 d0, d1 = X[b, 0, 4] - p_ext[i, b, 0], X[b, 1, 4] - p_ext[i, b, 1]
                 y[b, 0] = min(math.hypot(d0, d1) / span_T[i, b], speed_cap)
             else:
                 y[b, 0] = y0_initial[b]
             y_meas[i, b, 0] = y[b, 0]
-        if _update(X, bias, R_bi, P, y, R_bi, True, noise_T[i], gate_chi2, scalar, codes, gated):
+        if _update(X, bias, R_bi, P, y, R_bi, True, noise_T[i], gate_chi2, scalar, codes, gated, ws):
             return AFTER_UPDATE, i
         if not _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
             return CHECK, i
         i += 1
     return DONE, L
+
+
+@njit(cache=True)
+def _quaternion(R, q):
+    """Rotation matrix R (3, 3) -> unit quaternion w x y z into q (4,), w >= 0: the numbers of
+    :func:`pdr_core.filter.lie.rot_to_quat` (Shepperd's method: the candidate of the largest of the trace and the
+    diagonal, the first on ties or NaN, as ``np.argmax``)."""
+    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
+    tr = m00 + m11 + m22
+    k, best = 0, tr
+    if tr == tr:
+        for idx, val in ((1, m00), (2, m11), (3, m22)):
+            if val != val:
+                k = idx
+                break
+            if val > best:
+                k, best = idx, val
+    if k == 0:
+        q[0], q[1], q[2], q[3] = 1 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
+    elif k == 1:
+        q[0], q[1], q[2], q[3] = R[2, 1] - R[1, 2], 1 + m00 - m11 - m22, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]
+    elif k == 2:
+        q[0], q[1], q[2], q[3] = R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 - m00 + m11 - m22, R[1, 2] + R[2, 1]
+    else:
+        q[0], q[1], q[2], q[3] = R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 - m00 - m11 + m22
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    sign = -1.0 if q[0] / n < 0 else 1.0
+    for j in range(4):
+        q[j] = sign * (q[j] / n)
+
+
+@njit(cache=True)
+def outputs(R_out, R_bi_out, v_w, q_wi, q_bi, v_body):
+    """The derived outputs of a piece, batch-major: ``q_wi``, ``q_bi`` (B, L, 4) of the time-major R_out, R_bi_out
+    (L, B, 3, 3) (:func:`_quaternion`) and the body-frame velocity ``v_body = (R_wi R_bi)^T v_w`` (B, L, 3) of v_w
+    (B, L, 3) (:func:`pdr_core.filter.inputs.body_velocity`)."""
+    L, B = R_out.shape[0], R_out.shape[1]
+    Rwb = np.empty((3, 3))
+    for i in range(L):
+        for b in range(B):
+            R, Rc = R_out[i, b], R_bi_out[i, b]
+            _quaternion(R, q_wi[b, i])
+            _quaternion(Rc, q_bi[b, i])
+            for r in range(3):
+                for c in range(3):
+                    Rwb[r, c] = R[r, 0] * Rc[0, c] + R[r, 1] * Rc[1, c] + R[r, 2] * Rc[2, c]
+            for j in range(3):
+                v_body[b, i, j] = Rwb[0, j] * v_w[b, i, 0] + Rwb[1, j] * v_w[b, i, 1] + Rwb[2, j] * v_w[b, i, 2]

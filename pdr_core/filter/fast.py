@@ -858,12 +858,15 @@ class FastFilter:
         v_w, p_w = batch_major(v_out), batch_major(p_ext[K:])
         v_out = p_ext = None  # (memory)
         q_wi, q_bi, v_body = np.empty((B, L, 4)), np.empty((B, L, 4)), np.empty((B, L, 3))
-        with np.errstate(invalid="ignore"):
-            for k in range(0, L, _CHUNK):
-                sl = slice(k, k + _CHUNK)
-                R_wi, R_bi = np.moveaxis(R_out[sl], 0, 1), np.moveaxis(R_bi_out[sl], 0, 1)
-                q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
-                v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
+        if self._compiled is not None:
+            self._compiled.outputs(R_out, R_bi_out, v_w, q_wi, q_bi, v_body)
+        else:
+            with np.errstate(invalid="ignore"):
+                for k in range(0, L, _CHUNK):
+                    sl = slice(k, k + _CHUNK)
+                    R_wi, R_bi = np.moveaxis(R_out[sl], 0, 1), np.moveaxis(R_bi_out[sl], 0, 1)
+                    q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
+                    v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
         R_out = R_bi_out = None  # (memory)
         # Inter: trapezoid increments from the previous sample (the first: the initial position), summed on
         dt_b = dt_T[:, :, 0].T
