@@ -167,12 +167,17 @@ def _propagate(X, bias, P, b, gyro, acc, dt, g_w, q6, q_walk, ws):
             X[b, i, j] = Rn[i, j]
     # 3. M = rows 0:9 of F P: P + A9 P dt, A9 = [A_nav | -G9 | 0] (A_nav: skew(g) in (V, R), I in (P, V))
     g0, g1, g2 = g_w[0], g_w[1], g_w[2]
+    Pb = P[b]
+    for r in range(9):  # (the sums over k accumulated along rows of P: contiguous, vectorised)
+        for c in range(18):
+            M[r, c] = 0.0
+        for k in range(6):
+            g = G9[r, k]
+            for c in range(18):
+                M[r, c] += g * Pb[9 + k, c]
+        for c in range(18):
+            M[r, c] = Pb[r, c] - M[r, c] * dt
     for c in range(18):
-        for r in range(9):
-            s = 0.0
-            for k in range(6):
-                s += G9[r, k] * P[b, 9 + k, c]
-            M[r, c] = P[b, r, c] - s * dt
         q0, q1, q2 = P[b, 0, c], P[b, 1, c], P[b, 2, c]
         M[3, c] += (g1 * q2 - g2 * q1) * dt  # skew(g) rows: [0, -g2, g1], [g2, 0, -g0], [-g1, g0, 0]
         M[4, c] += (g2 * q0 - g0 * q2) * dt
