@@ -321,7 +321,7 @@ def work_arrays(B):
 
 
 @njit(cache=True)
-def _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+def check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
     """The covariance check after step i (every diagonal entry at least the floor, their sum finite); where it passes
     for every recording, the step's outputs recorded. Returns whether it passed."""
     B = X.shape[0]
@@ -426,7 +426,7 @@ def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, 
                     y_meas[i, b, j] = y_T[e - 1, b, j]
             next_end = ends[e] if e < E else -1
         phase = 0
-        if not _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+        if not check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
             return CHECK, i, e
         i += 1
     return DONE, L, e
@@ -459,7 +459,7 @@ def paper_steps(i, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, p_ext, span_T
             y_meas[i, b, 0] = y[b, 0]
         if _update(X, bias, R_bi, P, y, R_bi, True, noise_T[i], gate_chi2, scalar, codes, gated, ws):
             return AFTER_UPDATE, i
-        if not _check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+        if not check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
             return CHECK, i
         i += 1
     return DONE, L

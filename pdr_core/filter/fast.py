@@ -551,6 +551,10 @@ class FastFilter:
                 if c_e is not None or g_e is not None:
                     self._after_update(c_e, g_e, n0 + i, t_T[i])
                 y_meas[i] = y_T[e - 1]
+                w.X, w.R_bi = np.ascontiguousarray(w.X), np.ascontiguousarray(w.R_bi)
+                if C.check_and_record(i, w.X, w.bias, w.R_bi, w.P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+                    i += 1  # checked and recorded compiled; else the check's events and the record in Python
+                    continue
             check(i)
             record(i)
             i += 1
