@@ -129,7 +129,8 @@ def _aid_rows(aid, k):
 @pytest.mark.parametrize("B", [1, 5])
 def test_compiled_pieces_equal_one_run(B):
     """Pieces of 1, 2, 999 ... samples cutting the 20-sample update grid anywhere: the compiled loop's pieces give
-    its one run bit for bit, and that run the NumPy loop's to 1e-12 (B = 5: beyond the NumPy loop's block paths)."""
+    its one run bit for bit, and that run the NumPy loop's to 1e-12 (B = 5: beyond the NumPy loop's block paths);
+    with the covariance at the updates only, too."""
     cfg = FilterConfig(acc_mode="raw")
     places = ("hand", "pocket", "swinging", "texting", "phoning")[:B]
     gyro, acc, t, s0 = walks(places, "raw", seed0=70)
@@ -147,6 +148,11 @@ def test_compiled_pieces_equal_one_run(B):
         outs.append(ff.advance(gyro[:, a:b], acc[:, a:b], t[a:b], nd[:, a:b], velocity=LearnedVelocity(model.ends[sel], model.y_l[:, sel], model.R_il[:, sel])))
     assert_same(concat(outs), whole, tol=0.0)
     assert np.all(np.linalg.norm(np.diff(whole.p_w, axis=1), axis=-1).sum(-1) > 2.0)  # the estimates moved
+    # the covariance at the updates only (p_diag_every_sample false): the same held rows in both loops
+    held = cfg.replace(p_diag_every_sample=False)
+    (ref_h, _), (comp_h, _) = _both(lambda c: run_filter_fast_checked(gyro, acc, t, nd, s0, P0, c, velocity=model), held)
+    assert_same(comp_h, ref_h, tol=PARITY)
+    assert np.array_equal(comp_h.P_diag[:, model.ends], whole.P_diag[:, model.ends]) and np.all(comp_h.P_diag[:, model.ends[0] + 1] == comp_h.P_diag[:, model.ends[0]])
 
 
 @needs_numba
