@@ -25,6 +25,10 @@ from pdr_core.model import fusion
 from pdr_core.model.velocity import device_yaw_offset
 
 DEFAULT_BATCH = 64
+# at most this many samples in one lockstep batch (B times the longest recording's samples): a batch's run holds about
+# 2.4 kB per sample (inputs, the network's windows, every estimate and its covariance), so about 500 MB whatever the
+# number of files (benchmarks/bench_batch_memory.py)
+BATCH_MAX_SAMPLES = 200_000
 
 
 @dataclass
@@ -233,8 +237,19 @@ def metrics_task(model: "str | os.PathLike[str] | None", threads: int | None, cf
     return [(r.metrics, r.metrics_inter, r.status) for r in runs]
 
 
-def length_batches(lengths: list[int], batch_size: int = DEFAULT_BATCH) -> list[list[int]]:
-    """The batches (indices into ``lengths``) that :func:`run_sequences` forms of recordings of these lengths: the
-    tasks that give a cluster's run the numbers of one :func:`run_sequences` call, bit for bit."""
-    order = np.argsort(lengths)
-    return [[int(i) for i in order[k : k + batch_size]] for k in range(0, len(lengths), max(1, batch_size))]
+def length_batches(lengths: list[int], batch_size: int = DEFAULT_BATCH, max_samples: int | None = None) -> list[list[int]]:
+    """The batches (indices into ``lengths``, samples per recording) that :func:`run_sequences` forms: recordings
+    by length, shortest first, a batch closed at ``batch_size`` recordings or before its padded size (its count times
+    its longest) would exceed ``max_samples`` (a recording longer than that runs alone). The tasks that give a
+    cluster's run the numbers of one :func:`run_sequences` call, bit for bit. ``max_samples`` None:
+    :data:`BATCH_MAX_SAMPLES`."""
+    max_samples = BATCH_MAX_SAMPLES if max_samples is None else int(max_samples)
+    order = sorted(range(len(lengths)), key=lambda i: (lengths[i], i))
+    out: list[list[int]] = []
+    for i in order:
+        g = out[-1] if out else None
+        if g is not None and len(g) < max(1, batch_size) and (len(g) + 1) * lengths[i] <= max_samples:
+            g.append(int(i))
+        else:
+            out.append([int(i)])
+    return out

@@ -18,14 +18,14 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.io.sequence import SequenceReader, check_preconditions, recording_duration_s
+from pdr_core.io.sequence import SequenceReader, check_preconditions, recording_duration_s, recording_samples
 from pdr_core.io.sinks import feed, output_paths, run_outputs
 from pdr_core.pipeline import stream
 from pdr_core.pipeline.cluster import InProcess, Lost, cached_adapter, model_of
 from pdr_core.pipeline.evaluate import METHODS, evaluate_sequences
 from pdr_core.pipeline.init import initial_state
 from pdr_core.pipeline.inputs import Inputs, echo_stderr, floor_plan_for, read_inputs
-from pdr_core.pipeline.run import run_sequences
+from pdr_core.pipeline.run import length_batches, run_sequences
 
 
 @dataclass
@@ -85,13 +85,16 @@ class Job:
 
 
 def plan_batches(files: list[Path], raw: dict, batch: int) -> list[list[Path]]:
-    """Short inputs in batches of up to ``batch``: sequence files sorted by duration (little padding in the
-    lockstep run), raw recordings (length unknown until imported) after them in the order given. The batches depend
-    on the inputs only, never on where they run."""
-    dur = {f: (recording_duration_s(f) if f not in raw else None) for f in files}
-    order = sorted(range(len(files)), key=lambda i: (dur[files[i]] is None, dur[files[i]] or 0.0, i))
-    ranked = [files[i] for i in order]
-    return [ranked[k : k + batch] for k in range(0, len(ranked), batch)]
+    """Short inputs in tasks: sequence files in the batches :func:`~pdr_core.pipeline.run.length_batches` forms of
+    their sample counts (at most ``batch`` recordings and ``BATCH_MAX_SAMPLES`` padded samples each: memory bounded
+    whatever the number of files, and several tasks for the workers where the files are many or long), raw
+    recordings (length unknown until imported; their task batches them again by length) after them in groups of up
+    to ``batch`` in the order given. The tasks depend on the inputs only, never on where they run."""
+    n = {f: recording_samples(f) for f in files if f not in raw}
+    known = [f for f in files if f in n and n[f] is not None]
+    rest = [f for f in files if f not in set(known)]
+    groups = [[known[i] for i in g] for g in length_batches([n[f] for f in known], batch)]
+    return groups + [rest[k : k + batch] for k in range(0, len(rest), max(1, batch))]
 
 
 def _task_inputs(files: list[Path], raw: dict) -> Inputs:
