@@ -89,7 +89,7 @@ BATCH_OPTION = click.option(
     type=click.IntRange(min=1),
     default=64,
     show_default=True,
-    help="Short recordings run together in lockstep, sorted by length (the unit of work on a cluster). The same --batch gives the same numbers bit for bit, in this process or on a cluster; another changes them by rounding only.",
+    help="Short recordings run together in lockstep, sorted by length (the unit of work on a cluster): at most this many, and a batch is closed before it would pad to more than 200 000 samples (about 500 MB). The same --batch gives the same numbers bit for bit, in this process or on a cluster; another changes them by rounding only.",
 )
 
 # --- pdr-run --------------------------------------------------------------------------------------------
