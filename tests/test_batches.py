@@ -56,3 +56,12 @@ def test_plan_of_files_follows_their_samples_and_keeps_raw_recordings_apart(monk
     samples[files[3]] = None
     plan = tasks.plan_batches(files, {Path("export.zip"): "sensorlogger"}, 64)
     assert plan[-1] == [files[3], Path("export.zip")]
+
+
+def test_raw_recordings_make_tasks_of_eight(monkeypatch):
+    """60 raw walks (their length unknown until imported) make 8 tasks, so that 2 workers both work."""
+    monkeypatch.setattr(tasks, "recording_samples", lambda f: None)
+    files = [Path(f"walk{i}.txt") for i in range(60)]
+    plan = tasks.plan_batches(files, {f: "xyz10" for f in files}, 64)
+    assert [len(g) for g in plan] == [8] * 7 + [4] and [f for g in plan for f in g] == files
+    assert [len(g) for g in tasks.plan_batches(files, {f: "xyz10" for f in files}, 5)][:2] == [5, 5]

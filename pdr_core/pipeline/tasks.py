@@ -84,17 +84,24 @@ class Job:
         return {**self.__dict__, "local_adapter": None}
 
 
+# raw recordings per task (their length is unknown until imported): eight two-minute recordings at 200 Hz fill
+# the sample bound of a batch (pdr_core.pipeline.run.BATCH_MAX_SAMPLES), and 60 raw walks make 8 tasks for the workers
+RAW_TASK_FILES = 8
+
+
 def plan_batches(files: list[Path], raw: dict, batch: int) -> list[list[Path]]:
     """Short inputs in tasks: sequence files in the batches :func:`~pdr_core.pipeline.run.length_batches` forms of
     their sample counts (at most ``batch`` recordings and ``BATCH_MAX_SAMPLES`` padded samples each: memory bounded
     whatever the number of files, and several tasks for the workers where the files are many or long), raw
     recordings (length unknown until imported; their task batches them again by length) after them in groups of up
-    to ``batch`` in the order given. The tasks depend on the inputs only, never on where they run."""
+    to :data:`RAW_TASK_FILES` (and ``batch``) in the order given. The tasks depend on the inputs only, never on where
+    they run."""
     n = {f: recording_samples(f) for f in files if f not in raw}
     known = [f for f in files if f in n and n[f] is not None]
     rest = [f for f in files if f not in set(known)]
     groups = [[known[i] for i in g] for g in length_batches([n[f] for f in known], batch)]
-    return groups + [rest[k : k + batch] for k in range(0, len(rest), max(1, batch))]
+    k = max(1, min(batch, RAW_TASK_FILES))
+    return groups + [rest[i : i + k] for i in range(0, len(rest), k)]
 
 
 def _task_inputs(files: list[Path], raw: dict) -> Inputs:
