@@ -68,6 +68,37 @@ class FilterOutput(NamedTuple):
     P: np.ndarray
 
 
+class EstimateField(NamedTuple):
+    """One per-sample estimate of a run: its name in the result file and the sinks, its :class:`FilterOutput`
+    attribute, its columns and what it is."""
+
+    name: str
+    output: str
+    width: int
+    description: str
+
+
+# the estimate schema: the fields, in order, that a run returns and the result file, the sinks and the report hold
+ESTIMATES: tuple[EstimateField, ...] = (
+    EstimateField("p_w", "p_w", 3, "IEKF position (the state p), m, world"),
+    EstimateField("p_inter_w", "p_inter_w", 3, "Inter position (integral of the state v), m, world"),
+    EstimateField("v_w", "v_w", 3, "velocity, m/s, world"),
+    EstimateField("q_wi", "q_wi_wxyz", 4, "orientation world-from-phone, w x y z"),
+    EstimateField("bg", "bg", 3, "gyro bias, rad/s, phone frame"),
+    EstimateField("ba", "ba", 3, "accelerometer bias, m/s^2, phone frame"),
+    EstimateField("q_bi", "q_bi_wxyz", 4, "misalignment R_bi (body-to-IMU; world-from-body = R_wi R_bi), w x y z"),
+    EstimateField("v_body", "v_body", 3, "body-frame velocity (R_wi R_bi)^T v, m/s"),
+    EstimateField("noise_diag", "noise_diag", 3, "measurement noise variances used (forward, lateral, up), (m/s)^2"),
+    EstimateField("P_diag", "P_diag", 18, "diagonal of the error covariance P (18, layout of docs/method.md)"),
+)
+
+
+def estimates_of(out: "FilterOutput", b: int = 0, n: int | None = None) -> dict[str, np.ndarray]:
+    """Recording ``b``'s estimates (its first ``n`` samples; all by default) of a :class:`FilterOutput`, by the
+    names of :data:`ESTIMATES`."""
+    return {f.name: getattr(out, f.output)[b, :n] for f in ESTIMATES}
+
+
 def body_velocity(R_wi: np.ndarray, R_bi: np.ndarray, v_w: np.ndarray) -> np.ndarray:
     """``(R_wi R_bi)^T v_w``, over any leading axes: (..., 3, 3), (..., 3, 3), (..., 3) -> (..., 3)."""
     return ((R_wi @ R_bi).mT @ v_w[..., None])[..., 0]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 import pdr_core.strict_json as strict_json
+from pdr_core.filter.inputs import ESTIMATES
 
 
 RESULT_FORMAT = "pdr-result"
@@ -19,18 +20,8 @@ COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 
 def _filters(compress: bool) -> dict:
     return COMPRESSION if compress else {}
-EST_FIELDS = {
-    "p_w": "IEKF position (the state p), m, world",
-    "p_inter_w": "Inter position (integral of the state v), m, world",
-    "v_w": "velocity, m/s, world",
-    "q_wi": "orientation world-from-phone, w x y z",
-    "bg": "gyro bias, rad/s, phone frame",
-    "ba": "accelerometer bias, m/s^2, phone frame",
-    "q_bi": "misalignment R_bi (body-to-IMU; world-from-body = R_wi R_bi), w x y z",
-    "v_body": "body-frame velocity (R_wi R_bi)^T v, m/s",
-    "noise_diag": "measurement noise variances used (forward, lateral, up), (m/s)^2",
-    "P_diag": "diagonal of the error covariance P (18, layout of docs/method.md)",
-}
+# the result file's estimate fields and what they are (the schema: pdr_core.filter.inputs.ESTIMATES)
+EST_FIELDS = {f.name: f.description for f in ESTIMATES}
 
 
 def _write_header(fh, res) -> None:

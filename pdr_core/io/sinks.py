@@ -22,11 +22,12 @@ from typing import Protocol
 
 import numpy as np
 
+from pdr_core.filter.inputs import ESTIMATES
 from pdr_core.io.results import ResultAppender
 from pdr_core.io.sequence import atomic_output
 
-# widths of the estimate fields (columns), in the order of EST_FIELDS
-EST_WIDTHS = {"p_w": 3, "p_inter_w": 3, "v_w": 3, "q_wi": 4, "bg": 3, "ba": 3, "q_bi": 4, "v_body": 3, "noise_diag": 3, "P_diag": 18}
+# widths of the estimate fields (columns), in the schema's order (pdr_core.filter.inputs.ESTIMATES)
+EST_WIDTHS = {f.name: f.width for f in ESTIMATES}
 
 
 class Sink(Protocol):

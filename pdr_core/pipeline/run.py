@@ -18,6 +18,7 @@ import numpy as np
 from pdr_core.config import FilterConfig
 from pdr_core.filter.loop import run_filter_checked
 from pdr_core.filter.iekf import make_state
+from pdr_core.filter.inputs import estimates_of
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
 from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.io.sequence import Sequence, check_preconditions
@@ -37,7 +38,7 @@ class RunResult:
 
     name: str
     t_s: np.ndarray  # (N,)
-    est: dict[str, np.ndarray]  # see pdr_core.io.results.EST_FIELDS
+    est: dict[str, np.ndarray]  # pdr_core.filter.inputs.ESTIMATES
     init: InitialState
     config: FilterConfig
     adapter: dict[str, str]
@@ -130,16 +131,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
                     "n_floored": int(health.n_floored[b]),
                     "stop_sample": stop if 0 <= stop < L else -1,
                 },
-                "p_w": out.p_w[b, :L],
-                "p_inter_w": out.p_inter_w[b, :L],
-                "v_w": out.v_w[b, :L],
-                "q_wi": out.q_wi_wxyz[b, :L],
-                "bg": out.bg[b, :L],
-                "ba": out.ba[b, :L],
-                "q_bi": out.q_bi_wxyz[b, :L],
-                "v_body": out.v_body[b, :L],
-                "noise_diag": out.noise_diag[b, :L],
-                "P_diag": out.P_diag[b, :L],
+                **estimates_of(out, b, L),
             }
         )
     return res

@@ -29,6 +29,7 @@ import numpy as np
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.filter.iekf import make_state
+from pdr_core.filter.inputs import estimates_of
 from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, SequenceReader, check_preconditions
 from pdr_core.model import fusion
 
@@ -133,7 +134,7 @@ def stream_run(
                 else:
                     nz = adapter.noise_diag(ctx_seq.gyro_rad_s[None], ctx_seq.acc_lin_m_s2[None], None if ctx_seq.acc_m_s2 is None else ctx_seq.acc_m_s2[None], cfg, rate_hz=rd.rate_hz)[0]
                     out_piece = ff.advance(gyro[None], acc[None], t, nz[None, k:])
-                est = _est_of(out_piece)
+                est = estimates_of(out_piece)
                 sinks.append(t, est)
                 if track is not None:
                     track.append(t, est)
@@ -217,9 +218,3 @@ def _velocity_piece(adapter, ctx_seq: Sequence, k: int, r0: int, i0: int, cfg: F
     return model, noise[0], rec, valid
 
 
-def _est_of(out) -> dict[str, np.ndarray]:
-    """The result-file fields of one recording's FilterOutput piece (B = 1)."""
-    return {
-        "p_w": out.p_w[0], "p_inter_w": out.p_inter_w[0], "v_w": out.v_w[0], "q_wi": out.q_wi_wxyz[0], "bg": out.bg[0],
-        "ba": out.ba[0], "q_bi": out.q_bi_wxyz[0], "v_body": out.v_body[0], "noise_diag": out.noise_diag[0], "P_diag": out.P_diag[0],
-    }
