@@ -18,6 +18,7 @@ import numpy as np
 from pdr_core.config import FilterConfig
 from pdr_core.filter.loop import run_filter_checked
 from pdr_core.filter.iekf import make_state
+from pdr_core.filter.inputs import estimates_of
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
 from pdr_core.filter.measurements import BodyVelocityPseudo
 from pdr_core.io.sequence import Sequence, check_preconditions
@@ -25,6 +26,10 @@ from pdr_core.model import fusion
 from pdr_core.model.velocity import device_yaw_offset
 
 DEFAULT_BATCH = 64
+# at most this many samples in one lockstep batch (B times the longest recording's samples): a batch's run holds about
+# 2.4 kB per sample (inputs, the network's windows, every estimate and its covariance), so about 500 MB whatever the
+# number of files (benchmarks/bench_batch_memory.py)
+BATCH_MAX_SAMPLES = 200_000
 
 
 @dataclass
@@ -33,7 +38,7 @@ class RunResult:
 
     name: str
     t_s: np.ndarray  # (N,)
-    est: dict[str, np.ndarray]  # see pdr_core.io.results.EST_FIELDS
+    est: dict[str, np.ndarray]  # pdr_core.filter.inputs.ESTIMATES
     init: InitialState
     config: FilterConfig
     adapter: dict[str, str]
@@ -126,16 +131,7 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
                     "n_floored": int(health.n_floored[b]),
                     "stop_sample": stop if 0 <= stop < L else -1,
                 },
-                "p_w": out.p_w[b, :L],
-                "p_inter_w": out.p_inter_w[b, :L],
-                "v_w": out.v_w[b, :L],
-                "q_wi": out.q_wi_wxyz[b, :L],
-                "bg": out.bg[b, :L],
-                "ba": out.ba[b, :L],
-                "q_bi": out.q_bi_wxyz[b, :L],
-                "v_body": out.v_body[b, :L],
-                "noise_diag": out.noise_diag[b, :L],
-                "P_diag": out.P_diag[b, :L],
+                **estimates_of(out, b, L),
             }
         )
     return res
@@ -233,8 +229,19 @@ def metrics_task(model: "str | os.PathLike[str] | None", threads: int | None, cf
     return [(r.metrics, r.metrics_inter, r.status) for r in runs]
 
 
-def length_batches(lengths: list[int], batch_size: int = DEFAULT_BATCH) -> list[list[int]]:
-    """The batches (indices into ``lengths``) that :func:`run_sequences` forms of recordings of these lengths: the
-    tasks that give a cluster's run the numbers of one :func:`run_sequences` call, bit for bit."""
-    order = np.argsort(lengths)
-    return [[int(i) for i in order[k : k + batch_size]] for k in range(0, len(lengths), max(1, batch_size))]
+def length_batches(lengths: list[int], batch_size: int = DEFAULT_BATCH, max_samples: int | None = None) -> list[list[int]]:
+    """The batches (indices into ``lengths``, samples per recording) that :func:`run_sequences` forms: recordings
+    by length, shortest first, a batch closed at ``batch_size`` recordings or before its padded size (its count times
+    its longest) would exceed ``max_samples`` (a recording longer than that runs alone). The tasks that give a
+    cluster's run the numbers of one :func:`run_sequences` call, bit for bit. ``max_samples`` None:
+    :data:`BATCH_MAX_SAMPLES`."""
+    max_samples = BATCH_MAX_SAMPLES if max_samples is None else int(max_samples)
+    order = sorted(range(len(lengths)), key=lambda i: (lengths[i], i))
+    out: list[list[int]] = []
+    for i in order:
+        g = out[-1] if out else None
+        if g is not None and len(g) < max(1, batch_size) and (len(g) + 1) * lengths[i] <= max_samples:
+            g.append(int(i))
+        else:
+            out.append([int(i)])
+    return out
