@@ -74,6 +74,9 @@ def test_backend_is_configuration(monkeypatch, tmp_path):
     with pytest.raises(InputError, match=r"needs numba.*pdr-iekf\[fast\]"):
         FilterConfig.from_toml(toml)
     monkeypatch.setitem(sys.modules, "pdr_core.filter.compiled", None)  # its import fails as without numba
+    import pdr_core.filter
+
+    monkeypatch.delattr(pdr_core.filter, "compiled", raising=False)  # (a test before may have imported it)
     assert fastfilter.compiled_module(FilterConfig(backend="auto")) is None
 
 
