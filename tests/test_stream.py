@@ -240,3 +240,13 @@ def test_pdr_run_streams_long_recordings(recording, tmp_path, monkeypatch):
             assert fa[f"est/{k}"].compression is None and fb[f"est/{k}"].compression == "gzip", k
         assert fa.attrs["metrics"] == fb.attrs["metrics"]
     assert (out_a / "walk.tum").read_text() == (out_b / "walk.tum").read_text()
+
+
+def test_stream_reports_its_progress_piece_by_piece(recording, tmp_path):
+    """``on_piece`` (what pdr-run's progress bar for a long recording draws): after every piece, the run's rows done
+    and its rows, increasing to all of them."""
+    calls = []
+    res = stream_run(recording, load_adapter(None), FilterConfig(), tmp_path / "out.h5", init_mode="gt", piece_s=5.0, on_piece=lambda done, total: calls.append((done, total)))
+    done = [d for d, _ in calls]
+    assert len(calls) >= 8 and done == sorted(done) and len({t for _, t in calls}) == 1
+    assert calls[-1][0] == calls[-1][1] == res.extra["n_samples"]

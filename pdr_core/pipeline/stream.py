@@ -56,6 +56,7 @@ def stream_run(
     repair_max_s: float = REPAIR_MAX_S,
     notices: list | None = None,
     compress: bool = False,
+    on_piece=None,
 ):
     """Run one recording from its file in pieces and write its result file (see the module notes).
 
@@ -69,6 +70,7 @@ def stream_run(
     repair_max_s : non-finite runs up to this long are repaired (per piece); each repair is appended to
         ``notices`` (a list of :class:`pdr_core.io.sequence.Repair`) when given.
     compress : gzip the result's estimates (:func:`pdr_core.io.sinks.write_result`).
+    on_piece : called after each piece as ``on_piece(rows_done, rows)`` (the run's rows; a progress bar).
 
     Returns
     -------
@@ -144,6 +146,8 @@ def stream_run(
                 res.t_s[1] = t[-1]
                 prev = _keep_context(ctx_seq, ctx)
                 a = b
+                if on_piece is not None:
+                    on_piece(a - i0, rd.n - i0)  # the run's rows done, of its rows
             h = ff.health
             del ff, out_piece, est, cur, ctx_seq, prev, gyro, acc, t
             stop = int(h.stop_sample[0])

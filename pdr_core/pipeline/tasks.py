@@ -9,7 +9,9 @@ completes (stderr by default); the commands print the tables.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -160,6 +162,28 @@ def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str, echo=ec
     return ok, failed
 
 
+@contextlib.contextmanager
+def _rows_bar(f: Path, quiet: bool):
+    """A progress bar over a streamed recording's rows, on a terminal only (``tqdm``'s ``disable=None``: never on a
+    cluster's worker, whose stderr is no terminal); yields its ``on_piece`` hook, or None when quiet."""
+    if quiet:
+        yield None
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(total=1, desc=f"streaming {f.name}", unit="row", unit_scale=True, file=sys.stderr, disable=None, leave=False)
+
+    def on_piece(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        yield on_piece
+    finally:
+        bar.close()
+
+
 def run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=echo_stderr, exports=()):
     """``pdr-run`` on one long recording by :func:`pdr_core.pipeline.stream.stream_run`, its pieces fed to every
     output as they are produced; its error and notice lines as for the others (to ``echo``). Returns the RunResult
@@ -172,7 +196,8 @@ def run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool
             with SequenceReader(f) as rd:
                 gt, rate_hz, n, attrs = rd.reference(), rd.rate_hz, rd.n, rd.attrs
         sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, report=report, gt=gt, attrs=attrs, notes=notices, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress, exports=exports, notices=said)
-        r = stream.stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress)
+        with _rows_bar(f, quiet) as on_piece:
+            r = stream.stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress, on_piece=on_piece)
     except InputError as e:
         model = getattr(adapter, "path", None)
         if model is not None and e.path == str(model):
