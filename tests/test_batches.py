@@ -45,7 +45,7 @@ def test_two_minute_recordings_at_200_hz_make_batches_of_eight():
 def test_plan_of_files_follows_their_samples_and_keeps_raw_recordings_apart(monkeypatch):
     files = [Path(f"walk{i}.h5") for i in range(20)] + [Path("export.zip")]
     samples = {f: 30_000 + 1_000 * i for i, f in enumerate(files[:20])}
-    monkeypatch.setattr(tasks, "recording_samples", lambda f: samples.get(f))
+    monkeypatch.setattr(tasks, "recording_size", lambda f: None if samples.get(f) is None else (samples[f], 200.0))
     plan = tasks.plan_batches(files, {Path("export.zip"): "sensorlogger"}, 64)
     assert plan[-1] == [Path("export.zip")]  # raw: after the sequence files, its length unknown
     seq_groups = plan[:-1]
@@ -60,7 +60,7 @@ def test_plan_of_files_follows_their_samples_and_keeps_raw_recordings_apart(monk
 
 def test_raw_recordings_make_tasks_of_eight(monkeypatch):
     """60 raw walks (their length unknown until imported) make 8 tasks, so that 2 workers both work."""
-    monkeypatch.setattr(tasks, "recording_samples", lambda f: None)
+    monkeypatch.setattr(tasks, "recording_size", lambda f: None)
     files = [Path(f"walk{i}.txt") for i in range(60)]
     plan = tasks.plan_batches(files, {f: "xyz10" for f in files}, 64)
     assert [len(g) for g in plan] == [8] * 7 + [4] and [f for g in plan for f in g] == files

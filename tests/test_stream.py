@@ -5,6 +5,7 @@ velocity windows anywhere); errors in a later piece leave no output; pdr-run str
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -136,9 +137,7 @@ def test_stream_equals_run_sequences_paper(recording, tmp_path, adapter_kind, in
     assert res.status == "ok" and res.extra["n_samples"] == len(ref.t_s)
     assert res.init.index == ref.init.index and (init_mode == "device" or ref.init.index > 0)
     if ref.metrics is not None:
-        assert res.metrics.keys() == ref.metrics.keys()
-        for k, v in ref.metrics.items():  # the yaw fit's translation is a pair
-            assert np.asarray(res.metrics[k], dtype=float) == pytest.approx(np.asarray(v, dtype=float), rel=1e-9, nan_ok=True), k
+        assert res.metrics == pytest.approx(ref.metrics, rel=1e-9, nan_ok=True)
     assert attrs["gated_updates"] == 0 and attrs["floor_events"] == 0 and attrs["stop_sample"] == -1
     assert not [p for p in tmp_path.iterdir() if p.name != "out.h5"]  # no temporary left
 
@@ -250,3 +249,32 @@ def test_stream_reports_its_progress_piece_by_piece(recording, tmp_path):
     done = [d for d, _ in calls]
     assert len(calls) >= 8 and done == sorted(done) and len({t for _, t in calls}) == 1
     assert calls[-1][0] == calls[-1][1] == res.extra["n_samples"]
+
+
+def test_pdr_run_draws_a_long_recordings_progress_over_its_rows(recording, tmp_path, monkeypatch):
+    """The command's progress factory reaches the streamed run in this process: one bar over the run's rows,
+    filled piece by piece and closed."""
+    from pdr_core.pipeline import stream as stream_mod
+    from pdr_core.pipeline.cluster import InProcess
+    from pdr_core.pipeline.inputs import Inputs
+    from pdr_core.pipeline.tasks import run_files
+
+    monkeypatch.setattr(stream_mod, "STREAM_MIN_S", 10.0)
+    bars = []
+
+    class Bar:
+        def __init__(self, total, desc):
+            self.total, self.desc, self.n, self.steps, self.closed = total, desc, 0, 0, False
+            bars.append(self)
+
+        def update(self, k):
+            self.n += k
+            self.steps += 1
+
+        def close(self):
+            self.closed = True
+
+    rows, failures = run_files(Inputs([Path(recording)]), load_adapter(None), FilterConfig(), InProcess(), out_dir=tmp_path / "out", progress=Bar, echo=lambda line: None)
+    assert failures == 0 and len(rows) == 1
+    (bar,) = [b for b in bars if b.desc.startswith("streaming")]
+    assert bar.closed and bar.steps >= 1 and bar.n == bar.total == rows[0].extra["n_samples"]

@@ -321,34 +321,16 @@ def _update(
     return codes, gated
 
 
-def _aid_updates(w: _Work, aids, e: int) -> np.ndarray | None:
+def _aid_updates(w: _Work, aids, e: int, compiled=None) -> np.ndarray | None:
     """The aids' scalar rows at velocity update ``e`` (:mod:`pdr_core.model.aids`), one after the other, in place:
-    ``P -= S K K^T``, the state retracted by ``K (y - h)``. Returns the gated recordings (B,) or None."""
+    ``P -= S K K^T``, the state retracted by ``K (y - h)``; with ``compiled`` (:mod:`pdr_core.filter.compiled`) each
+    row's gain, covariance and retraction by its ``aid_row`` (the aids' ``predict`` stays Python; ``w``'s arrays are
+    contiguous, as the compiled loop needs). Returns the gated recordings (B,) or None."""
     from pdr_core.filter.measurements import row_gain
 
     gated_any = None
-    for aid in aids:
-        if not aid.any_at[e]:
-            continue
-        for j in range(aid.rows):
-            if not aid.at[:, e, j].any():  # no recording measures this row here: nothing taken, gated or counted
-                continue
-            _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
-            K, S, take, gated = row_gain(w.P, H, innovation, var, aid.at[:, e, j], aid.gate_sigmas)
-            aid.count(j, take, gated)
-            if np.any(take):
-                w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
-                _retract(w, K * np.where(take, innovation, 0.0)[:, None])
-            if np.any(gated):
-                gated_any = gated if gated_any is None else gated_any | gated
-    return gated_any
-
-
-def _aid_updates_compiled(w: _Work, aids, e: int, compiled) -> np.ndarray | None:
-    """:func:`_aid_updates` with each row's gain, covariance and retraction compiled (:func:`pdr_core.filter.compiled.aid_row`);
-    the aids' ``predict`` stays Python. ``w``'s arrays are updated in place (contiguous, as the compiled loop needs)."""
-    gated_any = None
     B = w.P.shape[0]
+    f64 = np.float64
     for aid in aids:
         if not aid.any_at[e]:
             continue
@@ -357,10 +339,15 @@ def _aid_updates_compiled(w: _Work, aids, e: int, compiled) -> np.ndarray | None
             if not at.any():  # no recording measures this row here: nothing taken, gated or counted
                 continue
             _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
-            take, gated = np.empty(B, dtype=bool), np.empty(B, dtype=bool)
-            f64 = np.float64
-            compiled.aid_row(w.X, w.bias, w.R_bi, w.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
-                             np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(at), np.ascontiguousarray(np.broadcast_to(aid.gate_sigmas, (B,)), dtype=f64), take, gated)
+            if compiled is None:
+                K, S, take, gated = row_gain(w.P, H, innovation, var, at, aid.gate_sigmas)
+                if np.any(take):
+                    w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
+                    _retract(w, K * np.where(take, innovation, 0.0)[:, None])
+            else:
+                take, gated = np.empty(B, dtype=bool), np.empty(B, dtype=bool)
+                compiled.aid_row(w.X, w.bias, w.R_bi, w.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
+                                 np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(at), np.ascontiguousarray(np.broadcast_to(aid.gate_sigmas, (B,)), dtype=f64), take, gated)
             aid.count(j, take, gated)
             if np.any(gated):
                 gated_any = gated if gated_any is None else gated_any | gated
@@ -545,7 +532,7 @@ class FastFilter:
                 c_e = codes.copy() if codes.any() else None
                 g_e = gated.copy() if gated.any() else None
                 if aids:
-                    aid_gated = _aid_updates_compiled(w, aids, e - 1, C)
+                    aid_gated = _aid_updates(w, aids, e - 1, C)
                     if aid_gated is not None:
                         g_e = aid_gated if g_e is None else g_e | aid_gated
                 if c_e is not None or g_e is not None:

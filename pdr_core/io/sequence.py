@@ -508,23 +508,12 @@ def _repair_imu(seq: Sequence, path: Path, max_s: float) -> None:
 _IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"), ("acc_clipped", "/imu/acc_clipped"))
 
 
-def recording_samples(path: "str | os.PathLike[str]") -> int | None:
-    """Samples of a sequence file (rows of ``/imu/t``) without reading its data; None when the file cannot be read
-    that way."""
+def recording_size(path: "str | os.PathLike[str]") -> tuple[int, float] | None:
+    """Samples (rows of ``/imu/t``) and ``rate_hz`` of a sequence file without reading its data; None when the file
+    cannot be read that way (the regular reader then reports why)."""
     try:
         with h5py.File(path, "r") as fh:
-            return int(fh["/imu/t"].shape[0])
-    except Exception:  # noqa: BLE001 - any problem is for read_sequence to report
-        return None
-
-
-def recording_duration_s(path: "str | os.PathLike[str]") -> float | None:
-    """Duration (s) of a sequence file from its ``/imu/t`` and ``rate_hz`` without reading its data; None when the
-    file cannot be read that way (the regular reader then reports why)."""
-    try:
-        with h5py.File(path, "r") as fh:
-            n = int(fh["/imu/t"].shape[0])
-            return (n - 1) / float(fh.attrs["rate_hz"])
+            return int(fh["/imu/t"].shape[0]), float(fh.attrs["rate_hz"])
     except Exception:  # noqa: BLE001 - any problem is for read_sequence to report
         return None
 

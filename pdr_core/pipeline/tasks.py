@@ -9,9 +9,7 @@ completes (stderr by default); the commands print the tables.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -20,7 +18,7 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.io.sequence import SequenceReader, check_preconditions, recording_duration_s, recording_samples
+from pdr_core.io.sequence import SequenceReader, check_preconditions, recording_size
 from pdr_core.io.sinks import feed, output_paths, run_outputs
 from pdr_core.pipeline import stream
 from pdr_core.pipeline.cluster import InProcess, Lost, cached_adapter, model_of
@@ -71,19 +69,21 @@ class Job:
     prog: str = "pdr-eval"
     pages: object = None  # an EvalReport as the workers see it, or None
     local_adapter: object = field(default=None, repr=False, compare=False)
+    local_progress: object = field(default=None, repr=False, compare=False)  # a Progress, in this process only
 
     @classmethod
-    def of(cls, adapter, executor, **settings) -> "Job":
-        """The job of ``adapter`` run by ``executor``, with the given fields."""
+    def of(cls, adapter, executor, progress=None, **settings) -> "Job":
+        """The job of ``adapter`` run by ``executor``, with the given fields; ``progress`` (a :data:`Progress`) draws
+        a streamed recording's bar where the tasks run in this process."""
         model = model_of(adapter)
         here = isinstance(executor, InProcess)
-        return cls(model=None if model is None else str(executor.where(model)), threads=None if here else 1, local_adapter=adapter if here else None, **settings)
+        return cls(model=None if model is None else str(executor.where(model)), threads=None if here else 1, local_adapter=adapter if here else None, local_progress=progress if here else None, **settings)
 
     def adapter(self):
         return self.local_adapter if self.local_adapter is not None else cached_adapter(self.model, self.threads)
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "local_adapter": None}
+        return {**self.__dict__, "local_adapter": None, "local_progress": None}
 
 
 # raw recordings per task (their length is unknown until imported): eight two-minute recordings at 200 Hz fill
@@ -91,15 +91,17 @@ class Job:
 RAW_TASK_FILES = 8
 
 
-def plan_batches(files: list[Path], raw: dict, batch: int) -> list[list[Path]]:
+def plan_batches(files: list[Path], raw: dict, batch: int, sizes: dict | None = None) -> list[list[Path]]:
     """Short inputs in tasks: sequence files in the batches :func:`~pdr_core.pipeline.run.length_batches` forms of
     their sample counts (at most ``batch`` recordings and ``BATCH_MAX_SAMPLES`` padded samples each: memory bounded
     whatever the number of files, and several tasks for the workers where the files are many or long), raw
     recordings (length unknown until imported; their task batches them again by length) after them in groups of up
     to :data:`RAW_TASK_FILES` (and ``batch``) in the order given. The tasks depend on the inputs only, never on where
-    they run."""
-    n = {f: recording_samples(f) for f in files if f not in raw}
-    known = [f for f in files if f in n and n[f] is not None]
+    they run. ``sizes``: :func:`~pdr_core.io.sequence.recording_size` of the sequence files, where already read."""
+    sizes = sizes if sizes is not None else {}
+    n = {f: sizes[f] if f in sizes else recording_size(f) for f in files if f not in raw}
+    n = {f: v[0] for f, v in n.items() if v is not None}
+    known = [f for f in files if f in n]
     rest = [f for f in files if f not in set(known)]
     groups = [[known[i] for i in g] for g in length_batches([n[f] for f in known], batch)]
     k = max(1, min(batch, RAW_TASK_FILES))
@@ -162,42 +164,32 @@ def select_runnable(seqs: list, adapter, cfg, init_mode: str, prog: str, echo=ec
     return ok, failed
 
 
-@contextlib.contextmanager
-def _rows_bar(f: Path, quiet: bool):
-    """A progress bar over a streamed recording's rows, on a terminal only (``tqdm``'s ``disable=None``: never on a
-    cluster's worker, whose stderr is no terminal); yields its ``on_piece`` hook, or None when quiet."""
-    if quiet:
-        yield None
-        return
-    from tqdm import tqdm
-
-    bar = tqdm(total=1, desc=f"streaming {f.name}", unit="row", unit_scale=True, file=sys.stderr, disable=None, leave=False)
-
-    def on_piece(done: int, total: int) -> None:
-        bar.total = total
-        bar.n = done
-        bar.refresh()
-
-    try:
-        yield on_piece
-    finally:
-        bar.close()
-
-
-def run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=echo_stderr, exports=()):
+def run_streamed(f: Path, adapter, cfg, init_mode: str, out_dir: Path, tum: bool, plot: bool, quiet: bool, compress: bool = False, report: bool = False, echo=echo_stderr, exports=(), progress=None):
     """``pdr-run`` on one long recording by :func:`pdr_core.pipeline.stream.stream_run`, its pieces fed to every
-    output as they are produced; its error and notice lines as for the others (to ``echo``). Returns the RunResult
-    (None when it could not run) and the number of failures (0, 1)."""
+    output as they are produced; its error and notice lines as for the others (to ``echo``); ``progress`` (a
+    :data:`Progress`, or None) draws a bar over its rows. Returns the RunResult (None when it could not run) and the
+    number of failures (0, 1)."""
     notices: list = []
     said: list[str] = []
+    bar = None
+
+    def on_piece(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = progress(total, f"streaming {f.name} (rows)")
+        bar.update(done - bar.n)
+
     try:
         gt, rate_hz, n, attrs = None, None, None, None
         if plot or report or exports:
             with SequenceReader(f) as rd:
                 gt, rate_hz, n, attrs = rd.reference(), rd.rate_hz, rd.n, rd.attrs
         sinks = run_outputs(out_dir, f.stem, tum=tum, plot=plot, report=report, gt=gt, attrs=attrs, notes=notices, rate_hz=rate_hz, duration_s=None if n is None else n / rate_hz, compress=compress, exports=exports, notices=said)
-        with _rows_bar(f, quiet) as on_piece:
-            r = stream.stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress, on_piece=on_piece)
+        try:
+            r = stream.stream_run(f, adapter, cfg, sinks, init_mode=init_mode, notices=notices, compress=compress, on_piece=None if progress is None or quiet else on_piece)
+        finally:
+            if bar is not None:
+                bar.close()
     except InputError as e:
         model = getattr(adapter, "path", None)
         if model is not None and e.path == str(model):
@@ -227,7 +219,7 @@ def run_task(job: Job, kind: str, files: list[Path], raw: dict) -> TaskReport:
     lines: list[str] = []
     adapter, cfg, out_dir = job.adapter(), job.cfg, Path(job.out_dir)
     if kind == "stream":
-        r, failed = run_streamed(files[0], adapter, cfg, job.init_mode, out_dir, job.tum, job.plot, job.quiet, job.compress, job.report, echo=lines.append, exports=job.exports)
+        r, failed = run_streamed(files[0], adapter, cfg, job.init_mode, out_dir, job.tum, job.plot, job.quiet, job.compress, job.report, echo=lines.append, exports=job.exports, progress=job.local_progress)
         return TaskReport([] if r is None else [r], lines, failed, 1)
     g = _task_inputs(files, raw)
     seqs, errs = read_inputs(g, "pdr-run", job.quiet, echo=lines.append)
@@ -336,14 +328,15 @@ def run_files(files: Inputs, adapter, cfg: FilterConfig, executor, *, out_dir: P
         todo.append(f)
     position = {f: i for i, f in enumerate(todo)}  # the table lists the recordings in the order given
     # long recordings: streamed from their file, memory bounded (pdr_core.pipeline.stream), one task each
-    long = [f for f in todo if f not in files.raw and (d := recording_duration_s(f)) is not None and d > stream.STREAM_MIN_S]
+    sizes = {f: recording_size(f) for f in todo if f not in files.raw}
+    long = [f for f, v in sizes.items() if v is not None and (v[0] - 1) / v[1] > stream.STREAM_MIN_S]
     short = [f for f in todo if f not in set(long)]
     rows = []
     ex = executor
-    job = Job.of(adapter, ex, cfg=cfg, init_mode=init_mode, out_dir=str(ex.where(out_dir)), tum=tum, plot=plot, report=report, floor_plans=None if floor_plans is None else str(ex.where(floor_plans)), compress=compress, quiet=quiet, batch=batch, exports=exports)
+    job = Job.of(adapter, ex, cfg=cfg, init_mode=init_mode, out_dir=str(ex.where(out_dir)), tum=tum, plot=plot, report=report, floor_plans=None if floor_plans is None else str(ex.where(floor_plans)), compress=compress, quiet=quiet, batch=batch, exports=exports, progress=progress)
     back = {ex.where(f): f for f in todo}  # a task's paths as the workers see them -> as given
     tasks = [(job, "stream", [ex.where(f)], {}) for f in long]
-    tasks += [(job, "batch", [ex.where(f) for f in g], {ex.where(f): files.raw[f] for f in g if f in files.raw}) for g in plan_batches(short, files.raw, batch)]
+    tasks += [(job, "batch", [ex.where(f) for f in g], {ex.where(f): files.raw[f] for f in g if f in files.raw}) for g in plan_batches(short, files.raw, batch, sizes)]
     ex.expect_outputs(o for f in todo for o in output_paths(out_dir, files.stem(f), tum=tum, plot=plot, report=report, exports=exports))
     bar = _bar(progress, len(todo), "tracking")
     try:
