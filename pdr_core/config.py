@@ -298,13 +298,18 @@ VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
 }
 
 
+# each filter mode's keys that differ from FilterConfig's own defaults (the paper's constants); the modes themselves
+# are pdr_core.model.modes, whose defaults() reads this table
+MODE_DEFAULTS: dict[str, dict[str, Any]] = {"paper": {}, "velocity": VELOCITY_MODE_DEFAULTS}
+
+
 def mode_defaults(mode: str) -> FilterConfig:
     """The default configuration of a filter mode: ``paper`` (the paper's constants) or ``velocity``."""
-    if mode == "velocity":
-        return FilterConfig(**VELOCITY_MODE_DEFAULTS)
-    if mode == "paper":
-        return FilterConfig()
-    raise ValueError(f"unknown filter mode {mode!r} (paper, velocity)")
+    try:
+        keys = MODE_DEFAULTS[mode]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown filter mode {mode!r} ({', '.join(MODE_DEFAULTS)})") from None
+    return FilterConfig(**keys)
 
 
 def toml_section(path: "str | os.PathLike[str]", section: str) -> dict[str, Any]:

@@ -1,0 +1,309 @@
+"""The filter's measurement modes as objects behind one interface, built from an adapter in one place (:func:`mode_of`).
+
+- :class:`PaperMode`: the adapter's noise per sample (``noise_diag``; the constant adapter's ``N0``) on the
+  filter's own body-velocity pseudo-measurement (:class:`pdr_core.filter.measurements.BodyVelocityPseudo`);
+- :class:`VelocityMode` (the default): the network's velocity every ``update_every`` samples (the adapter's
+  ``velocity_measurements``) with the fused aids (:mod:`pdr_core.model.fusion`: the steps, the phone's heading),
+  counted in a :class:`~pdr_core.model.fusion.FusionCounts`.
+
+The pipeline asks the mode, never the adapter's mode string: what a recording must hold (:meth:`check_recording`),
+the default configuration (:meth:`defaults`), the context rows a streamed piece needs (:meth:`context_rows`), the
+filter to run (:meth:`new_filter`), the state a run carries from piece to piece (:meth:`start`), and one step of the
+runs (:meth:`advance`: the measurements of a :class:`Piece`, the filter over it, the counts), which whole padded
+batches and streamed pieces both go through; then the run's summary (:meth:`summary`).
+
+Recordings are :class:`pdr_core.io.sequence.Sequence` objects, read by their attributes only (this layer is below
+``io``); the initial state is a :class:`pdr_core.pipeline.init.InitialState` (``index``, ``R_wi``, ``bg_rad_s``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from pdr_core.config import FilterConfig, mode_defaults
+from pdr_core.errors import InputError
+from pdr_core.filter.fast import FastFilter
+from pdr_core.model import fusion
+from pdr_core.model.velocity import LearnedVelocity, device_yaw_offset
+
+
+@dataclass
+class Piece:
+    """B recordings' rows for one step of their runs: a whole batch (padded to its longest) or a streamed piece.
+
+    ``rows[b]``: recording ``b``'s rows as a Sequence, ``k[b]`` rows of context in front (rows before the piece,
+    some of them maybe before the run's first sample), then its ``lens[b]`` rows of the piece; the filter's inputs
+    are padded beyond them to ``n`` samples. ``r0``: the run's sample number of the piece's first row (0 at a run's
+    start; every recording of a piece is at the same one). ``clipped(b)``: recording ``b``'s accelerometer samples
+    at the sensor's range among its rows of the piece (asked only by a mode that reports them)."""
+
+    rows: list
+    k: list[int]
+    lens: list[int]
+    r0: int
+    gyro_rad_s: np.ndarray  # (B, n, 3) the filter's inputs of the piece, padded
+    acc_m_s2: np.ndarray  # (B, n, 3) the acceleration it propagates with (pdr_core.pipeline.run.filter_acc)
+    t_s: np.ndarray  # (B, n) or (n,) s
+    clipped: Callable[[int], int]
+
+    @property
+    def n(self) -> int:
+        """Samples of the piece (padded)."""
+        return int(self.gyro_rad_s.shape[1])
+
+
+@dataclass
+class Measurements:
+    """A mode's measurements of one :class:`Piece`."""
+
+    noise_m2_s2: np.ndarray  # (B, n, 3) measurement variances per sample, (m/s)^2
+    model: LearnedVelocity | None = None  # handed to the filter as ``velocity=`` (None: its pseudo-measurement)
+    updates: list = field(default_factory=list)  # velocity mode: a fusion.RecordingUpdates per recording
+    valid: np.ndarray | None = None  # (B, E) velocity mode: the updates inside each recording (not its padding)
+    ends: np.ndarray | None = None  # (E,) velocity mode: the run's samples where the piece's updates fall
+
+
+@dataclass
+class RunState:
+    """What one recording's run carries from piece to piece (nothing in the paper mode)."""
+
+
+@dataclass
+class VelocityRun(RunState):
+    """The velocity mode's run of one recording: its heading aid, the consistency test's speeds and the heading
+    gate's count that the next piece goes on from, and the counts so far."""
+
+    rate_hz: float
+    bg0_rad_s: np.ndarray  # (3,) the gyro bias the run starts with, rad/s
+    heading_reference: str  # fusion.heading_reference
+    heading: bool  # the run fuses the phone's heading (fusion.uses_heading)
+    yaw0_rad: float  # the heading aid's measured value (pdr_core.model.velocity.device_yaw_offset)
+    speed_source: str
+    history: fusion.SpeedHistory | None = None  # the consistency test's last speeds
+    yaw_gated_run: int | None = None  # the heading gate's recovery count (DeviceYaw.gated_run)
+    counts: fusion.FusionCounts | None = None  # made at the first piece (its update interval from the updates)
+
+
+def pad_rows(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
+    """``a`` (L, ...) extended to n rows of ``value`` (``a`` itself when L = n)."""
+    if len(a) == n:
+        return a
+    pad = np.empty((n - len(a),) + a.shape[1:])
+    pad[...] = value
+    return np.concatenate([a, pad], axis=0)
+
+
+class MeasurementMode:
+    """The interface of a measurement mode (module notes); one object per run, holding its adapter."""
+
+    name = ""
+    velocity = False  # the filter runs with velocity=True (a LearnedVelocity per piece)
+    needs_model = False  # no run without a model of this mode (the constant adapter is the paper mode's)
+    fuses_heading = False  # the yaw aiding (cfg.yaw_aid_*) applies
+
+    def __init__(self, adapter) -> None:
+        self.adapter = adapter
+
+    @classmethod
+    def defaults(cls) -> FilterConfig:
+        """The mode's default configuration (:data:`pdr_core.config.MODE_DEFAULTS`, which lives with the
+        configuration it overrides)."""
+        return mode_defaults(cls.name)
+
+    @classmethod
+    def check_recording(cls, seq, who=None) -> None:
+        """What the mode needs of a recording beyond the rate (:func:`pdr_core.io.sequence.check_preconditions`
+        calls it): :class:`InputError` about ``who`` when it lacks it."""
+
+    def check_adapter(self, seq, cfg: FilterConfig) -> None:
+        """The adapter run on the first samples of ``seq`` (its refusal raised as it comes)."""
+        raise NotImplementedError
+
+    def context_rows(self, cfg: FilterConfig, rate_hz: float) -> int:
+        """The rows before a streamed piece that its measurements need."""
+        raise NotImplementedError
+
+    def start(self, seq, ini, cfg: FilterConfig) -> RunState:
+        """The state of one recording's run, from its rows (``seq``, holding row ``ini.index``) and initial state."""
+        return RunState()
+
+    def new_filter(self, state0, P0: np.ndarray, cfg: FilterConfig, speed0_m_s: np.ndarray) -> FastFilter:
+        """The filter of B runs from ``state0`` (P0 (B, 18, 18)); ``speed0_m_s`` (B,) the speed each starts at."""
+        raise NotImplementedError
+
+    def measure(self, runs: list[RunState], piece: Piece, cfg: FilterConfig) -> Measurements:
+        """The measurements of ``piece`` (its runs' states ``runs``, one per recording)."""
+        raise NotImplementedError
+
+    def record(self, runs: list[RunState], piece: Piece, meas: Measurements, v_w: np.ndarray) -> None:
+        """After the filter ran over ``piece``: the counts and the state carried to the next piece (``v_w``
+        (B, n, 3) the estimate's velocity, m/s)."""
+
+    def summary(self, run: RunState) -> dict:
+        """What the run's measurements did (``RunResult.fusion``, the result file's ``fusion``)."""
+        return {}
+
+    def advance(self, ff: FastFilter, runs: list[RunState], piece: Piece, cfg: FilterConfig):
+        """One step of the runs, whole or streamed: the piece's measurements, the filter over it, the counts; the
+        filter's :class:`~pdr_core.filter.inputs.FilterOutput` of the piece."""
+        meas = self.measure(runs, piece, cfg)
+        out = ff.advance(piece.gyro_rad_s, piece.acc_m_s2, piece.t_s, meas.noise_m2_s2, velocity=meas.model)
+        self.record(runs, piece, meas, out.v_w)
+        return out
+
+
+class PaperMode(MeasurementMode):
+    """The paper's mode: the adapter's variances per sample (``noise_diag``) on the body-velocity
+    pseudo-measurement. It reports nothing of its measurements yet: :meth:`summary` is empty."""
+
+    name = "paper"
+
+    def check_adapter(self, seq, cfg: FilterConfig) -> None:
+        k = min(len(seq), 256)
+        acc = None if seq.acc_m_s2 is None else seq.acc_m_s2[None, :k]
+        self.adapter.noise_diag(seq.gyro_rad_s[None, :k], seq.acc_lin_m_s2[None, :k], acc, cfg, rate_hz=seq.rate_hz)
+
+    def context_rows(self, cfg: FilterConfig, rate_hz: float) -> int:
+        """The causal network's receptive field less one (:meth:`pdr_core.model.adapter.OnnxAdapter.z`); none for
+        the constant adapter."""
+        c = getattr(self.adapter, "contract", None)
+        return (1 if c is None else c.receptive_field) - 1
+
+    def new_filter(self, state0, P0: np.ndarray, cfg: FilterConfig, speed0_m_s: np.ndarray) -> FastFilter:
+        """The filter with its own pseudo-measurement, the forward speed ``speed0_m_s`` over the first window."""
+        return FastFilter(state0, P0, cfg, v_fw0_m_s=speed0_m_s)
+
+    def measure(self, runs: list[RunState], piece: Piece, cfg: FilterConfig) -> Measurements:
+        """The adapter's variances of each recording's rows (their context in front), padded with ``N0``."""
+        noise = [pad_rows(self._noise(s, cfg)[k:], piece.n, cfg.N0) for s, k in zip(piece.rows, piece.k)]
+        return Measurements(np.stack(noise))
+
+    def _noise(self, s, cfg: FilterConfig) -> np.ndarray:
+        acc = None if s.acc_m_s2 is None else s.acc_m_s2[None]
+        return self.adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], acc, cfg, rate_hz=s.rate_hz)[0]
+
+
+class VelocityMode(MeasurementMode):
+    """The velocity mode: the network's velocity and the fused aids (:mod:`pdr_core.model.fusion`), counted in a
+    :class:`~pdr_core.model.fusion.FusionCounts` per run."""
+
+    name = "velocity"
+    velocity = True
+    needs_model = True
+    fuses_heading = True
+
+    @classmethod
+    def check_recording(cls, seq, who=None) -> None:
+        """The accelerometer with gravity (``/imu/acc``): the network's input and its gravity."""
+        if seq.acc_m_s2 is None:
+            raise InputError(who, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
+
+    def check_adapter(self, seq, cfg: FilterConfig) -> None:
+        k = min(len(seq), 1024)
+        self.adapter.velocity_measurements(seq.gyro_rad_s[:k], seq.acc_m_s2[:k], (seq.acc_m_s2 - seq.acc_lin_m_s2)[:k], cfg, rate_hz=seq.rate_hz)
+
+    def context_rows(self, cfg: FilterConfig, rate_hz: float) -> int:
+        """A window of the network, or what the step measurement and the disturbance test look back at, less one;
+        the window ends are counted from the run's first sample (:func:`pdr_core.model.velocity.recording_windows`)."""
+        step = max(int(round(cfg.step_window_s * rate_hz)), int(round(cfg.yaw_disturbance_window_s * rate_hz))) + 1
+        return max(self.adapter.contract.window_samples, step) - 1
+
+    def start(self, seq, ini, cfg: FilterConfig) -> VelocityRun:
+        q = seq.q_device_wxyz
+        ref = fusion.heading_reference(seq.attrs, q is not None)
+        yaw0 = 0.0 if q is None else device_yaw_offset(ini.R_wi, q[ini.index])
+        return VelocityRun(seq.rate_hz, ini.bg_rad_s, ref, fusion.uses_heading(cfg, ref), yaw0, cfg.speed_source)
+
+    def new_filter(self, state0, P0: np.ndarray, cfg: FilterConfig, speed0_m_s: np.ndarray) -> FastFilter:
+        """The filter updated by a :class:`~pdr_core.model.velocity.LearnedVelocity` per piece (the start's speed
+        is the state's)."""
+        return FastFilter(state0, P0, cfg, velocity=True)
+
+    def _piece_ends(self, r0: int, n: int) -> tuple[np.ndarray | None, int]:
+        """The run's update samples inside the n samples from run sample ``r0`` and the number of the first among
+        the run's updates; at a run's start (None, 0): the adapter's own schedule, every ``update_every``."""
+        if r0 == 0:
+            return None, 0
+        ue = self.adapter.contract.update_every
+        ends = np.arange(max(ue, -(-r0 // ue) * ue), r0 + n, ue, dtype=np.int64)
+        return ends, int(ends[0] // ue) - 1 if len(ends) else 0
+
+    def measure(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> Measurements:
+        """The updates of each recording at the piece's window ends (:func:`pdr_core.model.fusion.recording_updates`,
+        windows from the run's rows only: context before its first sample is not used; arrays padded past a
+        recording's end with its last sample, the gyro with zeros), in one
+        :class:`~pdr_core.model.velocity.LearnedVelocity` with its aids (:func:`pdr_core.model.fusion.velocity_model`)."""
+        n, r0 = piece.n, piece.r0
+        ends_run, n_e = self._piece_ends(r0, n)
+        recs = []
+        for run, s, k in zip(runs, piece.rows, piece.k):
+            k_run = min(k, r0)  # the context rows inside the run
+            i, m = k - k_run, k_run + n
+            acc = s.acc_m_s2[i:]
+            grav = acc - s.acc_lin_m_s2[i:]
+            q = None if s.q_device_wxyz is None else pad_rows(s.q_device_wxyz[i:], m, s.q_device_wxyz[-1])
+            ends, rec = fusion.recording_updates(
+                self.adapter, pad_rows(s.gyro_rad_s[i:], m), pad_rows(acc, m, acc[-1]), pad_rows(grav, m, grav[-1]), cfg, s.rate_hz, run.bg0_rad_s,
+                ends=None if ends_run is None else ends_run - r0 + k_run, q_device_wxyz=q, heading=run.heading, n_e=n_e, history=run.history,
+            )
+            recs.append(rec)
+        if ends_run is None:
+            ends_run = ends  # a run's start: the adapter's ends, the same for every recording (k_run = 0, m = n)
+        valid = np.stack([ends_run - r0 < L for L in piece.lens])  # no update past a recording's end, in the padding
+        gated = None if all(r.yaw_gated_run is None for r in runs) else np.array([r.yaw_gated_run or 0 for r in runs])
+        model, noise = fusion.velocity_model(
+            ends_run, recs, np.array([r.yaw0_rad for r in runs]), valid, n, cfg, np.array([r.heading for r in runs]), noise_ends=ends_run - r0, yaw_gated_run=gated
+        )
+        return Measurements(noise, model, recs, valid, ends_run)
+
+    def record(self, runs: list[VelocityRun], piece: Piece, meas: Measurements, v_w: np.ndarray) -> None:
+        """The piece's updates, aids, samples and speeds counted; the consistency test's speeds and the heading
+        gate's count kept for the next piece."""
+        rows = meas.ends - piece.r0
+        yaw = meas.model.yaw
+        for b, run in enumerate(runs):
+            if run.counts is None:
+                run.counts = self._counts(run, meas.ends)
+            c, ok = run.counts, meas.valid[b]
+            c.add_updates(meas.updates[b], ok)
+            c.add_aids(meas.model, b)
+            c.add_samples(piece.lens[b], piece.clipped(b))
+            c.add_speeds(v_w[b, rows[ok]])
+            run.history = meas.updates[b].history
+            if yaw is not None:
+                run.yaw_gated_run = int(yaw.gated_run[b])
+
+    def _counts(self, run: VelocityRun, ends: np.ndarray | None) -> fusion.FusionCounts:
+        dt_s = fusion.update_interval_s(self.adapter, ends, run.rate_hz)
+        return fusion.FusionCounts(run.heading_reference, run.heading, run.speed_source, dt_s)
+
+    def summary(self, run: VelocityRun) -> dict:
+        """:meth:`pdr_core.model.fusion.FusionCounts.summary` of the run."""
+        return (run.counts if run.counts is not None else self._counts(run, None)).summary()
+
+
+# the modes by name (``--mode``, a model's contract ``mode``), the default first
+MODES: dict[str, type[MeasurementMode]] = {"velocity": VelocityMode, "paper": PaperMode}
+
+
+def mode_class(mode) -> type[MeasurementMode]:
+    """The class of the mode named ``mode`` (a mode class or object: its own); ValueError for an unknown name."""
+    if isinstance(mode, MeasurementMode):
+        return type(mode)
+    if isinstance(mode, type) and issubclass(mode, MeasurementMode):
+        return mode
+    try:
+        return MODES[mode]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown filter mode {mode!r} (known: {', '.join(MODES)})") from None
+
+
+def mode_of(adapter) -> MeasurementMode:
+    """The mode of a run with ``adapter``, from the mode it declares (``adapter.mode``: the constant adapter's
+    "paper", a model's from its contract); a mode object is returned as it is."""
+    if isinstance(adapter, MeasurementMode):
+        return adapter
+    return mode_class(adapter.mode)(adapter)
