@@ -21,6 +21,7 @@ from pdr_core.io.importing import import_recordings
 from pdr_core.io.report import require_plotly
 from pdr_core.io.sequence import atomic_output
 from pdr_core.model.fusion import describe
+from pdr_core.model.modes import mode_of
 from pdr_core.pipeline.cluster import InProcess, open_executor
 from pdr_core.pipeline.evaluate import METHODS, EvalReport, format_report
 from pdr_core.pipeline.inputs import default_model  # noqa: F401 - the shipped model, as the commands' help names it
@@ -28,7 +29,7 @@ from pdr_core.pipeline.inputs import check_output_dir, check_output_file, expand
 from pdr_core.pipeline.tasks import evaluate_files, run_files
 
 
-def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper"):
+def load_config(config: Path | None, acc_mode: str | None, mode="paper"):
     """:func:`pdr_core.pipeline.inputs.load_config`, its notice on stderr."""
     return _load_config(config, acc_mode, mode, echo=stderr_line)
 
@@ -127,7 +128,7 @@ def run_cmd(inputs, model, no_model, mode, config, acc_mode, out_dir, tum, plot,
     if gpx:
         require_gpxpy()
     adapter = pick_adapter(model, no_model, quiet, mode)
-    cfg = load_config(config, acc_mode, adapter.mode)
+    cfg = load_config(config, acc_mode, mode_of(adapter))
     files = expand_inputs(inputs)
     if not quiet:
         for n in files.notices:
@@ -179,7 +180,7 @@ def eval_cmd(inputs, model, no_model, mode, config, acc_mode, fmt, output, repor
     if report_dir is not None:
         pages = EvalReport(report_dir, force)
     adapter = pick_adapter(model, no_model, quiet, mode)
-    cfg = load_config(config, acc_mode, adapter.mode)
+    cfg = load_config(config, acc_mode, mode_of(adapter))
     files = expand_inputs(inputs)
     if report_dir is not None:
         check_output_dir(report_dir)

@@ -13,6 +13,7 @@ import numpy as np
 from pdr_core.clikit import CLUSTER_OPTIONS, Command, guarded, progress_factory, stderr_line, version_option, with_options
 from pdr_core.errors import EXIT_BAD_INPUT, InputError
 from pdr_core.io.sequence import check_preconditions
+from pdr_core.model.modes import VelocityMode
 from pdr_core.pipeline.inputs import Inputs, check_output_file, expand_inputs, load_config, read_config, read_inputs
 
 
@@ -179,7 +180,7 @@ def check_waypoint_recording(seq, cfg) -> None:
     """What velocity training needs of a recording with waypoints: the rate, the accelerometer with gravity, the
     phone's orientation and two valid waypoints (:class:`InputError` otherwise)."""
     path = seq.attrs.get("_path", seq.name)
-    check_preconditions(seq, cfg.rate_hz, "velocity", path=path)
+    check_preconditions(seq, cfg.rate_hz, VelocityMode, path=path)
     if seq.q_device_wxyz is None:
         raise InputError(path, f"has a {seq.gt.kind} reference but no phone orientation (/imu/q_device): its targets cannot be brought into the phone's frame")
     if int(np.sum(seq.gt.valid)) < 2:

@@ -18,6 +18,7 @@ from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.evaluation.reference import ReferenceInit, body_velocity_target, gt_on_clock, reference_initial_state, velocity_w
 from pdr_core.io.sequence import Sequence, check_preconditions, read_sequence, sequence_files
+from pdr_core.model.modes import PaperMode
 
 
 @dataclass(eq=False)
@@ -55,7 +56,7 @@ def prepare(seq: Sequence, cfg: FilterConfig, acc_input: str) -> TrainRecording:
         raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
     if not seq.gt.is_dense:
         raise InputError(seq.attrs.get("_path", seq.name), f"has a {seq.gt.kind} reference: training needs a dense (motion-capture) one")
-    check_preconditions(seq, cfg.rate_hz, "paper", cfg.acc_mode, acc_input=acc_input, path=seq.attrs.get("_path", seq.name))
+    check_preconditions(seq, cfg.rate_hz, PaperMode, cfg.acc_mode, acc_input=acc_input, path=seq.attrs.get("_path", seq.name))
     v, ok = velocity_w(seq.gt, seq.t_s)
     target = body_velocity_target(v)
     return TrainRecording(

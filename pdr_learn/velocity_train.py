@@ -43,6 +43,7 @@ from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.metrics import fit_yaw_2d
 from pdr_core.evaluation.reference import gt_on_clock, velocity_w
 from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, check_preconditions, read_sequence
+from pdr_core.model.modes import VelocityMode
 from pdr_core.model.velocity import DEFAULT_UPDATE_EVERY, DEFAULT_WINDOW, recording_windows
 from pdr_learn.velocity_net import CHANNEL_SCALINGS, HEADS, VelocityNet
 
@@ -211,7 +212,7 @@ def recording_examples(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 
         raise InputError(seq.attrs.get("_path", seq.name), "has no reference: it cannot be used for training")
     if not seq.gt.is_dense:
         raise InputError(seq.attrs.get("_path", seq.name), f"has a {seq.gt.kind} reference: training needs a dense (motion-capture) one")
-    check_preconditions(seq, None, "velocity", path=seq.attrs.get("_path", seq.name))
+    check_preconditions(seq, None, VelocityMode, path=seq.attrs.get("_path", seq.name))
     gyro, acc, grav, t_orig, s = _resampled(seq, tempo)
     ends, imu, R_il = recording_windows(gyro, acc, seq.rate_hz, vcfg.window, vcfg.train_every, gravity_i=grav)
     if len(ends) == 0:
@@ -237,7 +238,7 @@ def waypoint_windows(seq: Sequence, vcfg: VelocityTrainConfig, tempo: float = 1.
     ``(imu (E, 6, W), R_wl (E, 3, 3) from the phone's orientation, u_map (E, 2) the interval's mean velocity in the
     map's frame (m/s, scaled by the tempo), segment (E,) the interval's index)``."""
     path = seq.attrs.get("_path", seq.name)
-    check_preconditions(seq, None, "velocity", path=path)
+    check_preconditions(seq, None, VelocityMode, path=path)
     if seq.q_device_wxyz is None:
         raise InputError(path, "has waypoints but no phone orientation (/imu/q_device): its targets cannot be brought into the phone's frame")
     t_wp, p_wp = _waypoint_segments(seq)

@@ -311,17 +311,19 @@ def validate(seq: Sequence, path: "str | os.PathLike[str] | None" = None, *, uni
 # --- repairing ---------------------------------------------------------------------------------------
 
 
-def check_preconditions(seq: Sequence, rate_hz: float | None, mode: str = "paper", acc_mode: str = "linear", *, acc_input: str = "linear", path=None) -> None:
+def check_preconditions(seq: Sequence, rate_hz: float | None, mode=None, acc_mode: str = "linear", *, acc_input: str = "linear", path=None) -> None:
     """What running (or training) on ``seq`` needs of it, checked in one place: its rate equal to the filter's
-    ``rate_hz`` (None: not checked), and ``/imu/acc`` (the accelerometer with gravity) for the velocity ``mode``, the raw ``acc_mode``
-    or a raw ``acc_input`` (training). Raises :class:`InputError` about ``path`` (default the recording's name)."""
+    ``rate_hz`` (None: not checked), what the measurement ``mode`` needs (a class or an object of
+    :mod:`pdr_core.model.modes`, its ``check_recording``: ``/imu/acc`` for the velocity mode; None: nothing), and
+    ``/imu/acc`` (the accelerometer with gravity) for the raw ``acc_mode`` or a raw ``acc_input`` (training).
+    Raises :class:`InputError` about ``path`` (default the recording's name)."""
     who = path if path is not None else (seq.name or None)
     if rate_hz is not None and abs(seq.rate_hz - rate_hz) > 1e-6 * rate_hz:
         raise InputError(who, f"recording is at {seq.rate_hz:g} Hz but the filter is configured for {rate_hz:g} Hz (re-import with --rate {rate_hz:g} or set rate_hz)")
+    if mode is not None:
+        mode.check_recording(seq, who)
     if seq.acc_m_s2 is not None:
         return
-    if mode == "velocity":
-        raise InputError(who, "the velocity mode needs /imu/acc (accelerometer with gravity), which the recording lacks (the paper mode does not: --mode paper)")
     if acc_mode == "raw" or acc_input == "raw":
         raise InputError(who, "raw acceleration mode needs /imu/acc (accelerometer with gravity), which the recording lacks")
 

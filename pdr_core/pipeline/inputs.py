@@ -20,6 +20,7 @@ from pdr_core.errors import InputError
 from pdr_core.io.importing import find_recordings, load_recording, recording_notices, why_not_a_recording
 from pdr_core.io.sequence import REPAIR_MAX_S, check_creatable, read_sequence, sequence_files
 from pdr_core.model.adapter import load_adapter, shipped_model
+from pdr_core.model.modes import mode_class, mode_of
 from pdr_core.pipeline.track import filter_config
 
 
@@ -111,36 +112,40 @@ def read_config(reader, config: Path):
         raise InputError(config, "not valid TOML (not UTF-8 text)") from None
 
 
-def load_config(config: Path | None, acc_mode: str | None, mode: str = "paper", echo=echo_stderr):
-    """The filter configuration: the defaults of the filter ``mode`` (:func:`pdr_core.config.mode_defaults`),
-    then the keys of the ``config`` file, then ``acc_mode``."""
-    cfg = read_config(lambda p: filter_config(p, mode), config) if config is not None else filter_config(None, mode)
+def load_config(config: Path | None, acc_mode: str | None, mode="paper", echo=echo_stderr):
+    """The filter configuration: the defaults of the filter ``mode`` (a name, or a mode of
+    :mod:`pdr_core.model.modes`), then the keys of the ``config`` file, then ``acc_mode``."""
+    cls = mode_class(mode)
+    cfg = read_config(lambda p: filter_config(p, cls), config) if config is not None else filter_config(None, cls)
     if acc_mode is not None:
         cfg = cfg.replace(acc_mode=acc_mode)
-    if mode != "velocity" and np.isfinite(cfg.yaw_aid_std_deg):
-        echo(f"notice: {config}: yaw_aid_std_deg applies to the velocity mode only; the {mode} mode runs without yaw aiding")
+    if not cls.fuses_heading and np.isfinite(cfg.yaw_aid_std_deg):
+        echo(f"notice: {config}: yaw_aid_std_deg applies to the velocity mode only; the {cls.name} mode runs without yaw aiding")
     return cfg
 
 
 def pick_adapter(model: Path | None, no_model: bool, quiet: bool, mode: str | None = None, echo=echo_stderr):
-    """The adapter of ``--model`` / ``--no-model`` / the shipped default, checked against ``--mode``."""
+    """The adapter of ``--model`` / ``--no-model`` / the shipped default, checked against ``--mode`` (a mode's name,
+    :data:`pdr_core.model.modes.MODES`; None: the model's own)."""
     if model is not None and no_model:
         raise InputError(None, "--model and --no-model exclude each other")
+    wanted = None if mode is None else mode_class(mode)
     if no_model:
-        if mode == "velocity":
-            raise InputError(None, "--mode velocity needs a velocity model; --no-model runs the paper mode")
+        if wanted is not None and wanted.needs_model:
+            raise InputError(None, f"--mode {wanted.name} needs a {wanted.name} model; --no-model runs the paper mode")
         return load_adapter(None)
     if model is None:
-        model = default_model(mode)
+        model = default_model(None if wanted is None else wanted.name)
         if model is None:
-            if mode == "velocity":
-                raise InputError(None, "--mode velocity: no shipped velocity model found (give --model)")
+            if wanted is not None and wanted.needs_model:
+                raise InputError(None, f"--mode {wanted.name}: no shipped {wanted.name} model found (give --model)")
             if not quiet:
                 echo("notice: no shipped model found; running with the constant adapter (N = N0)")
             return load_adapter(None)
     adapter = load_adapter(model)  # a file onnxruntime cannot load: one plain sentence (OnnxAdapter)
-    if mode is not None and adapter.mode != mode:
-        raise InputError(model, f"is a {adapter.mode} model but --mode {mode} was asked for")
+    got = mode_of(adapter)
+    if wanted is not None and not isinstance(got, wanted):
+        raise InputError(model, f"is a {got.name} model but --mode {wanted.name} was asked for")
     return adapter
 
 

@@ -1,8 +1,10 @@
 """Library entry point of ``pdr-run``: sequences in, trajectories (and metrics) out.
 
-``run_sequences`` computes the adapter's noise for each whole recording in one call (paper mode) or the velocity
-model's measurements (velocity mode), then runs the filter over recordings of equal rate in lockstep (a leading batch axis; shorter ones are padded with still samples whose
-outputs are dropped). A recording whose filter diverges gets ``status`` ``diverged at sample N (t = T s): REASON``
+``run_sequences`` runs the filter over recordings of equal rate in lockstep (a leading batch axis; shorter ones are
+padded with still samples whose outputs are dropped), each batch one piece of the runs through their measurement
+mode (:mod:`pdr_core.model.modes`: the adapter's noise per sample in the paper mode, the velocity model's
+measurements and the fused aids in the velocity mode), by the loop a streamed recording's pieces take
+(:func:`run_pieces`). A recording whose filter diverges gets ``status`` ``diverged at sample N (t = T s): REASON``
 and NaN estimates from there; the others of its batch go on. Long recordings are streamed instead by
 :func:`pdr_core.pipeline.stream.stream_run` (``pdr-run`` does it above :data:`pdr_core.pipeline.stream.STREAM_MIN_S`).
 """
@@ -16,14 +18,14 @@ from typing import Callable, Iterable
 import numpy as np
 
 from pdr_core.config import FilterConfig
-from pdr_core.filter.loop import run_filter_checked
+from pdr_core.evaluation.metrics import evaluate as eval_metrics
 from pdr_core.filter.iekf import make_state
 from pdr_core.filter.inputs import estimates_of
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
-from pdr_core.filter.measurements import BodyVelocityPseudo
+from pdr_core.io.importers._sync import clipped_samples
 from pdr_core.io.sequence import Sequence, check_preconditions
 from pdr_core.model import fusion
-from pdr_core.model.velocity import device_yaw_offset
+from pdr_core.model.modes import MeasurementMode, Piece, mode_of, pad_rows
 
 DEFAULT_BATCH = 64
 # at most this many samples in one lockstep batch (B times the longest recording's samples): a batch's run holds about
@@ -50,7 +52,8 @@ class RunResult:
     n_gated: int = 0  # updates skipped by the gate (cfg.gate_chi2)
     n_floored: int = 0  # steps after which a diagonal entry of P was raised to cfg.p_floor
     stop_sample: int = -1  # the first NaN row of est when the run stopped, else -1
-    # velocity mode: what the run's measurements did (pdr_core.model.fusion.FusionCounts.summary) and its verdict
+    # what the run's measurements did (its mode's summary: pdr_core.model.fusion.FusionCounts.summary in the velocity
+    # mode, empty in the paper mode) and its verdict
     fusion: dict = field(default_factory=dict)
     quality: str = "ok"  # "ok" or "suspect" (pdr_core.model.fusion.verdict)
     quality_reasons: list = field(default_factory=list)
@@ -66,45 +69,39 @@ def filter_acc(seq: Sequence, cfg: FilterConfig) -> np.ndarray:
     return seq.acc_m_s2 if cfg.acc_mode == "raw" else seq.acc_lin_m_s2
 
 
-def velocity_acc(seq: Sequence) -> np.ndarray:
-    """The accelerometer with gravity, which the velocity mode needs (its network's input and its gravity;
-    present once :func:`pdr_core.io.sequence.check_preconditions` passed)."""
-    return seq.acc_m_s2
-
-
-def _pad(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
-    if len(a) == n:
-        return a
-    pad = np.empty((n - len(a),) + a.shape[1:])
-    pad[...] = value
-    return np.concatenate([a, pad], axis=0)
-
-
-def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.ndarray] | None, cfg: FilterConfig, adapter=None) -> list[dict[str, np.ndarray]]:
-    """Run the filter over several recordings in lockstep; per-recording estimate dictionaries.
-
-    Paper mode: ``noises`` (per recording (N, 3)) are the measurement variances. Velocity mode (``adapter`` a
-    velocity model, ``noises`` None): the adapter's velocity measurements on the padded recordings. Each
-    dictionary also holds ``_health`` (the recording's status, gate and floor counts, stop sample).
-    """
+def batch_piece(seqs: list[Sequence], inits: list[InitialState], cfg: FilterConfig) -> Piece:
+    """Whole recordings from their runs' first samples as one :class:`~pdr_core.model.modes.Piece`, padded to the
+    longest: the recordings whole (the rows before each run's first sample are its context), the filter's inputs
+    padded with still samples."""
     lens = [len(s) - i.index for s, i in zip(seqs, inits)]
     n = max(lens)
     dt = 1.0 / cfg.rate_hz
-    gyro = np.stack([_pad(s.gyro_rad_s[i.index :], n) for s, i in zip(seqs, inits)])
+    gyro = np.stack([pad_rows(s.gyro_rad_s[i.index :], n) for s, i in zip(seqs, inits)])
     accs = []
     for s, i in zip(seqs, inits):
         a = filter_acc(s, cfg)[i.index :]
         # padding: the last sample's acceleration keeps a still phone still in raw mode, zero in linear mode
-        accs.append(_pad(a, n, a[-1] if cfg.acc_mode == "raw" else 0.0))
+        accs.append(pad_rows(a, n, a[-1] if cfg.acc_mode == "raw" else 0.0))
     acc = np.stack(accs)
     # the recording's own clock, extended uniformly over the padding
     t = np.stack([np.concatenate([s.t_s[i.index :], s.t_s[-1] + dt * np.arange(1, n - L + 1)]) for s, i, L in zip(seqs, inits, lens)])
-    velocity = getattr(adapter, "mode", "paper") == "velocity"
-    counts = None
-    if velocity:
-        model, noise, counts = _velocity_model(seqs, inits, gyro, n, cfg, adapter)
-    else:
-        noise = np.stack([_pad(nz[i.index :], n, cfg.N0) for nz, i in zip(noises, inits)])
+    return Piece(list(seqs), [i.index for i in inits], lens, 0, gyro, acc, t, clipped=lambda b: clipped_count(seqs[b], inits[b].index))
+
+
+def run_pieces(mode: MeasurementMode, ff, runs: list, pieces: Iterable[Piece], cfg: FilterConfig):
+    """The loop of every run, whole (one piece) or streamed (:func:`pdr_core.pipeline.stream.stream_run`): each
+    piece through the mode (its measurements, the filter ``ff``, its counts:
+    :meth:`~pdr_core.model.modes.MeasurementMode.advance`); yields ``(piece, FilterOutput of the piece)``."""
+    for piece in pieces:
+        yield piece, mode.advance(ff, runs, piece, cfg)
+
+
+def run_batch(seqs: list[Sequence], inits: list[InitialState], cfg: FilterConfig, mode: MeasurementMode) -> list[dict[str, np.ndarray]]:
+    """Run the filter over several recordings in lockstep (one piece of their runs, :func:`batch_piece`, through
+    the mode as a streamed piece goes); per-recording estimate dictionaries. Each also holds ``_fusion`` (the mode's
+    summary of the run) and ``_health`` (the recording's status, gate and floor counts, stop sample)."""
+    piece = batch_piece(seqs, inits, cfg)
+    runs = [mode.start(s, i, cfg) for s, i in zip(seqs, inits)]
     state0 = make_state(
         R_wi=np.stack([i.R_wi for i in inits]),
         v_w=np.stack([i.v_w for i in inits]),
@@ -113,18 +110,15 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
         R_bi=np.stack([i.R_bi for i in inits]),
     )
     P0 = np.stack([initial_covariance(cfg, i) for i in inits])
-    if not velocity:
-        model = BodyVelocityPseudo(cfg, v_fw0_m_s=np.array([i.speed0_m_s for i in inits]))
-    out, health = run_filter_checked(gyro, acc, t, noise, state0, P0, cfg, model=model)
+    ff = mode.new_filter(state0, P0, cfg, np.array([i.speed0_m_s for i in inits]))
+    [(_, out)] = run_pieces(mode, ff, runs, [piece], cfg)
+    health = ff.health
     res = []
-    for b, L in enumerate(lens):
+    for b, L in enumerate(piece.lens):
         stop = int(health.stop_sample[b])
-        if counts is not None:
-            counts[b].add_aids(model, b)
-            counts[b].add_speeds(out.v_w[b, model.ends[model.ends < L]])
         res.append(
             {
-                "_fusion": {} if counts is None else counts[b].summary(),
+                "_fusion": mode.summary(runs[b]),
                 "_health": {
                     "status": health.status(b) if 0 <= stop < L else "ok",
                     "n_gated": int(health.n_gated[b]),
@@ -137,35 +131,6 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], noises: list[np.n
     return res
 
 
-def _velocity_model(seqs, inits, gyro: np.ndarray, n: int, cfg: FilterConfig, adapter):
-    """The velocity measurements of padded recordings (B, n) (:mod:`pdr_core.model.fusion`): the model, the
-    per-sample variances and each recording's :class:`~pdr_core.model.fusion.FusionCounts` (its updates counted;
-    the aids' counts are added after the run)."""
-    recs, yaw0, heading, valid, counts = [], [], [], [], []
-    ends = None
-    for b, (s, i) in enumerate(zip(seqs, inits)):
-        acc = velocity_acc(s)[i.index :]
-        grav = acc - s.acc_lin_m_s2[i.index :]
-        q = None if s.q_device_wxyz is None else s.q_device_wxyz[i.index :]
-        ref = fusion.heading_reference(s.attrs, q is not None)
-        use = fusion.uses_heading(cfg, ref)
-        ends, rec = fusion.recording_updates(
-            adapter, gyro[b], _pad(acc, n, acc[-1]), _pad(grav, n, grav[-1]), cfg, s.rate_hz, i.bg_rad_s,
-            q_device_wxyz=None if q is None else _pad(q, n, q[-1]), heading=use,
-        )
-        inside = ends < len(s) - i.index  # no update past the recording's end, in the padding
-        c = fusion.FusionCounts(ref, use, cfg.speed_source, fusion.update_interval_s(adapter, ends, s.rate_hz))
-        c.add_updates(rec, inside)
-        c.add_samples(len(acc), clipped_count(s, i.index))
-        recs.append(rec)
-        yaw0.append(0.0 if q is None else device_yaw_offset(i.R_wi, q[0]))
-        heading.append(use)
-        valid.append(inside)
-        counts.append(c)
-    model, noise = fusion.velocity_model(ends, recs, np.array(yaw0), np.stack(valid), n, cfg, np.array(heading))
-    return model, noise, counts
-
-
 def clipped_count(seq: Sequence, i0: int = 0) -> int:
     """Accelerometer samples at the sensor's range from row ``i0``: the importer's ``/imu/acc_clipped`` where the
     file has it, else the importers' own test on the samples (:func:`pdr_core.io.importers._sync.clipped_samples`)."""
@@ -173,8 +138,6 @@ def clipped_count(seq: Sequence, i0: int = 0) -> int:
         return int(np.count_nonzero(seq.acc_clipped[i0:]))
     if seq.acc_m_s2 is None or len(seq) - i0 < 2:
         return 0
-    from pdr_core.io.importers._sync import clipped_samples
-
     return int(np.count_nonzero(clipped_samples(seq.acc_m_s2[i0:])[0]))
 
 
@@ -187,19 +150,16 @@ def run_sequences(
     batch_size: int = DEFAULT_BATCH,
     progress: Callable[[Iterable], Iterable] | None = None,
 ) -> list[RunResult]:
-    """Run the filter over ``seqs`` with the noise of ``adapter``; metrics where a reference exists."""
-    from pdr_core.evaluation.metrics import evaluate as eval_metrics
-
-    inits, noises = [], []
+    """Run the filter over ``seqs`` in the measurement mode of ``adapter``; metrics where a reference exists."""
+    mode = mode_of(adapter)
+    inits = []
     for s in seqs:
-        check_preconditions(s, cfg.rate_hz, getattr(adapter, "mode", "paper"), cfg.acc_mode)
+        check_preconditions(s, cfg.rate_hz, mode, cfg.acc_mode)
         inits.append(with_device_gyro_bias(initial_state(s, init_mode), s, cfg.device_gyro_bias_min_z))
-        if getattr(adapter, "mode", "paper") == "paper":
-            noises.append(adapter.noise_diag(s.gyro_rad_s[None], s.acc_lin_m_s2[None], None if s.acc_m_s2 is None else s.acc_m_s2[None], cfg, rate_hz=s.rate_hz)[0])
     groups = length_batches([len(s) for s in seqs], batch_size)  # similar lengths share a batch: little padding
     results: list[RunResult | None] = [None] * len(seqs)
     for g in progress(groups) if progress is not None else groups:
-        ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], [noises[i] for i in g] if noises else None, cfg, adapter)
+        ests = run_batch([seqs[i] for i in g], [inits[i] for i in g], cfg, mode)
         for i, est in zip(g, ests):
             s, ini = seqs[i], inits[i]
             t = s.t_s[ini.index :]

@@ -20,6 +20,7 @@ from pdr_core.config import FilterConfig
 from pdr_core.errors import InputError
 from pdr_core.io.sequence import SequenceReader, check_preconditions, recording_size
 from pdr_core.io.sinks import feed, output_paths, run_outputs
+from pdr_core.model.modes import mode_of
 from pdr_core.pipeline import stream
 from pdr_core.pipeline.cluster import InProcess, Lost, cached_adapter, model_of
 from pdr_core.pipeline.evaluate import METHODS, evaluate_sequences
@@ -124,19 +125,15 @@ def _problem(e: InputError, seq) -> str:
 
 
 def check_runnable(seq, adapter, cfg, init_mode: str) -> None:
-    """Everything ``run_sequences`` needs of one recording, checked on its own: the rate, the acceleration of
-    the mode, the initial state, and the adapter on the first samples. Raises :class:`InputError`: about the
-    model (its path) when the adapter refuses the recording, about the recording (no path) otherwise."""
-    check_preconditions(seq, cfg.rate_hz, adapter.mode, cfg.acc_mode)
+    """Everything ``run_sequences`` needs of one recording, checked on its own: the rate, what the measurement
+    mode needs of it, the initial state, and the adapter on the first samples
+    (:meth:`pdr_core.model.modes.MeasurementMode.check_adapter`). Raises :class:`InputError`: about the model (its
+    path) when the adapter refuses the recording, about the recording (no path) otherwise."""
+    mode = mode_of(adapter)
+    check_preconditions(seq, cfg.rate_hz, mode, cfg.acc_mode)
     initial_state(seq, init_mode)
-    k = min(len(seq), 256)
-    acc = None if seq.acc_m_s2 is None else seq.acc_m_s2[None, :k]
     try:
-        if adapter.mode == "velocity":
-            k = min(len(seq), 1024)
-            adapter.velocity_measurements(seq.gyro_rad_s[:k], seq.acc_m_s2[:k], (seq.acc_m_s2 - seq.acc_lin_m_s2)[:k], cfg, rate_hz=seq.rate_hz)
-        else:
-            adapter.noise_diag(seq.gyro_rad_s[None, :k], seq.acc_lin_m_s2[None, :k], acc, cfg, rate_hz=seq.rate_hz)
+        mode.check_adapter(seq, cfg)
     except InputError:
         raise
     except Exception as e:  # noqa: BLE001 - onnxruntime's own error types: the model cannot run this input

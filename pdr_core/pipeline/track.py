@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pdr_core.config import FilterConfig, dataclass_from_dict, mode_defaults, toml_section
+from pdr_core.config import FilterConfig, dataclass_from_dict, toml_section
 from pdr_core.errors import InputError
 from pdr_core.io.sequence import Sequence
 from pdr_core.model import fusion
+from pdr_core.model.modes import mode_class, mode_of
 from pdr_core.pipeline.run import RunResult, run_sequences
 
 
@@ -47,13 +48,13 @@ class Track:
     sequence: Sequence | None = None
 
 
-def filter_config(config: "FilterConfig | str | os.PathLike[str] | None", mode: str) -> FilterConfig:
-    """The filter configuration of a run in ``mode``: ``config`` itself when it is a FilterConfig, else the mode's
-    defaults (:func:`pdr_core.config.mode_defaults`) with the keys of the TOML file ``config`` (its ``[filter]``
-    table, ``pdr-run --config``) when given."""
+def filter_config(config: "FilterConfig | str | os.PathLike[str] | None", mode) -> FilterConfig:
+    """The filter configuration of a run in ``mode`` (a name, or a mode of :mod:`pdr_core.model.modes`): ``config``
+    itself when it is a FilterConfig, else the mode's defaults (its ``defaults()``) with the keys of the TOML file
+    ``config`` (its ``[filter]`` table, ``pdr-run --config``) when given."""
     if isinstance(config, FilterConfig):
         return config
-    base = mode_defaults(mode).to_dict()
+    base = mode_class(mode).defaults().to_dict()
     if config is None:
         return FilterConfig.from_dict(base)
     return dataclass_from_dict(FilterConfig, {**base, **toml_section(Path(config), "filter")}, Path(config))
@@ -106,7 +107,7 @@ def track(path: "str | os.PathLike[str]", model=None, config: "FilterConfig | st
         if model is None:
             raise InputError(None, "no shipped model found (give model=PATH, or model=load_adapter(None) for the paper mode with constant noise)")
     adapter = model if hasattr(model, "mode") and hasattr(model, "describe") else load_adapter(model)
-    cfg = filter_config(config, adapter.mode)
+    cfg = filter_config(config, mode_of(adapter))
     seq, notices = read_recording(path)
     [res] = run_sequences([seq], adapter, cfg, init_mode=init)
     res.input_path = Path(path)
