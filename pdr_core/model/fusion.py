@@ -25,6 +25,7 @@ import numpy as np
 
 from pdr_core.filter.lie import quat_to_rot
 from pdr_core.model.aids import DeviceYaw, StepSpeed
+from pdr_core.model.direction import half_width_updates, smooth_directions
 from pdr_core.model.steps import StepWindows, step_windows
 from pdr_core.model.velocity import LearnedVelocity, dense_noise, device_yaw, yaw_of_rotation
 
@@ -165,6 +166,22 @@ def update_interval_s(adapter, ends: np.ndarray | None = None, rate_hz: float = 
     return float(ue) / rate_hz
 
 
+def network_measurements(adapter, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, gravity_i: np.ndarray, cfg, rate_hz: float, bg_rad_s: np.ndarray, ends: np.ndarray | None = None):
+    """The network's measurements of a recording's arrays at ``ends`` (default every ``update_every`` samples):
+    ``(ends (E,), y_l (E, 3), noise (E, 3), R_il (E, 3, 3))`` (``adapter.velocity_measurements`` on the gyro less
+    ``bg_rad_s``)."""
+    return adapter.velocity_measurements(gyro_rad_s - bg_rad_s, acc_m_s2, gravity_i, cfg, rate_hz=rate_hz, ends=ends)
+
+
+def steady_directions(adapter, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray, cfg, rate_hz: float, n_samples: int | None = None) -> np.ndarray:
+    """The network's velocities with their directions held steady relative to the phone over
+    ``cfg.direction_window_s`` (:func:`~pdr_core.model.direction.smooth_directions`); the updates at or past
+    ``n_samples`` (padding) neither move nor take part in a mean. A new array."""
+    m = len(ends) if n_samples is None else int(np.searchsorted(ends, n_samples))
+    k = half_width_updates(cfg.direction_window_s, update_interval_s(adapter, ends, rate_hz))
+    return np.concatenate([smooth_directions(y_l[:m], R_il[:m], k), np.array(y_l[m:], dtype=float)])
+
+
 def recording_updates(
     adapter,
     gyro_rad_s: np.ndarray,
@@ -178,13 +195,22 @@ def recording_updates(
     heading: bool = False,
     n_e: int = 0,
     history: SpeedHistory | None = None,
+    network: tuple | None = None,
+    n_samples: int | None = None,
 ) -> tuple[np.ndarray, RecordingUpdates]:
     """The measurements of one recording (arrays (N, 3) from the run's first sample) at ``ends`` (default every
     ``update_every`` samples), and the ends. ``bg_rad_s``: the gyro bias the run starts with (taken out of the
     network's windows and the disturbance test). ``heading``: fuse the phone's heading (:func:`uses_heading`), every
     ``yaw_aid_every``-th update (``n_e``: the number of the first of ``ends`` among the run's, for a piece).
-    ``history``: the consistency test's, for a piece after the first."""
-    ends, y, noise, R_il = adapter.velocity_measurements(gyro_rad_s - bg_rad_s, acc_m_s2, gravity_i, cfg, rate_hz=rate_hz, ends=ends)
+    ``history``: the consistency test's, for a piece after the first. ``network``: the network's measurements
+    (:func:`network_measurements`, directions held steady), where already computed; else they are computed here, the
+    directions held steady over these arrays (``n_samples``: the recording's own samples, the rest padding that no
+    mean reaches)."""
+    if network is None:
+        ends, y, noise, R_il = network_measurements(adapter, gyro_rad_s, acc_m_s2, gravity_i, cfg, rate_hz, bg_rad_s, ends)
+        y = steady_directions(adapter, ends, y, R_il, cfg, rate_hz, n_samples)
+    else:
+        ends, y, noise, R_il = network
     E_ = len(ends)
     steps = step_windows(acc_m_s2, ends, rate_hz, cfg)
     net = np.hypot(y[:, 0], y[:, 1])

@@ -85,6 +85,9 @@ class VelocityRun(RunState):
     history: fusion.SpeedHistory | None = None  # the consistency test's last speeds
     yaw_gated_run: int | None = None  # the heading gate's recovery count (DeviceYaw.gated_run)
     counts: fusion.FusionCounts | None = None  # made at the first piece (its update interval from the updates)
+    # the network's measurements of the whole run, (ends (E,) the run's samples, y_l, noise, R_il), directions held
+    # steady (VelocityMode.look_ahead); None: each piece computes its own
+    network: tuple | None = None
 
 
 def pad_rows(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
@@ -137,6 +140,15 @@ class MeasurementMode:
     def measure(self, runs: list[RunState], piece: Piece, cfg: FilterConfig) -> Measurements:
         """The measurements of ``piece`` (its runs' states ``runs``, one per recording)."""
         raise NotImplementedError
+
+    def needs_look_ahead(self, cfg: FilterConfig) -> bool:
+        """Whether a piece's measurements depend on the pieces after it: then :meth:`look_ahead` goes over all the
+        run's pieces before the first is measured."""
+        return False
+
+    def look_ahead(self, runs: list[RunState], pieces, cfg: FilterConfig) -> None:
+        """A first pass over the run's pieces (the same as the run's) that leaves in ``runs`` what their
+        measurements need of the pieces after them."""
 
     def record(self, runs: list[RunState], piece: Piece, meas: Measurements, v_w: np.ndarray) -> None:
         """After the filter ran over ``piece``: the counts and the state carried to the next piece (``v_w``
@@ -231,23 +243,58 @@ class VelocityMode(MeasurementMode):
         ends = np.arange(max(ue, -(-r0 // ue) * ue), r0 + n, ue, dtype=np.int64)
         return ends, int(ends[0] // ue) - 1 if len(ends) else 0
 
+    @staticmethod
+    def _inputs(s, k: int, r0: int, n: int):
+        """A recording's arrays that its windows read in a piece: the context rows inside the run (none before its
+        first sample), then the piece's, padded past its end with its last sample (the gyro with zeros) to ``n``:
+        ``(gyro, acc, gravity, q_device or None, the number of context rows kept)``."""
+        k_run = min(k, r0)
+        i, m = k - k_run, k_run + n
+        acc = s.acc_m_s2[i:]
+        grav = acc - s.acc_lin_m_s2[i:]
+        q = None if s.q_device_wxyz is None else pad_rows(s.q_device_wxyz[i:], m, s.q_device_wxyz[-1])
+        return pad_rows(s.gyro_rad_s[i:], m), pad_rows(acc, m, acc[-1]), pad_rows(grav, m, grav[-1]), q, k_run
+
+    def needs_look_ahead(self, cfg: FilterConfig) -> bool:
+        """The network's directions held steady over a centred window (``cfg.direction_window_s``) need the
+        updates up to that far ahead."""
+        return cfg.direction_window_s > 0
+
+    def look_ahead(self, runs: list[VelocityRun], pieces, cfg: FilterConfig) -> None:
+        """The network's measurements of every run over all its pieces, their directions held steady over the run
+        (:func:`pdr_core.model.fusion.steady_directions`; the updates in a batch's padding neither move nor count),
+        kept in ``run.network`` for :meth:`measure` (~120 bytes an update)."""
+        parts: list[list] = [[] for _ in runs]
+        for piece in pieces:
+            ends_run, _ = self._piece_ends(piece.r0, piece.n)
+            for b, (run, s, k) in enumerate(zip(runs, piece.rows, piece.k)):
+                gyro, acc, grav, _, k_run = self._inputs(s, k, piece.r0, piece.n)
+                loc = None if ends_run is None else ends_run - piece.r0 + k_run
+                ends, y, noise, R_il = fusion.network_measurements(self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, loc)
+                e = ends - k_run + piece.r0
+                parts[b].append((e, y, noise, R_il, e - piece.r0 < piece.lens[b]))
+        for run, p in zip(runs, parts):
+            ends, y, noise, R_il, inside = (np.concatenate([q[j] for q in p]) for j in range(5))
+            y[inside] = fusion.steady_directions(self.adapter, ends[inside], y[inside], R_il[inside], cfg, run.rate_hz)
+            run.network = (ends, y, noise, R_il)
+
     def measure(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> Measurements:
-        """The updates of each recording at the piece's window ends (:func:`pdr_core.model.fusion.recording_updates`,
-        windows from the run's rows only: context before its first sample is not used; arrays padded past a
-        recording's end with its last sample, the gyro with zeros), in one
+        """The updates of each recording at the piece's window ends (:func:`pdr_core.model.fusion.recording_updates`
+        on :meth:`_inputs`; the network's measurements those :meth:`look_ahead` left, where it ran), in one
         :class:`~pdr_core.model.velocity.LearnedVelocity` with its aids (:func:`pdr_core.model.fusion.velocity_model`)."""
         n, r0 = piece.n, piece.r0
         ends_run, n_e = self._piece_ends(r0, n)
         recs = []
-        for run, s, k in zip(runs, piece.rows, piece.k):
-            k_run = min(k, r0)  # the context rows inside the run
-            i, m = k - k_run, k_run + n
-            acc = s.acc_m_s2[i:]
-            grav = acc - s.acc_lin_m_s2[i:]
-            q = None if s.q_device_wxyz is None else pad_rows(s.q_device_wxyz[i:], m, s.q_device_wxyz[-1])
+        for run, s, k, L in zip(runs, piece.rows, piece.k, piece.lens):
+            gyro, acc, grav, q, k_run = self._inputs(s, k, r0, n)
+            net = None
+            if run.network is not None:
+                e = run.network[0]
+                j = slice(int(np.searchsorted(e, r0)), int(np.searchsorted(e, r0 + n)))
+                net = (e[j] - r0 + k_run, *(a[j] for a in run.network[1:]))
             ends, rec = fusion.recording_updates(
-                self.adapter, pad_rows(s.gyro_rad_s[i:], m), pad_rows(acc, m, acc[-1]), pad_rows(grav, m, grav[-1]), cfg, s.rate_hz, run.bg0_rad_s,
-                ends=None if ends_run is None else ends_run - r0 + k_run, q_device_wxyz=q, heading=run.heading, n_e=n_e, history=run.history,
+                self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, ends=None if ends_run is None else ends_run - r0 + k_run,
+                q_device_wxyz=q, heading=run.heading, n_e=n_e, history=run.history, network=net, n_samples=k_run + L,
             )
             recs.append(rec)
         if ends_run is None:

@@ -1,0 +1,57 @@
+"""The network's walking direction held steady relative to the phone.
+
+The network gives, window by window, the walker's horizontal velocity in the window's L frame, whose yaw follows
+the phone: its direction is the walking direction *relative to the phone*. That direction changes only when the
+carry changes (the phone taken from the hand to a pocket), while the network's reading of it wanders from window
+to window on a phone or a walker it never saw. :func:`smooth_directions` replaces each window's direction by the
+speed-weighted mean of the network's velocities, expressed in the phone's own axes, over the updates within
+``half_width`` on either side (centred: the run uses the network's readings up to ``half_width`` ahead; a streamed
+run computes them for the whole recording first, :func:`pdr_core.pipeline.stream.stream_run`). The speeds are
+kept.
+
+In the phone's axes the mean is taken in 3-D (``R_il v_L``), so the windows' choice of the phone axis that defines
+L (x, or y near the vertical) does not matter; the mean is brought back into each window's L frame and its
+horizontal part kept. A phone that turns against the walker all along (a swinging hand, a front pocket) has no
+fixed direction: the mean is then the direction of the average phone attitude.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def phone_velocities(y_l: np.ndarray, R_il: np.ndarray) -> np.ndarray:
+    """The network's horizontal velocities (E, 3) m/s in the phone's axes: ``R_il [v_x, v_y, 0]``.
+
+    ``y_l`` (E, >=2) m/s in each window's L frame, ``R_il`` (E, 3, 3) phone-from-L."""
+    y_l = np.asarray(y_l, dtype=float)
+    v = np.zeros((len(y_l), 3))
+    v[:, :2] = y_l[:, :2]
+    return np.einsum("eij,ej->ei", np.asarray(R_il, dtype=float), v)
+
+
+def smooth_directions(y_l: np.ndarray, R_il: np.ndarray, half_width: int) -> np.ndarray:
+    """The network's velocities (E, 3) in L with each horizontal direction the mean direction of the phone-axis
+    velocities of the updates ``e - half_width .. e + half_width`` (fewer at the ends); speeds and the third
+    component kept; a new array. ``half_width`` 0: ``y_l`` unchanged (a copy)."""
+    y = np.array(y_l, dtype=float)
+    E = len(y)
+    if half_width <= 0 or E == 0:
+        return y
+    R_il = np.asarray(R_il, dtype=float)
+    cs = np.concatenate([np.zeros((1, 3)), np.cumsum(phone_velocities(y, R_il), axis=0)])
+    i = np.arange(E)
+    m_i = cs[np.minimum(i + half_width + 1, E)] - cs[np.maximum(i - half_width, 0)]
+    m_l = np.einsum("eji,ej->ei", R_il, m_i)  # into each window's L frame
+    psi = np.arctan2(m_l[:, 1], m_l[:, 0])
+    speed = np.hypot(y[:, 0], y[:, 1])
+    ok = np.hypot(m_l[:, 0], m_l[:, 1]) > 0.0  # no direction at all around it: the window's own
+    y[ok, 0], y[ok, 1] = speed[ok] * np.cos(psi[ok]), speed[ok] * np.sin(psi[ok])
+    return y
+
+
+def half_width_updates(direction_window_s: float, update_dt_s: float) -> int:
+    """``direction_window_s`` (the half-width, s) in updates of ``update_dt_s`` s; 0 when off (0 or not finite)."""
+    if not np.isfinite(direction_window_s) or direction_window_s <= 0:
+        return 0
+    return max(1, int(round(direction_window_s / update_dt_s)))

@@ -1,0 +1,64 @@
+"""The network's walking direction held steady relative to the phone (pdr_core.model.direction)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pdr_core.config import FilterConfig, mode_defaults
+from pdr_core.model.direction import half_width_updates, phone_velocities, smooth_directions
+
+
+def _windows(E: int, seed: int = 0, scatter_deg: float = 25.0):
+    """E windows of a phone whose attitude wanders, a walker going along the phone's fixed axis ``d_i`` at 1-1.5
+    m/s; each window's L frame gravity-aligned with a random yaw (the axis choice), the network's direction off by
+    ``scatter_deg`` (1 sigma). Returns (y_l, R_il, the true direction in the phone's axes)."""
+    rng = np.random.default_rng(seed)
+    R_wi = Rotation.from_rotvec(np.column_stack([0.3 * np.sin(np.arange(E) / 7.0), 0.2 * np.cos(np.arange(E) / 5.0), np.arange(E) * 0.05])).as_matrix()
+    d_i = np.array([0.2, 0.95, 0.1]) / np.linalg.norm([0.2, 0.95, 0.1])
+    y, R_il = np.zeros((E, 3)), np.zeros((E, 3, 3))
+    for e in range(E):
+        R_wl = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi)).as_matrix()  # L: gravity-aligned, any yaw
+        R_il[e] = R_wi[e].T @ R_wl
+        v_l = R_il[e].T @ d_i
+        psi = np.arctan2(v_l[1], v_l[0]) + np.radians(scatter_deg) * rng.standard_normal()
+        sp = rng.uniform(1.0, 1.5)
+        y[e] = [sp * np.cos(psi), sp * np.sin(psi), 0.01 * rng.standard_normal()]
+    return y, R_il, d_i
+
+
+def _direction_error_deg(y, R_il, d_i):
+    """Angle (deg) between each window's horizontal direction and the true one, both in L."""
+    d_l = np.einsum("eji,j->ei", R_il, d_i)
+    a = np.arctan2(y[:, 1], y[:, 0]) - np.arctan2(d_l[:, 1], d_l[:, 0])
+    return np.degrees(np.abs((a + np.pi) % (2 * np.pi) - np.pi))
+
+
+def test_smoothing_takes_out_the_scatter_and_keeps_the_speeds():
+    y, R_il, d_i = _windows(600)
+    out = smooth_directions(y, R_il, 50)
+    np.testing.assert_allclose(np.hypot(out[:, 0], out[:, 1]), np.hypot(y[:, 0], y[:, 1]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out[:, 2], y[:, 2])
+    before, after = _direction_error_deg(y, R_il, d_i), _direction_error_deg(out, R_il, d_i)
+    assert np.sqrt(np.mean(before**2)) > 20.0
+    assert np.sqrt(np.mean(after**2)) < 5.0  # 25 deg / sqrt(101) plus the tilt's share
+
+
+def test_independent_of_the_axis_that_defines_L():
+    y, R_il, _ = _windows(200, seed=1)
+    out = smooth_directions(y, R_il, 20)
+    turn = Rotation.from_euler("z", np.random.default_rng(2).uniform(-np.pi, np.pi, (200, 1))).as_matrix()  # L' = L Rz
+    y2 = np.einsum("eji,ej->ei", turn, y)  # the same velocities in L'
+    out2 = smooth_directions(y2, R_il @ turn, 20)
+    np.testing.assert_allclose(phone_velocities(out2, R_il @ turn), phone_velocities(out, R_il), atol=1e-12)
+
+
+def test_off_and_the_configuration():
+    y, R_il, _ = _windows(30, seed=4)
+    np.testing.assert_array_equal(smooth_directions(y, R_il, 0), y)
+    assert half_width_updates(0.0, 0.1) == 0 and half_width_updates(30.0, 0.1) == 300 and half_width_updates(0.01, 0.1) == 1
+    assert mode_defaults("velocity").direction_window_s == 30.0
+    assert mode_defaults("paper").direction_window_s == 0.0
+    with pytest.raises(ValueError, match="direction_window_s"):
+        FilterConfig(direction_window_s=-1.0)
+    with pytest.raises(ValueError, match="direction_window_s"):
+        FilterConfig(direction_window_s=float("inf"))
