@@ -175,6 +175,9 @@ def test_stream_equals_run_sequences_velocity(recording, tmp_path):
     assert ref.fusion["steps"] > 0 and json.dumps(res.fusion, sort_keys=True) == json.dumps(ref.fusion, sort_keys=True) and (res.quality, res.quality_reasons) == (ref.quality, ref.quality_reasons)
     with h5py.File(tmp_path / "out.h5") as f:  # the learned velocities moved the estimate: not a vacuous comparison
         assert np.ptp(f["est/noise_diag"][:, 0]) > 0
+    # the directions held steady over 30 s on either side reach across about 18 pieces: they moved the estimate too
+    ref_own = run_sequences([read_sequence(recording)], adapter, cfg.replace(direction_window_s=0.0), init_mode="gt")[0]
+    assert cfg.direction_window_s == 30.0 and np.abs(ref_own.est["p_w"] - ref.est["p_w"]).max() > 1e-2
     # with the yaw aiding (every 3rd update: the pieces cut its grid too), the same again, and not the run without it
     cfg_yaw = cfg.replace(yaw_aid_std_deg=2.0, yaw_aid_every=3, yaw_aid_needs_north=False)  # the simulated phone's frame is not said to be north
     ref_yaw = run_sequences([read_sequence(recording)], adapter, cfg_yaw, init_mode="gt")[0]
