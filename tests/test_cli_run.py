@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import h5py
 import numpy as np
@@ -31,6 +32,11 @@ def test_run_writes_all_outputs(walks, tmp_path):
     assert "| walk0 |" in res.stdout
     ate = float(res.stdout.split("| walk0 |")[1].split("|")[3])
     assert np.isfinite(ate)
+    # the paper mode's summary too: the distance, the steps (the simulated walk's 1.8 steps/s), the heading's source
+    m = re.search(r"walked (\d+) m in ([\d.]+) s, mean speed [\d.]+ m/s \| steps (\d+) at ([\d.]+) steps/s", res.stdout)
+    assert m, res.stdout
+    assert float(m.group(1)) > 5 and 50 < int(m.group(3)) < 80 and 1.5 < float(m.group(4)) < 2.1
+    assert "heading from the gyro" in res.stdout and "the paper's pseudo-measurements" in res.stdout
     seq = read_sequence(walks / "walk0.h5")
     with h5py.File(out / "walk0.h5") as fh:
         t = fh["est/t"][()]

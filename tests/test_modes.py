@@ -4,6 +4,7 @@ and the mode's string is compared nowhere in pdr_core outside the modes module a
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -123,8 +124,9 @@ def test_whole_and_streamed_runs_take_the_same_mode_methods(tmp_path, monkeypatc
         assert whole.fusion.keys() == streamed.fusion.keys()
         if m.velocity:
             assert whole.fusion["steps"] == streamed.fusion["steps"] and whole.fusion["heading_updates"] == streamed.fusion["heading_updates"]
-        else:
-            assert whole.fusion == {} == streamed.fusion  # the paper mode reports nothing of its measurements yet
+        else:  # the paper mode's summary: the steps, the distance and the speeds, the same in pieces
+            assert whole.fusion["steps"] > 20 and whole.fusion["distance_m"] > 5.0
+            assert json.dumps(whole.fusion, sort_keys=True) == json.dumps(streamed.fusion, sort_keys=True)
 
 
 def test_no_mode_branch_outside_the_modes_module():

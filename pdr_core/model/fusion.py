@@ -277,14 +277,18 @@ class FusionCounts:
 
     def add_updates(self, rec: RecordingUpdates, valid: np.ndarray) -> None:
         v = np.asarray(valid, dtype=bool)
-        st = rec.steps
+        self.add_steps(rec.steps, v)
+        self.n["lost"] += int((rec.lost & v & rec.steps.walking).sum())
+        self.n["yaw_scheduled"] += int(((rec.yaw_at | rec.yaw_disturbed) & v).sum())
+        self.n["yaw_disturbed"] += int((rec.yaw_disturbed & v).sum())
+
+    def add_steps(self, st: StepWindows, valid: np.ndarray) -> None:
+        """The step measurement at the ``valid`` updates: walking, standing, the steps and their cadence."""
+        v = np.asarray(valid, dtype=bool)
         self.n["updates"] += int(v.sum())
         self.n["walking"] += int((st.walking & v).sum())
         self.n["still"] += int((st.still & v).sum())
-        self.n["lost"] += int((rec.lost & v & st.walking).sum())
         self.n["steps"] += float(np.nansum(np.where(st.walking & v, st.cadence_hz, 0.0)) * self.update_dt_s)
-        self.n["yaw_scheduled"] += int(((rec.yaw_at | rec.yaw_disturbed) & v).sum())
-        self.n["yaw_disturbed"] += int((rec.yaw_disturbed & v).sum())
         self.cadence.append(st.cadence_hz[st.walking & v])
 
     def add_aids(self, model: LearnedVelocity, b: int) -> None:
@@ -345,7 +349,7 @@ def describe(summary: dict, quality: str, reasons: list[str]) -> list[tuple[str,
         return out
     out.append(("walked", f"{num(summary.get('distance_m'), '.0f')} m in {num(summary.get('duration_s'), '.1f')} s, mean speed {num(summary.get('mean_speed_m_s'), '.2f')} m/s"))
     cad = summary.get("cadence_hz")
-    out.append(("steps", f"{summary.get('steps', 0)}" + (f" at {cad:.2f} steps/s" if cad is not None and np.isfinite(cad) else "") + f", walking in {pct(summary.get('walking_fraction'))} of the run"))
+    out.append(("steps", ("n/a (no /imu/acc)" if summary.get("steps", 0) is None else f"{summary.get('steps', 0)}") + (f" at {cad:.2f} steps/s" if cad is not None and np.isfinite(cad) else "") + f", walking in {pct(summary.get('walking_fraction'))} of the run"))
     if summary.get("heading_fused"):
         out.append(("heading", f"from the phone ({summary['heading_reference']}): {pct(summary.get('heading_used_fraction'))} of its updates used, {pct(summary.get('heading_disturbed_fraction'))} refused as disturbed, {pct(summary.get('heading_gated_fraction'))} gated"))
     else:

@@ -27,6 +27,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
 from pdr_core.filter.fast import FastFilter
 from pdr_core.model import fusion
+from pdr_core.model.steps import step_windows
 from pdr_core.model.velocity import LearnedVelocity, device_yaw_offset
 
 
@@ -88,6 +89,19 @@ class VelocityRun(RunState):
     # the network's measurements of the whole run, (ends (E,) the run's samples, y_l, noise, R_il), directions held
     # steady (VelocityMode.look_ahead); None: each piece computes its own
     network: tuple | None = None
+
+
+@dataclass
+class PaperRun(RunState):
+    """The paper mode's run of one recording: what it reports (the steps, the distance, the speeds), counted every
+    :data:`PAPER_COUNT_S` on the step measurement's windows; the speed comes from the filter alone."""
+
+    rate_hz: float
+    counts: fusion.FusionCounts
+
+
+PAPER_COUNT_S = 0.1  # the paper mode counts its steps and speeds this often (s; the velocity mode at its updates)
+PAPER_SPEED_SOURCE = "the paper's pseudo-measurements (no speed measurement)"
 
 
 def pad_rows(a: np.ndarray, n: int, value: np.ndarray | float = 0.0) -> np.ndarray:
@@ -167,9 +181,30 @@ class MeasurementMode:
         return out
 
 
+def run_rows(s, k: int, r0: int, n: int):
+    """A recording's arrays that a piece's windows read: the context rows inside the run (none before its first
+    sample), then the piece's, padded past its end with its last sample (the gyro with zeros) to ``n``:
+    ``(gyro, acc or None, gravity or None, q_device or None, the number of context rows kept)``."""
+    k_run = min(k, r0)
+    i, m = k - k_run, k_run + n
+    acc = grav = None
+    if s.acc_m_s2 is not None:
+        acc = s.acc_m_s2[i:]
+        grav = pad_rows(acc - s.acc_lin_m_s2[i:], m, (acc - s.acc_lin_m_s2[i:])[-1])
+        acc = pad_rows(acc, m, acc[-1])
+    q = None if s.q_device_wxyz is None else pad_rows(s.q_device_wxyz[i:], m, s.q_device_wxyz[-1])
+    return pad_rows(s.gyro_rad_s[i:], m), acc, grav, q, k_run
+
+
+def _grid(every: int, r0: int, n: int) -> np.ndarray:
+    """The run's samples ``every``, ``2 every``, ... that lie in the n samples from run sample ``r0``."""
+    return np.arange(max(every, -(-r0 // every) * every), r0 + n, every, dtype=np.int64)
+
+
 class PaperMode(MeasurementMode):
     """The paper's mode: the adapter's variances per sample (``noise_diag``) on the body-velocity
-    pseudo-measurement. It reports nothing of its measurements yet: :meth:`summary` is empty."""
+    pseudo-measurement. It measures no speed; what it reports (:meth:`summary`: the steps from the accelerometer,
+    the distance and speeds of the estimate, the clipping) is counted every :data:`PAPER_COUNT_S`."""
 
     name = "paper"
 
@@ -179,19 +214,53 @@ class PaperMode(MeasurementMode):
         self.adapter.noise_diag(seq.gyro_rad_s[None, :k], seq.acc_lin_m_s2[None, :k], acc, cfg, rate_hz=seq.rate_hz)
 
     def context_rows(self, cfg: FilterConfig, rate_hz: float) -> int:
-        """The causal network's receptive field less one (:meth:`pdr_core.model.adapter.OnnxAdapter.z`); none for
-        the constant adapter."""
+        """The causal network's receptive field (:meth:`pdr_core.model.adapter.OnnxAdapter.z`; one sample for the
+        constant adapter) or the step measurement's window, whichever is longer, less one."""
         c = getattr(self.adapter, "contract", None)
-        return (1 if c is None else c.receptive_field) - 1
+        return max(1 if c is None else c.receptive_field, int(round(cfg.step_window_s * rate_hz)) + 1) - 1
+
+    def start(self, seq, ini, cfg: FilterConfig) -> PaperRun:
+        ref = fusion.heading_reference(seq.attrs, seq.q_device_wxyz is not None)
+        every = self._every(seq.rate_hz)
+        return PaperRun(seq.rate_hz, fusion.FusionCounts(ref, False, PAPER_SPEED_SOURCE, every / seq.rate_hz))
+
+    @staticmethod
+    def _every(rate_hz: float) -> int:
+        return max(1, int(round(PAPER_COUNT_S * rate_hz)))
 
     def new_filter(self, state0, P0: np.ndarray, cfg: FilterConfig, speed0_m_s: np.ndarray) -> FastFilter:
         """The filter with its own pseudo-measurement, the forward speed ``speed0_m_s`` over the first window."""
         return FastFilter(state0, P0, cfg, v_fw0_m_s=speed0_m_s)
 
-    def measure(self, runs: list[RunState], piece: Piece, cfg: FilterConfig) -> Measurements:
-        """The adapter's variances of each recording's rows (their context in front), padded with ``N0``."""
+    def measure(self, runs: list[PaperRun], piece: Piece, cfg: FilterConfig) -> Measurements:
+        """The adapter's variances of each recording's rows (their context in front), padded with ``N0``; the step
+        measurement at the counting grid, for the summary only."""
         noise = [pad_rows(self._noise(s, cfg)[k:], piece.n, cfg.N0) for s, k in zip(piece.rows, piece.k)]
-        return Measurements(np.stack(noise))
+        steps = []
+        for run, s, k, L in zip(runs, piece.rows, piece.k, piece.lens):
+            ends = _grid(self._every(run.rate_hz), piece.r0, L)
+            _, acc, _, _, k_run = run_rows(s, k, piece.r0, piece.n)
+            steps.append((ends, None if acc is None else step_windows(acc, ends - piece.r0 + k_run, s.rate_hz, cfg)))
+        return Measurements(np.stack(noise), updates=steps)
+
+    def record(self, runs: list[PaperRun], piece: Piece, meas: Measurements, v_w: np.ndarray) -> None:
+        """The piece's steps (none without ``/imu/acc``), samples and the estimate's speeds counted."""
+        for b, (run, (ends, st)) in enumerate(zip(runs, meas.updates)):
+            c = run.counts
+            if st is not None:
+                c.add_steps(st, np.ones(len(ends), dtype=bool))
+            else:
+                c.n["updates"] += len(ends)
+            c.add_samples(piece.lens[b], piece.clipped(b))
+            c.add_speeds(v_w[b, ends - piece.r0])
+
+    def summary(self, run: PaperRun) -> dict:
+        """:meth:`pdr_core.model.fusion.FusionCounts.summary` of the run (no step counted without ``/imu/acc``:
+        its steps, cadence and walking fraction are then NaN)."""
+        out = run.counts.summary()
+        if not run.counts.cadence:
+            out.update(steps=None, cadence_hz=float("nan"), walking_fraction=float("nan"), still_fraction=float("nan"))
+        return out
 
     def _noise(self, s, cfg: FilterConfig) -> np.ndarray:
         acc = None if s.acc_m_s2 is None else s.acc_m_s2[None]
@@ -243,18 +312,6 @@ class VelocityMode(MeasurementMode):
         ends = np.arange(max(ue, -(-r0 // ue) * ue), r0 + n, ue, dtype=np.int64)
         return ends, int(ends[0] // ue) - 1 if len(ends) else 0
 
-    @staticmethod
-    def _inputs(s, k: int, r0: int, n: int):
-        """A recording's arrays that its windows read in a piece: the context rows inside the run (none before its
-        first sample), then the piece's, padded past its end with its last sample (the gyro with zeros) to ``n``:
-        ``(gyro, acc, gravity, q_device or None, the number of context rows kept)``."""
-        k_run = min(k, r0)
-        i, m = k - k_run, k_run + n
-        acc = s.acc_m_s2[i:]
-        grav = acc - s.acc_lin_m_s2[i:]
-        q = None if s.q_device_wxyz is None else pad_rows(s.q_device_wxyz[i:], m, s.q_device_wxyz[-1])
-        return pad_rows(s.gyro_rad_s[i:], m), pad_rows(acc, m, acc[-1]), pad_rows(grav, m, grav[-1]), q, k_run
-
     def needs_look_ahead(self, cfg: FilterConfig) -> bool:
         """The network's directions held steady over a centred window (``cfg.direction_window_s``) need the
         updates up to that far ahead."""
@@ -268,7 +325,7 @@ class VelocityMode(MeasurementMode):
         for piece in pieces:
             ends_run, _ = self._piece_ends(piece.r0, piece.n)
             for b, (run, s, k) in enumerate(zip(runs, piece.rows, piece.k)):
-                gyro, acc, grav, _, k_run = self._inputs(s, k, piece.r0, piece.n)
+                gyro, acc, grav, _, k_run = run_rows(s, k, piece.r0, piece.n)
                 loc = None if ends_run is None else ends_run - piece.r0 + k_run
                 ends, y, noise, R_il = fusion.network_measurements(self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, loc)
                 e = ends - k_run + piece.r0
@@ -280,13 +337,13 @@ class VelocityMode(MeasurementMode):
 
     def measure(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> Measurements:
         """The updates of each recording at the piece's window ends (:func:`pdr_core.model.fusion.recording_updates`
-        on :meth:`_inputs`; the network's measurements those :meth:`look_ahead` left, where it ran), in one
+        on :func:`run_rows`; the network's measurements those :meth:`look_ahead` left, where it ran), in one
         :class:`~pdr_core.model.velocity.LearnedVelocity` with its aids (:func:`pdr_core.model.fusion.velocity_model`)."""
         n, r0 = piece.n, piece.r0
         ends_run, n_e = self._piece_ends(r0, n)
         recs = []
         for run, s, k, L in zip(runs, piece.rows, piece.k, piece.lens):
-            gyro, acc, grav, q, k_run = self._inputs(s, k, r0, n)
+            gyro, acc, grav, q, k_run = run_rows(s, k, r0, n)
             net = None
             if run.network is not None:
                 e = run.network[0]
