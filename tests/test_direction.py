@@ -62,3 +62,21 @@ def test_off_and_the_configuration():
         FilterConfig(direction_window_s=-1.0)
     with pytest.raises(ValueError, match="direction_window_s"):
         FilterConfig(direction_window_s=float("inf"))
+
+
+def test_a_carry_change_is_followed_within_the_window():
+    """The phone turned against the walker by 90 deg half-way (from the hand to a pocket): away from the change by
+    more than the half-width the direction is the new one; only the updates within it mix the two."""
+    y1, R1, d1 = _windows(300, seed=5, scatter_deg=5.0)
+    y2, R2, _ = _windows(300, seed=6, scatter_deg=5.0)
+    turn = Rotation.from_euler("z", 90, degrees=True).as_matrix()  # the same walk, the phone's axes turned
+    d2 = turn @ d1
+    # the second half: the same speeds and frames, the velocities along d2 (without scatter)
+    d_l = np.einsum("eji,j->ei", R2, d2)
+    sp = np.hypot(y2[:, 0], y2[:, 1])
+    y2 = np.column_stack([sp * d_l[:, 0] / np.hypot(d_l[:, 0], d_l[:, 1]), sp * d_l[:, 1] / np.hypot(d_l[:, 0], d_l[:, 1]), y2[:, 2]])
+    y, R_il = np.concatenate([y1, y2]), np.concatenate([R1, R2])
+    out = smooth_directions(y, R_il, 40)
+    err1, err2 = _direction_error_deg(out[:300], R1, d1), _direction_error_deg(out[300:], R2, d2)
+    assert err1[:255].max() < 10.0 and err2[45:].max() < 10.0  # outside the window: the carry's own direction
+    assert err1[-5:].min() > 20.0  # just before the change: the two mixed (the price of the centred window)
