@@ -140,7 +140,7 @@ def _train_velocity(data, out, config, val, epochs, max_minutes, seed, acc_mode,
 def training_files(data, cfg, acc_input: str, tmp: Path, waypoints_ok: bool = False) -> tuple[list[Path], int]:
     """The sequence files of ``data`` that training can use, and how many were refused (each reported).
     ``waypoints_ok`` (the velocity mode): recordings with a sparse reference are used too (they need the phone's
-    orientation, :func:`pdr_learn.velocity_train.waypoint_windows`).
+    orientation, :func:`pdr_learn.examples.waypoint_windows`).
 
     Every file is read as the other commands read it: short runs of non-finite samples are repaired (with a
     notice) and such a file is handed to training as a repaired copy under ``tmp``; a file that cannot be

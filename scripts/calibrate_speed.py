@@ -1,5 +1,5 @@
 """Speed calibration of an existing velocity model: the factor that makes the network's reading of the waypoint
-intervals of some recordings as long as the intervals (``pdr_learn.velocity_train.speed_scale``, what ``pdr-train``
+intervals of some recordings as long as the intervals (``pdr_learn.examples.speed_scale``, what ``pdr-train``
 does at the end of a training with ``calibrate_speed = true``), written into a copy of the model as its
 ``speed_scale`` metadata. Use it on the model's own training recordings only.
 
@@ -18,7 +18,8 @@ import onnx
 from pdr_core.config import mode_defaults
 from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence, sequence_files
 from pdr_core.model.adapter import load_adapter
-from pdr_learn.velocity_train import VelocityTrainConfig, gyro_bias_removed, is_sparse, speed_scale
+from pdr_learn.examples import gyro_bias_removed, is_sparse, speed_scale
+from pdr_learn.velocity_train import VelocityTrainConfig
 
 
 def main() -> None:

@@ -33,7 +33,8 @@ from pdr_core.config import mode_defaults
 from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 from pdr_core.model.adapter import load_adapter
 from pdr_core.model.velocity import VAR_MAX_M2_S2, VAR_MIN_M2_S2
-from pdr_learn.velocity_train import VelocityTrainConfig, gyro_bias_removed, is_sparse, recording_examples, waypoint_windows
+from pdr_learn.examples import gyro_bias_removed, is_sparse, recording_examples, waypoint_windows
+from pdr_learn.velocity_train import VelocityTrainConfig
 
 
 def _group(seq, groups: list[tuple[str, str]]) -> str | None:

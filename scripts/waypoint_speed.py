@@ -26,7 +26,8 @@ import numpy as np
 from pdr_core.config import mode_defaults
 from pdr_core.io.sequence import REPAIR_MAX_S, read_sequence
 from pdr_core.model.adapter import load_adapter
-from pdr_learn.velocity_train import VelocityTrainConfig, gyro_bias_removed, interval_sums, recording_examples
+from pdr_learn.examples import gyro_bias_removed, interval_sums, recording_examples
+from pdr_learn.velocity_train import VelocityTrainConfig
 
 
 def main() -> None:

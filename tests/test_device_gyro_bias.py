@@ -88,7 +88,7 @@ def test_velocity_training_takes_out_the_bias_the_runtime_uses():
     taken out (the same numbers as the run's initial bias), a calibrated gyro and the paper mode left as they are."""
     pytest.importorskip("torch", reason="velocity training is torch")
     from pdr_core.pipeline.init import significant_device_gyro_bias
-    from pdr_learn.velocity_train import gyro_bias_removed
+    from pdr_learn.examples import gyro_bias_removed
 
     seq, truth = biased_walk(0.1, seed=1)
     cfg = mode_defaults("velocity")

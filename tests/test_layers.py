@@ -109,6 +109,29 @@ def test_no_user_of_the_package_imports_the_command_module():
     assert not bad, bad
 
 
+# what the research scripts may take from the trainer module: its configuration and its entry point (the training
+# examples and what is measured on them are pdr_learn.examples)
+TRAINER_PUBLIC = {"pdr_learn.velocity_train.VelocityTrainConfig", "pdr_learn.velocity_train.train_velocity"}
+
+
+def _private_names(path: Path) -> list[str]:
+    """The package's private names (``_x``) a file imports, and the trainer's internals (beyond TRAINER_PUBLIC)."""
+    bad = []
+    for d in sorted(_imports(path)):
+        if any(part.startswith("_") and part != "__init__" for part in d.split(".")):
+            bad.append(d)
+        elif d.startswith("pdr_learn.velocity_train.") and d not in TRAINER_PUBLIC:
+            bad.append(d)
+    return bad
+
+
+def test_the_research_scripts_use_the_public_surface():
+    files = sorted((REPO / "scripts").rglob("*.py"))
+    assert len(files) >= 5
+    bad = {str(f.relative_to(REPO)): d for f in files if (d := _private_names(f))}
+    assert not bad, bad
+
+
 def test_pdr_learn_imports_pdr_core_and_has_no_import_circle():
     graph = _graph("pdr_learn")
     assert _find_circle(graph) is None, " -> ".join(_find_circle(graph))

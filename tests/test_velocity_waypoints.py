@@ -15,6 +15,7 @@ pytest.importorskip("torch")
 from pdr_core.config import mode_defaults
 from pdr_core.io.sequence import Reference, write_sequence
 from pdr_core.sim import SimConfig, simulate_walk
+from pdr_learn import examples as EX
 from pdr_learn import velocity_train as VT
 
 YAW_MAP = 0.7  # rad: the map's frame is the world's turned by this
@@ -44,8 +45,8 @@ VCFG = VT.VelocityTrainConfig(wp_train_every=100, train_every=100)
 
 def test_waypoint_targets_equal_the_dense_ones_for_close_waypoints():
     dense, wp = sim(every_s=0.5)
-    x_wp, y_wp = VT.waypoint_examples(wp, VCFG, YAW_MAP)
-    x_d, y_d = VT.recording_examples(dense, VCFG)
+    x_wp, y_wp = EX.waypoint_examples(wp, VCFG, YAW_MAP)
+    x_d, y_d = EX.recording_examples(dense, VCFG)
     # the same windows (both every 100 samples from the first full window, the waypoint ones inside the span)
     n = min(len(y_wp), len(y_d))
     assert n > 50
@@ -58,7 +59,7 @@ def test_waypoint_targets_equal_the_dense_ones_for_close_waypoints():
     fast = np.abs(b) > 0.5
     assert np.median(np.abs(np.degrees(np.angle(a[fast] / b[fast])))) < 10.0
     # a wrong map yaw turns every target by the error
-    _, y_bad = VT.waypoint_examples(wp, VCFG, YAW_MAP + 0.5)
+    _, y_bad = EX.waypoint_examples(wp, VCFG, YAW_MAP + 0.5)
     moving = np.hypot(*y_wp[:n].T) > 0.3
     ang = np.angle((y_bad[:n, 0] + 1j * y_bad[:n, 1])[moving] / (y_wp[:n, 0] + 1j * y_wp[:n, 1])[moving])
     np.testing.assert_allclose(ang, -0.5, atol=1e-6)
@@ -67,7 +68,7 @@ def test_waypoint_targets_equal_the_dense_ones_for_close_waypoints():
 def test_map_yaw_recovered_from_right_velocities(monkeypatch):
     dense, wp = sim(seed=2, every_s=4.0)
     # a network that reads the true velocity in each window's L frame (the dense target at the same windows)
-    _, y_true = VT.recording_examples(dense, VCFG)
+    _, y_true = EX.recording_examples(dense, VCFG)
 
     def oracle(net, x, batch=2048):
         out = np.zeros((len(x), 5), np.float32)
@@ -84,7 +85,7 @@ def test_speed_scale_undoes_a_network_that_reads_short():
     1; one that reads 20% short gives 1.25 times it; dense recordings and no waypoints give (1.0, 0)."""
     dense, wp = sim(seed=2, every_s=4.0)
     vcfg = VT.VelocityTrainConfig()
-    _, y_true = VT.recording_examples(dense, dataclasses.replace(vcfg, train_every=vcfg.update_every))
+    _, y_true = EX.recording_examples(dense, dataclasses.replace(vcfg, train_every=vcfg.update_every))
 
     def oracle(factor):
         def predict(x):
@@ -94,11 +95,11 @@ def test_speed_scale_undoes_a_network_that_reads_short():
 
         return predict
 
-    s1, n1 = VT.speed_scale(oracle(1.0), [wp, dense], vcfg)
-    s08, _ = VT.speed_scale(oracle(0.8), [wp], vcfg)
+    s1, n1 = EX.speed_scale(oracle(1.0), [wp, dense], vcfg)
+    s08, _ = EX.speed_scale(oracle(0.8), [wp], vcfg)
     assert n1 == 1 and abs(s1 - 1.0) < 0.05, s1
     assert s08 == pytest.approx(1.25 * s1, rel=1e-5)
-    assert VT.speed_scale(oracle(1.0), [dense], vcfg) == (1.0, 0)
+    assert EX.speed_scale(oracle(1.0), [dense], vcfg) == (1.0, 0)
 
 
 def test_interval_loss_sees_a_short_reading_and_the_scatter_of_directions():
@@ -132,7 +133,7 @@ def test_interval_loss_sees_a_short_reading_and_the_scatter_of_directions():
     assert fv == pytest.approx(np.linalg.norm(u) ** 2 * (2 - 2 * np.cos(0.3)), rel=1e-9)
     assert float(VT.interval_loss(torch.tensor(out), torch.tensor(y), torch.tensor([0, 1, 2, 3, 4, -1, 5]))) == 0.0
     # the training order keeps an interval's windows next to each other
-    ex = VT.Examples(np.zeros((7, 6, 4), np.float32), y.astype(np.float32), np.zeros(7, int), ["a"], None, group)
+    ex = EX.Examples(np.zeros((7, 6, 4), np.float32), y.astype(np.float32), np.zeros(7, int), ["a"], None, group)
     for seed in range(5):
         order = VT._window_order(ex, np.random.default_rng(seed), True).tolist()
         assert sorted(order) == list(range(7))
@@ -178,10 +179,10 @@ def test_speed_only_waypoint_loss_needs_no_map_yaw(tmp_path, one_torch_thread):
     d.name = "dense1"
     _, wp = sim(seed=3, every_s=4.0, exact_device=False)
     vcfg = VT.VelocityTrainConfig(epochs=1, width=16, train_every=100, wp_train_every=100, tempos=(1.0,), threads=1, max_minutes=5, wp_loss="speed")
-    ex = VT.build_examples([d, wp], vcfg, (1.0,), {})
+    ex = EX.build_examples([d, wp], vcfg, (1.0,), {})
     flagged = ex.speed_only
     assert flagged is not None and flagged[ex.rec == 1].all() and not flagged[ex.rec == 0].any()
-    _, _, u_map, _ = VT.waypoint_windows(wp, vcfg)
+    _, _, u_map, _ = EX.waypoint_windows(wp, vcfg)
     np.testing.assert_allclose(np.linalg.norm(ex.target[ex.rec == 1], axis=1), np.linalg.norm(u_map, axis=1), rtol=1e-3)  # (L's up axis: the estimated gravity)
     paths = [tmp_path / "dense1.h5", tmp_path / "wp3.h5"]
     write_sequence(d, paths[0])
