@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from pdr_core.cli import run_cmd
 
 DEMO = Path(__file__).resolve().parents[1] / "examples" / "inria_Thibaud_Nexus5_NoDist_FrontPocket.h5"
 
 
 def main() -> None:
-    from pdr_core.cli import run_cmd
 
     if not DEMO.exists():
         print(f"pdr demo: error: {DEMO}: the bundled demo recording is missing (run from a source checkout)", file=sys.stderr)

@@ -28,6 +28,7 @@ from pdr_core.filter.iekf import (
 from pdr_core.filter.lie import rot_to_quat
 from pdr_core.filter.inputs import Estimate, FilterOutput, body_velocity, mask_stopped, prepare_inputs
 from pdr_core.filter.measurements import BodyVelocityPseudo, MeasurementModel
+from pdr_core.filter.fast import run_filter_fast_checked
 
 
 def filter_step(
@@ -135,7 +136,6 @@ def run_filter_checked(
     """
     fast_path = "pseudo" if model is None else vars(type(model)).get("fast_path")  # a subclass runs the reference loop
     if fast and fast_path is not None:
-        from pdr_core.filter.fast import run_filter_fast_checked
 
         if fast_path == "velocity":
             return run_filter_fast_checked(gyro_rad_s, acc_m_s2, t_s, noise_diag, state0, P0, cfg, velocity=model)

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pdr_core.config import GRAVITY_M_S2
-from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot, rotvec_to_quat
+from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot, rotvec_to_quat, so3_log
 
 if TYPE_CHECKING:
     from scipy.spatial.transform import Rotation
@@ -171,7 +171,6 @@ def device_gyro_bias(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, t_s: np.
     L = int(round(DEVICE_BIAS_BLOCK_S * rate_hz))
     if n - k < DEVICE_BIAS_MIN_BLOCKS * L:
         return None
-    from pdr_core.filter.lie import so3_log
 
     R = quat_to_rot(q_device_wxyz)
     w_dev = so3_log(np.einsum("nji,njk->nik", R[:-k], R[k:])) / (t_s[k:] - t_s[:-k])[:, None]

@@ -10,7 +10,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers import get_importer
+from pdr_core.io.importers import FILE_SUFFIXES, FORMAT_MODULES, get_importer
 from pdr_core.io.importers._sync import DEFAULT_RATE_HZ
 from pdr_core.io.sequence import Sequence, check_creatable, write_sequence
 
@@ -112,7 +112,6 @@ AUTO = "auto"
 def _find_any(src: Path, fmt: str) -> tuple[list[tuple[str, Path, str]], list[str]]:
     """Recordings of ``fmt`` (or of every known format for ``auto``) under ``src``: ``[(format, recording,
     name)]`` and notices. ``auto`` tries each format on ``src`` and on each folder directly inside it."""
-    from pdr_core.io.importers import FORMAT_MODULES
 
     fmts = list(FORMAT_MODULES) if fmt == AUTO else [fmt]
     found: list[tuple[str, Path, str]] = []
@@ -151,7 +150,6 @@ def why_not_a_recording(path: "str | os.PathLike[str]") -> InputError | None:
     """Why the file ``path``, which no importer recognises, is no recording: the messages of the importers whose
     recordings can be a file of its suffix (:data:`pdr_core.io.importers.FILE_SUFFIXES`; for a ``.zip``: "not a
     Sensor Logger export (...)"), joined into one line; None when no importer reads files of that suffix."""
-    from pdr_core.io.importers import FILE_SUFFIXES
 
     path = Path(path)
     problems: list[str] = []

@@ -11,6 +11,8 @@ import numpy as np
 from pdr_core.about import install_hint
 from pdr_core.errors import InputError
 from pdr_core.io.sequence import atomic_output
+from pdr_core.evaluation.reference import gt_on_clock
+from pdr_core.io.display import SPEED_WINDOW_S, centred_mean, reference_display, speed_h, window_samples
 
 
 def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None = None) -> Path:
@@ -28,8 +30,6 @@ def write_plot(path: "str | os.PathLike[str]", res, seq, baselines: dict | None 
         import matplotlib.pyplot as plt
     except ImportError:
         raise InputError(None, f"--plot needs matplotlib ({install_hint('plot')})") from None
-    from pdr_core.evaluation.reference import gt_on_clock
-    from pdr_core.io.display import SPEED_WINDOW_S, centred_mean, reference_display, speed_h, window_samples
 
     t = res.t_s
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))

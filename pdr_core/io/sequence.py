@@ -19,6 +19,7 @@ import numpy as np
 
 import pdr_core.strict_json as strict_json
 from pdr_core.errors import InputError
+from pdr_core.filter.lie import quat_slerp
 
 FORMAT_NAME = "pdr-sequence"
 FORMAT_VERSION = 1
@@ -360,7 +361,6 @@ def repair_nonfinite(path, name: str, t_s: np.ndarray, a: np.ndarray, max_s: flo
         )
     out = a.copy()
     if name == "/imu/q_device":
-        from pdr_core.filter.lie import quat_slerp
 
         good = ~bad & (np.linalg.norm(np.where(finite, a, 0.0), axis=1) > 0.5)
         out[bad] = quat_slerp(t_s[bad], t_s[good], a[good])

@@ -25,6 +25,11 @@ import numpy as np
 from pdr_core.filter.inputs import ESTIMATES
 from pdr_core.io.results import ResultAppender
 from pdr_core.io.sequence import atomic_output
+from pdr_core.io import exports
+from pdr_core.io.display import CentredMean, speed_h, window_samples
+from pdr_core.io.exports import csv_header, csv_rows, csv_table, map_track_every
+from pdr_core.io.plot import write_plot
+from pdr_core.io.report import ReportSink
 
 # widths of the estimate fields (columns), in the schema's order (pdr_core.filter.inputs.ESTIMATES)
 EST_WIDTHS = {f.name: f.width for f in ESTIMATES}
@@ -157,12 +162,10 @@ class CsvSink(_TextSink):
     """The CSV track (:mod:`pdr_core.io.exports`): one row per sample, written piece by piece."""
 
     def header(self) -> str:
-        from pdr_core.io.exports import csv_header
 
         return csv_header()
 
     def rows(self, t_s, est) -> str:
-        from pdr_core.io.exports import csv_rows, csv_table
 
         return csv_rows(csv_table(t_s, est))
 
@@ -190,7 +193,6 @@ class MapTrackSink:
         self._last_p = None
 
     def open(self, res) -> None:
-        from pdr_core.io.exports import map_track_every
 
         self._reset()
         self.every = map_track_every(float(getattr(res.config, "rate_hz", 0.0) or 0.0))
@@ -216,7 +218,6 @@ class MapTrackSink:
         return t, p
 
     def close(self, res) -> None:
-        from pdr_core.io import exports
 
         frame = exports.track_frame(self.attrs, res.init.method)
         t, p = self.track()
@@ -287,7 +288,6 @@ class PlotSink(TrajectorySink):
         self.gt = gt
 
     def open(self, res) -> None:
-        from pdr_core.io.display import CentredMean, window_samples
 
         super().open(res)
         rate = float(getattr(res.config, "rate_hz", 0.0) or 0.0)
@@ -299,7 +299,6 @@ class PlotSink(TrajectorySink):
         self._smoothed.append(s[(-i0) % self.every :: self.every])  # the samples TrajectorySink keeps
 
     def append(self, t_s, est) -> None:
-        from pdr_core.io.display import speed_h
 
         super().append(t_s, est)
         self._keep_smoothed(self._smooth.push(np.column_stack([speed_h(est["v_w"]), np.asarray(est["v_body"])[:, 0]])))
@@ -307,7 +306,6 @@ class PlotSink(TrajectorySink):
     def close(self, res) -> None:
         from types import SimpleNamespace
 
-        from pdr_core.io.plot import write_plot
 
         self._keep_smoothed(self._smooth.finish())
         super().close(res)
@@ -378,7 +376,6 @@ def run_outputs(out_dir: Path, stem: str, *, tum: bool = False, plot: bool = Fal
     if plot:
         sinks.append(PlotSink(out_dir / f"{stem}.png", gt, rate_hz, duration_s))
     if report:
-        from pdr_core.io.report import ReportSink
 
         sinks.append(ReportSink(out_dir / f"{stem}.html", gt=gt, attrs=attrs, notes=notes, floor_plan=floor_plan, plotlyjs="inline"))
     for fmt in exports:

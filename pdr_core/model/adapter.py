@@ -21,6 +21,7 @@ import numpy as np
 
 from pdr_core.config import IMU_CHANNELS, IMU_UNITS, FilterConfig
 from pdr_core.errors import InputError
+from pdr_core.model import velocity as V
 
 CONTRACT_VERSION = 1
 INPUT_NAME = "imu"
@@ -76,7 +77,6 @@ def contract_metadata(mode: str, rate_hz: float, acc_input: str, receptive_field
         "output": f"z in [-{Z_MAX:g}, {Z_MAX:g}] per pseudo-measurement axis (forward, lateral, up); N = N0 * 10**z",
     }
     if mode == "velocity":
-        from pdr_core.model import velocity as V
 
         md["output"] = (
             f"{V.OUTPUT_NAME} (batch, 5) per window of {V.INPUT_NAME} (batch, 6, window_samples) in the local frame L: "
@@ -220,7 +220,6 @@ class OnnxAdapter:
         it), the variances times its square and ``noise_scale``. ``ends``: window ends (indices into the arrays), default every ``update_every``
         samples (see :func:`pdr_core.model.velocity.recording_windows` for processing a recording in pieces).
         """
-        from pdr_core.model import velocity as V
 
         if self.mode != "velocity":
             raise InputError(self.path, f"is a {self.mode!r} model, not a velocity model")
@@ -239,7 +238,6 @@ class OnnxAdapter:
     def velocity_outputs(self, imu_local: np.ndarray) -> np.ndarray:
         """Velocity mode: the network's raw outputs (E, 5) for windows (E, 6, window_samples) in L, in batches of
         ``ONNX_BATCH`` (no speed or noise scale applied); InputError on a wrong shape or non-finite outputs."""
-        from pdr_core.model import velocity as V
 
         out = np.concatenate([self._run(imu_local[k : k + V.ONNX_BATCH]) for k in range(0, len(imu_local), V.ONNX_BATCH)]) if len(imu_local) else np.zeros((0, 5))
         if out.shape != (len(imu_local), 5):

@@ -26,8 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-from pdr_core.about import install_hint
+from pdr_core.about import __version__, install_hint
 from pdr_core.errors import InputError
+from pdr_core.io.sinks import remove_partial_outputs
+from pdr_core.model.adapter import ConstantAdapter, OnnxAdapter
 
 ENV_ADDRESS = "DASK_SCHEDULER_ADDRESS"  # the scheduler used when --scheduler is not given (and --workers is not)
 CONNECT_TIMEOUT_S = 5.0  # an address that does not answer within this is an error, not a hang
@@ -125,7 +127,6 @@ class DaskExecutor:
         """Cancel what is left, close the client (and the local cluster, its workers with it), then remove the
         temporary files of killed writers beside the expected outputs. On an existing cluster a task already
         running when the tasks were cancelled (Ctrl-C) may still be writing: its output is then absent, not partial."""
-        from pdr_core.io.sinks import remove_partial_outputs
 
         with contextlib.suppress(Exception):
             self.client.close(timeout=5)
@@ -286,7 +287,6 @@ def _connect(address: str) -> DaskExecutor:
             version = client.submit(_pdr_version, pure=False).result(timeout=60)
         except Exception as e:  # noqa: BLE001 - the function cannot be unpickled there: no pdr_core
             raise InputError(address, f"the workers cannot run pdr ({type(e).__name__}: {str(e)[:120]}); install the same pdr on them") from None
-        from pdr_core.about import __version__
 
         if version != __version__:
             raise InputError(address, f"the workers run pdr {version}, this is {__version__}; install the same version on them")
@@ -297,7 +297,6 @@ def _connect(address: str) -> DaskExecutor:
 
 
 def _pdr_version() -> str:
-    from pdr_core.about import __version__
 
     return __version__
 
@@ -312,7 +311,6 @@ def cached_adapter(model: "str | os.PathLike[str] | None", threads: int | None =
     """The adapter of ``model`` (None: the constant adapter), loaded once per process and kept for the next tasks
     (keyed by the file's path, size and modification time: a rewritten model is loaded again). ``threads``:
     onnxruntime's threads (1 on a cluster's single-threaded workers; its results do not depend on it)."""
-    from pdr_core.model.adapter import ConstantAdapter, OnnxAdapter
 
     if model is None:
         return ConstantAdapter()

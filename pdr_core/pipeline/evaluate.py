@@ -21,9 +21,14 @@ import numpy as np
 
 from pdr_core.config import FilterConfig
 import pdr_core.strict_json as strict_json
-from pdr_core.evaluation.metrics import METRIC_LABELS, WP_LABELS, WP_P75_LABELS, evaluate as eval_metrics, format_metric, metric_label, points_word
+from pdr_core.evaluation.metrics import evaluate as eval_metrics, format_metric, metric_label, METRIC_LABELS, points_word, WP_LABELS, WP_P75_LABELS, WP_PERCENTILE
 from pdr_core.pipeline.run import DEFAULT_BATCH, run_sequences
 from pdr_core.io.sequence import Sequence
+from pdr_core.errors import InputError
+from pdr_core.evaluation.baselines import WEINBERG_K, double_integration, standing_still, standing_still_waypoints, step_heading_pdr, step_heading_pdr_waypoints
+from pdr_core.io.report import ReportSink, require_plotly, write_index
+from pdr_core.io.sinks import feed
+from pdr_core.pipeline.init import initial_state
 
 METHODS = ("iekf", "inter", "still", "pdr", "ndi")
 METHOD_LABELS = {"iekf": "IEKF", "inter": "Inter", "still": "standing still", "pdr": "PDR", "ndi": "double integration"}
@@ -35,7 +40,6 @@ def baseline_positions(seq: Sequence, init, pdr_step_length: float | None = None
     """Positions of the baselines from the reference initial state, for ``seq.t_s[init.index:]``; on a sparse
     reference standing still at the first waypoint and PDR through it with the phone's heading (``pdr_step_length``:
     the Weinberg constant, default the generic one), NaN where a baseline cannot run (no phone orientation)."""
-    from pdr_core.evaluation.baselines import WEINBERG_K, double_integration, standing_still, standing_still_waypoints, step_heading_pdr, step_heading_pdr_waypoints
 
     if seq.gt is not None and not seq.gt.is_dense:
         t = seq.t_s[init.index :]
@@ -87,7 +91,6 @@ def evaluate_sequences(
             per["inter"] = run.metrics_inter or {}
             init = run.init
         else:
-            from pdr_core.pipeline.init import initial_state
 
             init = initial_state(seq, "gt")
         positions: dict[str, np.ndarray] = {}
@@ -134,7 +137,6 @@ def averages(rows: list[dict], by: str = "dataset") -> list[dict]:
                 v = np.abs(v) if k == "dist_err" else v
                 avg[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
             if avg["gt_kind"] != "dense":
-                from pdr_core.evaluation.metrics import WP_PERCENTILE
 
                 for key, name in (("err_aligned_m", "wp_p75_aligned"), ("err_abs_m", "wp_p75_abs")):
                     errs = np.concatenate([np.asarray(r.get(key, []), dtype=float) for r in sel] or [np.zeros(0)])
@@ -247,7 +249,6 @@ class EvalReport:
     def __init__(self, out_dir, force: bool = False) -> None:
         from pathlib import Path
 
-        from pdr_core.io.report import require_plotly
 
         require_plotly()
         self.out_dir = Path(out_dir)
@@ -259,7 +260,6 @@ class EvalReport:
     def check(self, recordings: "Iterable[tuple[object, str]]") -> None:
         """Name the page of each ``(input path, name)``; :class:`InputError` when a page or the index exists
         (unless ``force``)."""
-        from pdr_core.errors import InputError
 
         for key, name in recordings:
             self._planned[str(key)] = _page_name(name, self._used)
@@ -284,8 +284,6 @@ class EvalReport:
         return other
 
     def __call__(self, seq: Sequence, run, per: dict, positions: dict) -> None:
-        from pdr_core.io.report import ReportSink
-        from pdr_core.io.sinks import feed
 
         key = str(seq.attrs.get("_path", seq.name))
         page = self._planned.get(key) or _page_name(seq.name, self._used)
@@ -305,7 +303,6 @@ class EvalReport:
         """The index page, ``DIR/index.html``: a row per recording (its metrics, a link to its page) and the means
         per dataset, from :func:`evaluate_sequences`' rows; ``pages``: the pages of those recordings in the same
         order (default: those this object wrote, in the order written)."""
-        from pdr_core.io.report import write_index
 
         per_rec: list[dict] = []
         n_methods = len(dict.fromkeys(r["method"] for r in rows))

@@ -32,10 +32,11 @@ import numpy as np
 
 from pdr_core.config import ErrorState, FilterConfig
 from pdr_core.errors import InputError
-from pdr_core.io.attitude import device_gyro_bias
-from pdr_core.filter.lie import quat_to_rot
+from pdr_core.io.attitude import device_gyro_bias, judge_device, own_orientation, own_up
+from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.reference import reference_initial_state, rot_z, waypoint_position_at
 from pdr_core.io.sequence import Sequence
+from pdr_core.evaluation.heading import walking_direction
 
 INIT_MODES = ("auto", "gt", "device")
 STILL_WINDOW_S = 1.0  # the first second is used for the gravity direction when there is no q_device
@@ -142,7 +143,6 @@ def device_orientation_bad(seq: Sequence, k1: int) -> bool:
         return any(float(a) <= t_end for a, _ in spans)
     if seq.acc_m_s2 is None or len(seq) < 2:
         return False
-    from pdr_core.io.attitude import judge_device
 
     n = min(len(seq), k1 + int(OWN_MARGIN_S * seq.rate_hz))
     j = judge_device(seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n])
@@ -152,7 +152,6 @@ def device_orientation_bad(seq: Sequence, k1: int) -> bool:
 def own_orientation_series(seq: Sequence, k1: int) -> np.ndarray:
     """The importer's own gyro + accelerometer orientation over samples ``0 .. k1 - 1`` (computed on
     :data:`OWN_MARGIN_S` more), (k1, 3, 3) world-from-phone, heading turned to the phone's at the first sample."""
-    from pdr_core.io.attitude import own_orientation, own_up
 
     n = min(len(seq), max(int(k1), 2) + int(OWN_MARGIN_S * seq.rate_hz))
     t, w, f, q = seq.t_s[:n], seq.gyro_rad_s[:n], seq.acc_m_s2[:n], seq.q_device_wxyz[:n]
@@ -162,7 +161,6 @@ def own_orientation_series(seq: Sequence, k1: int) -> np.ndarray:
 
 def device_initial_state(seq: Sequence) -> InitialState:
     """Initial state from the recording alone (no reference)."""
-    from pdr_core.evaluation.heading import walking_direction
 
     rate = seq.rate_hz
     k0 = motion_onset(seq.acc_lin_m_s2, rate)
@@ -181,7 +179,6 @@ def device_initial_state(seq: Sequence) -> InitialState:
         n1 = max(1, int(STILL_WINDOW_S * rate))
         R_wi = tilt_from_gravity(seq.acc_m_s2[:n1].mean(axis=0))
         # orientation over the first seconds from the gyro, for the walking-direction estimate
-        from pdr_core.filter.lie import so3_exp
 
         dt = 1.0 / rate
         steps = so3_exp(seq.gyro_rad_s * dt)

@@ -23,9 +23,10 @@ from pdr_core.filter.iekf import make_state
 from pdr_core.filter.inputs import estimates_of
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
 from pdr_core.io.importers._sync import clipped_samples
-from pdr_core.io.sequence import Sequence, check_preconditions
+from pdr_core.io.sequence import check_preconditions, read_sequence, Sequence
 from pdr_core.model import fusion
 from pdr_core.model.modes import MeasurementMode, Piece, mode_of, pad_rows
+from pdr_core.pipeline.cluster import cached_adapter
 
 DEFAULT_BATCH = 64
 # at most this many samples in one lockstep batch (B times the longest recording's samples): a batch's run holds about
@@ -189,8 +190,6 @@ def metrics_task(model: "str | os.PathLike[str] | None", threads: int | None, cf
     """The metrics of :func:`run_sequences` on sequence files, as a task of :mod:`pdr_core.pipeline.cluster`: it reads
     its own files (:func:`pdr_core.io.sequence.read_sequence`), loads the model once per process (``model`` None:
     the constant adapter) and returns per file only ``(metrics, metrics_inter, status)``."""
-    from pdr_core.io.sequence import read_sequence
-    from pdr_core.pipeline.cluster import cached_adapter
 
     seqs = [read_sequence(p) for p in paths]
     runs = run_sequences(seqs, cached_adapter(model, threads), cfg, init_mode=init_mode, batch_size=batch_size)

@@ -19,7 +19,7 @@ import numpy as np
 
 from pdr_core.config import DEFAULT_RATE_HZ, GRAVITY_M_S2  # noqa: F401 - the importers take them from here
 from pdr_core.errors import InputError
-from pdr_core.filter.lie import quat_slerp, quat_to_rot
+from pdr_core.filter.lie import quat_mul, quat_slerp, quat_to_rot
 
 GAP_S = 0.1  # a hole in a stream longer than this is reported
 MAX_GAP_S = 0.5  # a hole in a sensor stream longer than this is not bridged by interpolation (gap_free_span)
@@ -199,7 +199,6 @@ def bridge_held_orientation(t_s: np.ndarray, q_wxyz: np.ndarray, held: np.ndarra
     """
     from scipy.spatial.transform import Rotation
 
-    from pdr_core.filter.lie import quat_mul
 
     t_s = np.asarray(t_s, dtype=float)
     q = np.array(q_wxyz, dtype=float, copy=True)
