@@ -145,8 +145,11 @@ def test_verdict_names_its_reasons():
     assert fusion.verdict(ok, "ok") == ("ok", [])
     q, why = fusion.verdict({**ok, "walking_fraction": 0.02}, "ok")
     assert q == "suspect" and "no walking cadence" in why[0]
-    q, why = fusion.verdict({**ok, "network_set_aside_fraction": 0.6, "heading_disturbed_fraction": 0.5, "clipped_fraction": 0.03, "median_speed_m_s": 9.0}, "ok")
+    q, why = fusion.verdict({**ok, "network_set_aside_fraction": 0.6, "heading_disturbed_fraction": 0.8, "clipped_fraction": 0.03, "median_speed_m_s": 9.0}, "ok")
     assert q == "suspect" and len(why) == 4 and any("vehicle" in w for w in why) and any("disagree" in w for w in why) and any("clipped" in w for w in why)
+    assert any("heading was mostly rejected (85%" in w for w in why)
+    # half the heading refused by the disturbance test, as on undisturbed phones (docs/results.md): not suspect
+    assert fusion.verdict({**ok, "heading_disturbed_fraction": 0.6}, "ok") == ("ok", [])
     assert fusion.verdict(ok, "diverged at sample 3")[0] == "suspect"
 
 
