@@ -152,6 +152,23 @@ def test_eval_tables(walks, tmp_path):
     assert ndi["ate"] > 0 and np.isfinite(ndi["ate"])
     csv = run_cli("pdr-eval", walks, "--no-model", "--format", "csv")
     assert csv.stdout.splitlines()[0].startswith("recording,dataset,placement,method,ate,rte")
+    # each run's verdict: in the JSON and CSV rows of the filter, and a list of the suspect ones under the tables
+    iekf = [r for r in rep["recordings"] if r["method"] == "iekf" and r["recording"] == "walk0"][0]
+    assert (iekf["quality"], iekf["quality_reasons"]) == ("ok", "") and "quality" not in still
+    assert ",quality,quality_reasons," in csv.stdout.splitlines()[0]
+    assert "verdict is suspect" not in res.stdout
+    seq = read_sequence(walks / "walk0.h5")  # the same recording with a phone that never moves: no step at all
+    rng = np.random.default_rng(0)
+    n = len(seq)
+    seq.gyro_rad_s = 0.002 * rng.standard_normal((n, 3))
+    seq.acc_lin_m_s2 = 0.02 * rng.standard_normal((n, 3))
+    seq.acc_m_s2 = seq.acc_lin_m_s2 + np.array([0.0, 0.0, 9.81])
+    seq.q_device_wxyz = None
+    seq.name = "still0"
+    write_sequence(seq, tmp_path / "still0.h5")
+    md = run_cli("pdr-eval", tmp_path / "still0.h5", "--no-model")
+    assert md.returncode == 0, md.stderr
+    assert "### Runs whose verdict is suspect (1 of 1)" in md.stdout and "- still0: no walking cadence" in md.stdout
 
 
 def test_yaw_aiding_keys_in_the_paper_mode_give_a_notice(walks, tmp_path):

@@ -112,6 +112,7 @@ def evaluate_sequences(
             row["status"] = run.status if (run is not None and m in ("iekf", "inter")) else "ok"
             if run is not None and m in ("iekf", "inter"):
                 row["gated_updates"] = int(run.n_gated)  # updates the gates refused (the yaw aiding's among them)
+                row["quality"], row["quality_reasons"] = run.quality, "; ".join(run.quality_reasons)  # the run's verdict
             rows.append(row)
     return rows
 
@@ -189,7 +190,7 @@ def format_report(rows: list[dict], fmt: str = "markdown") -> str:
     avg = [a for a in avg if not _is_sparse(a)]
     if fmt == "csv":
         buf = io.StringIO()
-        cols = ["recording", "dataset", "placement", "method", *METRIC_KEYS, *(k for k in WP_KEYS if k not in METRIC_KEYS), *WP_P75_LABELS, "status", "gt_kind"]
+        cols = ["recording", "dataset", "placement", "method", *METRIC_KEYS, *(k for k in WP_KEYS if k not in METRIC_KEYS), *WP_P75_LABELS, "status", "quality", "quality_reasons", "gt_kind"]
         w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         for r in rows:
@@ -210,6 +211,10 @@ def format_report(rows: list[dict], fmt: str = "markdown") -> str:
         per = markdown_table(wp_rows, ["recording", "method"], {k: labels[k] for k in WP_LABELS})
         mean = markdown_table([{**a, "dataset": _counted(a)} for a in wp_avg], ["dataset", "method"], labels)
         parts.append(f"### Per recording, at the {points}\n\n{per}\n\n### Mean per dataset, at the {points}\n\n{mean}\n")
+    suspect = [r for r in rows if r["method"] == "iekf" and r.get("quality") == "suspect"]
+    if suspect:
+        lines = "\n".join(f"- {r['recording']}: {r.get('quality_reasons') or 'suspect'}" for r in suspect)
+        parts.append(f"### Runs whose verdict is suspect ({len(suspect)} of {sum(r['method'] == 'iekf' for r in rows)})\n\n{lines}\n")
     parts.append(HOW_TO_READ + "\n")
     return "\n".join(parts)
 
