@@ -24,6 +24,7 @@ from pdr_core.filter.loop import run_filter_checked
 from pdr_core.io.results import EST_FIELDS
 from pdr_core.io.sequence import read_sequence, write_sequence
 from pdr_core.model.adapter import load_adapter
+from pdr_core.model.aids import DeviceYaw, StepSpeed
 from pdr_core.model.velocity import LearnedVelocity, dense_noise
 from pdr_core.pipeline.run import run_sequences
 from pdr_core.pipeline.stream import stream_run
@@ -126,6 +127,149 @@ def _aid_rows(aid, k):
     from pdr_core.model.velocity import DeviceYaw
 
     return DeviceYaw(aid.at[k : k + 1, :, 0], aid.R_di[k : k + 1], aid.yaw0_rad[k : k + 1], aid.var_rad2, aid.gate)
+
+
+# --- the shipped aids' predictions, compiled -----------------------------------------------------------------------
+def _aid_state(B, rng):
+    """States (X (B, 3, 5) and the State) whose velocities reach the step aid's edge cases: zero, under its minimum
+    speed, exactly at it, not finite."""
+    from tests.test_velocity import _random_state
+
+    state = _random_state(B, rng)
+    v = state.v_w.copy()
+    v[0] = 0.0  # no horizontal direction (0 / 0)
+    v[1, :2] = [0.1, 0.05]  # under MIN_DIRECTION_M_S
+    v[2, :2] = [StepSpeed.MIN_DIRECTION_M_S, 0.0]  # at it
+    v[3, 1] = np.inf  # not finite (nan_to_num's largest number)
+    state = state._replace(v_w=v)
+    X = np.ascontiguousarray(np.concatenate([state.R_wi, v[:, :, None], state.p_w[:, :, None]], axis=-1))
+    return X, state
+
+
+def _same_rows(got, want, what):
+    for name, x, y in zip(("innovation", "H", "var", "gate"), got, want):
+        y = np.broadcast_to(np.asarray(y, dtype=float), np.shape(x))
+        assert np.array_equal(np.isnan(x), np.isnan(y)), f"{what}: {name} NaN where the aid's is not"
+        ok = np.isfinite(y)
+        assert np.array_equal(x[~ok], y[~ok], equal_nan=True), f"{what}: {name}"
+        err = np.max(np.abs(x[ok] - y[ok]) / np.maximum(1.0, np.abs(y[ok])), initial=0.0)
+        assert err <= PARITY, f"{what}: {name} {err:.3g}"
+
+
+@needs_numba
+def test_compiled_aid_predictions_equal_the_aids():
+    """The compiled predictions of the shipped aids (pdr_core.filter.compiled._yaw_predict, _steps_predict) against
+    their own predict (the NumPy path) row by row: the innovation (NaN where it is), H, the variance and the gate, to
+    1e-12, through the step aid's branches (walking along the network's direction or along the estimate's velocity,
+    at rest, no direction, under the minimum speed, a velocity that is not finite) and the heading aid's recovery;
+    and the counts (DeviceYaw.count's recovery count) over a long sequence of taken and gated rows."""
+    from pdr_core.filter import compiled as C
+    from pdr_core.filter.lie import so3_exp
+
+    rng = np.random.default_rng(11)
+    B, E_ = 8, 5
+    X, state = _aid_state(B, rng)
+    walking = rng.random((B, E_)) < 0.6
+    still = ~walking & (rng.random((B, E_)) < 0.7)
+    walking[4:6, 2], still[4:6, 2] = False, [True, False]
+    dir_ok = rng.random((B, E_)) < 0.5
+    steps = StepSpeed(rng.uniform(0.5, 2.0, (B, E_)), rng.uniform(0.1, 0.4, (B, E_)), walking, still, 3.5, so3_exp(rng.normal(size=(B, E_, 3))), dir_ok)
+    R_di = so3_exp(rng.normal(size=(B, E_, 3)))
+    yaw = DeviceYaw(rng.random((B, E_)) < 0.8, R_di, rng.uniform(-3, 3, B), 0.02, 2.5, recover_after=2, gated_run=[0, 1, 2, 3, 0, 2, 1, 3])
+    packed_y, packed_s = fastfilter._yaw_arrays(yaw), fastfilter._steps_arrays(steps)
+    branches = set()
+    for e in range(E_):
+        for j in range(2):
+            got = [np.empty(B), np.empty((B, 18)), np.empty(B), np.empty(B)]
+            C._steps_predict(X, e, j, packed_s, got[1], got[0], got[2], got[3])
+            with np.errstate(invalid="ignore"):  # (inf times 0 in H of the infinite velocity)
+                _, inn, H, var = steps.predict(state.R_wi, state.v_w, e, j)
+            _same_rows(got, (inn, H, var, steps.gate_sigmas), f"steps row {j} update {e}")
+            branches |= {(j, "still" if still[b, e] else "net" if dir_ok[b, e] else "own") for b in range(B)}
+        got = [np.empty(B), np.empty((B, 18)), np.empty(B), np.empty(B)]
+        C._yaw_predict(X, e, packed_y, got[1], got[0], got[2], got[3])
+        _, inn, H, var = yaw.predict(state.R_wi, state.v_w, e)
+        _same_rows(got, (inn, H, var, yaw.gate_sigmas), f"heading update {e}")
+    assert {(0, "still"), (0, "net"), (0, "own"), (1, "still")} <= branches
+    assert np.isinf(yaw.gate_sigmas).any() and np.isfinite(yaw.gate_sigmas).any()  # both gates exercised
+    # the counts: the compiled count on a copy of the aid against DeviceYaw.count
+    twin = DeviceYaw(yaw.at[:, :, 0], R_di, yaw.yaw0_rad, 0.02, 2.5, recover_after=2, gated_run=yaw.gated_run)
+    packed_t = fastfilter._yaw_arrays(twin)
+    for _ in range(60):
+        u = rng.random(B)
+        take, gated = u < 0.4, (u >= 0.4) & (u < 0.8)
+        yaw.count(0, take, gated)
+        C._yaw_count(packed_t, take, gated)
+        assert twin.gated_run.tolist() == yaw.gated_run.tolist()
+    assert twin.n_used.tolist() == yaw.n_used.tolist() and twin.n_gated.tolist() == yaw.n_gated.tolist()
+
+
+class _PythonStepSpeed(StepSpeed):
+    """The step aid as any other aid: its predict and count in Python (the compiled loop hands over to them)."""
+
+
+def _both_aids(model, s0, step_cls=StepSpeed):
+    """``model`` (a LearnedVelocity with the heading aid of _three_walks) with a fresh copy of its heading aid (its
+    recovery on) and a step aid: walking at most updates (along the network's direction at some), at rest at some,
+    speeds that its gate refuses now and then."""
+    from pdr_core.filter.lie import so3_exp
+
+    rng = np.random.default_rng(5)
+    B, E_ = model.y_l.shape[:2]
+    yaw = model.aids[0]
+    walking = rng.random((B, E_)) < 0.7
+    still = ~walking & (rng.random((B, E_)) < 0.5)
+    speed = np.where(rng.random((B, E_)) < 0.1, 6.0, rng.uniform(0.8, 1.6, (B, E_)))
+    steps = step_cls(speed, np.full((B, E_), 0.15), walking, still, 3.0, so3_exp(0.3 * rng.normal(size=(B, E_, 3))), rng.random((B, E_)) < 0.5)
+    heading = DeviceYaw(yaw.at[:, :, 0], yaw.R_di, yaw.yaw0_rad, yaw.var_rad2, yaw.gate, recover_after=2)
+    return LearnedVelocity(model.ends, model.y_l, model.R_il, [heading, steps])
+
+
+def _assert_same_relative(b, a, tol=PARITY):
+    """assert_same with the state and P after the run compared as the outputs are, relative above 1 (these walks'
+    random velocities take a recording some 300 m out, where the absolute rounding is some 1e-13 m)."""
+    for name, x, y in [(n, getattr(b, n), getattr(a, n)) for n in b._fields[:-2]] + list(zip(State._fields, b.state, a.state)) + [("P", b.P, a.P)]:
+        assert x.shape == y.shape and np.array_equal(np.isnan(x), np.isnan(y)), name
+        ok = ~np.isnan(y)
+        err = float(np.max(np.abs(x - y)[ok] / np.maximum(1.0, np.abs(y[ok])), initial=0.0))
+        assert err <= tol, f"{name}: {err:.3g}"
+
+
+def _counts(model):
+    return [(a.n_used.tolist(), a.n_gated.tolist(), getattr(a, "gated_run", np.zeros(0)).tolist()) for a in model.aids]
+
+
+@needs_numba
+@pytest.mark.parametrize("gate_chi2", [float("inf"), 400.0])
+def test_compiled_shipped_aids_equal_numpy(gate_chi2, monkeypatch):
+    """The heading and step aids together (gates, the heading's recovery, rest, the network's direction) on three
+    walks: the compiled loop updating them itself against the NumPy loop, every output to 1e-12, the same counts, the
+    same health; without a velocity gate the compiled loop never hands an update over to Python (the aids are
+    compiled), with one it hands over the gated updates only. A subclass of the step aid (its predict in Python, as
+    any other aid) gives the same numbers."""
+    cfg = FilterConfig(acc_mode="raw", gate_chi2=gate_chi2)
+    gyro, acc, t, s0, nd, P0, _, base = _three_walks(cfg, 1, every=3, std_deg=5.0, gate=3.0, jump_rad=1.0)
+    calls = []
+    real = fastfilter._aid_updates
+    monkeypatch.setattr(fastfilter, "_aid_updates", lambda *a: calls.append(a[2]) or real(*a))
+    runs = {}
+    for name, backend, cls in (("numpy", "numpy", StepSpeed), ("numba", "numba", StepSpeed), ("python aid", "numba", _PythonStepSpeed)):
+        model = _both_aids(base, s0, cls)
+        calls.clear()
+        out, health = run_filter_checked(gyro, acc, t, nd, s0, P0, cfg.replace(backend=backend), model, True)
+        runs[name] = (out, health, _counts(model), len(calls))
+    (a, h_a, c_a, n_a) = runs["numpy"]
+    for name in ("numba", "python aid"):
+        b, h_b, c_b, _ = runs[name]
+        _assert_same_relative(b, a)
+        _assert_health(h_a, h_b)
+        assert c_b == c_a, name
+    (used_y, gated_y, _), (used_s, gated_s, _) = c_a
+    assert min(np.sum(used_y), np.sum(gated_y), np.sum(used_s), np.sum(gated_s)) > 0  # every path was taken
+    assert np.sum(np.array(used_s)[:, 1]) > 0  # the second row (at rest)
+    n_events = runs["numba"][3]
+    assert n_events == 0 if np.isinf(gate_chi2) else 0 < n_events < n_a // 2
+    assert runs["python aid"][3] >= len(base.ends) // 2
 
 
 @needs_numba

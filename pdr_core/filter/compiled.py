@@ -14,10 +14,13 @@ other in the compiled loop, so a recording gives the same numbers alone and in a
 
 :func:`velocity_steps` (the velocity mode) and :func:`paper_steps` (the paper mode: the body-velocity
 pseudo-measurement at every sample) run a piece's samples and return to Python where Python has work: after an
-update that has aid rows (:mod:`pdr_core.model.aids`, whose ``predict`` stays Python, generic), whose update failed
-or was gated, before an update whose measured values are not finite, and after a step whose covariance check fails;
-the caller (:class:`pdr_core.filter.fast.FastFilter`) does that work with the NumPy path's own bookkeeping and
-resumes. :func:`aid_row` applies one aid row (its gain, covariance and retraction) compiled.
+update that failed or was gated, before an update whose measured values are not finite, after a step whose
+covariance check fails, and after an update with rows of an aid other than the shipped ones; the caller
+(:class:`pdr_core.filter.fast.FastFilter`) does that work with the NumPy path's own bookkeeping and resumes. The
+shipped aids (:mod:`pdr_core.model.aids`: :class:`~pdr_core.model.aids.DeviceYaw`,
+:class:`~pdr_core.model.aids.StepSpeed`) are compiled whole, their prediction, update and counts
+(:func:`aid_updates`, the numbers of their ``predict`` and ``count``), inside the loop; any other aid keeps its
+``predict`` in Python (generic), :func:`aid_row` applying its row (gain, covariance, retraction) compiled.
 
 Every function is jitted with ``cache=True``: the first call after an install compiles them (a few seconds, stated
 in ``benchmarks/README.md``) and stores the machine code beside this module (or in numba's user cache where that is
@@ -349,17 +352,12 @@ def check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, 
 
 
 @njit(cache=True)
-def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
-    """One scalar aid row (:mod:`pdr_core.model.aids`) of every recording, in place: the arithmetic of
-    :func:`pdr_core.filter.measurements.row_gain`, then ``P -= S K K^T`` and the retraction by ``K (y - h)`` where
-    taken (every recording is retracted, by zero where not taken, when any takes it). H (B, 18), innovation, var,
-    gate_sigmas (B,), at (B,) bool; take, gated (B,) bool out."""
+def _aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated, K, Ss, PH, dx, ws):
+    """:func:`aid_row` with its work arrays: K (B, 18), Ss (B,), PH, dx (18,), ws (:func:`work_arrays`)."""
     B = X.shape[0]
-    K, Ss = np.zeros((B, 18)), np.zeros(B)
     any_take = False
     for b in range(B):
         s = 0.0
-        PH = np.empty(18)
         for i in range(18):
             t = 0.0
             for j in range(18):
@@ -372,6 +370,9 @@ def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
         inside = inn * inn <= gate_sigmas[b] * gate_sigmas[b] * s
         take[b] = ok and inside
         gated[b] = ok and not inside
+        Ss[b] = 0.0
+        for i in range(18):
+            K[b, i] = 0.0
         if take[b]:
             any_take = True
             Ss[b] = s
@@ -379,8 +380,6 @@ def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
                 K[b, i] = PH[i] / s
     if not any_take:
         return False
-    dx = np.empty(18)
-    ws = work_arrays(B)
     for b in range(B):
         for i in range(18):
             ks = K[b, i] * Ss[b]
@@ -394,21 +393,207 @@ def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
 
 
 @njit(cache=True)
+def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
+    """One scalar aid row (:mod:`pdr_core.model.aids`) of every recording, in place: the arithmetic of
+    :func:`pdr_core.filter.measurements.row_gain`, then ``P -= S K K^T`` and the retraction by ``K (y - h)`` where
+    taken (every recording is retracted, by zero where not taken, when any takes it). H (B, 18), innovation, var,
+    gate_sigmas (B,), at (B,) bool; take, gated (B,) bool out. (The row of an aid whose ``predict`` is Python; the
+    shipped aids' rows are :func:`aid_updates`.)"""
+    B = X.shape[0]
+    return _aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated, np.zeros((B, 18)), np.zeros(B),
+                    np.empty(18), np.empty(18), work_arrays(B))
+
+
+# the shipped aids (pdr_core.model.aids), by kind: their prediction compiled (aid_updates)
+AID_YAW = 0  # DeviceYaw: the phone's heading
+AID_STEPS = 1  # StepSpeed: the speed from the steps, or zero horizontal velocity at rest
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True)
+def aid_work(B):
+    """The work arrays of :func:`aid_updates` for B recordings: H (B, 18), innovation, var, gate (B,), at (B,) bool,
+    take, gated (B,) bool, K (B, 18), S (B,), PH, dx (18,)."""
+    return (np.zeros((B, 18)), np.empty(B), np.empty(B), np.empty(B), np.zeros(B, dtype=np.bool_), np.zeros(B, dtype=np.bool_),
+            np.zeros(B, dtype=np.bool_), np.zeros((B, 18)), np.zeros(B), np.empty(18), np.empty(18))
+
+
+@njit(cache=True, error_model="numpy")
+def _yaw_predict(X, e, yaw, H, innovation, var, gate):
+    """:meth:`pdr_core.model.aids.DeviceYaw.predict` (and its ``gate_sigmas``) of every recording at update e into
+    H (B, 18), innovation, var, gate (B,): ``M = R_wi R_di^T``, ``h = atan2(M10 - M01, M00 + M11)``, the innovation
+    ``yaw0 - h`` wrapped to [-pi, pi)."""
+    at, R_di, yaw0, var_rad2, gate_sigmas, recover_after, gated_run = yaw[0], yaw[1], yaw[2], yaw[3], yaw[4], yaw[5], yaw[6]
+    B = X.shape[0]
+    for b in range(B):
+        D = R_di[b, e]
+        m00 = X[b, 0, 0] * D[0, 0] + X[b, 0, 1] * D[0, 1] + X[b, 0, 2] * D[0, 2]
+        m01 = X[b, 0, 0] * D[1, 0] + X[b, 0, 1] * D[1, 1] + X[b, 0, 2] * D[1, 2]
+        m10 = X[b, 1, 0] * D[0, 0] + X[b, 1, 1] * D[0, 1] + X[b, 1, 2] * D[0, 2]
+        m11 = X[b, 1, 0] * D[1, 0] + X[b, 1, 1] * D[1, 1] + X[b, 1, 2] * D[1, 2]
+        m20 = X[b, 2, 0] * D[0, 0] + X[b, 2, 1] * D[0, 1] + X[b, 2, 2] * D[0, 2]
+        m21 = X[b, 2, 0] * D[1, 0] + X[b, 2, 1] * D[1, 1] + X[b, 2, 2] * D[1, 2]
+        a = m10 - m01
+        c = m00 + m11
+        r2 = a * a + c * c
+        for k in range(18):
+            H[b, k] = 0.0
+        H[b, 0] = (a * m21 - c * m20) / r2
+        H[b, 1] = -(c * m21 + a * m20) / r2
+        H[b, 2] = 1.0
+        h = math.atan2(a, c)
+        innovation[b] = (yaw0[b] - h + math.pi) % _TWO_PI - math.pi
+        var[b] = var_rad2
+        gate[b] = _INF if (recover_after > 0 and gated_run[b] >= recover_after) else gate_sigmas
+
+
+@njit(cache=True)
+def _yaw_count(yaw, take, gated):
+    """:meth:`pdr_core.model.aids.DeviceYaw.count`, in place: the counts and the gate's recovery count."""
+    recover_after, gated_run, n_used, n_gated = yaw[5], yaw[6], yaw[7], yaw[8]
+    k = recover_after
+    for b in range(take.shape[0]):
+        n_used[b, 0] += 1 if take[b] else 0
+        n_gated[b, 0] += 1 if gated[b] else 0
+        if k <= 0:
+            continue
+        r = gated_run[b]
+        recovering = r >= k
+        if gated[b]:
+            r = r + 1
+        elif take[b] and not recovering:
+            r = 0
+        elif take[b] and recovering:
+            r = r + 1
+        gated_run[b] = 0 if r >= 2 * k else r
+
+
+@njit(cache=True, error_model="numpy")
+def _nan_to_num(x):
+    """``np.nan_to_num`` of one number: NaN 0, infinities the largest finite number of their sign."""
+    if x != x:
+        return 0.0
+    if x == _INF:
+        return 1.7976931348623157e308
+    if x == -_INF:
+        return -1.7976931348623157e308
+    return x
+
+
+@njit(cache=True, error_model="numpy")
+def _steps_predict(X, e, j, steps, H, innovation, var, gate):
+    """:meth:`pdr_core.model.aids.StepSpeed.predict` of row j of every recording at update e into H (B, 18),
+    innovation, var, gate (B,): ``h = a^T v_w``; row 0 along the network's direction ``a = R_wi R_dir x`` (``H[R] = 0``)
+    where it gave one, else along the estimate's horizontal velocity (``H[R] = (v x a)^T``), skipped (innovation NaN)
+    when that is under the minimum speed, or ``v_x = 0`` at rest; row 1 ``v_y = 0`` at rest. ``H[V] = a^T``."""
+    still_a, dir_ok, R_dir, speed_m_s, var_a, gate_sigmas, min_speed = steps[1], steps[2], steps[3], steps[4], steps[5], steps[6], steps[9]
+    B = X.shape[0]
+    for b in range(B):
+        v0, v1, v2 = X[b, 0, 3], X[b, 1, 3], X[b, 2, 3]
+        still = still_a[b, e]
+        speed = math.hypot(v0, v1)
+        along_net = j == 0 and (not still) and dir_ok[b, e]
+        a0, a1, a2 = 0.0, 0.0, 0.0
+        if j == 0:
+            if still:
+                a0, a1 = 1.0, 0.0
+            else:
+                a0, a1 = v0 / speed, v1 / speed
+            if along_net:
+                D = R_dir[b, e]
+                a0 = X[b, 0, 0] * D[0, 0] + X[b, 0, 1] * D[1, 0] + X[b, 0, 2] * D[2, 0]
+                a1 = X[b, 1, 0] * D[0, 0] + X[b, 1, 1] * D[1, 0] + X[b, 1, 2] * D[2, 0]
+                a2 = X[b, 2, 0] * D[0, 0] + X[b, 2, 1] * D[1, 0] + X[b, 2, 2] * D[2, 0]
+        else:
+            a1 = 1.0
+        a0, a1, a2 = _nan_to_num(a0), _nan_to_num(a1), _nan_to_num(a2)
+        h = a0 * v0 + a1 * v1 + a2 * v2
+        y = 0.0 if still else speed_m_s[b, e]
+        inn = y - h
+        if j == 0 and not (still or along_net or speed >= min_speed):
+            inn = math.nan  # no direction to measure a speed along: no update (neither taken nor gated)
+        for k in range(18):
+            H[b, k] = 0.0
+        if not along_net:
+            H[b, 0] = v1 * a2 - v2 * a1
+            H[b, 1] = v2 * a0 - v0 * a2
+            H[b, 2] = v0 * a1 - v1 * a0
+        H[b, 3], H[b, 4], H[b, 5] = a0, a1, a2
+        innovation[b] = inn
+        var[b] = var_a[b, e]
+        gate[b] = gate_sigmas
+
+
+@njit(cache=True)
+def aid_updates(e, X, bias, R_bi, P, kinds, yaw, steps, gated_any, aw, ws):
+    """The shipped aids' rows at velocity update e (:mod:`pdr_core.model.aids`), in place, in the order of ``kinds``
+    (``AID_YAW``, ``AID_STEPS``): each row's prediction, its update (:func:`_aid_row`) and the aid's counts, as
+    :func:`pdr_core.filter.fast._aid_updates` with the aids' own ``predict`` and ``count``. A row that no recording
+    measures at e is skipped (nothing taken, gated or counted). gated_any (B,) bool out: the recordings an aid row
+    gated. Returns whether any was gated.
+
+    yaw: the heading aid's ``(at (B, E, 1), R_di (B, E, 3, 3), yaw0 (B,), var, gate, recover_after, gated_run (B,),
+    n_used, n_gated (B, 1))``; steps: the step aid's ``(at (B, E, 2), still, dir_ok (B, E), R_dir (B, E, 3, 3),
+    speed, var (B, E), gate, n_used, n_gated (B, 2), min_speed)`` (:func:`pdr_core.filter.fast.compiled_aids`); aw:
+    :func:`aid_work`, ws: :func:`work_arrays`."""
+    H, innovation, var, gate, at, take, gated, K, Ss, PH, dx = aw
+    B = X.shape[0]
+    for b in range(B):
+        gated_any[b] = False
+    any_gated = False
+    for kind in kinds:
+        if kind == AID_YAW:
+            at_a, rows = yaw[0], 1
+        else:
+            at_a, rows = steps[0], 2
+        for j in range(rows):
+            some = False
+            for b in range(B):
+                at[b] = at_a[b, e, j]
+                some = some or at[b]
+            if not some:
+                continue
+            if kind == AID_YAW:
+                _yaw_predict(X, e, yaw, H, innovation, var, gate)
+            else:
+                _steps_predict(X, e, j, steps, H, innovation, var, gate)
+            _aid_row(X, bias, R_bi, P, H, innovation, var, at, gate, take, gated, K, Ss, PH, dx, ws)
+            if kind == AID_YAW:
+                _yaw_count(yaw, take, gated)
+            else:
+                n_used, n_gated = steps[7], steps[8]
+                for b in range(B):
+                    n_used[b, j] += 1 if take[b] else 0
+                    n_gated[b, j] += 1 if gated[b] else 0
+            for b in range(B):
+                if gated[b]:
+                    gated_any[b] = True
+                    any_gated = True
+    return any_gated
+
+
+@njit(cache=True)
 def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, ends, y_T, R_il_T, y_bad, hand_over,
                    g_w, q6, q_walk, floor, gate_chi2, scalar, R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas,
-                   codes, gated):
+                   codes, gated, kinds, yaw, steps, stop, n_gated):
     """The velocity mode's samples ``i..L-1`` of a piece, in place, until Python has work. Returns ``(status, i, e)``:
     the status (``DONE``, ``Y_BAD``, ``AFTER_UPDATE``, ``CHECK``), the step it stopped at and the next update.
 
     phase 0 starts at step i's propagation; 1 at its update (propagated, its non-finite measured values dealt
     with). State X (B, 3, 5), bias (B, 6), R_bi (B, 3, 3), P (B, 18, 18); inputs of each step gyro_T, acc_T
     (L, B, 3), dt_T (L, B), noise_T (L, B, 3); the updates at steps ``ends`` (E,) with y_T (E, B, 3) (finite),
-    R_il_T (E, B, 3, 3), y_bad (E,) (some recording's measured values not finite), hand_over (E,) (aid rows after
-    it); the outputs (L, B, ...) of the piece; codes, gated (B,): the last update's.
+    R_il_T (E, B, 3, 3), y_bad (E,) (some recording's measured values not finite), hand_over (E,) (rows of an aid
+    whose ``predict`` is Python after it); the outputs (L, B, ...) of the piece; codes, gated (B,): the last update's.
+    The shipped aids (``kinds``, ``yaw``, ``steps``: :func:`aid_updates`; ``kinds`` empty: none) are updated here
+    after a velocity update that neither failed nor was gated, and the recordings they gate are counted into
+    n_gated (B,) where still running (``stop`` (B,) < 0), as the NumPy loop's health log; after an update that
+    failed or was gated Python does them (``AFTER_UPDATE``).
     """
     L, B = gyro_T.shape[0], gyro_T.shape[1]
     E = ends.shape[0]
     ws = work_arrays(B)
+    aw = aid_work(B)
+    aid_gated = np.zeros(B, dtype=np.bool_)
     next_end = ends[e] if e < E else -1
     while i < L:
         if phase == 0:
@@ -421,6 +606,10 @@ def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, 
             e += 1
             if event or hand_over[e - 1]:
                 return AFTER_UPDATE, i, e
+            if kinds.shape[0] and aid_updates(e - 1, X, bias, R_bi, P, kinds, yaw, steps, aid_gated, aw, ws):
+                for b in range(B):
+                    if aid_gated[b] and stop[b] < 0:
+                        n_gated[b] += 1
             for b in range(B):
                 for j in range(3):
                     y_meas[i, b, j] = y_T[e - 1, b, j]

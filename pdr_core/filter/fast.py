@@ -321,11 +321,67 @@ def _update(
     return codes, gated
 
 
+def _yaw_arrays(aid) -> tuple:
+    """The heading aid's arrays as :func:`pdr_core.filter.compiled.aid_updates` reads them (its counts and recovery
+    count by reference: updated in place)."""
+    aid.gated_run = np.ascontiguousarray(aid.gated_run, dtype=np.int64)
+    return (np.ascontiguousarray(aid.at), np.ascontiguousarray(aid.R_di, dtype=np.float64), np.ascontiguousarray(aid.yaw0_rad, dtype=np.float64),
+            float(aid.var_rad2), float(aid.gate), int(aid.recover_after), aid.gated_run, aid.n_used, aid.n_gated)
+
+
+def _steps_arrays(aid) -> tuple:
+    """The step aid's arrays as :func:`pdr_core.filter.compiled.aid_updates` reads them (its counts by reference)."""
+    R_dir = np.zeros(aid.at.shape[:2] + (3, 3)) if aid.R_dir is None else np.ascontiguousarray(aid.R_dir, dtype=np.float64)
+    return (np.ascontiguousarray(aid.at), np.ascontiguousarray(aid.still), np.ascontiguousarray(aid.dir_ok), R_dir,
+            np.ascontiguousarray(aid.speed_m_s, dtype=np.float64), np.ascontiguousarray(aid.var, dtype=np.float64),
+            float(aid.gate_sigmas), aid.n_used, aid.n_gated, float(aid.MIN_DIRECTION_M_S))
+
+
+def _no_yaw() -> tuple:
+    i64 = np.int64
+    return (np.zeros((1, 1, 1), dtype=bool), np.zeros((1, 1, 3, 3)), np.zeros(1), 0.0, 0.0, 0, np.zeros(1, dtype=i64), np.zeros((1, 1), dtype=i64), np.zeros((1, 1), dtype=i64))
+
+
+def _no_steps() -> tuple:
+    z, i64 = np.zeros((1, 1), dtype=bool), np.int64
+    return (np.zeros((1, 1, 2), dtype=bool), z, z, np.zeros((1, 1, 3, 3)), np.zeros((1, 1)), np.zeros((1, 1)), 0.0, np.zeros((1, 2), dtype=i64), np.zeros((1, 2), dtype=i64), 0.0)
+
+
+def compiled_aid(aid, compiled) -> tuple | None:
+    """``(kinds, yaw, steps)`` of :func:`pdr_core.filter.compiled.aid_updates` for one of the shipped aids
+    (:class:`~pdr_core.model.aids.DeviceYaw`, :class:`~pdr_core.model.aids.StepSpeed`, those classes exactly: a
+    subclass may predict otherwise), whose prediction and counts are then compiled; None for any other aid (its
+    ``predict`` and ``count`` stay Python, its row's update compiled by ``aid_row``)."""
+    from pdr_core.model.aids import DeviceYaw, StepSpeed
+
+    if type(aid) is DeviceYaw:
+        return np.array([compiled.AID_YAW], dtype=np.int64), _yaw_arrays(aid), _no_steps()
+    if type(aid) is StepSpeed and (aid.R_dir is not None or not aid.dir_ok.any()):
+        return np.array([compiled.AID_STEPS], dtype=np.int64), _no_yaw(), _steps_arrays(aid)
+    return None
+
+
+def compiled_aids(aids, compiled) -> tuple | None:
+    """``(kinds, yaw, steps)`` of all of ``aids`` for the compiled loop (:func:`pdr_core.filter.compiled.velocity_steps`
+    updates them itself) where each is a shipped aid (:func:`compiled_aid`), at most one of each kind; else None
+    (the loop hands over to Python after every update with aid rows)."""
+    packed = [compiled_aid(a, compiled) for a in aids]
+    if any(p is None for p in packed):
+        return None
+    kinds = [int(p[0][0]) for p in packed]
+    if len(set(kinds)) != len(kinds):
+        return None
+    yaw = next((p[1] for p in packed if p[0][0] == compiled.AID_YAW), _no_yaw())
+    steps = next((p[2] for p in packed if p[0][0] == compiled.AID_STEPS), _no_steps())
+    return np.array(kinds, dtype=np.int64), yaw, steps
+
+
 def _aid_updates(w: _Work, aids, e: int, compiled=None) -> np.ndarray | None:
     """The aids' scalar rows at velocity update ``e`` (:mod:`pdr_core.model.aids`), one after the other, in place:
-    ``P -= S K K^T``, the state retracted by ``K (y - h)``; with ``compiled`` (:mod:`pdr_core.filter.compiled`) each
-    row's gain, covariance and retraction by its ``aid_row`` (the aids' ``predict`` stays Python; ``w``'s arrays are
-    contiguous, as the compiled loop needs). Returns the gated recordings (B,) or None."""
+    ``P -= S K K^T``, the state retracted by ``K (y - h)``. With ``compiled`` (:mod:`pdr_core.filter.compiled`;
+    ``w``'s arrays are contiguous, as the compiled loop needs): the shipped aids' rows (their prediction, update and
+    counts) by its ``aid_updates``, any other aid's ``predict`` in Python and its row's gain, covariance and
+    retraction by its ``aid_row``. Returns the gated recordings (B,) or None."""
     from pdr_core.filter.measurements import row_gain
 
     gated_any = None
@@ -333,6 +389,12 @@ def _aid_updates(w: _Work, aids, e: int, compiled=None) -> np.ndarray | None:
     f64 = np.float64
     for aid in aids:
         if not aid.any_at[e]:
+            continue
+        packed = None if compiled is None else compiled_aid(aid, compiled)
+        if packed is not None:
+            g = np.zeros(B, dtype=bool)
+            if compiled.aid_updates(e, w.X, w.bias, w.R_bi, w.P, *packed, g, compiled.aid_work(B), compiled.work_arrays(B)):
+                gated_any = g if gated_any is None else gated_any | g
             continue
         for j in range(aid.rows):
             at = aid.at[:, e, j]
@@ -502,8 +564,12 @@ class FastFilter:
         ends = np.ascontiguousarray(velocity.ends - n0, dtype=np.int64)
         aids = velocity.aids
         hand_over = np.zeros(len(ends), dtype=bool)
-        for aid in aids:
-            hand_over |= aid.any_at
+        in_loop = compiled_aids(aids, C)  # the shipped aids, updated by the loop itself
+        if in_loop is None:
+            in_loop = (np.zeros(0, dtype=np.int64), _no_yaw(), _no_steps())
+            for aid in aids:  # an aid whose predict is Python: the loop hands over after its updates
+                hand_over |= aid.any_at
+        log = self.log
         y_clean = np.where(np.isfinite(y_T), y_T, 0.0)
         y_bad_any = y_bad.any(axis=1)
         dt2 = np.ascontiguousarray(dt_T[:, :, 0])
@@ -519,6 +585,7 @@ class FastFilter:
             status, i, e = C.velocity_steps(
                 i, phase, e, w.X, w.bias, w.R_bi, w.P, gyro_T, acc_T, dt2, noise_T, ends, y_clean, R_il_T, y_bad_any, hand_over,
                 g_w, q6, q_walk, floor, gate, scalar, R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated,
+                *in_loop, log.stop, log.n_gated,
             )
             phase = 0
             if status == C.DONE:
