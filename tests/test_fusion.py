@@ -43,6 +43,67 @@ def test_steps_give_the_cadence_at_every_rate(placement):
     assert max(cad.values()) - min(cad.values()) < 0.1
 
 
+def _step_windows_reference(acc_m_s2, ends, rate_hz, cfg):
+    """step_windows as it was before its windows were cut from a sliding view and Weinberg's root taken at the steps
+    only (2026-12-24): the reference its numbers must equal bit for bit."""
+    from scipy.ndimage import convolve1d, maximum_filter1d, minimum_filter1d
+
+    from pdr_core.model import steps as S
+
+    acc = np.asarray(acc_m_s2, dtype=float)
+    ends = np.asarray(ends, dtype=np.int64)
+    rate = float(rate_hz)
+    W = max(8, int(round(cfg.step_window_s * rate)))
+    mag = np.linalg.norm(acc, axis=1)
+    kern = S._hann(rate, S.STEP_LOWPASS_S)
+    gap = max(1, int(round(S.STEP_MIN_INTERVAL_S * rate)))
+    trough = max(2, int(round(S.TROUGH_S * rate)))
+    edge = max(1, int(round(S.EDGE_S * rate)))
+    idx = np.clip(ends[:, None] - (W - 1) + np.arange(W)[None, :], 0, None)
+    x = mag[idx]
+    sd = x.std(axis=1)
+    x = x - x.mean(axis=1, keepdims=True)
+    sm = convolve1d(x, kern, axis=1, mode="nearest")
+    peak = (sm >= maximum_filter1d(sm, size=2 * gap + 1, axis=1, mode="nearest")) & (sm >= S.STEP_MIN_PEAK_M_S2)
+    peak[:, 1:] &= sm[:, 1:] > sm[:, :-1]
+    peak[:, W - edge :] = False
+    peak[:, 0] = False
+    low = minimum_filter1d(sm, size=trough, axis=1, mode="nearest", origin=(trough - 1) // 2)
+    swing = sm - low
+    peak &= swing >= S.STEP_MIN_SWING_M_S2
+    n = peak.sum(axis=1)
+    first = np.where(n > 0, np.argmax(peak, axis=1), 0)
+    last = np.where(n > 0, W - 1 - np.argmax(peak[:, ::-1], axis=1), 0)
+    span_s = (last - first) / rate
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cad = np.where(n >= 2, (n - 1) / np.where(span_s > 0, span_s, np.nan), np.nan)
+        quart = np.where(peak, np.maximum(swing, 0.0) ** 0.25, 0.0).sum(axis=1) / np.maximum(n, 1)
+    length = cfg.step_weinberg_k * quart
+    walk = (n >= 2) & (cad >= S.CADENCE_HZ[0]) & (cad <= S.CADENCE_HZ[1])
+    st = (n == 0) & (sd < S.STILL_STD_M_S2)
+    sp = np.where(walk, cad * length, np.where(st, 0.0, np.nan))
+    std = np.where(walk, cfg.step_speed_std_m_s + cfg.step_speed_rel_std * np.nan_to_num(sp), np.where(st, cfg.step_still_std_m_s, np.nan))
+    return S.StepWindows(sp, std, n, cad, walk, st)
+
+
+@pytest.mark.parametrize("placement, rate", [("hand", 200.0), ("pocket", 200.0), ("swinging", 100.0), ("texting", 50.0), ("phoning", 25.0)])
+def test_step_windows_equal_their_reference_bit_for_bit(placement, rate):
+    """The step measurement on simulated walks (every carry, four rates; windows that reach before the first sample;
+    more windows than one chunk) is the reference's (the code before its windows were cut from a sliding view)
+    bit for bit."""
+    from pdr_core.model import steps as S
+
+    seq, _ = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, n_stops=2, placement=placement, seed=8))
+    acc = _resampled(seq, rate)
+    ends = np.arange(3, len(acc), max(1, int(rate // 10)))
+    assert len(ends) > S._CHUNK  # several chunks
+    cfg = mode_defaults("velocity")
+    got, want = step_windows(acc, ends, rate, cfg), _step_windows_reference(acc, ends, rate, cfg)
+    for name in want.__dataclass_fields__:
+        assert np.array_equal(getattr(got, name), getattr(want, name), equal_nan=True), name
+    assert want.walking.any() and want.still.any()
+
+
 def test_a_phone_at_rest_gives_zero_velocity_and_no_steps():
     rng = np.random.default_rng(0)
     acc = np.array([0.0, 0.0, 9.81]) + 0.02 * rng.normal(size=(2000, 3))

@@ -57,6 +57,68 @@ def test_recording_windows_equal_the_per_window_frames(walk, ends, gravity):
     np.testing.assert_allclose(R_il, R1, rtol=0, atol=1e-12)
 
 
+def _network_input_reference(steps, ga, first, d, n_win, window, up_i):
+    """The network input of evenly spaced windows as :func:`pdr_core.model.velocity._by_segments` cut it before
+    2026-12-24 (the acceleration's window mean taken off in place in float64, then the whole tensor transposed into
+    a new float32 array): the reference the written-in-place version must equal bit for bit."""
+    from pdr_core.model import velocity as V
+
+    M = window // d
+    G = n_win + M - 1
+    S = steps[first : first + G * d].reshape(G, d, 3, 3)
+    T = np.empty((G, d, 3, 3))
+    T[:, d - 1] = np.eye(3)
+    for o in range(d - 2, -1, -1):
+        np.matmul(T[:, o + 1], S[:, o], out=T[:, o])
+    u = T @ ga[first : first + G * d].reshape(G, d, 3, 2)
+    seg = np.empty((G, 3, 3))
+    seg[1:] = T[1:, 0] @ S[:-1, d - 1]
+    C = np.empty((n_win, M, 3, 3))
+    C[:, 0] = np.eye(3)
+    for m in range(M - 1):
+        np.matmul(C[:, m], seg[M - 1 - m : M - 1 - m + n_win], out=C[:, m + 1])
+    a_sum = u[..., 1].sum(axis=1)
+    mean_a = np.zeros((n_win, 3))
+    for m in range(M):
+        mean_a += (C[:, m] @ a_sum[M - 1 - m : M - 1 - m + n_win, :, None])[..., 0]
+    mean_a /= window
+    R_il = V._local_axes(mean_a if up_i is None else up_i)
+    CL = R_il.mT[:, None] @ C
+    U = np.ascontiguousarray(u.transpose(0, 2, 3, 1)).reshape(G, 3, 2 * d)
+    out = np.empty((n_win, M, 3, 2, d))
+    for m in range(M):
+        np.matmul(CL[:, m], U[M - 1 - m : M - 1 - m + n_win], out=out[:, m].reshape(n_win, 3, 2 * d))
+    out[:, :, :, 1] -= (R_il.mT @ mean_a[:, :, None])[:, None]
+    imu = np.empty((n_win, 6, window), dtype=np.float32)
+    imu.reshape(n_win, 2, 3, M, d)[:] = np.transpose(out[:, ::-1], (0, 3, 2, 1, 4))
+    return imu, R_il
+
+
+@pytest.mark.parametrize("gravity", [True, False])
+def test_recording_windows_equal_their_reference_bit_for_bit(walk, gravity, monkeypatch):
+    """The network input written in place (the mean taken off as it is rounded to float32) is the reference's bit for
+    bit: the evenly spaced windows of a whole walk and of pieces (with the previous piece's samples in front)."""
+    from pdr_core.model import velocity as V
+
+    seq, _ = walk
+    grav = seq.acc_m_s2 - seq.acc_lin_m_s2 if gravity else None
+    got = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav)
+    monkeypatch.setattr(V, "_by_segments", lambda *a: V._into(a[7], *_network_input_reference(*a[:7])))
+    want = recording_windows(seq.gyro_rad_s, seq.acc_m_s2, RATE, 400, 20, gravity_i=grav)
+    for x, y in zip(got, want):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+    monkeypatch.undo()
+    piece = slice(3001, 6000)  # a piece's ends (relative to it) with 399 samples of the previous piece in front
+    lo = piece.start - 399
+    ends = np.arange(3020, 6000, 20) - lo
+    args = (seq.gyro_rad_s[lo : piece.stop], seq.acc_m_s2[lo : piece.stop], RATE, 400, 20)
+    g_piece = None if grav is None else grav[lo : piece.stop]
+    got = recording_windows(*args, gravity_i=g_piece, ends=ends)
+    monkeypatch.setattr(V, "_by_segments", lambda *a: V._into(a[7], *_network_input_reference(*a[:7])))
+    want = recording_windows(*args, gravity_i=g_piece, ends=ends)
+    assert all(np.array_equal(x, y) for x, y in zip(got, want))
+
+
 def test_local_frame_is_gravity_aligned_and_follows_the_phone(walk):
     seq, truth = walk
     ends = window_ends(len(seq), 100)

@@ -36,7 +36,7 @@ TROUGH_S = 0.6  # the trough of a step is looked for this far before its peak (o
 EDGE_S = 0.15  # peaks this close to the window's end are not counted (their right-hand neighbours are unseen)
 STILL_STD_M_S2 = 0.25  # a window whose |a| varies less than this (std) is a phone at rest
 CADENCE_HZ = (0.5, 4.0)  # steps per second a walk or run can have; outside: no walking rhythm
-_CHUNK = 4096  # windows analysed at once (bounds the temporaries)
+_CHUNK = 1024  # windows analysed at once (bounds the temporaries: some ten (1024, W) arrays, 3 MB each at 200 Hz)
 
 
 @dataclass(frozen=True)
@@ -82,11 +82,11 @@ def step_windows(acc_m_s2: np.ndarray, ends: np.ndarray, rate_hz: float, cfg) ->
     n_steps = np.zeros(E_, dtype=np.int64)
     still = np.zeros(E_, dtype=bool)
     walking = np.zeros(E_, dtype=bool)
-    pos = np.arange(W)
+    # the windows (E, W), a view: before the first sample, copies of it
+    windows = np.lib.stride_tricks.sliding_window_view(np.concatenate([np.full(W - 1, mag[0]), mag]), W)
     for s0 in range(0, E_, _CHUNK):
         e = ends[s0 : s0 + _CHUNK]
-        idx = np.clip(e[:, None] - (W - 1) + pos[None, :], 0, None)
-        x = mag[idx]  # (e, W)
+        x = windows[e]  # (e, W)
         sd = x.std(axis=1)
         x = x - x.mean(axis=1, keepdims=True)
         sm = convolve1d(x, kern, axis=1, mode="nearest")
@@ -97,14 +97,19 @@ def step_windows(acc_m_s2: np.ndarray, ends: np.ndarray, rate_hz: float, cfg) ->
         # lowest value of the TROUGH samples before each one (origin: the window looks backwards)
         low = minimum_filter1d(sm, size=trough, axis=1, mode="nearest", origin=(trough - 1) // 2)
         swing = sm - low
+        del low
         peak &= swing >= STEP_MIN_SWING_M_S2
         n = peak.sum(axis=1)
         first = np.where(n > 0, np.argmax(peak, axis=1), 0)
         last = np.where(n > 0, W - 1 - np.argmax(peak[:, ::-1], axis=1), 0)
         span_s = (last - first) / rate
+        # Weinberg's term of the steps: the fourth root of their swings (taken where there is a step only; the
+        # sum over the whole window, zeros elsewhere, as the same numbers in the same order)
+        quart = np.zeros(peak.shape)
+        quart[peak] = np.maximum(swing[peak], 0.0) ** 0.25
         with np.errstate(invalid="ignore", divide="ignore"):
             cad = np.where(n >= 2, (n - 1) / np.where(span_s > 0, span_s, np.nan), np.nan)
-            quart = np.where(peak, np.maximum(swing, 0.0) ** 0.25, 0.0).sum(axis=1) / np.maximum(n, 1)
+            quart = quart.sum(axis=1) / np.maximum(n, 1)
         length = cfg.step_weinberg_k * quart
         walk = (n >= 2) & (cad >= CADENCE_HZ[0]) & (cad <= CADENCE_HZ[1])
         st = (n == 0) & (sd < STILL_STD_M_S2)

@@ -140,14 +140,15 @@ def _local_axes(up: np.ndarray) -> np.ndarray:
     return np.stack([x_l, y_l, up], axis=-1)
 
 
-def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window: int, dt_s: float, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window: int, dt_s: float, up_i: np.ndarray | None, imu_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`local_frame_windows` of the windows ending at ``ends`` of a recording (N, 3), to rounding: the step
     rotations ``exp(-w_k dt)`` that overlapping windows share are computed once per sample, and evenly spaced
     windows (the runtime's, the training's) also share their segments' products (:func:`_by_segments`); others go
-    through the per-window recursion (:func:`_rotated_to_end`)."""
+    through the per-window recursion (:func:`_rotated_to_end`). ``imu_out`` (E, 6, window) float32: where the
+    network input is written (and returned), else a new array."""
     lo, hi = int(ends.min()) - (window - 1), int(ends.max()) + 1
     if hi - lo > 4 * len(ends) * window:  # sparse windows share few samples: rotate each on its own
-        return local_frame_windows(gather_windows(gyro, ends, window), gather_windows(acc, ends, window), dt_s, up_i)
+        return _into(imu_out, *local_frame_windows(gather_windows(gyro, ends, window), gather_windows(acc, ends, window), dt_s, up_i))
     idx = np.clip(np.arange(lo, hi), 0, None)  # before sample 0: copies of sample 0, as gather_windows
     g, a = gyro[idx], acc[idx]
     steps = so3_exp(-g * dt_s)  # (span, 3, 3)
@@ -156,12 +157,19 @@ def _recording_chunk(gyro: np.ndarray, acc: np.ndarray, ends: np.ndarray, window
     n_win = len(ends)
     d = np.diff(first)
     if n_win > 1 and np.all(d == d[0]) and d[0] > 0 and window % d[0] == 0:  # evenly spaced, segments of d samples
-        return _by_segments(steps, ga, int(first[0]), int(d[0]), n_win, window, up_i)
+        return _by_segments(steps, ga, int(first[0]), int(d[0]), n_win, window, up_i, imu_out)
     at = lambda x, k: x[first + k]  # noqa: E731
-    return _in_local_frame(*_rotated_to_end(at, steps, ga, n_win, window), up_i)
+    return _into(imu_out, *_in_local_frame(*_rotated_to_end(at, steps, ga, n_win, window), up_i))
 
 
-def _by_segments(steps: np.ndarray, ga: np.ndarray, first: int, d: int, n_win: int, window: int, up_i: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def _into(imu_out: np.ndarray | None, imu: np.ndarray, R_il: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if imu_out is None:
+        return imu, R_il
+    imu_out[...] = imu
+    return imu_out, R_il
+
+
+def _by_segments(steps: np.ndarray, ga: np.ndarray, first: int, d: int, n_win: int, window: int, up_i: np.ndarray | None, imu_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The network input and R_il of ``n_win`` windows of ``window`` samples whose first samples in the span are
     ``first, first + d, ...`` (``window = M d``), from the span's step rotations ``steps`` (S_j = exp(-w_j dt)) and
     samples ``ga`` (gyro and acceleration as the columns of (3, 2) blocks).
@@ -173,7 +181,7 @@ def _by_segments(steps: np.ndarray, ga: np.ndarray, first: int, d: int, n_win: i
     windows that contain it), C by a recursion over M segments per window; the rotation into L is folded into C,
     and the acceleration's window mean comes from the segments' sums. The same numbers as the per-window
     recursion to rounding, and the same in any cut of a recording into pieces (segments start on the grid of the
-    window ends)."""
+    window ends). The network input is written into ``imu_out`` (E, 6, window) float32 where given."""
     M = window // d
     G = n_win + M - 1
     S = steps[first : first + G * d].reshape(G, d, 3, 3)
@@ -204,9 +212,12 @@ def _by_segments(steps: np.ndarray, ga: np.ndarray, first: int, d: int, n_win: i
     for m in range(M):
         g0 = M - 1 - m
         np.matmul(CL[:, m], U[g0 : g0 + n_win], out=out[:, m].reshape(n_win, 3, 2 * d))
-    out[:, :, :, 1] -= (R_il.mT @ mean_a[:, :, None])[:, None]  # acceleration without its window mean, in L
-    imu = np.empty((n_win, 6, window), dtype=np.float32)  # (E, kind axis, time): segment m from the end
-    imu.reshape(n_win, 2, 3, M, d)[:] = np.transpose(out[:, ::-1], (0, 3, 2, 1, 4))
+    imu = np.empty((n_win, 6, window), dtype=np.float32) if imu_out is None else imu_out  # (E, kind axis, time)
+    by_time = np.transpose(out[:, ::-1], (0, 3, 2, 1, 4))  # (E, kind, axis, M, d): segment m from the end, a view
+    imu5 = imu.reshape(n_win, 2, 3, M, d)
+    imu5[:, 0] = by_time[:, 0]
+    # the acceleration without its window mean, in L: the difference in float64, rounded to float32 as it is written
+    np.subtract(by_time[:, 1], (R_il.mT @ mean_a[:, :, None])[..., None], out=imu5[:, 1], casting="same_kind")
     return imu, R_il
 
 
@@ -238,9 +249,9 @@ def recording_windows(
         raise ValueError(f"window ends must lie in [0, {len(gyro)}), not {ends.min()}..{ends.max()}")
     for s in range(0, len(ends), _CHUNK_WINDOWS):
         e = ends[s : s + _CHUNK_WINDOWS]
-        imu[s : s + len(e)], R_il[s : s + len(e)] = _recording_chunk(
-            gyro, acc, e, window, 1.0 / rate_hz, None if gravity_i is None else np.asarray(gravity_i, dtype=float)[e]
-        )
+        R_il[s : s + len(e)] = _recording_chunk(
+            gyro, acc, e, window, 1.0 / rate_hz, None if gravity_i is None else np.asarray(gravity_i, dtype=float)[e], imu[s : s + len(e)]
+        )[1]
     return ends, imu, R_il
 
 
