@@ -232,6 +232,26 @@ def test_evaluate_on_a_reference():
     assert out["ate_aligned"] < 1e-9 and out["rte_aligned"] < 1e-9
 
 
+def test_evaluate_aligned_figures_are_those_of_apply_2d_bit_for_bit():
+    """evaluate's aligned figures (the horizontal part of the alignment, computed in place) are those of the
+    aligned estimate apply_2d gives, bit for bit, on a turned, shifted and noisy estimate with NaN rows."""
+    t = _clock(100.0)
+    rng = np.random.default_rng(4)
+    ref = _smooth_path(rng, t)
+    gt = Reference(t.copy(), ref.copy(), np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1)), np.ones(len(t), bool))
+    est = ref.copy()
+    est[:, :2] = ref[:, :2] @ _rot2(0.4).T + np.array([3.0, -1.5]) + 0.2 * rng.normal(size=(len(t), 2))
+    est[500:520] = np.nan
+    out = M.evaluate(t, est, gt)
+    p_ref, _, valid = M.gt_on_clock(gt, t, orientations=False)
+    valid &= M._finite_rows(est)
+    R2, t2 = M.align_2d(est, p_ref, valid)
+    p_al = M.apply_2d(R2, t2, est)
+    assert out["ate_aligned"] == M.ate(t, p_al, p_ref, valid) and out["rte_aligned"] == M.rte(t, p_al, p_ref, valid, M.RTE_WINDOW_S)
+    assert np.array_equal(M._apply_2d_h(R2, t2, est), p_al[:, :2], equal_nan=True)
+    assert out["ate_aligned"] > 0.1
+
+
 def test_nothing_valid_gives_nan():
     t = _clock(20.0)
     p = _straight(t)

@@ -216,6 +216,23 @@ def apply_2d(R2: np.ndarray, t2: np.ndarray, p: np.ndarray) -> np.ndarray:
     return out
 
 
+def _apply_2d_h(R2: np.ndarray, t2: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """The horizontal part (N, 2) of :func:`apply_2d`, the same numbers, without the copy of p and of its columns."""
+    (a, b), (c, d) = np.asarray(R2, dtype=float).tolist()
+    tx, ty = np.asarray(t2, dtype=float).tolist()
+    p = np.asarray(p, dtype=float)
+    x, y = p[:, 0], p[:, 1]
+    out = np.empty((len(p), 2))
+    tmp = np.empty(len(p))
+    for j, (r0, r1, t) in enumerate(((a, b, tx), (c, d, ty))):  # (r0 x + r1 y) + t, as apply_2d
+        o = out[:, j]
+        np.multiply(x, r0, out=o)
+        np.multiply(y, r1, out=tmp)
+        o += tmp
+        o += t
+    return out
+
+
 def velocity_h(t_s: np.ndarray, p: np.ndarray, half_window_s: float = VEL_HALF_WINDOW_S) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal velocity (N, 2) m/s by central differences ``(p(n+k) - p(n-k)) / (t(n+k) - t(n-k))``
     with ``k = round(half_window_s / dt)``, and its validity (N,): the window lies inside the sequence
@@ -311,7 +328,7 @@ def evaluate(t_s: np.ndarray, p_est: np.ndarray, gt) -> dict[str, float]:
     p_ref, _, valid = gt_on_clock(gt, t_s, orientations=False)
     valid = valid & _finite_rows(p_est)
     R2, t2 = align_2d(p_est, p_ref, valid)
-    p_al = apply_2d(R2, t2, p_est)
+    p_al = _apply_2d_h(R2, t2, p_est)  # the horizontal part only: the aligned figures are horizontal
     return {
         "ate": ate(t_s, p_est, p_ref, valid),
         "rte": rte(t_s, p_est, p_ref, valid, RTE_WINDOW_S),

@@ -239,14 +239,20 @@ class MapTrackSink:
 class TrajectorySink:
     """Keeps the named fields of the stream in memory (one copy, the pieces concatenated at the end): what the plot,
     the report and the metrics need of the whole trajectory. ``every`` keeps every ``every``-th sample only (for
-    display; the metrics keep all)."""
+    display; the metrics keep all). ``rows``: the stream's length in samples where known; the fields are then
+    written into arrays of that length as the pieces come (no pieces kept, no concatenation at the end: an hour at
+    200 Hz of p_w and p_inter_w holds 40 MB once, not twice while it is joined); more rows than that are kept as
+    pieces after them."""
 
-    def __init__(self, fields=("p_w", "p_inter_w", "v_w", "q_wi", "v_body", "P_diag"), every: int = 1) -> None:
+    def __init__(self, fields=("p_w", "p_inter_w", "v_w", "q_wi", "v_body", "P_diag"), every: int = 1, rows: int | None = None) -> None:
         self.fields = tuple(fields)
         self.every = max(1, int(every))
+        self.rows = None if rows is None else max(0, int(rows))
         self._t: list[np.ndarray] = []
         self._est: dict[str, list[np.ndarray]] = {k: [] for k in self.fields}
         self._seen = 0
+        self._buf: dict[str, np.ndarray] | None = None  # with rows: the arrays written in place, "t_s" among them
+        self._n = 0  # their rows written
         self.t_s: np.ndarray | None = None
         self.est: dict[str, np.ndarray] = {}
 
@@ -257,17 +263,36 @@ class TrajectorySink:
         first = (-self._seen) % self.every  # keep samples 0, every, 2 every, ... of the whole run
         sl = slice(first, None, self.every)
         self._seen += len(t_s)
-        self._t.append(np.array(t_s[sl]))
+        parts = {"t_s": np.asarray(t_s)[sl], **{k: np.asarray(est[k])[sl] for k in self.fields}}
+        if self.rows is not None and self._buf is None:
+            size = -(-self.rows // self.every)
+            self._buf = {k: np.empty((size,) + v.shape[1:], dtype=v.dtype) for k, v in parts.items()}
+        m = len(parts["t_s"])
+        if self._buf is not None and not self._t and self._n + m <= len(self._buf["t_s"]):
+            for k, v in parts.items():
+                self._buf[k][self._n : self._n + m] = v
+            self._n += m
+            return
+        self._t.append(np.array(parts["t_s"]))
         for k in self.fields:
-            self._est[k].append(np.array(est[k][sl]))
+            self._est[k].append(np.array(parts[k]))
 
     def close(self, res) -> None:
-        self.t_s = np.concatenate(self._t) if self._t else np.empty(0)
-        self.est = {k: np.concatenate(v) if v else np.empty((0,)) for k, v in self._est.items()}
-        self._t, self._est = [], {k: [] for k in self.fields}
+        buf, n = self._buf or {}, self._n
+        self._buf, self._n = None, 0
+        # field by field, each one's pieces freed once joined (not all the pieces beside all the wholes)
+        parts, self._t = ([buf["t_s"][:n]] if buf else []) + self._t, []
+        self.t_s = (parts[0] if len(parts) == 1 else np.concatenate(parts)) if parts else np.empty(0)
+        self.est = {}
+        for k in self.fields:
+            parts = ([buf[k][:n]] if buf else []) + self._est.pop(k)
+            self._est[k] = []
+            self.est[k] = (parts[0] if len(parts) == 1 else np.concatenate(parts)) if parts else np.empty((0,))
+        del parts
 
     def abort(self) -> None:
         self._t, self._est = [], {k: [] for k in self.fields}
+        self._buf, self._n = None, 0
 
 
 class PlotSink(TrajectorySink):

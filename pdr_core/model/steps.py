@@ -36,7 +36,7 @@ TROUGH_S = 0.6  # the trough of a step is looked for this far before its peak (o
 EDGE_S = 0.15  # peaks this close to the window's end are not counted (their right-hand neighbours are unseen)
 STILL_STD_M_S2 = 0.25  # a window whose |a| varies less than this (std) is a phone at rest
 CADENCE_HZ = (0.5, 4.0)  # steps per second a walk or run can have; outside: no walking rhythm
-_CHUNK = 1024  # windows analysed at once (bounds the temporaries: some ten (1024, W) arrays, 3 MB each at 200 Hz)
+_CHUNK = 256  # windows analysed at once (bounds the temporaries: some ten (256, W) arrays, 0.8 MB each at 200 Hz)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ E = ErrorState
 # an IMU axis whose horizontal part is shorter than this (|cos| of its angle to the vertical above ~0.94)
 # gives way to the other one as the local frame's x axis
 _MIN_HORIZONTAL = 0.35
-_CHUNK_WINDOWS = 2048  # windows rotated at once (bounds the temporaries: 2048 x W x 3 x 2 for a recording)
+_CHUNK_WINDOWS = 256  # windows rotated at once (bounds the temporaries: 256 x W x 3 x 2 x 8 bytes, 5 MB at 400 samples; the same numbers in any chunks)
 
 # the network's model contract (velocity mode): input and output names, output bounds, default window
 INPUT_NAME = "imu_local"  # (batch, 6, W) float32: gyro x y z, acceleration x y z in L
