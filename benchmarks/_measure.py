@@ -24,8 +24,9 @@ def console_script(name: str) -> list[str]:
     return [sys.executable, "-c", f"import sys; from pdr_core.cli import {func}; sys.argv[0] = '{name}'; {func}()"]
 
 
-def run_measured(cmd: list[str], cwd: Path = REPO) -> tuple[float, float, str]:
-    """Run ``cmd``; return (wall time s, peak resident memory MB, stderr). Raises if the command fails.
+def run_measured(cmd: list[str], cwd: Path = REPO, env: dict | None = None) -> tuple[float, float, str]:
+    """Run ``cmd`` (in the environment ``env``, default this process's); return (wall time s, peak resident memory
+    MB, stderr). Raises if the command fails.
 
     The peak is that of the command's own process (GNU time's "Maximum resident set size"); without GNU time,
     ``getrusage(RUSAGE_CHILDREN)``, the largest child so far.
@@ -33,7 +34,7 @@ def run_measured(cmd: list[str], cwd: Path = REPO) -> tuple[float, float, str]:
     use_time = os.path.exists(GNU_TIME) and shutil.which(GNU_TIME)
     full = [GNU_TIME, "-v", *cmd] if use_time else cmd
     t0 = time.perf_counter()
-    proc = subprocess.run(full, cwd=cwd, capture_output=True, text=True)
+    proc = subprocess.run(full, cwd=cwd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")

@@ -1,6 +1,6 @@
 """``pdr-run`` end to end on a one-hour 200 Hz simulated recording: wall time and peak memory.
 
-Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--rate HZ] [--runs no-model,paper,velocity] [--backend numpy,numba] [--yardstick] [--stages]``.
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_run [--hours H] [--rate HZ] [--runs no-model,paper,velocity] [--backend numpy,numba] [--yardstick] [--stages] [--compare DIR]``.
 Writes the recording with :func:`pdr_core.io.sequence.write_sequence` into a temporary folder, then runs the
 ``pdr-run`` console script in a subprocess with ``--no-model``, with an (untrained) paper-mode ONNX model and with
 the shipped default ``models/velocity.onnx`` (velocity mode), under
@@ -8,7 +8,10 @@ the shipped default ``models/velocity.onnx`` (velocity mode), under
 ``pdr-run``) and prints the peak memory after each stage. The velocity run is made once per ``--backend``
 (``FilterConfig.backend`` through ``--config``: the NumPy loop and the compiled one, side by side); ``--yardstick``
 times the velocity mode's dense yardstick on the recording's first steps and scales it to all of them (the unit
-of the targets).
+of the targets). ``--compare DIR``: the velocity runs also with the code of another checkout (``DIR`` on
+``PYTHONPATH``, this checkout's on it for its own runs), alternated with this one's run by run, each code's
+compiled backend run once untimed first (its numba cache filled): the figures before and after a change side by
+side, on the same recording, in one run.
 """
 
 from __future__ import annotations
@@ -110,6 +113,7 @@ def main() -> None:
     ap.add_argument("--backend", default=None, help="the velocity run's FilterConfig.backend values, comma-separated (default numpy,numba where numba is installed, else numpy)")
     ap.add_argument("--yardstick", action="store_true", help="also the velocity yardstick's time on the same steps (from its first 20 000)")
     ap.add_argument("--stages", action="store_true", help="also the peak memory after each stage, in a fresh process")
+    ap.add_argument("--compare", type=Path, default=None, help="the velocity runs also with the code of this checkout (on PYTHONPATH), alternated with this one's")
     ap.add_argument("--stages-of", type=Path, default=None, help=argparse.SUPPRESS)  # the fresh process
     args = ap.parse_args()
     if args.stages_of is not None:
@@ -139,22 +143,39 @@ def main() -> None:
             path.write_text(rate_line + f"backend = {backend!r}\n".replace("'", '"'))
             return ["--config", str(path)]
 
+        import os
+
+        def env_of(code: Path | None) -> dict | None:  # the environment of a run with the code of a checkout
+            if code is None:
+                return None
+            env = dict(os.environ)
+            env["PYTHONPATH"] = os.pathsep.join([str(code)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+            return env
+
+        codes = [("", None)]
+        if args.compare is not None:  # this checkout's code and the other's, explicitly on the path
+            codes = [(" (this)", Path(__file__).resolve().parents[1]), (" (compared)", args.compare.resolve())]
         runs = []
         if "no-model" in wanted:
-            runs.append(("--no-model", ["--no-model", *config("numpy")]))
+            runs.append([("--no-model", ["--no-model", *config("numpy")], None)])
         if "paper" in wanted:
-            runs.append(("paper model", ["--model", str(build_model(tmp / "adapter.onnx", args.rate)), *config("numpy")]))
+            runs.append([("paper model", ["--model", str(build_model(tmp / "adapter.onnx", args.rate)), *config("numpy")], None)])
         if "velocity" in wanted and vel_model.exists():  # the shipped default (velocity mode), or its like at this rate
-            for backend in backends:
-                runs.append((f"{vel_label}, {backend}", ["--model", str(vel_model), *config(backend)]))
+            for backend in backends:  # with several codes: alternated run by run
+                runs.append([(f"{vel_label}, {backend}{name}", ["--model", str(vel_model), *config(backend)], code) for name, code in codes])
+        out = ["--out-dir", str(tmp / "out"), "--force", "-q"]
+        if args.compare is not None and "numba" in backends:  # each code's numba cache filled, untimed
+            for name, code in codes:
+                run_measured(console_script("pdr-run") + [str(rec), "--model", str(vel_model), *config("numba"), *out], env=env_of(code))
         if args.yardstick:
             secs, steps = yardstick_seconds(rec)
             print(f"  velocity yardstick on the same {steps} steps: {secs:6.1f} s (timed on the first 20 000)", flush=True)
-        for label, opts in runs:
-            cmd = console_script("pdr-run") + [str(rec), *opts, "--out-dir", str(tmp / "out"), "--force", "-q"]
+        for alternated in runs:
             for _ in range(args.repeat):
-                wall, peak, _ = run_measured(cmd)
-                print(f"  {label:24s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB", flush=True)
+                for label, opts, code in alternated:
+                    cmd = console_script("pdr-run") + [str(rec), *opts, *out]
+                    wall, peak, _ = run_measured(cmd, env=env_of(code))
+                    print(f"  {label:34s} wall {wall:6.1f} s   peak memory {peak:6.0f} MB", flush=True)
         if args.stages:
             import subprocess
             import sys
