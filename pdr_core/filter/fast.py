@@ -348,15 +348,15 @@ def _no_steps() -> tuple:
 
 
 def compiled_aid(aid, compiled) -> tuple | None:
-    """``(kinds, yaw, steps)`` of :func:`pdr_core.filter.compiled.aid_updates` for one of the shipped aids
-    (:class:`~pdr_core.model.aids.DeviceYaw`, :class:`~pdr_core.model.aids.StepSpeed`, those classes exactly: a
-    subclass may predict otherwise), whose prediction and counts are then compiled; None for any other aid (its
-    ``predict`` and ``count`` stay Python, its row's update compiled by ``aid_row``)."""
-    from pdr_core.model.aids import DeviceYaw, StepSpeed
-
-    if type(aid) is DeviceYaw:
+    """``(kinds, yaw, steps)`` of :func:`pdr_core.filter.compiled.aid_updates` for one of the shipped aids (the
+    classes whose own ``compiled_as`` names the compiled code of their ``predict`` and ``count``:
+    :class:`~pdr_core.model.aids.DeviceYaw` "yaw", :class:`~pdr_core.model.aids.StepSpeed` "steps"; a subclass, which
+    may predict otherwise, does not inherit it), whose prediction and counts are then compiled; None for any other
+    aid (its ``predict`` and ``count`` stay Python, its row's update compiled by ``aid_row``)."""
+    kind = type(aid).__dict__.get("compiled_as")
+    if kind == "yaw":
         return np.array([compiled.AID_YAW], dtype=np.int64), _yaw_arrays(aid), _no_steps()
-    if type(aid) is StepSpeed and (aid.R_dir is not None or not aid.dir_ok.any()):
+    if kind == "steps" and (aid.R_dir is not None or not aid.dir_ok.any()):
         return np.array([compiled.AID_STEPS], dtype=np.int64), _no_yaw(), _steps_arrays(aid)
     return None
 

@@ -10,6 +10,10 @@ loop (:mod:`pdr_core.filter.loop`) and the fast loop (:mod:`pdr_core.filter.fast
 - ``gate_sigmas``: a row whose innovation exceeds that many standard deviations of its prediction is skipped;
 - ``n_used`` / ``n_gated`` (B,): the rows taken and skipped so far (what the result reports).
 
+The two shipped aids' ``predict`` and ``count`` also exist compiled (:func:`pdr_core.filter.compiled.aid_updates`,
+the same numbers to 1e-12), which the compiled loop runs itself; the class's own ``compiled_as`` names that code (a
+subclass does not inherit it: its ``predict`` runs in Python, as any other aid's).
+
 The rows are processed one after the other (a sequential Kalman update, each at the state the previous one left).
 :func:`pdr_core.filter.measurements.row_gain` is the update's arithmetic, shared by both loops.
 
@@ -83,6 +87,7 @@ class DeviceYaw(_Aid):
     """
 
     name = "heading"
+    compiled_as = "yaw"  # pdr_core.filter.compiled's code of predict and count (this class only, not a subclass)
 
     def __init__(self, at, R_di, yaw0_rad, var_rad2: float, gate_sigmas: float, disturbed=None, recover_after: int = 0, gated_run=None) -> None:
         at = np.asarray(at, dtype=bool)
@@ -154,6 +159,7 @@ class StepSpeed(_Aid):
 
     rows = 2
     name = "steps"
+    compiled_as = "steps"  # pdr_core.filter.compiled's code of predict and count (this class only, not a subclass)
     MIN_DIRECTION_M_S = 0.2
 
     def __init__(self, speed_m_s, std_m_s, walking, still, gate_sigmas: float, R_dir=None, dir_ok=None) -> None:
