@@ -91,7 +91,7 @@ def stream_run(
         res = RunResult(rd.name, np.array([np.nan, np.nan]), {}, ini, cfg, adapter.describe(), input_path=Path(path))
         sinks = Sinks([ResultSink(out, compress)] if isinstance(out, (str, os.PathLike)) else out)
         # the metrics need the whole trajectory: kept in memory from the stream (never read back from an output)
-        track = TrajectorySink(("p_w", "p_inter_w"), rows=rd.n - i0) if evaluate and "/gt" in rd.fh else None
+        track = TrajectorySink(("p_w", "p_inter_w"), rows=rd.n - ini.index) if evaluate and "/gt" in rd.fh else None
         sinks.open(res)
         try:
             n_rows = 0
