@@ -24,7 +24,7 @@ def _start(B: int, mode: str, seed: int):
     rng = np.random.default_rng(seed)
     A = rng.normal(size=(B, 18, 18)) * 3e-3
     P0 = np.tile(cfg.P0, (B, 1, 1)) + A @ A.mT
-    w = fastfilter._Work(s0, P0, cfg)
+    w = fastfilter._FilterArrays(s0, P0, cfg)
     w.bias[:] = rng.normal(size=(B, 6)) * 1e-2
     w.X = w.X.copy()
     w.X[:, :, 4] += rng.normal(size=(B, 3)) * 300.0  # far from the origin: the skew(p) R terms of G are large

@@ -46,7 +46,7 @@ import warnings
 
 import numpy as np
 
-from pdr_core.config import STATE_DIM, ErrorState, FilterConfig, ProcessNoise
+from pdr_core.config import STATE_DIM, ErrorState, FilterConfig
 from pdr_core.filter.iekf import BAD_INNOVATION, NONFINITE, NOT_PD, OK, FilterHealth, HealthLog, State
 from pdr_core.filter.lie import rot_to_quat
 from pdr_core.filter.inputs import FilterOutput, body_velocity, mask_stopped, prepare_inputs
@@ -56,16 +56,14 @@ from pdr_core.filter.fast_kernels import (
 from pdr_core.filter.measurements import speed_window_samples
 from pdr_core.filter.preintegration import PreintWork, block_constants, inner_diagonals, propagate_to_end
 
-E = ErrorState
-_VP = slice(E.V.start, E.P.stop)  # velocity and position, contiguous in the layout
-_BIAS = slice(E.BG.start, E.BA.stop)  # gyro and accelerometer biases, contiguous in the layout
-W = ProcessNoise
+_VP = slice(ErrorState.V.start, ErrorState.P.stop)  # velocity and position, contiguous in the layout
+_BIAS = slice(ErrorState.BG.start, ErrorState.BA.stop)  # gyro and accelerometer biases, contiguous in the layout
 
 
 _HAT_PAIR_T = _hat_pair_transposed()
 # error-state components seen by the measurement (velocity, misalignment), and the two rotation corrections
-_MEAS_IDX = np.r_[np.arange(STATE_DIM)[E.V], np.arange(STATE_DIM)[E.RBI]]
-_ROT_IDX = np.r_[np.arange(STATE_DIM)[E.R], np.arange(STATE_DIM)[E.RBI]]
+_MEAS_IDX = np.r_[np.arange(STATE_DIM)[ErrorState.V], np.arange(STATE_DIM)[ErrorState.RBI]]
+_ROT_IDX = np.r_[np.arange(STATE_DIM)[ErrorState.R], np.arange(STATE_DIM)[ErrorState.RBI]]
 # samples converted at once at the end (bounds the temporaries of rot_to_quat)
 _CHUNK = 65536
 # velocity mode, NumPy loop: every run of steps between two updates is propagated as a block (all of them, so that a
@@ -91,8 +89,12 @@ def compiled_module(cfg: FilterConfig):
 
 
 # --- the filter step ---------------------------------------------------------------------------------------------
-class _Work:
-    """State and work arrays of one run (B recordings), allocated once and updated in place.
+class _FilterArrays:
+    """State and work arrays of one run (B recordings), allocated once and updated in place (``fa`` in this module).
+
+    The state: ``X`` (B, 3, 5) ``[R_wi | v_w | p_w]`` (world frame; m/s, m), ``bias`` (B, 6) ``[bg (rad/s) | ba
+    (m/s^2)]`` (IMU frame), ``R_bi`` (B, 3, 3) the misalignment, ``P`` (B, 18, 18) the error-state covariance
+    (layout :class:`~pdr_core.config.ErrorState`) with ``P_diag`` a view of its diagonal. The rest are work arrays.
 
     Transposed factors (``F9t``, ``G9t``) are stored so that the right operand of every product is
     row-contiguous: NumPy's batched products are two to three times slower with a transposed one.
@@ -121,17 +123,17 @@ class _Work:
         g_w = cfg.gravity_w
         self.g_w = g_w if np.any(g_w != 0) else None  # None: gravity-free input, no gravity terms
         self.skew_g_T = (g_w @ _HAT).reshape(3, 3).T
-        self.blocks: dict[int, _BlockWork] = {}  # work arrays of _propagate_block_checked, by block length
+        self.checked_blocks: dict[int, _CheckedBlockArrays] = {}  # work arrays of _propagate_block_checked, by block length
 
-    def block(self, n: int) -> "_BlockWork":
+    def checked_block(self, n: int) -> "_CheckedBlockArrays":
         """The work arrays for a block of n steps (made once per length)."""
-        bw = self.blocks.get(n)
-        if bw is None:
-            bw = self.blocks[n] = _BlockWork(n, self.P.shape[0], self.g_w)
-        return bw
+        blk = self.checked_blocks.get(n)
+        if blk is None:
+            blk = self.checked_blocks[n] = _CheckedBlockArrays(n, self.P.shape[0], self.g_w)
+        return blk
 
 
-class _BlockWork:
+class _CheckedBlockArrays:
     """Work arrays of :func:`_propagate_block_checked` for blocks of n steps of B recordings; their constant entries (zeros,
     identities, gravity) are set once, every other entry is overwritten by each block."""
 
@@ -165,53 +167,53 @@ def _noise_jacobian_T(X: np.ndarray, XsT: np.ndarray, G9t: np.ndarray) -> None:
     G9t[:, 3:, 3:6] = R.mT
 
 
-def _transition_T(w: _Work, G9t: np.ndarray, dt3: np.ndarray, F9t: np.ndarray) -> None:
+def _transition_T(fa: _FilterArrays, G9t: np.ndarray, dt3: np.ndarray, F9t: np.ndarray) -> None:
     """F^T = I + A^T dt in its R V P columns, into F9t (M, 18, 9) whose rows 0:9 hold I: A[0:9, BG:BA+3] = -G9
     (gyro, acc columns), A[P, V] = I, A[V, R] = skew(g). dt3 (M, 1, 1)."""
     np.multiply(G9t, -dt3, out=F9t[:, _BIAS])
-    F9t[:, E.V, E.P] = _I3 * dt3
-    if w.g_w is not None:
-        F9t[:, E.R, E.V] = w.skew_g_T * dt3
+    F9t[:, ErrorState.V, ErrorState.P] = _I3 * dt3
+    if fa.g_w is not None:
+        F9t[:, ErrorState.R, ErrorState.V] = fa.skew_g_T * dt3
 
 
-def _propagate(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray) -> None:
+def _propagate(fa: _FilterArrays, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray) -> None:
     """Propagation of the state and covariance over one step, in place (method.md, "Propagation").
 
     gyro_rad_s, acc_m_s2 (B, 3) of the previous sample; dt_s (B, 1).
     """
     # 1. noise Jacobian at the prior state
-    _noise_jacobian_T(w.X, w.XsT, w.G9t)
+    _noise_jacobian_T(fa.X, fa.XsT, fa.G9t)
     # 2. state: R+ = R exp((w - bg) dt), v+ = v + (R (a - ba) + g) dt, p+ = p + v dt, as X+ = X Y
-    phi = (gyro_rad_s - w.bias[:, :3]) * dt_s
-    w.Y[:, :3, :3] = _so3_exp_jacobian(phi[:, None])[0][:, 0] if phi.shape[0] <= _SCALAR_MAX_B else _so3_exp(phi)
-    w.Y[:, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
-    w.Y[:, 3, 4] = dt_s[:, 0]
-    X = w.X @ w.Y
-    if w.g_w is not None:
-        X[:, :, 3] += w.g_w * dt_s
-    w.X = X
+    phi = (gyro_rad_s - fa.bias[:, :3]) * dt_s
+    fa.Y[:, :3, :3] = _so3_exp_jacobian(phi[:, None])[0][:, 0] if phi.shape[0] <= _SCALAR_MAX_B else _so3_exp(phi)
+    fa.Y[:, :3, 3] = (acc_m_s2 - fa.bias[:, 3:]) * dt_s
+    fa.Y[:, 3, 4] = dt_s[:, 0]
+    X = fa.X @ fa.Y
+    if fa.g_w is not None:
+        X[:, :, 3] += fa.g_w * dt_s
+    fa.X = X
     # 3. F^T
     dt3 = dt_s[:, :, None]
-    _transition_T(w, w.G9t, dt3, w.F9t)
+    _transition_T(fa, fa.G9t, dt3, fa.F9t)
     # 4. P = F P F^T + G Q G^T dt; F differs from I in rows 0:9 only, G Q G^T dt is G9 Q6 G9^T dt plus the walks
-    P = w.P
-    M = w.F9t.mT @ P  # rows 0:9 of F P (rows 9:18 are those of P)
-    P9 = M @ w.F9t
-    P9 += (w.G9t * (w.q6 * dt3)).mT @ w.G9t
+    P = fa.P
+    M = fa.F9t.mT @ P  # rows 0:9 of F P (rows 9:18 are those of P)
+    P9 = M @ fa.F9t
+    P9 += (fa.G9t * (fa.q6 * dt3)).mT @ fa.G9t
     np.add(P9, P9.mT, out=P[:, :9, :9])
     P[:, :9, :9] *= 0.5
     P[:, :9, 9:] = M[:, :, 9:]
     P[:, 9:, :9] = M[:, :, 9:].mT
-    w.walk_diag += w.q_walk * dt_s
+    fa.walk_diag += fa.q_walk * dt_s
 
 
-def _propagate_block(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cst: tuple, work: PreintWork) -> tuple[np.ndarray, np.ndarray]:
-    """One velocity-mode block from the state of ``w`` by preintegration (:func:`pdr_core.filter.preintegration.propagate_to_end`):
-    the states ``Z`` (n + 1, B, 3, 6) and the covariance after the last step (not symmetrised); ``w`` unchanged."""
-    return propagate_to_end(w.X, w.bias, w.P, gyro_rad_s, acc_m_s2, cst, work)
+def _propagate_block(fa: _FilterArrays, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, cst: tuple, work: PreintWork) -> tuple[np.ndarray, np.ndarray]:
+    """One velocity-mode block from the state of ``fa`` by preintegration (:func:`pdr_core.filter.preintegration.propagate_to_end`):
+    the states ``Z`` (n + 1, B, 3, 6) and the covariance after the last step (not symmetrised); ``fa`` unchanged."""
+    return propagate_to_end(fa.X, fa.bias, fa.P, gyro_rad_s, acc_m_s2, cst, work)
 
 
-def _propagate_block_checked(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out, symmetrise: bool) -> None:
+def _propagate_block_checked(fa: _FilterArrays, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, dt_s: np.ndarray, R_out, v_out, p_out, P_diag_out, symmetrise: bool) -> None:
     """:func:`_propagate` over n steps without a measurement between them, in place, recording the state and the
     diagonal of P after each step into the (n, B, ...) outputs.
 
@@ -222,39 +224,39 @@ def _propagate_block_checked(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndar
     numbers of one piece.
     """
     n, B = gyro_rad_s.shape[:2]
-    bw = w.block(n)
+    blk = fa.checked_block(n)
     # 1. the states: X_{s+1} = [X_s | g] [[Y_s], [0 0 0 dt 0]] (X Y plus g dt on v, one product a step)
-    Y = bw.Y
-    Y[:, :, :3, :3] = _so3_exp(((gyro_rad_s - w.bias[:, :3]) * dt_s).reshape(n * B, 3)).reshape(n, B, 3, 3)
-    Y[:, :, :3, 3] = (acc_m_s2 - w.bias[:, 3:]) * dt_s
+    Y = blk.Y
+    Y[:, :, :3, :3] = _so3_exp(((gyro_rad_s - fa.bias[:, :3]) * dt_s).reshape(n * B, 3)).reshape(n, B, 3, 3)
+    Y[:, :, :3, 3] = (acc_m_s2 - fa.bias[:, 3:]) * dt_s
     Y[:, :, 3, 4] = Y[:, :, 5, 3] = dt_s[..., 0]
-    Xs = bw.Xs
-    Xs[0, :, :, :5] = w.X
+    Xs = blk.Xs
+    Xs[0, :, :, :5] = fa.X
     for k in range(n):
         np.matmul(Xs[k], Y[k], out=Xs[k + 1, :, :, :5])
-    w.X = Xs[n, :, :, :5].copy()
+    fa.X = Xs[n, :, :, :5].copy()
     R_out[:], v_out[:], p_out[:] = Xs[1:, :, :, :3], Xs[1:, :, :, 3], Xs[1:, :, :, 4]
     # 2. noise Jacobians at the prior states and F^T, all steps at once (as _propagate)
-    _noise_jacobian_T(Xs[:n, :, :, :5].reshape(n * B, 3, 5), bw.XsT, bw.G9t)
+    _noise_jacobian_T(Xs[:n, :, :, :5].reshape(n * B, 3, 5), blk.XsT, blk.G9t)
     dt3 = dt_s.reshape(n * B, 1, 1)
-    _transition_T(w, bw.G9t, dt3, bw.F9t)
+    _transition_T(fa, blk.G9t, dt3, blk.F9t)
     # 3. P = F P F^T + Q_d, two products a step: [F P | I] (F P written into a buffer whose right half is the
     # identity) times [[F^T], [Q_d]] (Q_d = L L^T of all steps in one call; L: the 9 x 6 noise factor G9 sqrt(q dt)
     # and the random walks' standard deviations). F's identity rows and zero blocks are exact in the products. P is
     # symmetrised once, before the update.
     D = STATE_DIM
-    L, FQ = bw.L, bw.FQ
-    np.multiply(bw.G9t.mT, np.sqrt(w.q6 * dt3).mT, out=L[:, :9, :6])
-    L.reshape(n * B, D * 15)[:, 9 * 15 + 6 :: 16] = np.sqrt(w.q_walk * dt_s).reshape(n * B, 9)
+    L, FQ = blk.L, blk.FQ
+    np.multiply(blk.G9t.mT, np.sqrt(fa.q6 * dt3).mT, out=L[:, :9, :6])
+    L.reshape(n * B, D * 15)[:, 9 * 15 + 6 :: 16] = np.sqrt(fa.q_walk * dt_s).reshape(n * B, 9)
     np.matmul(L, L.mT, out=FQ[:, D:])
     FQn = FQ.reshape(n, B, 2 * D, D)
     F = np.ascontiguousarray(FQn[:, :, :D].mT)
-    FP, Ps = bw.FP, bw.Ps
-    Ps[0] = w.P
+    FP, Ps = blk.FP, blk.Ps
+    Ps[0] = fa.P
     for k in range(n):
         np.matmul(F[k], Ps[k], out=FP[:, :, :D])
         np.matmul(FP, FQn[k], out=Ps[k + 1])
-    P = w.P
+    P = fa.P
     P[:] = Ps[n]
     P_diag_out[:] = np.diagonal(Ps[1:], axis1=2, axis2=3)
     if symmetrise:
@@ -263,7 +265,7 @@ def _propagate_block_checked(w: _Work, gyro_rad_s: np.ndarray, acc_m_s2: np.ndar
 
 
 def _update(
-    w: _Work, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | None = None, gate_chi2: float = _INF
+    fa: _FilterArrays, y: np.ndarray, noise_diag: np.ndarray, R_il: np.ndarray | None = None, gate_chi2: float = _INF
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Update with the measured ``y`` (B, 3) and variances ``noise_diag`` (B, 3), in place.
 
@@ -276,19 +278,19 @@ def _update(
     it); None for each when there is none. Those recordings keep their propagated state and P.
     """
     B = y.shape[0]
-    P = w.P
+    P = fa.P
     # 1. prediction and Jacobian
-    R_wb = w.X[:, :, :3] @ (w.R_bi if R_il is None else R_il)
-    h = (R_wb.mT @ w.X[:, :, 3:4])[:, :, 0]
-    w.H6[:, :, :3] = R_wb.mT
-    w.H6[:, :, 3:] = 0.0 if R_il is not None else (h @ _HAT).reshape(B, 3, 3)
+    R_wb = fa.X[:, :, :3] @ (fa.R_bi if R_il is None else R_il)
+    h = (R_wb.mT @ fa.X[:, :, 3:4])[:, :, 0]
+    fa.H6[:, :, :3] = R_wb.mT
+    fa.H6[:, :, 3:] = 0.0 if R_il is not None else (h @ _HAT).reshape(B, 3, 3)
     # 2. S = H P H^T + N = L L^T; with HP = H P = (P H^T)^T and Wt = L^-1 HP: K = Wt^T L^-1, K S K^T = Wt^T Wt
     if R_il is None:
-        HP = w.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
-        L_inv, codes = _cholesky_inverse_checked(HP[:, :, _MEAS_IDX] @ w.H6.mT, noise_diag)
+        HP = fa.H6 @ P[:, _MEAS_IDX]  # (B, 3, 18)
+        L_inv, codes = _cholesky_inverse_checked(HP[:, :, _MEAS_IDX] @ fa.H6.mT, noise_diag)
     else:  # H[RBI] = 0: H P and S from the velocity rows and columns alone (the same sums, without the zero terms)
-        HP = R_wb.mT @ P[:, E.V]
-        L_inv, codes = _cholesky_inverse_checked(HP[:, :, E.V] @ R_wb, noise_diag)
+        HP = R_wb.mT @ P[:, ErrorState.V]
+        L_inv, codes = _cholesky_inverse_checked(HP[:, :, ErrorState.V] @ R_wb, noise_diag)
     z = L_inv @ (y - h)[:, :, None]
     gated = None
     if gate_chi2 < _INF:  # 3. the gate on the Mahalanobis distance squared z^T z
@@ -317,7 +319,7 @@ def _update(
     # 4. covariance: Joseph form with the optimal gain, (I-KH) P (I-KH)^T + K N K^T = P - K S K^T = P - Wt^T Wt
     # (a product of two buffers: NumPy's special case for A^T A with one buffer is slow for small matrices)
     P -= Wt.mT @ Wt.copy()
-    _retract(w, dx)
+    _retract(fa, dx)
     return codes, gated
 
 
@@ -376,16 +378,16 @@ def compiled_aids(aids, compiled) -> tuple | None:
     return np.array(kinds, dtype=np.int64), yaw, steps
 
 
-def _aid_updates(w: _Work, aids, e: int, compiled=None) -> np.ndarray | None:
+def _aid_updates(fa: _FilterArrays, aids, e: int, compiled=None) -> np.ndarray | None:
     """The aids' scalar rows at velocity update ``e`` (:mod:`pdr_core.model.aids`), one after the other, in place:
     ``P -= S K K^T``, the state retracted by ``K (y - h)``. With ``compiled`` (:mod:`pdr_core.filter.compiled`;
-    ``w``'s arrays are contiguous, as the compiled loop needs): the shipped aids' rows (their prediction, update and
+    ``fa``'s arrays are contiguous, as the compiled loop needs): the shipped aids' rows (their prediction, update and
     counts) by its ``aid_updates``, any other aid's ``predict`` in Python and its row's gain, covariance and
     retraction by its ``aid_row``. Returns the gated recordings (B,) or None."""
     from pdr_core.filter.measurements import row_gain
 
     gated_any = None
-    B = w.P.shape[0]
+    B = fa.P.shape[0]
     f64 = np.float64
     for aid in aids:
         if not aid.any_at[e]:
@@ -393,22 +395,22 @@ def _aid_updates(w: _Work, aids, e: int, compiled=None) -> np.ndarray | None:
         packed = None if compiled is None else compiled_aid(aid, compiled)
         if packed is not None:
             g = np.zeros(B, dtype=bool)
-            if compiled.aid_updates(e, w.X, w.bias, w.R_bi, w.P, *packed, g, compiled.aid_work(B), compiled.work_arrays(B)):
+            if compiled.aid_updates(e, fa.X, fa.bias, fa.R_bi, fa.P, *packed, g, compiled.aid_work(B), compiled.work_arrays(B)):
                 gated_any = g if gated_any is None else gated_any | g
             continue
         for j in range(aid.rows):
             at = aid.at[:, e, j]
             if not at.any():  # no recording measures this row here: nothing taken, gated or counted
                 continue
-            _, innovation, H, var = aid.predict(w.X[:, :, :3], w.X[:, :, 3], e, j)
+            _, innovation, H, var = aid.predict(fa.X[:, :, :3], fa.X[:, :, 3], e, j)
             if compiled is None:
-                K, S, take, gated = row_gain(w.P, H, innovation, var, at, aid.gate_sigmas)
+                K, S, take, gated = row_gain(fa.P, H, innovation, var, at, aid.gate_sigmas)
                 if np.any(take):
-                    w.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
-                    _retract(w, K * np.where(take, innovation, 0.0)[:, None])
+                    fa.P -= (K * S[:, None])[:, :, None] * K[:, None, :]
+                    _retract(fa, K * np.where(take, innovation, 0.0)[:, None])
             else:
                 take, gated = np.empty(B, dtype=bool), np.empty(B, dtype=bool)
-                compiled.aid_row(w.X, w.bias, w.R_bi, w.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
+                compiled.aid_row(fa.X, fa.bias, fa.R_bi, fa.P, np.ascontiguousarray(H, dtype=f64), np.ascontiguousarray(innovation, dtype=f64),
                                  np.ascontiguousarray(var, dtype=f64), np.ascontiguousarray(at), np.ascontiguousarray(np.broadcast_to(aid.gate_sigmas, (B,)), dtype=f64), take, gated)
             aid.count(j, take, gated)
             if np.any(gated):
@@ -416,21 +418,21 @@ def _aid_updates(w: _Work, aids, e: int, compiled=None) -> np.ndarray | None:
     return gated_any
 
 
-def _retract(w: _Work, dx: np.ndarray) -> None:
+def _retract(fa: _FilterArrays, dx: np.ndarray) -> None:
     """Correction ``dx`` (B, 18) on the manifold, as :func:`pdr_core.filter.iekf.retract`, in place."""
     B = dx.shape[0]
     Exp, J = _so3_exp_jacobian(dx[:, _ROT_IDX].reshape(B, 2, 3))  # xi_R, xi_c
     # (R, v, p) <- exp(xi_R) (R, v, p) + (0, J xi_v, J xi_p); R_bi <- R_bi exp(xi_c); both re-orthonormalised
-    X = Exp[:, 0] @ w.X
+    X = Exp[:, 0] @ fa.X
     X[:, :, 3:] += J @ np.ascontiguousarray(dx[:, _VP].reshape(B, 2, 3).mT)
-    rot = w.rot
+    rot = fa.rot
     rot[:, 0] = X[:, :, :3]
-    np.matmul(w.R_bi, Exp[:, 1], out=rot[:, 1])
+    np.matmul(fa.R_bi, Exp[:, 1], out=rot[:, 1])
     rot = rot @ (1.5 * _I3 - 0.5 * (rot.mT @ rot.copy()))  # copy: see step 3 of _update
     X[:, :, :3] = rot[:, 0]
-    w.X = X
-    w.R_bi = rot[:, 1]
-    w.bias += dx[:, _BIAS]
+    fa.X = X
+    fa.R_bi = rot[:, 1]
+    fa.bias += dx[:, _BIAS]
 
 
 class _OpenBlock:
@@ -462,7 +464,7 @@ class FastFilter:
         self.n = 0  # samples processed so far
         self.K = speed_window_samples(cfg)
         self.log = HealthLog(B)
-        self._w: _Work | None = None
+        self._arrays: _FilterArrays | None = None
         self._all_stopped = False
         if v_fw0_m_s is None:
             v_fw0_m_s = np.linalg.norm(state0.v_w[:, :2], axis=-1)
@@ -488,20 +490,20 @@ class FastFilter:
 
     # --- the preintegrated path's bookkeeping -------------------------------------------------------------------
     def _snapshot(self) -> tuple:
-        w, log = self._w, self.log
-        return (w.X.copy(), w.P.copy(), w.bias.copy(), w.R_bi.copy(), log.stop.copy(), log.stop_t.copy(), list(log.reason),
+        fa, log = self._arrays, self.log
+        return (fa.X.copy(), fa.P.copy(), fa.bias.copy(), fa.R_bi.copy(), log.stop.copy(), log.stop_t.copy(), list(log.reason),
                 log.n_gated.copy(), log.n_floored.copy(), self._all_stopped, self._open)
 
     def _restore(self, snap: tuple) -> None:
-        w, log = self._w, self.log
+        fa, log = self._arrays, self.log
         X, P, bias, R_bi, log.stop, log.stop_t, log.reason, log.n_gated, log.n_floored, self._all_stopped, self._open = snap
-        w.X, w.bias, w.R_bi = X, bias, R_bi
-        w.P[:] = P
+        fa.X, fa.bias, fa.R_bi = X, bias, R_bi
+        fa.P[:] = P
 
-    def _work(self, n: int) -> PreintWork:
+    def _preint_arrays(self, n: int) -> PreintWork:
         pw = self._preint.get(n)
         if pw is None:
-            pw = self._preint[n] = PreintWork(n, self.B, self._w.g_w)
+            pw = self._preint[n] = PreintWork(n, self.B, self._arrays.g_w)
         return pw
 
     def _hold_between_updates(self, P_diag: np.ndarray, update_rows: np.ndarray, first: bool) -> None:
@@ -525,19 +527,19 @@ class FastFilter:
         """Stop recording b at sample n; it goes on from its initial state, unseen (its outputs are NaN)."""
         self.log.fail(b, n, t_s, code)
         self._all_stopped = not np.any(self.log.active())
-        w, s0 = self._w, self.state0
-        X = w.X.copy()
+        fa, s0 = self._arrays, self.state0
+        X = fa.X.copy()
         X[b] = np.concatenate([s0.R_wi[b], s0.v_w[b][:, None], s0.p_w[b][:, None]], axis=-1)
-        w.X = X
-        w.bias[b] = np.concatenate([s0.bg[b], s0.ba[b]])
-        R_bi = w.R_bi.copy()
+        fa.X = X
+        fa.bias[b] = np.concatenate([s0.bg[b], s0.ba[b]])
+        R_bi = fa.R_bi.copy()
         R_bi[b] = s0.R_bi[b]
-        w.R_bi = R_bi
-        w.P[b] = self.P0[b]
+        fa.R_bi = R_bi
+        fa.P[b] = self.P0[b]
 
     def _diag_event(self, b: int, n: int, t_s: float) -> None:
         """The diagonal of P of recording b failed the quick check: floor it, or stop the recording."""
-        row = self._w.P_diag[b]
+        row = self._arrays.P_diag[b]
         floor = self.cfg.p_floor
         if not float(np.sum(row)) < _INF:
             self._fail(b, n, t_s, NONFINITE)
@@ -559,7 +561,7 @@ class FastFilter:
         """The velocity mode's steps i0.. of a piece by the compiled loop (:func:`pdr_core.filter.compiled.velocity_steps`),
         in place: where it hands over (an update's non-finite measured values, aids, failures or gating, a failed covariance
         check) the same bookkeeping as the NumPy loop's, then on."""
-        C, w = self._compiled, self._w
+        C, fa = self._compiled, self._arrays
         L, B = gyro_T.shape[:2]
         ends = np.ascontiguousarray(velocity.ends - n0, dtype=np.int64)
         aids = velocity.aids
@@ -575,15 +577,15 @@ class FastFilter:
         dt2 = np.ascontiguousarray(dt_T[:, :, 0])
         gyro_T, acc_T, noise_T, R_il_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T, R_il_T))
         g_w = np.ascontiguousarray(self.cfg.gravity_w, dtype=float)
-        q6, q_walk = np.ascontiguousarray(w.q6.ravel()), np.ascontiguousarray(w.q_walk.ravel())
+        q6, q_walk = np.ascontiguousarray(fa.q6.ravel()), np.ascontiguousarray(fa.q_walk.ravel())
         codes, gated = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
         floor, gate, scalar = float(self.cfg.p_floor), float(self.cfg.gate_chi2), B <= _SCALAR_MAX_B
         R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas = outs
         i, phase, e = i0, 0, 0
         while i < L and not self._all_stopped:
-            w.X, w.bias, w.R_bi = np.ascontiguousarray(w.X), np.ascontiguousarray(w.bias), np.ascontiguousarray(w.R_bi)
+            fa.X, fa.bias, fa.R_bi = np.ascontiguousarray(fa.X), np.ascontiguousarray(fa.bias), np.ascontiguousarray(fa.R_bi)
             status, i, e = C.velocity_steps(
-                i, phase, e, w.X, w.bias, w.R_bi, w.P, gyro_T, acc_T, dt2, noise_T, ends, y_clean, R_il_T, y_bad_any, hand_over,
+                i, phase, e, fa.X, fa.bias, fa.R_bi, fa.P, gyro_T, acc_T, dt2, noise_T, ends, y_clean, R_il_T, y_bad_any, hand_over,
                 g_w, q6, q_walk, floor, gate, scalar, R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated,
                 *in_loop, log.stop, log.n_gated,
             )
@@ -599,14 +601,14 @@ class FastFilter:
                 c_e = codes.copy() if codes.any() else None
                 g_e = gated.copy() if gated.any() else None
                 if aids:
-                    aid_gated = _aid_updates(w, aids, e - 1, C)
+                    aid_gated = _aid_updates(fa, aids, e - 1, C)
                     if aid_gated is not None:
                         g_e = aid_gated if g_e is None else g_e | aid_gated
                 if c_e is not None or g_e is not None:
                     self._after_update(c_e, g_e, n0 + i, t_T[i])
                 y_meas[i] = y_T[e - 1]
-                w.X, w.R_bi = np.ascontiguousarray(w.X), np.ascontiguousarray(w.R_bi)
-                if C.check_and_record(i, w.X, w.bias, w.R_bi, w.P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
+                fa.X, fa.R_bi = np.ascontiguousarray(fa.X), np.ascontiguousarray(fa.R_bi)
+                if C.check_and_record(i, fa.X, fa.bias, fa.R_bi, fa.P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
                     i += 1  # checked and recorded compiled; else the check's events and the record in Python
                     continue
             check(i)
@@ -617,21 +619,21 @@ class FastFilter:
         """The paper mode's steps i0.. of a piece by the compiled loop (:func:`pdr_core.filter.compiled.paper_steps`), in
         place: where it hands over (a failed or gated update, a failed covariance check) the NumPy loop's bookkeeping,
         then on."""
-        C, w, cfg = self._compiled, self._w, self.cfg
+        C, fa, cfg = self._compiled, self._arrays, self.cfg
         L, B = gyro_T.shape[:2]
         dt2 = np.ascontiguousarray(dt_T[:, :, 0])
         gyro_T, acc_T, noise_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T))
         g_w = np.ascontiguousarray(cfg.gravity_w, dtype=float)
-        q6, q_walk = np.ascontiguousarray(w.q6.ravel()), np.ascontiguousarray(w.q_walk.ravel())
+        q6, q_walk = np.ascontiguousarray(fa.q6.ravel()), np.ascontiguousarray(fa.q_walk.ravel())
         y0_initial = np.ascontiguousarray(self._y0_initial, dtype=float)
         codes, gated = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
         floor, gate, scalar = float(cfg.p_floor), float(cfg.gate_chi2), B <= _SCALAR_MAX_B
         R_out, v_out, R_bi_out, bias_out, P_diag, y_meas = outs
         i = i0
         while i < L and not self._all_stopped:
-            w.X, w.bias, w.R_bi = np.ascontiguousarray(w.X), np.ascontiguousarray(w.bias), np.ascontiguousarray(w.R_bi)
+            fa.X, fa.bias, fa.R_bi = np.ascontiguousarray(fa.X), np.ascontiguousarray(fa.bias), np.ascontiguousarray(fa.R_bi)
             status, i = C.paper_steps(
-                i, w.X, w.bias, w.R_bi, w.P, gyro_T, acc_T, dt2, noise_T, p_ext, span_T, y0_initial, n0, self.K,
+                i, fa.X, fa.bias, fa.R_bi, fa.P, gyro_T, acc_T, dt2, noise_T, p_ext, span_T, y0_initial, n0, self.K,
                 float(cfg.speed_cap_m_s), g_w, q6, q_walk, floor, gate, scalar, R_out, v_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated,
             )
             if status == C.DONE:
@@ -668,13 +670,13 @@ class FastFilter:
             raise ValueError("a LearnedVelocity must be given with every piece in the velocity mode, and only there")
         first = self.n == 0
         if first:
-            self._w = _Work(self.state0, self.P0, cfg)
+            self._arrays = _FilterArrays(self.state0, self.P0, cfg)
             prev_t, prev_g, prev_a = t[:, 0], gyro[:, 0], acc[:, 0]
         else:
             prev_t, prev_g, prev_a = self._last[:3]
             if not np.all(t[:, 0] > prev_t):
                 raise ValueError("t_s must be strictly increasing (across pieces too)")
-        w, n0, K = self._w, self.n, self.K
+        fa, n0, K = self._arrays, self.n, self.K
         # 1. time-major inputs of each step: the previous sample's gyro and acc, dt to the previous sample
         gyro_T = np.concatenate([prev_g[None], np.moveaxis(gyro[:, :-1], 1, 0)])
         acc_T = np.concatenate([prev_a[None], np.moveaxis(acc[:, :-1], 1, 0)])
@@ -699,17 +701,17 @@ class FastFilter:
         hold = velocity is not None and not cfg.p_diag_every_sample
 
         def record(i: int) -> None:
-            X = w.X
+            X = fa.X
             R_out[i], v_out[i], p_ext[K + i] = X[:, :, :3], X[:, :, 3], X[:, :, 4]
-            R_bi_out[i], bias_out[i], P_diag[i] = w.R_bi, w.bias, w.P_diag
+            R_bi_out[i], bias_out[i], P_diag[i] = fa.R_bi, fa.bias, fa.P_diag
 
         def check(i: int) -> None:  # the covariance after step n0 + i: one conversion, then Python floats
             if scalar:
-                for b, row in enumerate(w.P_diag.tolist()):
+                for b, row in enumerate(fa.P_diag.tolist()):
                     if not (min(row) >= floor and sum(row) < _INF):
                         self._diag_event(b, n0 + i, float(t_T[i, b]))
-            elif not (w.P_diag.min() >= floor and w.P_diag.sum() < _INF):
-                for b, row in enumerate(w.P_diag.tolist()):
+            elif not (fa.P_diag.min() >= floor and fa.P_diag.sum() < _INF):
+                for b, row in enumerate(fa.P_diag.tolist()):
                     if not (min(row) >= floor and sum(row) < _INF):
                         self._diag_event(b, n0 + i, float(t_T[i, b]))
 
@@ -743,9 +745,9 @@ class FastFilter:
                             y_e = np.where(np.isfinite(y_T[e]), y_T[e], 0.0)
                         else:
                             y_e = y_T[e]
-                        codes, gated = _update(w, y_e, noise_T[i], R_il_T[e], gate)
+                        codes, gated = _update(fa, y_e, noise_T[i], R_il_T[e], gate)
                         if aids:  # the aids' updates (heading, steps; gated: counted once a step)
-                            aid_gated = _aid_updates(w, aids, e)
+                            aid_gated = _aid_updates(fa, aids, e)
                             if aid_gated is not None:
                                 gated = aid_gated if gated is None else gated | aid_gated
                         if codes is not None or gated is not None:
@@ -765,8 +767,8 @@ class FastFilter:
                         gE, aE, dE, k0 = gyro_T, acc_T, dt_T, i0
                     else:  # the open block from its start: its earlier steps in front (ext index k = piece index + m)
                         gE, aE, dE, k0 = np.concatenate([op.gyro, gyro_T]), np.concatenate([op.acc, acc_T]), np.concatenate([op.dt, dt_T]), 0
-                        w.X, w.bias, w.R_bi = op.X.copy(), op.bias.copy(), op.R_bi.copy()
-                        w.P[:] = op.P
+                        fa.X, fa.bias, fa.R_bi = op.X.copy(), op.bias.copy(), op.R_bi.copy()
+                        fa.P[:] = op.P
                     E_ = m + L
                     blocks, s = [], k0  # (first step, steps, closed by an update), ext indices
                     for end in ends:
@@ -780,7 +782,7 @@ class FastFilter:
                     consts, pos = {}, {}
                     for n_b, ids in groups.items():
                         idx = np.array([blocks[b_i][0] for b_i in ids])[:, None] + np.arange(n_b)
-                        consts[n_b] = block_constants(dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel())
+                        consts[n_b] = block_constants(dE[idx, :, 0], fa.g_w, fa.q6.ravel(), fa.q_walk.ravel())
                         pos.update((b_i, k) for k, b_i in enumerate(ids))
                     X_prior = np.empty((E_ + 1, B, 3, 5))  # the state before each step (after the update at a block's end)
                     P_start = np.empty((len(blocks), B, STATE_DIM, STATE_DIM))
@@ -789,14 +791,14 @@ class FastFilter:
                         if self._all_stopped:
                             break
                         if not closed:  # kept for the next piece: the block's start and its steps
-                            self._open = _OpenBlock(w.X.copy(), w.bias.copy(), w.R_bi.copy(), w.P.copy(), gE[s:], aE[s:], dE[s:])
-                        P_start[b_i] = w.P
-                        Z, P_end = _propagate_block(w, gE[s : s + n_b], aE[s : s + n_b], consts[n_b].at(pos[b_i]), self._work(n_b))
+                            self._open = _OpenBlock(fa.X.copy(), fa.bias.copy(), fa.R_bi.copy(), fa.P.copy(), gE[s:], aE[s:], dE[s:])
+                        P_start[b_i] = fa.P
+                        Z, P_end = _propagate_block(fa, gE[s : s + n_b], aE[s : s + n_b], consts[n_b].at(pos[b_i]), self._preint_arrays(n_b))
                         X_prior[s : s + n_b + 1] = Z[:, :, :, :5]
                         a, b_ = max(s, m) - m, s + n_b - m  # piece indices of the block's steps in this piece
-                        R_bi_out[a:b_], bias_out[a:b_] = w.R_bi, w.bias
-                        w.X = Z[n_b, :, :, :5].copy()
-                        P = w.P
+                        R_bi_out[a:b_], bias_out[a:b_] = fa.R_bi, fa.bias
+                        fa.X = Z[n_b, :, :, :5].copy()
+                        P = fa.P
                         if closed:
                             np.add(P_end, P_end.mT, out=P)
                             P *= 0.5
@@ -805,7 +807,7 @@ class FastFilter:
                             P[:] = P_end
                         n_done = b_i + 1
                     if n_done:  # the state after each step: X_prior one step on (after its update at a block's end)
-                        X_prior[blocks[n_done - 1][0] + blocks[n_done - 1][1]] = w.X
+                        X_prior[blocks[n_done - 1][0] + blocks[n_done - 1][1]] = fa.X
                         a, b_ = max(k0, m) - m, blocks[n_done - 1][0] + blocks[n_done - 1][1] - m
                         Xo = X_prior[a + m + 1 : b_ + m + 1]
                         R_out[a:b_], v_out[a:b_], p_ext[K + a : K + b_] = Xo[:, :, :, :3], Xo[:, :, :, 3], Xo[:, :, :, 4]
@@ -820,7 +822,7 @@ class FastFilter:
                             continue
                         first_steps = np.array([blocks[b_i][0] for b_i in ids])
                         idx = first_steps[:, None] + np.arange(n_b)
-                        d = inner_diagonals(P_start[ids], X_prior[idx], dE[idx, :, 0], w.g_w, w.q6.ravel(), w.q_walk.ravel(), self._inner_buffers)
+                        d = inner_diagonals(P_start[ids], X_prior[idx], dE[idx, :, 0], fa.g_w, fa.q6.ravel(), fa.q_walk.ravel(), self._inner_buffers)
                         keep = idx >= m  # this piece's steps
                         keep[[k for k, b_i in enumerate(ids) if blocks[b_i][2]], -1] = False  # recorded after the update
                         rows = d[keep]
@@ -854,19 +856,19 @@ class FastFilter:
                     # fails inside the block (a floor or a stop changes P there)
                     j = min(next_end, L - 1)
                     if B <= cfg.numpy_block_max_b:
-                        X0, P0 = w.X.copy(), w.P.copy()
+                        X0, P0 = fa.X.copy(), fa.P.copy()
                         sl = slice(i, j + 1)
-                        _propagate_block_checked(w, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
-                        R_bi_out[sl], bias_out[sl] = w.R_bi, w.bias
+                        _propagate_block_checked(fa, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
+                        R_bi_out[sl], bias_out[sl] = fa.R_bi, fa.bias
                         inner = P_diag[i:j]  # the steps before j: checked right after their propagation
                         if j == i or (inner.min() >= floor and inner.sum() < _INF):
                             finish(j)
                             i = j + 1
                             continue
-                        w.X = X0
-                        w.P[:] = P0
+                        fa.X = X0
+                        fa.P[:] = P0
                     for k in range(i, j + 1):
-                        _propagate(w, gyro_T[k], acc_T[k], dt_T[k])
+                        _propagate(fa, gyro_T[k], acc_T[k], dt_T[k])
                         finish(k)
                         if self._all_stopped:
                             break
@@ -880,15 +882,15 @@ class FastFilter:
                 y = np.zeros((B, 3))
                 y0_initial = self._y0_initial
                 for i in range(i0, L):
-                    _propagate(w, gyro_T[i], acc_T[i], dt_T[i])
+                    _propagate(fa, gyro_T[i], acc_T[i], dt_T[i])
                     # measured forward speed: horizontal distance to the recorded position a window back, over the window
                     if n0 + i >= K:
-                        d = w.X[:, :2, 4] - p_ext[i, :, :2]
+                        d = fa.X[:, :2, 4] - p_ext[i, :, :2]
                         y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[i], cfg.speed_cap_m_s)
                     else:
                         y0 = y0_initial
                     y[:, 0] = y0
-                    codes, gated = _update(w, y, noise_T[i], None, gate)
+                    codes, gated = _update(fa, y, noise_T[i], None, gate)
                     if codes is not None or gated is not None:
                         self._after_update(codes, gated, n0 + i, t_T[i])
                     check(i)
@@ -938,8 +940,8 @@ class FastFilter:
         self._last = (t[:, -1].copy(), gyro[:, -1].copy(), acc[:, -1].copy(), v_w[:, -1].copy(), p_inter[:, -1].copy())
         bias = batch_major(bias_out)
         state = State(
-            R_wi=w.X[:, :, :3].copy(), v_w=w.X[:, :, 3].copy(), p_w=w.X[:, :, 4].copy(),
-            bg=w.bias[:, :3].copy(), ba=w.bias[:, 3:].copy(), R_bi=w.R_bi.copy(),
+            R_wi=fa.X[:, :, :3].copy(), v_w=fa.X[:, :, 3].copy(), p_w=fa.X[:, :, 4].copy(),
+            bg=fa.bias[:, :3].copy(), ba=fa.bias[:, 3:].copy(), R_bi=fa.R_bi.copy(),
         )
         out = FilterOutput(
             t_s=np.array(t),
@@ -955,7 +957,7 @@ class FastFilter:
             P_diag=batch_major(P_diag),
             y_meas=batch_major(y_meas),
             state=state,
-            P=w.P.copy(),
+            P=fa.P.copy(),
         )
         return mask_stopped(out, stop_local)
 
