@@ -2,6 +2,25 @@
 learned velocity measurement, fast. (Over 600 lines on purpose: one loop whose step, block and piece paths share
 their work arrays; its small kernels are in :mod:`pdr_core.filter.fast_kernels`.)
 
+Where to enter: :meth:`FastFilter.advance` runs one piece of B recordings in these steps, one method each:
+
+1. :meth:`~FastFilter._prepare_piece`: the inputs checked and made time-major, the output buffers (:class:`_Piece`);
+   the run's state and work arrays (:class:`_FilterArrays`) at its first piece;
+2. :meth:`~FastFilter._run_steps`: the per-step ``record`` and ``check`` (:meth:`~FastFilter._recorders`), then the
+   path by the mode and the configuration: paper mode, :meth:`~FastFilter._paper_steps` (NumPy) or
+   :meth:`~FastFilter._compiled_paper_piece`; velocity mode, :meth:`~FastFilter._velocity_piece`, which picks
+   :meth:`~FastFilter._compiled_piece` (``cfg.backend``), :meth:`~FastFilter._preintegrated_piece`
+   (``cfg.numpy_block_max_b``, ``cfg.numpy_preintegrate``: :meth:`~FastFilter._propagate_blocks`,
+   :meth:`~FastFilter._record_block_states`, :meth:`~FastFilter._inner_diagonals_checked`) or
+   :meth:`~FastFilter._stepped_piece`, each with :meth:`~FastFilter._velocity_update` at the windows' ends;
+3. :meth:`~FastFilter._hold_between_updates` (velocity mode, ``cfg.p_diag_every_sample`` false);
+4. :meth:`~FastFilter._carry_over`: what the next piece reads;
+5. :meth:`~FastFilter._finish_piece`: the outputs (:meth:`~FastFilter._blank_stopped`,
+   :meth:`~FastFilter._rotation_outputs`, :meth:`~FastFilter._inter_positions`).
+
+The maths of one step are module functions: :func:`_propagate`, :func:`_update` (with :func:`_retract`), the blocks
+:func:`_propagate_block_checked` and :func:`_propagate_block`, the aids :func:`_aid_updates`.
+
 Same recursions, same outputs (to rounding error) as the per-step reference (``run_filter(..., fast=False)``,
 built from :mod:`pdr_core.filter.iekf` and :mod:`pdr_core.filter.measurements`), computed with the structure of the
 matrices instead of dense products (equations of ``docs/method.md``):
@@ -444,6 +463,83 @@ class _OpenBlock:
         self.gyro, self.acc, self.dt = np.array(gyro), np.array(acc), np.array(dt)
 
 
+class _Piece:
+    """One piece of the run as the loop reads and writes it: its inputs time-major (row i: step i, from sample i - 1 to
+    sample i) and the buffers of its outputs (row i: after step i), made once per piece.
+
+    Inputs: ``gyro_T`` (L, B, 3) rad/s and ``acc_T`` (L, B, 3) m/s^2 of sample i - 1 (IMU frame; the previous piece's
+    last sample for row 0), ``dt_T`` (L, B, 1) s, ``noise_T`` (L, B, 3) (m/s)^2 and ``t_T`` (L, B) s of sample i.
+    Outputs: ``R_out`` (R_wi) and ``R_bi_out`` (L, B, 3, 3), ``v_out`` (L, B, 3) m/s world, ``bias_out`` (L, B, 6) (bg
+    rad/s, ba m/s^2), ``P_diag`` (L, B, 18), ``y_meas`` (L, B, 3) m/s; the positions ``p_ext`` (K + L, B, 3) m world and
+    times ``t_ext`` (K + L, B) s with the previous pieces' last ``K = n_window`` in front (the speed window): sample i
+    at row K + i. ``i0``: the first step (1 in the run's first piece, whose sample 0 is the initial state)."""
+
+    def __init__(self, n0: int, n_window: int, t, gyro, acc, noise_diag, prev_t, prev_g, prev_a, p_hist, t_hist) -> None:
+        B, L = gyro.shape[:2]
+        K = n_window
+        self.n0, self.n_window, self.first, self.i0, self.B, self.L = n0, n_window, n0 == 0, 1 if n0 == 0 else 0, B, L
+        self.t, self.gyro, self.acc, self.noise_diag = t, gyro, acc, noise_diag  # (B, L, ...): the outputs' inputs
+        # time-major inputs of each step: the previous sample's gyro and acc, dt to the previous sample
+        self.gyro_T = np.concatenate([prev_g[None], np.moveaxis(gyro[:, :-1], 1, 0)])
+        self.acc_T = np.concatenate([prev_a[None], np.moveaxis(acc[:, :-1], 1, 0)])
+        self.t_T = np.ascontiguousarray(t.T)  # (L, B)
+        self.dt_T = (self.t_T - np.concatenate([prev_t[None], self.t_T[:-1]]))[:, :, None]
+        self.noise_T = np.ascontiguousarray(np.moveaxis(noise_diag, 1, 0))
+        # time-major outputs; positions and times with the previous K in front (speed window)
+        self.R_out, self.R_bi_out = np.empty((L, B, 3, 3)), np.empty((L, B, 3, 3))
+        self.v_out = np.empty((L, B, 3))
+        self.p_ext = np.empty((K + L, B, 3))
+        self.p_ext[:K] = p_hist
+        self.t_ext = np.concatenate([t_hist, self.t_T])
+        self.bias_out = np.empty((L, B, 6))
+        self.P_diag = np.empty((L, B, STATE_DIM))
+        self.y_meas = np.full((L, B, 3), np.nan)
+
+
+class _Updates:
+    """The velocity updates of a piece (velocity mode), one row per update: ``ends`` (list) the piece's samples where
+    they are, ascending; ``y_T`` (E, B, 3) the measured velocities, m/s in each window's frame L; ``R_il_T`` (E, B, 3, 3)
+    the rotations from L to the IMU frame; ``y_bad`` (E, B) where the measured values are not finite (``y_bad_any``
+    (E,): in any recording); ``aids`` the model's aids."""
+
+    def __init__(self, velocity, n0: int, i0: int, L: int) -> None:
+        ends = velocity.ends - n0
+        if np.any(ends < i0) or np.any(ends >= L):
+            raise ValueError(f"the velocity updates of this piece must be at samples {n0 + i0}..{n0 + L - 1} of the run")
+        self.aids = velocity.aids
+        self.y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
+        self.R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
+        self.y_bad = ~np.all(np.isfinite(self.y_T), axis=-1)  # (E, B): measured values not finite
+        self.y_bad_any = self.y_bad.any(axis=1)
+        self.ends = ends.tolist()
+
+
+class _BlockPlan:
+    """The preintegrated blocks of a velocity-mode piece, in extended step indices (piece index + ``n_carried``: the
+    steps of the block left open by earlier pieces in front): ``blocks`` (first step, steps, closed by an update), the
+    first ``len(ends)`` closed by update e in turn and at most one open at the end; ``groups`` the blocks of each length;
+    the extended inputs ``gyro`` rad/s, ``acc`` m/s^2 (n, B, 3), ``dt`` s (n, B, 1); ``k0`` the first step."""
+
+    def __init__(self, ends: list, n_carried: int, k0: int, gyro, acc, dt) -> None:
+        n_steps = dt.shape[0]
+        blocks, s = [], k0
+        for end in ends:
+            blocks.append((s, end + n_carried - s + 1, True))
+            s = end + n_carried + 1
+        if s < n_steps:
+            blocks.append((s, n_steps - s, False))
+        groups: dict[int, list[int]] = {}
+        for b_i, (s, n_b, _) in enumerate(blocks):
+            groups.setdefault(n_b, []).append(b_i)
+        self.blocks, self.groups, self.n_carried, self.k0 = blocks, groups, n_carried, k0
+        self.gyro, self.acc, self.dt = gyro, acc, dt
+
+
+def _batch_major(x: np.ndarray) -> np.ndarray:
+    """(L, B, ...) time-major rows -> (B, L, ...), contiguous."""
+    return np.ascontiguousarray(np.moveaxis(x, 0, 1))
+
+
 class FastFilter:
     """The fast loop over consecutive pieces of the same B recordings (:meth:`advance` piece after piece, the
     first holding sample 0): the outputs of the pieces, put end to end, are those of one call on the whole
@@ -462,15 +558,15 @@ class FastFilter:
         self.cfg, self.state0, self.P0, self.velocity = cfg, state0, np.asarray(P0, dtype=float), velocity
         self.B = B
         self.n = 0  # samples processed so far
-        self.K = speed_window_samples(cfg)
+        self.n_window = speed_window_samples(cfg)  # K, the speed window's samples (paper mode)
         self.log = HealthLog(B)
         self._arrays: _FilterArrays | None = None
         self._all_stopped = False
         if v_fw0_m_s is None:
             v_fw0_m_s = np.linalg.norm(state0.v_w[:, :2], axis=-1)
         self._y0_initial = np.minimum(np.broadcast_to(np.asarray(v_fw0_m_s, dtype=float), (B,)), cfg.speed_cap_m_s)
-        self._p_hist = np.zeros((self.K, B, 3))  # the last K recorded positions (time-major)
-        self._t_hist = np.zeros((self.K, B))  # and their times
+        self._p_hist = np.zeros((self.n_window, B, 3))  # the last K recorded positions (time-major)
+        self._t_hist = np.zeros((self.n_window, B))  # and their times
         self._last = None  # t (B,), gyro (B, 3), acc (B, 3), v_w (B, 3), p_inter_w (B, 3) of the last sample
         # velocity mode, preintegrated blocks: the block still open at the end of the last piece (its start state and
         # covariance, the inputs of its steps so far), recomputed whole in the next piece; _stepwise: the blocks are
@@ -501,6 +597,7 @@ class FastFilter:
         fa.P[:] = P
 
     def _preint_arrays(self, n: int) -> PreintWork:
+        """The work arrays of a preintegrated block of n steps (made once per length)."""
         pw = self._preint.get(n)
         if pw is None:
             pw = self._preint[n] = PreintWork(n, self.B, self._arrays.g_w)
@@ -557,14 +654,14 @@ class FastFilter:
             for b in np.flatnonzero(codes):
                 self._fail(int(b), n, float(t_n[b]), int(codes[b]))
 
-    def _compiled_piece(self, i0, n0, velocity, y_T, R_il_T, y_bad, gyro_T, acc_T, dt_T, noise_T, t_T, outs, check, record) -> None:
+    def _compiled_piece(self, pc: _Piece, velocity, upd: _Updates, record, check) -> None:
         """The velocity mode's steps i0.. of a piece by the compiled loop (:func:`pdr_core.filter.compiled.velocity_steps`),
         in place: where it hands over (an update's non-finite measured values, aids, failures or gating, a failed covariance
         check) the same bookkeeping as the NumPy loop's, then on."""
         C, fa = self._compiled, self._arrays
-        L, B = gyro_T.shape[:2]
+        L, B, n0, t_T, y_T, y_bad = pc.L, pc.B, pc.n0, pc.t_T, upd.y_T, upd.y_bad
         ends = np.ascontiguousarray(velocity.ends - n0, dtype=np.int64)
-        aids = velocity.aids
+        aids = upd.aids
         hand_over = np.zeros(len(ends), dtype=bool)
         in_loop = compiled_aids(aids, C)  # the shipped aids, updated by the loop itself
         if in_loop is None:
@@ -574,14 +671,14 @@ class FastFilter:
         log = self.log
         y_clean = np.where(np.isfinite(y_T), y_T, 0.0)
         y_bad_any = y_bad.any(axis=1)
-        dt2 = np.ascontiguousarray(dt_T[:, :, 0])
-        gyro_T, acc_T, noise_T, R_il_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T, R_il_T))
+        dt2 = np.ascontiguousarray(pc.dt_T[:, :, 0])
+        gyro_T, acc_T, noise_T, R_il_T = (np.ascontiguousarray(x, dtype=float) for x in (pc.gyro_T, pc.acc_T, pc.noise_T, upd.R_il_T))
         g_w = np.ascontiguousarray(self.cfg.gravity_w, dtype=float)
         q6, q_walk = np.ascontiguousarray(fa.q6.ravel()), np.ascontiguousarray(fa.q_walk.ravel())
         codes, gated = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
         floor, gate, scalar = float(self.cfg.p_floor), float(self.cfg.gate_chi2), B <= _SCALAR_MAX_B
-        R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas = outs
-        i, phase, e = i0, 0, 0
+        R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas = pc.R_out, pc.v_out, pc.p_ext[pc.n_window :], pc.R_bi_out, pc.bias_out, pc.P_diag, pc.y_meas
+        i, phase, e = pc.i0, 0, 0
         while i < L and not self._all_stopped:
             fa.X, fa.bias, fa.R_bi = np.ascontiguousarray(fa.X), np.ascontiguousarray(fa.bias), np.ascontiguousarray(fa.R_bi)
             status, i, e = C.velocity_steps(
@@ -615,25 +712,26 @@ class FastFilter:
             record(i)
             i += 1
 
-    def _compiled_paper_piece(self, i0, n0, gyro_T, acc_T, dt_T, noise_T, t_T, p_ext, span_T, outs, check, record) -> None:
+    def _compiled_paper_piece(self, pc: _Piece, record, check) -> None:
         """The paper mode's steps i0.. of a piece by the compiled loop (:func:`pdr_core.filter.compiled.paper_steps`), in
         place: where it hands over (a failed or gated update, a failed covariance check) the NumPy loop's bookkeeping,
         then on."""
         C, fa, cfg = self._compiled, self._arrays, self.cfg
-        L, B = gyro_T.shape[:2]
-        dt2 = np.ascontiguousarray(dt_T[:, :, 0])
-        gyro_T, acc_T, noise_T = (np.ascontiguousarray(x, dtype=float) for x in (gyro_T, acc_T, noise_T))
+        L, B, K, n0, t_T = pc.L, pc.B, pc.n_window, pc.n0, pc.t_T
+        span_T = np.ascontiguousarray(pc.t_ext[K:] - pc.t_ext[:L])  # t[n] - t[n - K], read for n >= K only
+        dt2 = np.ascontiguousarray(pc.dt_T[:, :, 0])
+        gyro_T, acc_T, noise_T = (np.ascontiguousarray(x, dtype=float) for x in (pc.gyro_T, pc.acc_T, pc.noise_T))
         g_w = np.ascontiguousarray(cfg.gravity_w, dtype=float)
         q6, q_walk = np.ascontiguousarray(fa.q6.ravel()), np.ascontiguousarray(fa.q_walk.ravel())
         y0_initial = np.ascontiguousarray(self._y0_initial, dtype=float)
         codes, gated = np.zeros(B, dtype=np.int64), np.zeros(B, dtype=bool)
         floor, gate, scalar = float(cfg.p_floor), float(cfg.gate_chi2), B <= _SCALAR_MAX_B
-        R_out, v_out, R_bi_out, bias_out, P_diag, y_meas = outs
-        i = i0
+        R_out, v_out, R_bi_out, bias_out, P_diag, y_meas = pc.R_out, pc.v_out, pc.R_bi_out, pc.bias_out, pc.P_diag, pc.y_meas
+        i = pc.i0
         while i < L and not self._all_stopped:
             fa.X, fa.bias, fa.R_bi = np.ascontiguousarray(fa.X), np.ascontiguousarray(fa.bias), np.ascontiguousarray(fa.R_bi)
             status, i = C.paper_steps(
-                i, fa.X, fa.bias, fa.R_bi, fa.P, gyro_T, acc_T, dt2, noise_T, p_ext, span_T, y0_initial, n0, self.K,
+                i, fa.X, fa.bias, fa.R_bi, fa.P, gyro_T, acc_T, dt2, noise_T, pc.p_ext, span_T, y0_initial, n0, K,
                 float(cfg.speed_cap_m_s), g_w, q6, q_walk, floor, gate, scalar, R_out, v_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated,
             )
             if status == C.DONE:
@@ -643,6 +741,7 @@ class FastFilter:
             check(i)
             record(i)
             i += 1
+        y_meas[pc.i0 :, :, 1:] = 0.0
 
     # --- one piece ----------------------------------------------------------------------------------------------
     def advance(self, gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity=None):
@@ -660,45 +759,59 @@ class FastFilter:
         -------
         FilterOutput of the piece's L samples; ``state`` and ``P`` after its last sample.
         """
+        pc = self._prepare_piece(gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity)
+        self._run_steps(pc, velocity)
+        if velocity is not None and not self.cfg.p_diag_every_sample:
+            self._hold_between_updates(pc.P_diag, velocity.ends - pc.n0, pc.first)
+        self._carry_over(pc)
+        return self._finish_piece(pc)
 
+    def _prepare_piece(self, gyro_rad_s, acc_m_s2, t_s, noise_diag, velocity) -> _Piece:
+        """The piece's inputs checked and made time-major (:class:`_Piece`: gyro rad/s, acc m/s^2, IMU frame; dt s), its
+        output buffers; the run's state and work arrays made at its first piece."""
         cfg = self.cfg
         gyro, acc, t, noise_diag, _ = prepare_inputs(gyro_rad_s, acc_m_s2, t_s, noise_diag, self.state0, self.P0, cfg)
-        B, L = gyro.shape[:2]
         if noise_diag.shape[2] != 3:
             raise ValueError(f"noise_diag must be (B, N, 3) for the body-velocity pseudo-measurement, not {noise_diag.shape}")
         if (velocity is not None) != self.velocity:
             raise ValueError("a LearnedVelocity must be given with every piece in the velocity mode, and only there")
-        first = self.n == 0
-        if first:
+        if self.n == 0:
             self._arrays = _FilterArrays(self.state0, self.P0, cfg)
             prev_t, prev_g, prev_a = t[:, 0], gyro[:, 0], acc[:, 0]
         else:
             prev_t, prev_g, prev_a = self._last[:3]
             if not np.all(t[:, 0] > prev_t):
                 raise ValueError("t_s must be strictly increasing (across pieces too)")
-        fa, n0, K = self._arrays, self.n, self.K
-        # 1. time-major inputs of each step: the previous sample's gyro and acc, dt to the previous sample
-        gyro_T = np.concatenate([prev_g[None], np.moveaxis(gyro[:, :-1], 1, 0)])
-        acc_T = np.concatenate([prev_a[None], np.moveaxis(acc[:, :-1], 1, 0)])
-        t_T = np.ascontiguousarray(t.T)  # (L, B)
-        dt_T = (t_T - np.concatenate([prev_t[None], t_T[:-1]]))[:, :, None]
-        noise_T = np.ascontiguousarray(np.moveaxis(noise_diag, 1, 0))
-        # 2. the loop, recording time-major outputs; positions and times with the previous K in front (speed window)
-        R_out, R_bi_out = np.empty((L, B, 3, 3)), np.empty((L, B, 3, 3))
-        v_out = np.empty((L, B, 3))
-        p_ext = np.empty((K + L, B, 3))
-        p_ext[:K] = self._p_hist
-        t_ext = np.concatenate([self._t_hist, t_T])
-        bias_out = np.empty((L, B, 6))
-        P_diag = np.empty((L, B, STATE_DIM))
-        y_meas = np.full((L, B, 3), np.nan)
-        log = self.log
-        floor = cfg.p_floor
-        gate = cfg.gate_chi2
-        scalar = B <= _SCALAR_MAX_B
-        # P_diag between the velocity updates held at the last update's (cfg.p_diag_every_sample False): the
-        # preintegrated blocks then skip the covariance inside them
-        hold = velocity is not None and not cfg.p_diag_every_sample
+        return _Piece(self.n, self.n_window, t, gyro, acc, noise_diag, prev_t, prev_g, prev_a, self._p_hist, self._t_hist)
+
+    def _run_steps(self, pc: _Piece, velocity) -> None:
+        """The piece's steps, each propagated (IMU rates) and updated where the mode measures, checked and recorded, by
+        the path of the mode and of ``cfg.backend``; nothing where every recording has stopped."""
+        record, check = self._recorders(pc)
+        if pc.first:
+            record(0)
+        # a diverging recording's arithmetic overflows: no warnings (np.errstate would cost ~2 us a step; these
+        # filters cost nothing until a warning is raised)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            if not np.any(self.log.active()):
+                pass  # every recording has stopped: all NaN
+            elif velocity is not None:
+                self._velocity_piece(pc, velocity, record, check)
+            elif self._compiled is not None:
+                self._compiled_paper_piece(pc, record, check)
+            else:
+                self._paper_steps(pc, record, check)
+
+    def _recorders(self, pc: _Piece) -> tuple:
+        """``(record, check)``, the two per-step closures of the piece (closures on locals: they run every sample).
+        ``record(i)``: the state after step i (R_wi, v_w m/s and p_w m world, R_bi, bg rad/s and ba m/s^2, P's
+        diagonal) into the piece's row i. ``check(i)``: P's diagonal after step i, one conversion to Python floats, its
+        minimum against ``cfg.p_floor`` and its sum finite; a recording that fails is floored or stopped."""
+        fa, n0, K, t_T = self._arrays, pc.n0, pc.n_window, pc.t_T
+        R_out, v_out, p_ext, R_bi_out, bias_out, P_diag = pc.R_out, pc.v_out, pc.p_ext, pc.R_bi_out, pc.bias_out, pc.P_diag
+        floor = self.cfg.p_floor
+        scalar = pc.B <= _SCALAR_MAX_B
 
         def record(i: int) -> None:
             X = fa.X
@@ -715,236 +828,240 @@ class FastFilter:
                     if not (min(row) >= floor and sum(row) < _INF):
                         self._diag_event(b, n0 + i, float(t_T[i, b]))
 
-        i0 = 1 if first else 0
-        if first:
-            record(0)
-        # a diverging recording's arithmetic overflows: no warnings (np.errstate would cost ~2 us a step; these
-        # filters cost nothing until a warning is raised)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            if not np.any(log.active()):
-                pass  # every recording has stopped: all NaN
-            elif velocity is not None:
-                ends = velocity.ends - n0
-                if np.any(ends < i0) or np.any(ends >= L):
-                    raise ValueError(f"the velocity updates of this piece must be at samples {n0 + i0}..{n0 + L - 1} of the run")
-                aids = velocity.aids
-                y_T = np.ascontiguousarray(np.moveaxis(velocity.y_l, 1, 0))  # (E, B, 3)
-                R_il_T = np.ascontiguousarray(np.moveaxis(velocity.R_il, 1, 0))  # (E, B, 3, 3)
-                y_bad = ~np.all(np.isfinite(y_T), axis=-1)  # (E, B): measured values not finite
-                y_bad_any = y_bad.any(axis=1)
-                ends = ends.tolist()
-                e, next_end = 0, (ends[0] if ends else L)
+        return record, check
 
-                def finish(i: int) -> None:  # after step i's propagation: its update (at a window end), check, record
-                    nonlocal e, next_end
-                    if i == next_end:
-                        if y_bad_any[e]:
-                            for b in np.flatnonzero(y_bad[e]):
-                                self._fail(int(b), n0 + i, float(t_T[i, b]), BAD_INNOVATION)
-                            y_e = np.where(np.isfinite(y_T[e]), y_T[e], 0.0)
-                        else:
-                            y_e = y_T[e]
-                        codes, gated = _update(fa, y_e, noise_T[i], R_il_T[e], gate)
-                        if aids:  # the aids' updates (heading, steps; gated: counted once a step)
-                            aid_gated = _aid_updates(fa, aids, e)
-                            if aid_gated is not None:
-                                gated = aid_gated if gated is None else gated | aid_gated
-                        if codes is not None or gated is not None:
-                            self._after_update(codes, gated, n0 + i, t_T[i])
-                        y_meas[i] = y_T[e]
+    # --- the paper mode (the body-velocity pseudo-measurement at every sample) -----------------------------------
+    def _paper_steps(self, pc: _Piece, record, check) -> None:
+        """The paper mode's steps by the NumPy loop: each step's propagation, then the update with the measured forward
+        speed (m/s: the horizontal distance to the recorded position a window back over the window's time, capped at
+        ``cfg.speed_cap_m_s``; the initial speed during the run's first window), the check, the record."""
+        fa, cfg, n0, K = self._arrays, self.cfg, pc.n0, pc.n_window
+        gyro_T, acc_T, dt_T, noise_T, t_T, p_ext, y_meas = pc.gyro_T, pc.acc_T, pc.dt_T, pc.noise_T, pc.t_T, pc.p_ext, pc.y_meas
+        span_T = pc.t_ext[K:] - pc.t_ext[: pc.L]  # t[n] - t[n - K], read for n >= K only
+        gate = cfg.gate_chi2
+        y = np.zeros((pc.B, 3))
+        y0_initial = self._y0_initial
+        for i in range(pc.i0, pc.L):
+            _propagate(fa, gyro_T[i], acc_T[i], dt_T[i])
+            # measured forward speed: horizontal distance to the recorded position a window back, over the window
+            if n0 + i >= K:
+                d = fa.X[:, :2, 4] - p_ext[i, :, :2]
+                y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[i], cfg.speed_cap_m_s)
+            else:
+                y0 = y0_initial
+            y[:, 0] = y0
+            codes, gated = _update(fa, y, noise_T[i], None, gate)
+            if codes is not None or gated is not None:
+                self._after_update(codes, gated, n0 + i, t_T[i])
+            check(i)
+            y_meas[i, :, 0] = y0
+            record(i)
+            if self._all_stopped:
+                break
+        y_meas[pc.i0 :, :, 1:] = 0.0
+
+    # --- the velocity mode (the learned velocity at the windows' ends) -----------------------------------------
+    def _velocity_piece(self, pc: _Piece, velocity, record, check) -> None:
+        """The velocity mode's steps of the piece by the path the configuration picks: the compiled loop
+        (``cfg.backend``), else preintegrated blocks (B <= ``cfg.numpy_block_max_b`` and ``cfg.numpy_preintegrate``,
+        until a check fails inside a block: then the piece again and the run on the next path), else
+        :meth:`_stepped_piece`."""
+        upd = _Updates(velocity, pc.n0, pc.i0, pc.L)
+        cfg = self.cfg
+        if self._compiled is not None:
+            self._open = None
+            self._compiled_piece(pc, velocity, upd, record, check)
+            return
+        if pc.B <= cfg.numpy_block_max_b and cfg.numpy_preintegrate and not self._stepwise:
+            snap = self._snapshot()
+            if self._preintegrated_piece(pc, upd, record, check):
+                return
+            # a check failed inside a block: the piece again, its blocks' inner steps checked one by one
+            self._restore(snap)
+            self._stepwise = True
+        self._open = None
+        self._stepped_piece(pc, upd, record, check)
+
+    def _velocity_update(self, pc: _Piece, upd: _Updates, e: int, i: int) -> None:
+        """Velocity update e, after step i's propagation (its window's end): the recordings whose measured values
+        (m/s, frame L) are not finite stop, then the update, the aids' updates, their failures and gating counted;
+        the measured values into ``y_meas`` row i."""
+        fa, y_T = self._arrays, upd.y_T
+        if upd.y_bad_any[e]:
+            for b in np.flatnonzero(upd.y_bad[e]):
+                self._fail(int(b), pc.n0 + i, float(pc.t_T[i, b]), BAD_INNOVATION)
+            y_e = np.where(np.isfinite(y_T[e]), y_T[e], 0.0)
+        else:
+            y_e = y_T[e]
+        codes, gated = _update(fa, y_e, pc.noise_T[i], upd.R_il_T[e], self.cfg.gate_chi2)
+        if upd.aids:  # the aids' updates (heading, steps; gated: counted once a step)
+            aid_gated = _aid_updates(fa, upd.aids, e)
+            if aid_gated is not None:
+                gated = aid_gated if gated is None else gated | aid_gated
+        if codes is not None or gated is not None:
+            self._after_update(codes, gated, pc.n0 + i, pc.t_T[i])
+        pc.y_meas[i] = y_T[e]
+
+    def _stepped_piece(self, pc: _Piece, upd: _Updates, record, check) -> None:
+        """The velocity mode's steps by the NumPy loop without preintegration: the steps up to each update (or the
+        piece's end) as one block whose inner steps are checked as computed (B <= ``cfg.numpy_block_max_b``), step by
+        step where a check fails inside it (a floor or a stop changes P there) or for larger batches; each update
+        (:meth:`_velocity_update`) at its window's end, then the check and the record."""
+        fa, L, K = self._arrays, pc.L, pc.n_window
+        gyro_T, acc_T, dt_T = pc.gyro_T, pc.acc_T, pc.dt_T
+        R_out, v_out, p_ext, R_bi_out, bias_out, P_diag = pc.R_out, pc.v_out, pc.p_ext, pc.R_bi_out, pc.bias_out, pc.P_diag
+        ends, floor, as_blocks = upd.ends, self.cfg.p_floor, pc.B <= self.cfg.numpy_block_max_b
+        e, next_end = 0, (ends[0] if ends else L)  # the next update and its step
+        i = pc.i0
+        while i < L and not self._all_stopped:
+            j = min(next_end, L - 1)  # the last step of this block
+            if as_blocks:
+                X0, P0 = fa.X.copy(), fa.P.copy()
+                sl = slice(i, j + 1)
+                _propagate_block_checked(fa, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
+                R_bi_out[sl], bias_out[sl] = fa.R_bi, fa.bias
+                inner = P_diag[i:j]  # the steps before j: checked right after their propagation
+                if j == i or (inner.min() >= floor and inner.sum() < _INF):
+                    if j == next_end:
+                        self._velocity_update(pc, upd, e, j)
                         e += 1
                         next_end = ends[e] if e < len(ends) else L
-                    check(i)
-                    record(i)
-
-                def preintegrated() -> bool:
-                    """The piece by preintegrated blocks (pdr_core.filter.preintegration); False (and nothing kept)
-                    where a check fails inside a block."""
-                    op = self._open
-                    m = 0 if op is None else op.gyro.shape[0]  # the open block's steps of earlier pieces
-                    if op is None:
-                        gE, aE, dE, k0 = gyro_T, acc_T, dt_T, i0
-                    else:  # the open block from its start: its earlier steps in front (ext index k = piece index + m)
-                        gE, aE, dE, k0 = np.concatenate([op.gyro, gyro_T]), np.concatenate([op.acc, acc_T]), np.concatenate([op.dt, dt_T]), 0
-                        fa.X, fa.bias, fa.R_bi = op.X.copy(), op.bias.copy(), op.R_bi.copy()
-                        fa.P[:] = op.P
-                    E_ = m + L
-                    blocks, s = [], k0  # (first step, steps, closed by an update), ext indices
-                    for end in ends:
-                        blocks.append((s, end + m - s + 1, True))
-                        s = end + m + 1
-                    if s < E_:
-                        blocks.append((s, E_ - s, False))
-                    groups: dict[int, list[int]] = {}
-                    for b_i, (s, n_b, _) in enumerate(blocks):
-                        groups.setdefault(n_b, []).append(b_i)
-                    consts, pos = {}, {}
-                    for n_b, ids in groups.items():
-                        idx = np.array([blocks[b_i][0] for b_i in ids])[:, None] + np.arange(n_b)
-                        consts[n_b] = block_constants(dE[idx, :, 0], fa.g_w, fa.q6.ravel(), fa.q_walk.ravel())
-                        pos.update((b_i, k) for k, b_i in enumerate(ids))
-                    X_prior = np.empty((E_ + 1, B, 3, 5))  # the state before each step (after the update at a block's end)
-                    P_start = np.empty((len(blocks), B, STATE_DIM, STATE_DIM))
-                    n_done = 0
-                    for b_i, (s, n_b, closed) in enumerate(blocks):
-                        if self._all_stopped:
-                            break
-                        if not closed:  # kept for the next piece: the block's start and its steps
-                            self._open = _OpenBlock(fa.X.copy(), fa.bias.copy(), fa.R_bi.copy(), fa.P.copy(), gE[s:], aE[s:], dE[s:])
-                        P_start[b_i] = fa.P
-                        Z, P_end = _propagate_block(fa, gE[s : s + n_b], aE[s : s + n_b], consts[n_b].at(pos[b_i]), self._preint_arrays(n_b))
-                        X_prior[s : s + n_b + 1] = Z[:, :, :, :5]
-                        a, b_ = max(s, m) - m, s + n_b - m  # piece indices of the block's steps in this piece
-                        R_bi_out[a:b_], bias_out[a:b_] = fa.R_bi, fa.bias
-                        fa.X = Z[n_b, :, :, :5].copy()
-                        P = fa.P
-                        if closed:
-                            np.add(P_end, P_end.mT, out=P)
-                            P *= 0.5
-                            finish(b_ - 1)
-                        else:
-                            P[:] = P_end
-                        n_done = b_i + 1
-                    if n_done:  # the state after each step: X_prior one step on (after its update at a block's end)
-                        X_prior[blocks[n_done - 1][0] + blocks[n_done - 1][1]] = fa.X
-                        a, b_ = max(k0, m) - m, blocks[n_done - 1][0] + blocks[n_done - 1][1] - m
-                        Xo = X_prior[a + m + 1 : b_ + m + 1]
-                        R_out[a:b_], v_out[a:b_], p_ext[K + a : K + b_] = Xo[:, :, :, :3], Xo[:, :, :, 3], Xo[:, :, :, 4]
-                    if blocks and not blocks[-1][2] and n_done < len(blocks):
-                        self._open = None  # stopped before it
-                    elif not blocks or blocks[-1][2]:
-                        self._open = None
-                    # the covariance inside the blocks, all blocks of a length at once, and its checks
-                    for n_b, ids in ({} if hold else groups).items():
-                        ids = [b_i for b_i in ids if b_i < n_done]
-                        if not ids:
-                            continue
-                        first_steps = np.array([blocks[b_i][0] for b_i in ids])
-                        idx = first_steps[:, None] + np.arange(n_b)
-                        d = inner_diagonals(P_start[ids], X_prior[idx], dE[idx, :, 0], fa.g_w, fa.q6.ravel(), fa.q_walk.ravel(), self._inner_buffers)
-                        keep = idx >= m  # this piece's steps
-                        keep[[k for k, b_i in enumerate(ids) if blocks[b_i][2]], -1] = False  # recorded after the update
-                        rows = d[keep]
-                        if rows.size and not (rows.min() >= floor and rows.sum() < _INF):
-                            return False
-                        P_diag[idx[keep] - m] = rows
-                    return True
-
-                if self._compiled is not None:
-                    self._open = None
-                    self._compiled_piece(
-                        i0, n0, velocity, y_T, R_il_T, y_bad, gyro_T, acc_T, dt_T, noise_T, t_T,
-                        (R_out, v_out, p_ext[K:], R_bi_out, bias_out, P_diag, y_meas), check, record,
-                    )
-                    i = L  # done
-                elif B <= cfg.numpy_block_max_b and cfg.numpy_preintegrate and not self._stepwise:
-                    snap = self._snapshot()
-                    if preintegrated():
-                        i = L  # done
-                    else:  # a check failed inside a block: the piece again, its blocks' inner steps checked one by one
-                        self._restore(snap)
-                        self._stepwise = True
-                        self._open = None
-                        e, next_end = 0, (ends[0] if ends else L)
-                        i = i0
-                else:
-                    self._open = None
-                    i = i0
-                while i < L and not self._all_stopped:
-                    # the steps up to the next update (or the piece's end) at once; step by step where a check
-                    # fails inside the block (a floor or a stop changes P there)
-                    j = min(next_end, L - 1)
-                    if B <= cfg.numpy_block_max_b:
-                        X0, P0 = fa.X.copy(), fa.P.copy()
-                        sl = slice(i, j + 1)
-                        _propagate_block_checked(fa, gyro_T[sl], acc_T[sl], dt_T[sl], R_out[sl], v_out[sl], p_ext[K + i : K + j + 1], P_diag[sl], j == next_end)
-                        R_bi_out[sl], bias_out[sl] = fa.R_bi, fa.bias
-                        inner = P_diag[i:j]  # the steps before j: checked right after their propagation
-                        if j == i or (inner.min() >= floor and inner.sum() < _INF):
-                            finish(j)
-                            i = j + 1
-                            continue
-                        fa.X = X0
-                        fa.P[:] = P0
-                    for k in range(i, j + 1):
-                        _propagate(fa, gyro_T[k], acc_T[k], dt_T[k])
-                        finish(k)
-                        if self._all_stopped:
-                            break
+                    check(j)
+                    record(j)
                     i = j + 1
-            elif self._compiled is not None:
-                span_T = np.ascontiguousarray(t_ext[K:] - t_ext[:L])  # t[n] - t[n - K], read for n >= K only
-                self._compiled_paper_piece(i0, n0, gyro_T, acc_T, dt_T, noise_T, t_T, p_ext, span_T, (R_out, v_out, R_bi_out, bias_out, P_diag, y_meas), check, record)
-                y_meas[i0:, :, 1:] = 0.0
+                    continue
+                fa.X = X0
+                fa.P[:] = P0
+            for k in range(i, j + 1):
+                _propagate(fa, gyro_T[k], acc_T[k], dt_T[k])
+                if k == next_end:
+                    self._velocity_update(pc, upd, e, k)
+                    e += 1
+                    next_end = ends[e] if e < len(ends) else L
+                check(k)
+                record(k)
+                if self._all_stopped:
+                    break
+            i = j + 1
+
+    def _preintegrated_piece(self, pc: _Piece, upd: _Updates, record, check) -> bool:
+        """The velocity mode's steps of the piece by preintegrated blocks (:mod:`pdr_core.filter.preintegration`), the
+        block left open by the previous piece recomputed whole from its start; False (the caller restores the state)
+        where a check fails inside a block."""
+        fa, op = self._arrays, self._open
+        n_carried = 0 if op is None else op.gyro.shape[0]  # the open block's steps of earlier pieces
+        if op is None:
+            plan = _BlockPlan(upd.ends, 0, pc.i0, pc.gyro_T, pc.acc_T, pc.dt_T)
+        else:  # the open block from its start: its earlier steps in front (extended index k = piece index + n_carried)
+            plan = _BlockPlan(upd.ends, n_carried, 0, np.concatenate([op.gyro, pc.gyro_T]), np.concatenate([op.acc, pc.acc_T]), np.concatenate([op.dt, pc.dt_T]))
+            fa.X, fa.bias, fa.R_bi = op.X.copy(), op.bias.copy(), op.R_bi.copy()
+            fa.P[:] = op.P
+        n_done, X_prior, P_start = self._propagate_blocks(pc, upd, plan, record, check)
+        self._record_block_states(pc, plan, n_done, X_prior)
+        blocks = plan.blocks
+        if not blocks or blocks[-1][2] or n_done < len(blocks):
+            self._open = None  # no block left open (or the run stopped before it)
+        if not self.cfg.p_diag_every_sample:  # P_diag held at the updates': no covariance inside the blocks
+            return True
+        return self._inner_diagonals_checked(pc, plan, n_done, X_prior, P_start)
+
+    def _propagate_blocks(self, pc: _Piece, upd: _Updates, plan: _BlockPlan, record, check) -> tuple:
+        """The plan's blocks one after the other, each by preintegration from the state after the previous one's update
+        (:meth:`_velocity_update`, then the check and the record, at each closed block's end); the open block at the
+        piece's end kept for the next piece (``self._open``). Returns the blocks done, the state before each step
+        ``X_prior`` (n + 1, B, 3, 5) and P at each block's start (blocks, B, 18, 18)."""
+        fa, B, m = self._arrays, pc.B, plan.n_carried
+        blocks, gyro_x, acc_x, dt_x = plan.blocks, plan.gyro, plan.acc, plan.dt
+        consts, pos = {}, {}  # the constants of the blocks of each length, and each block's row in them
+        for n_b, ids in plan.groups.items():
+            idx = np.array([blocks[b_i][0] for b_i in ids])[:, None] + np.arange(n_b)
+            consts[n_b] = block_constants(dt_x[idx, :, 0], fa.g_w, fa.q6.ravel(), fa.q_walk.ravel())
+            pos.update((b_i, k) for k, b_i in enumerate(ids))
+        X_prior = np.empty((dt_x.shape[0] + 1, B, 3, 5))  # the state before each step (after the update at a block's end)
+        P_start = np.empty((len(blocks), B, STATE_DIM, STATE_DIM))
+        n_done = 0
+        for b_i, (s, n_b, closed) in enumerate(blocks):
+            if self._all_stopped:
+                break
+            if not closed:  # kept for the next piece: the block's start and its steps
+                self._open = _OpenBlock(fa.X.copy(), fa.bias.copy(), fa.R_bi.copy(), fa.P.copy(), gyro_x[s:], acc_x[s:], dt_x[s:])
+            P_start[b_i] = fa.P
+            Z, P_end = _propagate_block(fa, gyro_x[s : s + n_b], acc_x[s : s + n_b], consts[n_b].at(pos[b_i]), self._preint_arrays(n_b))
+            X_prior[s : s + n_b + 1] = Z[:, :, :, :5]
+            first, stop = max(s, m) - m, s + n_b - m  # piece indices of the block's steps in this piece
+            pc.R_bi_out[first:stop], pc.bias_out[first:stop] = fa.R_bi, fa.bias
+            fa.X = Z[n_b, :, :, :5].copy()
+            P = fa.P
+            if closed:  # block b_i ends at update b_i
+                np.add(P_end, P_end.mT, out=P)
+                P *= 0.5
+                self._velocity_update(pc, upd, b_i, stop - 1)
+                check(stop - 1)
+                record(stop - 1)
             else:
-                span_T = t_ext[K:] - t_ext[:L]  # t[n] - t[n - K], read for n >= K only
-                y = np.zeros((B, 3))
-                y0_initial = self._y0_initial
-                for i in range(i0, L):
-                    _propagate(fa, gyro_T[i], acc_T[i], dt_T[i])
-                    # measured forward speed: horizontal distance to the recorded position a window back, over the window
-                    if n0 + i >= K:
-                        d = fa.X[:, :2, 4] - p_ext[i, :, :2]
-                        y0 = np.minimum(np.hypot(d[:, 0], d[:, 1]) / span_T[i], cfg.speed_cap_m_s)
-                    else:
-                        y0 = y0_initial
-                    y[:, 0] = y0
-                    codes, gated = _update(fa, y, noise_T[i], None, gate)
-                    if codes is not None or gated is not None:
-                        self._after_update(codes, gated, n0 + i, t_T[i])
-                    check(i)
-                    y_meas[i, :, 0] = y0
-                    record(i)
-                    if self._all_stopped:
-                        break
-                y_meas[i0:, :, 1:] = 0.0
-        if hold:
-            self._hold_between_updates(P_diag, velocity.ends - n0, first)
-        self.n = n0 + L
-        self._p_hist = p_ext[L:].copy()
-        self._t_hist = t_ext[L:].copy()
+                P[:] = P_end
+            n_done = b_i + 1
+        return n_done, X_prior, P_start
 
-        # 3. outputs in the layout of run_filter, (B, L, ...); derived quantities in chunks of samples
-        stop_local = np.where(log.stop >= 0, np.maximum(log.stop - n0, 0), -1)
-        for b in np.flatnonzero(stop_local >= 0):  # never read what a stopped recording left (or never wrote)
-            for x in (R_out, R_bi_out, v_out, bias_out, P_diag, y_meas):
-                x[stop_local[b]:, b] = np.nan
-            p_ext[K + stop_local[b]:, b] = np.nan
+    def _record_block_states(self, pc: _Piece, plan: _BlockPlan, n_done: int, X_prior: np.ndarray) -> None:
+        """The state after each step of the blocks done (R_wi, v_w m/s, p_w m world) into the piece's rows: X_prior one
+        step on (after its update at a block's end)."""
+        if not n_done:
+            return
+        m, K, fa = plan.n_carried, pc.n_window, self._arrays
+        s_last, n_last, _ = plan.blocks[n_done - 1]
+        X_prior[s_last + n_last] = fa.X
+        first, stop = max(plan.k0, m) - m, s_last + n_last - m
+        X_after = X_prior[first + m + 1 : stop + m + 1]
+        pc.R_out[first:stop], pc.v_out[first:stop], pc.p_ext[K + first : K + stop] = X_after[:, :, :, :3], X_after[:, :, :, 3], X_after[:, :, :, 4]
 
-        def batch_major(x: np.ndarray) -> np.ndarray:
-            return np.ascontiguousarray(np.moveaxis(x, 0, 1))
+    def _inner_diagonals_checked(self, pc: _Piece, plan: _BlockPlan, n_done: int, X_prior: np.ndarray, P_start: np.ndarray) -> bool:
+        """The diagonal of P inside the blocks done (:func:`pdr_core.filter.preintegration.inner_diagonals`), all blocks
+        of a length at once, into ``P_diag``, and its checks; False where one fails (its minimum against
+        ``cfg.p_floor``, its sum finite)."""
+        fa, m, blocks, floor = self._arrays, plan.n_carried, plan.blocks, self.cfg.p_floor
+        for n_b, ids in plan.groups.items():
+            ids = [b_i for b_i in ids if b_i < n_done]
+            if not ids:
+                continue
+            first_steps = np.array([blocks[b_i][0] for b_i in ids])
+            idx = first_steps[:, None] + np.arange(n_b)
+            diag = inner_diagonals(P_start[ids], X_prior[idx], plan.dt[idx, :, 0], fa.g_w, fa.q6.ravel(), fa.q_walk.ravel(), self._inner_buffers)
+            keep = idx >= m  # this piece's steps
+            keep[[k for k, b_i in enumerate(ids) if blocks[b_i][2]], -1] = False  # recorded after the update
+            rows = diag[keep]
+            if rows.size and not (rows.min() >= floor and rows.sum() < _INF):
+                return False
+            pc.P_diag[idx[keep] - m] = rows
+        return True
 
-        v_w, p_w = batch_major(v_out), batch_major(p_ext[K:])
-        v_out = p_ext = None  # (memory)
-        q_wi, q_bi, v_body = np.empty((B, L, 4)), np.empty((B, L, 4)), np.empty((B, L, 3))
-        if self._compiled is not None:
-            self._compiled.outputs(R_out, R_bi_out, v_w, q_wi, q_bi, v_body)
-        else:
-            with np.errstate(invalid="ignore"):
-                for k in range(0, L, _CHUNK):
-                    sl = slice(k, k + _CHUNK)
-                    R_wi, R_bi = np.moveaxis(R_out[sl], 0, 1), np.moveaxis(R_bi_out[sl], 0, 1)
-                    q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
-                    v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
-        R_out = R_bi_out = None  # (memory)
-        # Inter: trapezoid increments from the previous sample (the first: the initial position), summed on
-        dt_b = dt_T[:, :, 0].T
-        if first:
-            increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt_b[:, 1:, None]], axis=1)
-            p_inter = np.cumsum(increments, axis=1)
-        else:
-            v_prev = np.concatenate([self._last[3][:, None], v_w[:, :-1]], axis=1)
-            increments = np.concatenate([self._last[4][:, None], 0.5 * (v_prev + v_w) * dt_b[..., None]], axis=1)
-            p_inter = np.cumsum(increments, axis=1)[:, 1:]
-        self._last = (t[:, -1].copy(), gyro[:, -1].copy(), acc[:, -1].copy(), v_w[:, -1].copy(), p_inter[:, -1].copy())
-        bias = batch_major(bias_out)
+    # --- the piece's end ----------------------------------------------------------------------------------------
+    def _carry_over(self, pc: _Piece) -> None:
+        """What the next piece reads: the samples done, the last K positions (m, world) and times (s) of the speed
+        window."""
+        self.n = pc.n0 + pc.L
+        self._p_hist = pc.p_ext[pc.L :].copy()
+        self._t_hist = pc.t_ext[pc.L :].copy()
+
+    def _finish_piece(self, pc: _Piece) -> FilterOutput:
+        """The piece's outputs in the layout of run_filter, (B, L, ...): NaN from a recording's stop on, quaternions
+        (w, x, y, z) of R_wi and R_bi, the body velocity (m/s), the Inter positions (m, world); ``state`` and ``P``
+        after the last sample. Drops the piece's time-major buffers as it goes (memory)."""
+        stop_local = self._blank_stopped(pc)
+        v_w, p_w = _batch_major(pc.v_out), _batch_major(pc.p_ext[pc.n_window :])
+        pc.v_out = pc.p_ext = None  # (memory)
+        q_wi, q_bi, v_body = self._rotation_outputs(pc, v_w)
+        pc.R_out = pc.R_bi_out = None  # (memory)
+        p_inter = self._inter_positions(pc, v_w, p_w)
+        self._last = (pc.t[:, -1].copy(), pc.gyro[:, -1].copy(), pc.acc[:, -1].copy(), v_w[:, -1].copy(), p_inter[:, -1].copy())
+        bias = _batch_major(pc.bias_out)
+        fa = self._arrays
         state = State(
             R_wi=fa.X[:, :, :3].copy(), v_w=fa.X[:, :, 3].copy(), p_w=fa.X[:, :, 4].copy(),
             bg=fa.bias[:, :3].copy(), ba=fa.bias[:, 3:].copy(), R_bi=fa.R_bi.copy(),
         )
         out = FilterOutput(
-            t_s=np.array(t),
+            t_s=np.array(pc.t),
             p_w=p_w,
             p_inter_w=p_inter,
             v_w=v_w,
@@ -953,13 +1070,51 @@ class FastFilter:
             ba=bias[:, :, 3:],
             q_bi_wxyz=q_bi,
             v_body=v_body,
-            noise_diag=noise_diag.copy(),
-            P_diag=batch_major(P_diag),
-            y_meas=batch_major(y_meas),
+            noise_diag=pc.noise_diag.copy(),
+            P_diag=_batch_major(pc.P_diag),
+            y_meas=_batch_major(pc.y_meas),
             state=state,
             P=fa.P.copy(),
         )
         return mask_stopped(out, stop_local)
+
+    def _blank_stopped(self, pc: _Piece) -> np.ndarray:
+        """NaN in the piece's rows from each stopped recording's stop on (never read what it left, or never wrote);
+        returns those rows (B,), -1 for a recording still running."""
+        log, K = self.log, pc.n_window
+        stop_local = np.where(log.stop >= 0, np.maximum(log.stop - pc.n0, 0), -1)
+        for b in np.flatnonzero(stop_local >= 0):
+            for x in (pc.R_out, pc.R_bi_out, pc.v_out, pc.bias_out, pc.P_diag, pc.y_meas):
+                x[stop_local[b]:, b] = np.nan
+            pc.p_ext[K + stop_local[b]:, b] = np.nan
+        return stop_local
+
+    def _rotation_outputs(self, pc: _Piece, v_w: np.ndarray) -> tuple:
+        """``(q_wi, q_bi, v_body)`` (B, L, ...): the quaternions (w, x, y, z) of R_wi and R_bi and the body velocity
+        (m/s, from v_w (B, L, 3) m/s world), by the compiled loop or in chunks of samples."""
+        B, L = pc.B, pc.L
+        q_wi, q_bi, v_body = np.empty((B, L, 4)), np.empty((B, L, 4)), np.empty((B, L, 3))
+        if self._compiled is not None:
+            self._compiled.outputs(pc.R_out, pc.R_bi_out, v_w, q_wi, q_bi, v_body)
+        else:
+            with np.errstate(invalid="ignore"):
+                for k in range(0, L, _CHUNK):
+                    sl = slice(k, k + _CHUNK)
+                    R_wi, R_bi = np.moveaxis(pc.R_out[sl], 0, 1), np.moveaxis(pc.R_bi_out[sl], 0, 1)
+                    q_wi[:, sl], q_bi[:, sl] = rot_to_quat(R_wi), rot_to_quat(R_bi)
+                    v_body[:, sl] = body_velocity(R_wi, R_bi, v_w[:, sl])
+        return q_wi, q_bi, v_body
+
+    def _inter_positions(self, pc: _Piece, v_w: np.ndarray, p_w: np.ndarray) -> np.ndarray:
+        """Inter positions (B, L, 3), m world: trapezoid increments of v_w (m/s) from the previous sample (the run's
+        first: the initial position), summed on from the previous piece's last."""
+        dt_b = pc.dt_T[:, :, 0].T
+        if pc.first:
+            increments = np.concatenate([p_w[:, :1], 0.5 * (v_w[:, :-1] + v_w[:, 1:]) * dt_b[:, 1:, None]], axis=1)
+            return np.cumsum(increments, axis=1)
+        v_prev = np.concatenate([self._last[3][:, None], v_w[:, :-1]], axis=1)
+        increments = np.concatenate([self._last[4][:, None], 0.5 * (v_prev + v_w) * dt_b[..., None]], axis=1)
+        return np.cumsum(increments, axis=1)[:, 1:]
 
 
 def run_filter_fast(
