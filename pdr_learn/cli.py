@@ -35,12 +35,12 @@ def _bar(items, desc):
 @click.option("--acc-mode", type=click.Choice(["linear", "raw"]), default=None, help="Filter acceleration mode (overrides [filter]).")
 @click.option("--resume", type=click.Path(path_type=Path), default=None, help="Continue from a checkpoint (OUT.ckpt of an earlier run).")
 @click.option("--force", is_flag=True, help="Overwrite an existing model file.")
-@click.option("--mode", type=click.Choice(["paper", "velocity"]), default="paper", show_default=True, help="paper: the noise adapter through the differentiable filter; velocity: the velocity-measurement network ([velocity] table of --config).")
+@click.option("--mode", type=click.Choice(["velocity", "paper"]), default="velocity", show_default=True, help="velocity (the default, as for pdr-run and pdr-eval): the velocity-measurement network ([velocity] table of --config); paper: the noise adapter through the differentiable filter.")
 @with_options(CLUSTER_OPTIONS)
 @guarded("pdr-train")
 def train_cmd(data, out, config, val, epochs, max_minutes, seed, acc_mode, resume, force, mode, workers, scheduler) -> None:
-    """Train the noise adapter (or, with --mode velocity, the velocity network) on recordings with a reference
-    and write an ONNX model. Training runs in this process; --workers / --scheduler send the NumPy filter's runs on
+    """Train the velocity network (the default; with --mode paper the noise adapter) on recordings with a
+    reference and write an ONNX model. Training runs in this process; --workers / --scheduler send the NumPy filter's runs on
     the whole validation recordings (the table at the end) to a Dask cluster."""
     from pdr_core.pipeline.cluster import InProcess, open_executor
     from pdr_learn.train import TrainConfig, train

@@ -270,7 +270,7 @@ def test_outputs_under_a_regular_file(walks, tmp_path):
 
     rec = synthetic_inria_recording(tmp_path / "ds")
     assert_clean_error(run_cli("pdr-import", "inria", rec, blocker / "seqs"), f"seqs: cannot be created: {blocker} is a file")
-    assert_clean_error(run_cli("pdr-train", "--data", walks, "--out", blocker / "m.onnx"), f"m.onnx: cannot be created: {blocker} is a file")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", walks, "--out", blocker / "m.onnx"), f"m.onnx: cannot be created: {blocker} is a file")
     assert blocker.read_text() == "x"
 
 
@@ -306,7 +306,7 @@ def test_existing_outputs_are_kept(walks, tmp_path):
     assert inp.read_bytes() == before
     # pdr-train
     (tmp_path / "m.onnx").write_bytes(b"old")
-    assert_clean_error(run_cli("pdr-train", "--data", walks, "--out", tmp_path / "m.onnx"), "m.onnx: exists (use --force to overwrite)")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", walks, "--out", tmp_path / "m.onnx"), "m.onnx: exists (use --force to overwrite)")
     assert (tmp_path / "m.onnx").read_bytes() == b"old"
 
 
@@ -347,9 +347,9 @@ def test_models_that_do_not_fit_pdr_eval(walks, tmp_path):
 def test_pdr_train_bad_checkpoint_and_bad_data_file(walks, tmp_path):
     torch = pytest.importorskip("torch")
     (tmp_path / "junk.ckpt").write_text("not a checkpoint")
-    assert_clean_error(run_cli("pdr-train", "--data", walks, "--out", tmp_path / "m.onnx", "--resume", tmp_path / "junk.ckpt"), "junk.ckpt: cannot be read as a checkpoint")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", walks, "--out", tmp_path / "m.onnx", "--resume", tmp_path / "junk.ckpt"), "junk.ckpt: cannot be read as a checkpoint")
     torch.save({"net": {"w": torch.zeros(2)}}, tmp_path / "other.ckpt")
-    assert_clean_error(run_cli("pdr-train", "--data", walks, "--out", tmp_path / "m.onnx", "--resume", tmp_path / "other.ckpt"), "other.ckpt: is not a pdr-train checkpoint")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", walks, "--out", tmp_path / "m.onnx", "--resume", tmp_path / "other.ckpt"), "other.ckpt: is not a pdr-train checkpoint")
     # a bad file among the training data is reported and skipped; the others train; exit 2
     data = tmp_path / "data"
     data.mkdir()
@@ -359,7 +359,7 @@ def test_pdr_train_bad_checkpoint_and_bad_data_file(walks, tmp_path):
     _copy(walks / "walk0.h5", data / "holes.h5", lambda fh: (fh["imu/gyro"].__setitem__((300, 0), np.nan), fh.attrs.__setitem__("name", "holes")))
     cfg = tmp_path / "t.toml"
     cfg.write_text("[train]\nwindow = 300\nbatch = 1\nepochs = 1\nsteps_per_epoch = 1\nval_window = 400\nthreads = 1\n")
-    res = run_cli("pdr-train", "--data", data, "--out", tmp_path / "m.onnx", "--config", cfg, "--val", "walk1")
+    res = run_cli("pdr-train", "--mode", "paper", "--data", data, "--out", tmp_path / "m.onnx", "--config", cfg, "--val", "walk1")
     assert_clean_error(res, "broken.h5: not an HDF5 file")
     assert f"pdr-train: notice: {data / 'holes.h5'}: /imu/gyro: 1 non-finite sample(s)" in res.stderr
     assert "training on 2 recording(s), validating on 1: walk1" in res.stderr, res.stderr[-2000:]

@@ -242,7 +242,7 @@ def test_pdr_eval_on_a_folder_mixing_both_kinds(demo_pair, tmp_path):
 
 def test_pdr_train_leaves_a_waypoint_recording_out(demo_pair, tmp_path):
     d, _ = demo_pair
-    res = run_cli("pdr-train", "--data", d / "waypoints.h5", "--out", tmp_path / "m.onnx", "--epochs", "1")
+    res = run_cli("pdr-train", "--mode", "paper", "--data", d / "waypoints.h5", "--out", tmp_path / "m.onnx", "--epochs", "1")
     assert_clean_error(res, "has a waypoints reference: training needs a dense (motion-capture) one")
 
 

@@ -49,7 +49,7 @@ def data_dir(tmp_path_factory):
 
 def test_train_end_to_end_and_resume(data_dir, tmp_path):
     out = tmp_path / "full.onnx"
-    res = run_cli("pdr-train", "--data", data_dir, "--out", out, "--config", data_dir / "train.toml", "--val", "sim_pocket")
+    res = run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", out, "--config", data_dir / "train.toml", "--val", "sim_pocket")
     assert res.returncode == 0, res.stderr[-3000:]
     assert "| sim_pocket |" in res.stdout and "validating on 1: sim_pocket" in res.stderr
     a = OnnxAdapter(out)
@@ -60,9 +60,9 @@ def test_train_end_to_end_and_resume(data_dir, tmp_path):
     assert all(np.isfinite(float(r["train_loss"])) for r in rows[1:])
     # the same run in two halves (stop after 2 epochs, resume to 3) gives the same model
     half = tmp_path / "half.onnx"
-    r1 = run_cli("pdr-train", "--data", data_dir, "--out", half, "--config", data_dir / "train.toml", "--val", "sim_pocket", "--epochs", "2")
+    r1 = run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", half, "--config", data_dir / "train.toml", "--val", "sim_pocket", "--epochs", "2")
     assert r1.returncode == 0, r1.stderr[-3000:]
-    r2 = run_cli("pdr-train", "--data", data_dir, "--out", half, "--config", data_dir / "train.toml", "--val", "sim_pocket", "--resume", half.with_suffix(".ckpt"))
+    r2 = run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", half, "--config", data_dir / "train.toml", "--val", "sim_pocket", "--resume", half.with_suffix(".ckpt"))
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert "resumed from" in r2.stderr
     x = np.random.default_rng(0).normal(size=(1, 6, 500))
@@ -78,7 +78,7 @@ def test_normalisation_from_the_training_recordings_or_none(data_dir, tmp_path):
         cfg = tmp_path / "c.toml"
         cfg.write_text(TOML.replace("[train]\n", "[train]\n" + extra).replace("epochs = 3", "epochs = 1"))
         out = tmp_path / "n.onnx"
-        res = run_cli("pdr-train", "--data", data_dir, "--out", out, "--config", cfg, "--val", "sim_pocket", "--force")
+        res = run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", out, "--config", cfg, "--val", "sim_pocket", "--force")
         assert res.returncode == 0, res.stderr[-3000:]
         norm = json.loads(OnnxAdapter(out).contract.metadata["normalisation"])
         assert len(norm["mean"]) == n_ch
@@ -109,12 +109,12 @@ def test_non_finite_batch_is_skipped_and_weights_untouched(data_dir):
 
 def test_bad_input(data_dir, tmp_path):
     cfgf = data_dir / "train.toml"
-    assert_clean_error(run_cli("pdr-train", "--data", tmp_path / "none", "--out", tmp_path / "m.onnx", "--config", cfgf), "none: no such file or folder")
-    assert_clean_error(run_cli("pdr-train", "--data", data_dir, "--out", tmp_path / "m.txt", "--config", cfgf), "must end in .onnx")
-    assert_clean_error(run_cli("pdr-train", "--data", data_dir, "--out", tmp_path / "m.onnx", "--config", cfgf, "--val", "nothing*"), "no recording matches the validation patterns")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", tmp_path / "none", "--out", tmp_path / "m.onnx", "--config", cfgf), "none: no such file or folder")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", tmp_path / "m.txt", "--config", cfgf), "must end in .onnx")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", tmp_path / "m.onnx", "--config", cfgf, "--val", "nothing*"), "no recording matches the validation patterns")
     (tmp_path / "exists.onnx").write_bytes(b"x")
-    assert_clean_error(run_cli("pdr-train", "--data", data_dir, "--out", tmp_path / "exists.onnx", "--config", cfgf), "exists (use --force to overwrite)")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", tmp_path / "exists.onnx", "--config", cfgf), "exists (use --force to overwrite)")
     bad = tmp_path / "bad.toml"
     bad.write_text("[train]\nwindoww = 3\n")
-    assert_clean_error(run_cli("pdr-train", "--data", data_dir, "--out", tmp_path / "m.onnx", "--config", bad), "unknown configuration key(s): windoww")
+    assert_clean_error(run_cli("pdr-train", "--mode", "paper", "--data", data_dir, "--out", tmp_path / "m.onnx", "--config", bad), "unknown configuration key(s): windoww")
     assert not (tmp_path / "m.onnx").exists()

@@ -20,6 +20,7 @@ import numpy as np
 import pdr_core.strict_json as strict_json
 from pdr_core.errors import InputError
 from pdr_core.filter.lie import quat_slerp
+from pdr_core.io.importers._sync import clipped_samples
 
 FORMAT_NAME = "pdr-sequence"
 FORMAT_VERSION = 1
@@ -508,6 +509,16 @@ def _repair_imu(seq: Sequence, path: Path, max_s: float) -> None:
 # --- reading in pieces -------------------------------------------------------------------------------
 
 _IMU = (("t_s", "/imu/t"), ("gyro_rad_s", "/imu/gyro"), ("acc_lin_m_s2", "/imu/acc_lin"), ("acc_m_s2", "/imu/acc"), ("q_device_wxyz", "/imu/q_device"), ("acc_clipped", "/imu/acc_clipped"))
+
+
+def clipped_count(seq: Sequence, i0: int = 0) -> int:
+    """Accelerometer samples at the sensor's range from row ``i0``: the importer's ``/imu/acc_clipped`` where the
+    file has it, else the importers' own test on the samples (:func:`pdr_core.io.importers._sync.clipped_samples`, the test the importers write ``/imu/acc_clipped`` with)."""
+    if seq.acc_clipped is not None:
+        return int(np.count_nonzero(seq.acc_clipped[i0:]))
+    if seq.acc_m_s2 is None or len(seq) - i0 < 2:
+        return 0
+    return int(np.count_nonzero(clipped_samples(seq.acc_m_s2[i0:])[0]))
 
 
 def recording_size(path: "str | os.PathLike[str]") -> tuple[int, float] | None:

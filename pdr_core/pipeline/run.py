@@ -22,8 +22,7 @@ from pdr_core.evaluation.metrics import evaluate as eval_metrics
 from pdr_core.filter.iekf import make_state
 from pdr_core.filter.inputs import estimates_of
 from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
-from pdr_core.io.importers._sync import clipped_samples
-from pdr_core.io.sequence import check_preconditions, read_sequence, Sequence
+from pdr_core.io.sequence import check_preconditions, clipped_count, read_sequence, Sequence
 from pdr_core.model import fusion
 from pdr_core.model.modes import MeasurementMode, Piece, mode_of, pad_rows
 from pdr_core.pipeline.cluster import cached_adapter
@@ -138,16 +137,6 @@ def run_batch(seqs: list[Sequence], inits: list[InitialState], cfg: FilterConfig
             }
         )
     return res
-
-
-def clipped_count(seq: Sequence, i0: int = 0) -> int:
-    """Accelerometer samples at the sensor's range from row ``i0``: the importer's ``/imu/acc_clipped`` where the
-    file has it, else the importers' own test on the samples (:func:`pdr_core.io.importers._sync.clipped_samples`)."""
-    if seq.acc_clipped is not None:
-        return int(np.count_nonzero(seq.acc_clipped[i0:]))
-    if seq.acc_m_s2 is None or len(seq) - i0 < 2:
-        return 0
-    return int(np.count_nonzero(clipped_samples(seq.acc_m_s2[i0:])[0]))
 
 
 def run_sequences(

@@ -33,11 +33,11 @@ from pdr_core.errors import InputError
 from pdr_core.evaluation.metrics import evaluate as eval_metrics
 from pdr_core.filter.iekf import make_state
 from pdr_core.filter.inputs import estimates_of
-from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, SequenceReader, check_preconditions
+from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, SequenceReader, check_preconditions, clipped_count
 from pdr_core.io.sinks import ResultSink, Sinks, TrajectorySink
 from pdr_core.model.modes import Piece, mode_of
 from pdr_core.pipeline.init import initial_covariance, initial_state, with_device_gyro_bias
-from pdr_core.pipeline.run import RunResult, clipped_count, filter_acc, run_pieces
+from pdr_core.pipeline.run import RunResult, filter_acc, run_pieces
 
 STREAM_MIN_S = 600.0  # pdr-run streams recordings longer than this (s)
 INIT_HEAD_S = 600.0  # the initial state is found in this first part of the recording (s)
