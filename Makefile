@@ -25,7 +25,7 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest
 
-# the slice to run while editing: no development recordings, no test marked slow (about 6 min here, 13 for all)
+# the slice to run while editing: no development recordings, no test marked slow (about 6-7 min here, 15-18 for all)
 test-fast: setup
 	$(BIN)/python -m pytest -m "not slow and not realdata"
 
