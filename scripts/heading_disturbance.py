@@ -3,8 +3,8 @@
     python scripts/heading_disturbance.py "NAME=GLOB" ["NAME=GLOB" ...] [--every 20]
 
 For every ``--every``-th sample of each recording, the phone's own orientation's turn about the vertical away from
-its gyro over the 2 s before (the drift of :func:`pdr_core.model.fusion.heading_disturbed`, without the run's gyro
-bias), and the share of samples beyond 3 (the test's threshold), 5, 8, 12 and 20 deg, averaged over the group's
+its gyro over the 2 s before (:func:`pdr_core.model.fusion.heading_drift_rad`, the drift the disturbance test
+thresholds, without the run's gyro bias), and the share of samples beyond 3 (the test's threshold), 5, 8, 12 and 20 deg, averaged over the group's
 recordings; with a motion-capture reference, the standard deviation of the phone's heading against it (median over
 the recordings). Table in docs/results.md, "The verdict's heading rule".
 """
@@ -19,6 +19,7 @@ import numpy as np
 from pdr_core.evaluation.reference import gt_on_clock
 from pdr_core.filter.lie import quat_to_rot
 from pdr_core.io.sequence import read_sequence
+from pdr_core.model.fusion import heading_drift_rad
 from pdr_core.model.velocity import yaw_of_rotation
 
 THRESHOLDS_DEG = (3, 5, 8, 12, 20)
@@ -26,12 +27,10 @@ WINDOW_S = 2.0
 
 
 def drift_deg(seq, every: int) -> np.ndarray:
-    """|turn of the phone's heading away from its gyro| over the WINDOW_S before every ``every``-th sample, deg."""
-    R = quat_to_rot(np.asarray(seq.q_device_wxyz, dtype=float))
-    W = int(round(WINDOW_S * seq.rate_hz))
-    inc = yaw_of_rotation(R[1:] @ R[:-1].mT) - np.einsum("nj,nj->n", R[:-1, 2, :], seq.gyro_rad_s[:-1]) / seq.rate_hz
-    cs = np.concatenate([[0.0], np.cumsum(inc)])
-    return np.abs(np.degrees(cs[W:] - cs[:-W]))[::every]
+    """|turn of the phone's heading away from its gyro| over the WINDOW_S before every ``every``-th sample, deg
+    (:func:`pdr_core.model.fusion.heading_drift_rad`, the disturbance test's own drift, without a gyro bias)."""
+    ends = np.arange(int(round(WINDOW_S * seq.rate_hz)), len(seq), every)
+    return np.abs(np.degrees(heading_drift_rad(seq.gyro_rad_s, seq.q_device_wxyz, ends, seq.rate_hz, np.zeros(3), WINDOW_S)))
 
 
 def heading_error_std_deg(seq) -> float | None:

@@ -882,6 +882,13 @@ class FastFilter:
         self._open = None
         self._stepped_piece(pc, upd, record, check)
 
+    def _update_then_next(self, pc, upd, e: int, k: int, ends: np.ndarray, L: int) -> tuple[int, int]:
+        """The velocity update ``e`` at step ``k`` (:meth:`_velocity_update`); the next update's number and step
+        (``L``: none left in the piece)."""
+        self._velocity_update(pc, upd, e, k)
+        e += 1
+        return e, int(ends[e]) if e < len(ends) else L
+
     def _velocity_update(self, pc: _Piece, upd: _Updates, e: int, i: int) -> None:
         """Velocity update e, after step i's propagation (its window's end): the recordings whose measured values
         (m/s, frame L) are not finite stop, then the update, the aids' updates, their failures and gating counted;
@@ -923,9 +930,7 @@ class FastFilter:
                 inner = P_diag[i:j]  # the steps before j: checked right after their propagation
                 if j == i or (inner.min() >= floor and inner.sum() < _INF):
                     if j == next_end:
-                        self._velocity_update(pc, upd, e, j)
-                        e += 1
-                        next_end = ends[e] if e < len(ends) else L
+                        e, next_end = self._update_then_next(pc, upd, e, j, ends, L)
                     check(j)
                     record(j)
                     i = j + 1
@@ -935,9 +940,7 @@ class FastFilter:
             for k in range(i, j + 1):
                 _propagate(fa, gyro_T[k], acc_T[k], dt_T[k])
                 if k == next_end:
-                    self._velocity_update(pc, upd, e, k)
-                    e += 1
-                    next_end = ends[e] if e < len(ends) else L
+                    e, next_end = self._update_then_next(pc, upd, e, k, ends, L)
                 check(k)
                 record(k)
                 if self._all_stopped:

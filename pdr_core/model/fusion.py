@@ -138,22 +138,29 @@ def lost_updates(net_m_s: np.ndarray, step_m_s: np.ndarray, walking: np.ndarray,
     return lost, SpeedHistory(net[keep].copy(), step[keep].copy(), walk[keep].copy())
 
 
-def heading_disturbed(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, ends: np.ndarray, rate_hz: float, bg_rad_s: np.ndarray, cfg) -> np.ndarray:
-    """The magnetic-disturbance test at the window ends (E,) bool: over the ``yaw_disturbance_window_s`` before each,
-    the phone's world frame turned about the vertical, away from its gyro (less the run's gyro bias), by more
-    than ``yaw_disturbance_deg``. Per sample ``k``: ``yaw(R_{k+1} R_k^T) - (R_k (w_k - b_g))_z dt``, summed over
-    the window (samples before the arrays' first are not counted)."""
+def heading_drift_rad(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, ends: np.ndarray, rate_hz: float, bg_rad_s: np.ndarray, window_s: float) -> np.ndarray:
+    """How far the phone's world frame turned about the vertical away from its gyro (less ``bg_rad_s``) over the
+    ``window_s`` before each of ``ends`` (E,) rad. Per sample ``k``: ``yaw(R_{k+1} R_k^T) - (R_k (w_k - b_g))_z dt``,
+    summed over the window (samples before the arrays' first are not counted)."""
     ends = np.asarray(ends, dtype=np.int64)
-    if not np.isfinite(cfg.yaw_disturbance_deg) or not len(ends):
-        return np.zeros(len(ends), dtype=bool)
-    lo = max(0, int(ends.min()) - int(round(cfg.yaw_disturbance_window_s * rate_hz)))
+    if not len(ends):
+        return np.zeros(0)
+    lo = max(0, int(ends.min()) - int(round(window_s * rate_hz)))
     hi = int(ends.max()) + 1
     R = quat_to_rot(np.asarray(q_device_wxyz, dtype=float)[lo:hi])
     w = np.asarray(gyro_rad_s, dtype=float)[lo:hi] - bg_rad_s
     d = yaw_of_rotation(R[1:] @ R[:-1].mT) - np.einsum("nj,nj->n", R[:-1, 2, :], w[:-1]) / rate_hz  # d[k - lo]: sample k to k + 1
-    W = max(1, int(round(cfg.yaw_disturbance_window_s * rate_hz)))
+    W = max(1, int(round(window_s * rate_hz)))
     idx = (ends - lo)[:, None] - W + np.arange(W)[None, :]
-    drift = np.where(idx >= 0, d[np.clip(idx, 0, None)], 0.0).sum(axis=1)
+    return np.where(idx >= 0, d[np.clip(idx, 0, None)], 0.0).sum(axis=1)
+
+
+def heading_disturbed(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, ends: np.ndarray, rate_hz: float, bg_rad_s: np.ndarray, cfg) -> np.ndarray:
+    """The magnetic-disturbance test at the window ends (E,) bool: the :func:`heading_drift_rad` over the
+    ``yaw_disturbance_window_s`` before each beyond ``yaw_disturbance_deg``."""
+    if not np.isfinite(cfg.yaw_disturbance_deg) or not len(ends):
+        return np.zeros(len(ends), dtype=bool)
+    drift = heading_drift_rad(gyro_rad_s, q_device_wxyz, ends, rate_hz, bg_rad_s, cfg.yaw_disturbance_window_s)
     return np.abs(drift) > np.radians(cfg.yaw_disturbance_deg)
 
 

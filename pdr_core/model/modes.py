@@ -239,8 +239,8 @@ class PaperMode(MeasurementMode):
         steps = []
         for run, s, k, L in zip(runs, piece.rows, piece.k, piece.lens):
             ends = _grid(self._every(run.rate_hz), piece.r0, L)
-            _, acc, _, _, k_run = run_rows(s, k, piece.r0, piece.n)
-            steps.append((ends, None if acc is None else step_windows(acc, ends - piece.r0 + k_run, s.rate_hz, cfg)))
+            k_run = min(k, piece.r0)  # the context rows inside the run (the windows end inside the piece's own rows)
+            steps.append((ends, None if s.acc_m_s2 is None else step_windows(s.acc_m_s2[k - k_run :], ends - piece.r0 + k_run, s.rate_hz, cfg)))
         return Measurements(np.stack(noise), updates=steps)
 
     def record(self, runs: list[PaperRun], piece: Piece, meas: Measurements, v_w: np.ndarray) -> None:
