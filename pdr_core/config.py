@@ -131,8 +131,10 @@ class FilterConfig:
     # recovery)
     yaw_aid_recover_after: int = 0
     # the magnetic-disturbance test: a yaw update is refused where the phone's heading turned away from its gyro by
-    # more than yaw_disturbance_deg over the yaw_disturbance_window_s before it (inf: no test)
-    yaw_disturbance_deg: float = 3.0
+    # more than yaw_disturbance_deg over the yaw_disturbance_window_s before it (inf: no test; 8 deg: an undisturbed
+    # phone's own heading moves that far in a quarter of the windows, a disturbed one's in 40%, docs/results.md, "The
+    # disturbance test's threshold and the steps' weight")
+    yaw_disturbance_deg: float = 8.0
     yaw_disturbance_window_s: float = 2.0
     # velocity mode, the walker's speed: "fused" (the network's velocity and the step measurement, the network's
     # speed set aside where it disagrees with the steps persistently), "network" (the network alone), "steps" (the
@@ -145,12 +147,13 @@ class FilterConfig:
     # the step measurement (pdr_core.model.steps): the window it looks at, Weinberg's constant (m per
     # (m/s^2)^(1/4), fitted on training walks: scripts/fit_step_length.py), the speed's standard deviation
     # step_speed_std_m_s + step_speed_rel_std * speed (a single window's scatter, 0.1 + 0.15 speed, times
-    # sqrt(20): the 20 updates a 2-s window spans share its errors), the zero velocity's where the phone is at rest,
-    # the gate
+    # sqrt(20): the 20 updates a 2-s window spans share its errors; times 1.5 since 2026-12-24: a walker's and a
+    # phone's step-length bias lasts longer than a window, docs/results.md "The disturbance test's threshold and the
+    # steps' weight"), the zero velocity's where the phone is at rest, the gate
     step_window_s: float = 2.0
     step_weinberg_k: float = 0.40
-    step_speed_std_m_s: float = 0.45
-    step_speed_rel_std: float = 0.67
+    step_speed_std_m_s: float = 0.675
+    step_speed_rel_std: float = 1.0
     step_still_std_m_s: float = 0.05
     step_gate_sigmas: float = 4.0
     # the consistency test between the two speeds: over the last speed_check_window_s, where the steps show a

@@ -174,8 +174,8 @@ def test_consistency_test_marks_a_persistently_short_network_and_pieces_agree():
 
 
 def test_disturbance_test_finds_a_heading_that_leaves_the_gyro():
-    """A phone orientation that follows the gyro except for 10 s where its world frame turns by 30 deg (a magnet):
-    the updates there are refused, the others not."""
+    """A phone orientation that follows the gyro except for 10 s where its world frame turns by 60 deg (a magnet,
+    12 deg per 2 s against the test's 8): the updates there are refused, the others not."""
     rate = 100.0
     n = 4000
     rng = np.random.default_rng(1)
@@ -187,7 +187,7 @@ def test_disturbance_test_finds_a_heading_that_leaves_the_gyro():
     steps = so3_exp(gyro / rate)
     for k in range(n - 1):
         R[k + 1] = R[k] @ steps[k]
-    turn = np.clip((np.arange(n) - 1500) / 1000.0, 0.0, 1.0) * np.radians(30.0)  # 3 deg/s between 15 and 25 s
+    turn = np.clip((np.arange(n) - 1500) / 1000.0, 0.0, 1.0) * np.radians(60.0)  # 6 deg/s between 15 and 25 s
     R_dev = so3_exp(np.stack([0 * turn, 0 * turn, turn], 1)) @ R
     ends = np.arange(20, n, 20)
     cfg = mode_defaults("velocity")
@@ -195,6 +195,10 @@ def test_disturbance_test_finds_a_heading_that_leaves_the_gyro():
     t_e = ends / rate
     assert bad[(t_e > 17.5) & (t_e < 25)].all()
     assert not bad[(t_e < 14.5) | (t_e > 27.5)].any()
+    # an orientation's own slow correction (2 deg/s for 10 s, 4 deg per 2 s: as undisturbed phones move about half
+    # the time, docs/results.md) is not a disturbance
+    slow = so3_exp(np.stack([0 * turn, 0 * turn, turn / 3.0], 1)) @ R
+    assert not fusion.heading_disturbed(gyro, rot_to_quat(slow), ends, rate, np.zeros(3), cfg).any()
     # in pieces (each with the window's samples in front): the same
     piece = fusion.heading_disturbed(gyro[1000:], rot_to_quat(R_dev[1000:]), ends[ends >= 1200] - 1000, rate, np.zeros(3), cfg)
     np.testing.assert_array_equal(piece, bad[ends >= 1200])

@@ -266,9 +266,9 @@ WALKING_MIN_FRACTION = 0.1  # of the run's updates with a walking rhythm, in a r
 VERDICT_MIN_S = 20.0
 LOST_MAX_FRACTION = 0.3  # of the walking updates where the network's speed was set aside
 # of the scheduled heading updates refused (disturbance) or gated: an undisturbed phone's own orientation turns away
-# from its gyro by more than the disturbance test's 3 deg per 2 s in about half the windows (Inria's recordings
-# without a disturbance 51%, with one 62%; the museum 51%; docs/results.md, "The verdict's heading rule"), so only
-# a run that took almost none of it is suspect
+# from its gyro by more than the disturbance test's 8 deg per 2 s in about a quarter of the windows (Inria's
+# recordings without a disturbance 26%, with one 40%; the museum 25%; docs/results.md, "The verdict's heading rule"),
+# so only a run that took almost none of it is suspect
 HEADING_MAX_REJECTED = 0.8
 CLIPPED_MAX_FRACTION = 0.005  # of the samples at the accelerometer's range (/imu/acc_clipped, or the importers' test)
 VEHICLE_SPEED_M_S = 2.5  # a median speed above this is no walk
