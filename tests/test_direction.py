@@ -80,3 +80,18 @@ def test_a_carry_change_is_followed_within_the_window():
     err1, err2 = _direction_error_deg(out[:300], R1, d1), _direction_error_deg(out[300:], R2, d2)
     assert err1[:255].max() < 10.0 and err2[45:].max() < 10.0  # outside the window: the carry's own direction
     assert err1[-5:].min() > 20.0  # just before the change: the two mixed (the price of the centred window)
+
+
+def test_running_sums_carried_from_piece_to_piece_are_the_whole_runs():
+    """The phone-axis sums of a run's pieces, each started from the sum before it, are the whole run's bit for bit
+    (what lets a streamed run hold its directions steady over a buffer: pdr_core.model.modes.NetworkAhead)."""
+    from pdr_core.model.direction import phone_sums
+
+    y, R_il, _ = _windows(500, seed=3)
+    whole = phone_sums(y, R_il)
+    parts, cs = [whole[:1]], np.zeros((1, 3))
+    for a, b in ((0, 7), (7, 8), (8, 130), (130, 131), (131, 500)):
+        cs = phone_sums(y[a:b], R_il[a:b], before=cs[-1])
+        parts.append(cs[1:])
+    np.testing.assert_array_equal(np.concatenate(parts), whole)
+    assert np.abs(whole[-1]).max() > 10.0  # sums that grew: the rounding of another order would show

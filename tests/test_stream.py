@@ -281,3 +281,56 @@ def test_pdr_run_draws_a_long_recordings_progress_over_its_rows(recording, tmp_p
     assert failures == 0 and len(rows) == 1
     (bar,) = [b for b in bars if b.desc.startswith("streaming")]
     assert bar.closed and bar.steps >= 1 and bar.n == bar.total == rows[0].extra["n_samples"]
+
+
+def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatch):
+    """A streamed velocity run measures the network only a window ahead of the filter (in 7 s pieces, a 30 s window
+    on either side): its buffer of the network's sums never spans more than twice the window and two pieces of
+    updates, far fewer than the run's; the directions it hands on are those held steady over the whole run's
+    measurements, bit for bit, and the result is the whole run's."""
+    from pdr_core.model import fusion, modes
+
+    seq, _ = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement="pocket", seed=5))
+    path = tmp_path / "walk.h5"
+    write_sequence(seq, path)
+    adapter = load_adapter(Path(__file__).resolve().parents[1] / "models" / "velocity.onnx")
+    cfg = mode_defaults("velocity")
+    made = []
+
+    class Watched(modes.NetworkAhead):
+        """Keeps each piece's measurements as measured and as handed on."""
+
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.measured, self.handed, self.held = [], [], []
+            made.append(self)
+
+        def feed(self, piece):
+            super().feed(piece)
+            self.measured.append([tuple(np.array(x) for x in m) for m in self.pending[-1][1]])
+            self.held.append(len(self.pending))
+
+        def ready(self, ended):
+            for piece in super().ready(ended):
+                self.handed.append(np.array(self.runs[0].network[1]))
+                yield piece
+
+    monkeypatch.setattr(modes, "NetworkAhead", Watched)
+    ref = run_sequences([read_sequence(path)], adapter, cfg, init_mode="gt")[0]
+    res = stream_run(path, adapter, cfg, tmp_path / "out.h5", init_mode="gt", piece_s=7.0)
+    # the network's float32 windows computed in pieces differ from the whole recording's (~1e-8 m, its variances
+    # ~1e-6 relative), as they did before the look-ahead
+    assert_file_equals_run(tmp_path / "out.h5", ref, tol=1e-6)
+    num = lambda d: {k: v for k, v in d.items() if isinstance(v, float)}  # noqa: E731
+    assert num(res.fusion) == pytest.approx(num(ref.fusion), rel=1e-9, nan_ok=True) and {k: v for k, v in res.fusion.items() if k not in num(res.fusion)} == {k: v for k, v in ref.fusion.items() if k not in num(ref.fusion)}
+    whole, streamed = made  # one look-ahead each: the whole run's over its one piece, the streamed run's
+    e, y, _, R_il, inside = (np.concatenate([m[0][j] for m in streamed.measured]) for j in range(5))
+    assert inside.all() and len(streamed.handed) == len(streamed.measured) > 20
+    np.testing.assert_array_equal(np.concatenate(streamed.handed), fusion.steady_directions(adapter, e, y, R_il, cfg, 200.0))
+    half, ue = streamed.half, adapter.contract.update_every
+    per_piece = int(np.ceil(7.0 * 200.0 / ue))
+    n_updates = len(ref.t_s) // ue
+    assert half == 300 and whole.peak >= n_updates - 1
+    assert streamed.peak <= 2 * half + 2 * per_piece < 0.7 * n_updates
+    assert 2 <= max(streamed.held) <= 2 + half // per_piece  # pieces held until the window after them is in
+    assert not streamed.pending and streamed.sums[0].shape[0] - 1 <= half + per_piece  # all handed on, the rest dropped

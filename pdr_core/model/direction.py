@@ -6,8 +6,8 @@ carry changes (the phone taken from the hand to a pocket), while the network's r
 to window on a phone or a walker it never saw. :func:`smooth_directions` replaces each window's direction by the
 speed-weighted mean of the network's velocities, expressed in the phone's own axes, over the updates within
 ``half_width`` on either side (centred: the run uses the network's readings up to ``half_width`` ahead; a streamed
-run computes them for the whole recording first, :func:`pdr_core.pipeline.stream.stream_run`). The speeds are
-kept.
+run computes them piece by piece that far ahead of the filter, :class:`pdr_core.model.modes.NetworkAhead`). The
+speeds are kept.
 
 In the phone's axes the mean is taken in 3-D (``R_il v_L``), so the windows' choice of the phone axis that defines
 L (x, or y near the vertical) does not matter; the mean is brought back into each window's L frame and its
@@ -30,6 +30,29 @@ def phone_velocities(y_l: np.ndarray, R_il: np.ndarray) -> np.ndarray:
     return np.einsum("eij,ej->ei", np.asarray(R_il, dtype=float), v)
 
 
+def phone_sums(y_l: np.ndarray, R_il: np.ndarray, before: np.ndarray | None = None) -> np.ndarray:
+    """The running sums (E + 1, 3) m/s of the network's phone-axis velocities (:func:`phone_velocities`): row j the
+    sum of the first j. ``before`` (3,): the sum of the updates before these (a run's earlier pieces), then row 0,
+    each added in the whole run's order (the same numbers, bit for bit)."""
+    v = phone_velocities(y_l, R_il)
+    if before is None:
+        return np.concatenate([np.zeros((1, 3)), np.cumsum(v, axis=0)])
+    return np.cumsum(np.concatenate([np.asarray(before, dtype=float)[None], v]), axis=0)
+
+
+def directions_of_sums(y_l: np.ndarray, R_il: np.ndarray, m_i: np.ndarray) -> np.ndarray:
+    """The velocities ``y_l`` (E, 3) in L with each horizontal direction that of ``m_i`` (E, 3) m/s, a sum of
+    phone-axis velocities, brought into the window's L frame (the window's own where it has none); speeds and the
+    third component kept; a new array."""
+    y = np.array(y_l, dtype=float)
+    m_l = np.einsum("eji,ej->ei", np.asarray(R_il, dtype=float), m_i)  # into each window's L frame
+    psi = np.arctan2(m_l[:, 1], m_l[:, 0])
+    speed = np.hypot(y[:, 0], y[:, 1])
+    ok = np.hypot(m_l[:, 0], m_l[:, 1]) > 0.0  # no direction at all around it: the window's own
+    y[ok, 0], y[ok, 1] = speed[ok] * np.cos(psi[ok]), speed[ok] * np.sin(psi[ok])
+    return y
+
+
 def smooth_directions(y_l: np.ndarray, R_il: np.ndarray, half_width: int) -> np.ndarray:
     """The network's velocities (E, 3) in L with each horizontal direction the mean direction of the phone-axis
     velocities of the updates ``e - half_width .. e + half_width`` (fewer at the ends); speeds and the third
@@ -39,15 +62,10 @@ def smooth_directions(y_l: np.ndarray, R_il: np.ndarray, half_width: int) -> np.
     if half_width <= 0 or E == 0:
         return y
     R_il = np.asarray(R_il, dtype=float)
-    cs = np.concatenate([np.zeros((1, 3)), np.cumsum(phone_velocities(y, R_il), axis=0)])
+    cs = phone_sums(y, R_il)
     i = np.arange(E)
     m_i = cs[np.minimum(i + half_width + 1, E)] - cs[np.maximum(i - half_width, 0)]
-    m_l = np.einsum("eji,ej->ei", R_il, m_i)  # into each window's L frame
-    psi = np.arctan2(m_l[:, 1], m_l[:, 0])
-    speed = np.hypot(y[:, 0], y[:, 1])
-    ok = np.hypot(m_l[:, 0], m_l[:, 1]) > 0.0  # no direction at all around it: the window's own
-    y[ok, 0], y[ok, 1] = speed[ok] * np.cos(psi[ok]), speed[ok] * np.sin(psi[ok])
-    return y
+    return directions_of_sums(y, R_il, m_i)
 
 
 def half_width_updates(direction_window_s: float, update_dt_s: float) -> int:

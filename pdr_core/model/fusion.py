@@ -180,12 +180,17 @@ def network_measurements(adapter, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray, 
     return adapter.velocity_measurements(gyro_rad_s - bg_rad_s, acc_m_s2, gravity_i, cfg, rate_hz=rate_hz, ends=ends)
 
 
+def direction_half_width(adapter, ends: np.ndarray | None, cfg, rate_hz: float) -> int:
+    """``cfg.direction_window_s`` in updates (:func:`~pdr_core.model.direction.half_width_updates`; 0: off)."""
+    return half_width_updates(cfg.direction_window_s, update_interval_s(adapter, ends, rate_hz))
+
+
 def steady_directions(adapter, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray, cfg, rate_hz: float, n_samples: int | None = None) -> np.ndarray:
     """The network's velocities with their directions held steady relative to the phone over
     ``cfg.direction_window_s`` (:func:`~pdr_core.model.direction.smooth_directions`); the updates at or past
     ``n_samples`` (padding) neither move nor take part in a mean. A new array."""
     m = len(ends) if n_samples is None else int(np.searchsorted(ends, n_samples))
-    k = half_width_updates(cfg.direction_window_s, update_interval_s(adapter, ends, rate_hz))
+    k = direction_half_width(adapter, ends, cfg, rate_hz)
     return np.concatenate([smooth_directions(y_l[:m], R_il[:m], k), np.array(y_l[m:], dtype=float)])
 
 

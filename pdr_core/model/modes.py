@@ -8,7 +8,8 @@
 
 The pipeline asks the mode, never the adapter's mode string: what a recording must hold (:meth:`check_recording`),
 the default configuration (:meth:`defaults`), the context rows a streamed piece needs (:meth:`context_rows`), the
-filter to run (:meth:`new_filter`), the state a run carries from piece to piece (:meth:`start`), and one step of the
+filter to run (:meth:`new_filter`), the state a run carries from piece to piece (:meth:`start`), the pieces handed
+on once what they need of the pieces after them is in (:meth:`look_ahead`), and one step of the
 runs (:meth:`advance`: the measurements of a :class:`Piece`, the filter over it, the counts), which whole padded
 batches and streamed pieces both go through; then the run's summary (:meth:`summary`).
 
@@ -18,6 +19,7 @@ Recordings are :class:`pdr_core.io.sequence.Sequence` objects, read by their att
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -27,6 +29,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
 from pdr_core.filter.fast import FastFilter
 from pdr_core.model import fusion
+from pdr_core.model.direction import directions_of_sums, phone_sums
 from pdr_core.model.steps import step_windows
 from pdr_core.model.velocity import LearnedVelocity, device_yaw_offset
 
@@ -86,8 +89,8 @@ class VelocityRun(RunState):
     history: fusion.SpeedHistory | None = None  # the consistency test's last speeds
     yaw_gated_run: int | None = None  # the heading gate's recovery count (DeviceYaw.gated_run)
     counts: fusion.FusionCounts | None = None  # made at the first piece (its update interval from the updates)
-    # the network's measurements of the whole run, (ends (E,) the run's samples, y_l, noise, R_il), directions held
-    # steady (VelocityMode.look_ahead); None: each piece computes its own
+    # the network's measurements of the piece being measured, (ends (E,) the run's samples, y_l, noise, R_il),
+    # directions held steady (VelocityMode.look_ahead); None: each piece computes its own
     network: tuple | None = None
 
 
@@ -155,14 +158,10 @@ class MeasurementMode:
         """The measurements of ``piece`` (its runs' states ``runs``, one per recording)."""
         raise NotImplementedError
 
-    def needs_look_ahead(self, cfg: FilterConfig) -> bool:
-        """Whether a piece's measurements depend on the pieces after it: then :meth:`look_ahead` goes over all the
-        run's pieces before the first is measured."""
-        return False
-
-    def look_ahead(self, runs: list[RunState], pieces, cfg: FilterConfig) -> None:
-        """A first pass over the run's pieces (the same as the run's) that leaves in ``runs`` what their
-        measurements need of the pieces after them."""
+    def look_ahead(self, runs: list[RunState], pieces, cfg: FilterConfig):
+        """The run's pieces (in order, read once) handed on for :meth:`advance`, each once what its measurements
+        need of the pieces after it is in ``runs``; here as they come."""
+        yield from pieces
 
     def record(self, runs: list[RunState], piece: Piece, meas: Measurements, v_w: np.ndarray) -> None:
         """After the filter ran over ``piece``: the counts and the state carried to the next piece (``v_w``
@@ -312,32 +311,36 @@ class VelocityMode(MeasurementMode):
         ends = np.arange(max(ue, -(-r0 // ue) * ue), r0 + n, ue, dtype=np.int64)
         return ends, int(ends[0] // ue) - 1 if len(ends) else 0
 
-    def needs_look_ahead(self, cfg: FilterConfig) -> bool:
+    def look_ahead(self, runs: list[VelocityRun], pieces, cfg: FilterConfig):
         """The network's directions held steady over a centred window (``cfg.direction_window_s``) need the
-        updates up to that far ahead."""
-        return cfg.direction_window_s > 0
-
-    def look_ahead(self, runs: list[VelocityRun], pieces, cfg: FilterConfig) -> None:
-        """The network's measurements of every run over all its pieces, their directions held steady over the run
-        (:func:`pdr_core.model.fusion.steady_directions`; the updates in a batch's padding neither move nor count),
-        kept in ``run.network`` for :meth:`measure` (~120 bytes an update)."""
-        parts: list[list] = [[] for _ in runs]
+        updates up to that far ahead: the pieces go through a :class:`NetworkAhead`, which measures them as they
+        come and hands each on with ``run.network`` set once the window after it is measured (as they come when
+        the window is off)."""
+        if not cfg.direction_window_s > 0:
+            yield from pieces
+            return
+        ahead = NetworkAhead(self, runs, cfg)
         for piece in pieces:
-            ends_run, _ = self._piece_ends(piece.r0, piece.n)
-            for b, (run, s, k) in enumerate(zip(runs, piece.rows, piece.k)):
-                gyro, acc, grav, _, k_run = run_rows(s, k, piece.r0, piece.n)
-                loc = None if ends_run is None else ends_run - piece.r0 + k_run
-                ends, y, noise, R_il = fusion.network_measurements(self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, loc)
-                e = ends - k_run + piece.r0
-                parts[b].append((e, y, noise, R_il, e - piece.r0 < piece.lens[b]))
-        for run, p in zip(runs, parts):
-            ends, y, noise, R_il, inside = (np.concatenate([q[j] for q in p]) for j in range(5))
-            y[inside] = fusion.steady_directions(self.adapter, ends[inside], y[inside], R_il[inside], cfg, run.rate_hz)
-            run.network = (ends, y, noise, R_il)
+            ahead.feed(piece)
+            yield from ahead.ready(ended=False)
+        yield from ahead.ready(ended=True)
+
+    def network_of(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> list[tuple]:
+        """The network's measurements of each recording of ``piece`` at its updates,
+        ``(ends (E,) the run's samples, y_l, noise, R_il, inside (E,): not in the recording's padding)``."""
+        ends_run, _ = self._piece_ends(piece.r0, piece.n)
+        out = []
+        for b, (run, s, k) in enumerate(zip(runs, piece.rows, piece.k)):
+            gyro, acc, grav, _, k_run = run_rows(s, k, piece.r0, piece.n)
+            loc = None if ends_run is None else ends_run - piece.r0 + k_run
+            ends, y, noise, R_il = fusion.network_measurements(self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, loc)
+            e = ends - k_run + piece.r0
+            out.append((e, y, noise, R_il, e - piece.r0 < piece.lens[b]))
+        return out
 
     def measure(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> Measurements:
         """The updates of each recording at the piece's window ends (:func:`pdr_core.model.fusion.recording_updates`
-        on :func:`run_rows`; the network's measurements those :meth:`look_ahead` left, where it ran), in one
+        on :func:`run_rows`; the network's measurements :meth:`look_ahead` left for the piece, where it ran), in one
         :class:`~pdr_core.model.velocity.LearnedVelocity` with its aids (:func:`pdr_core.model.fusion.velocity_model`)."""
         n, r0 = piece.n, piece.r0
         ends_run, n_e = self._piece_ends(r0, n)
@@ -387,6 +390,61 @@ class VelocityMode(MeasurementMode):
     def summary(self, run: VelocityRun) -> dict:
         """:meth:`pdr_core.model.fusion.FusionCounts.summary` of the run."""
         return (run.counts if run.counts is not None else self._counts(run, None)).summary()
+
+
+class NetworkAhead:
+    """The velocity mode's look-ahead over B runs: :meth:`feed` takes their pieces in order and measures the network
+    on each (:meth:`VelocityMode.network_of`); :meth:`ready` hands the pieces back in order, each with ``run.network``
+    set to its measurements, directions held steady as over the whole run
+    (:func:`pdr_core.model.fusion.steady_directions`, bit for bit: the running sums of
+    :func:`pdr_core.model.direction.phone_sums` carried from piece to piece), once the updates within the window
+    after its last are measured or the run has ended. Only the sums from the window before the next piece to hand
+    on are kept, so a recording's buffer spans at most twice the window and two pieces of updates (:attr:`peak`),
+    whatever the run's length. The updates in a batch's padding neither move nor count."""
+
+    def __init__(self, mode: VelocityMode, runs: list[VelocityRun], cfg: FilterConfig) -> None:
+        self.mode, self.runs, self.cfg = mode, runs, cfg
+        self.half: int | None = None  # the window's half-width in updates (fusion.direction_half_width)
+        self.pending: deque = deque()  # (piece, its network_of, each recording's run update number of its first)
+        self.first = [0] * len(runs)  # each buffer's row 0: the sum of the run's first ``first`` updates
+        self.sums = [np.zeros((1, 3)) for _ in runs]  # (K + 1, 3) each recording's running sums, m/s (phone_sums)
+        self.peak = 0  # the most updates one recording's buffer spanned so far
+
+    def _count(self, b: int) -> int:
+        """Recording ``b``'s updates measured so far (none in padding)."""
+        return self.first[b] + len(self.sums[b]) - 1
+
+    def feed(self, piece: Piece) -> None:
+        """The network's measurements of ``piece`` (the runs' next) computed, their sums buffered."""
+        meas = self.mode.network_of(self.runs, piece, self.cfg)
+        if self.half is None:
+            self.half = fusion.direction_half_width(self.mode.adapter, meas[0][0], self.cfg, self.runs[0].rate_hz)
+        g0 = [self._count(b) for b in range(len(self.runs))]
+        for b, (_, y, _, R_il, inside) in enumerate(meas):
+            cs = self.sums[b]
+            self.sums[b] = np.concatenate([cs, phone_sums(y[inside], R_il[inside], before=cs[-1])[1:]])
+        self.peak = max(self.peak, max(len(cs) - 1 for cs in self.sums))
+        self.pending.append((piece, meas, g0))
+
+    def ready(self, ended: bool):
+        """The fed pieces whose updates have the window after them measured (all that are left once ``ended``:
+        no piece comes after), in order, each with ``run.network`` set; the buffers then keep only the sums
+        from the window before the next."""
+        h = self.half
+        while self.pending:
+            piece, meas, g0 = self.pending[0]
+            g1 = [g + int(m[4].sum()) for g, m in zip(g0, meas)]
+            if not ended and any(g + h > self._count(b) for b, g in enumerate(g1)):
+                return
+            self.pending.popleft()
+            for b, (run, (e, y, noise, R_il, inside)) in enumerate(zip(self.runs, meas)):
+                cs, i0, i = self.sums[b], self.first[b], np.arange(g0[b], g1[b])
+                m_i = cs[np.minimum(i + h + 1, self._count(b)) - i0] - cs[np.maximum(i - h, 0) - i0]
+                y[inside] = directions_of_sums(y[inside], R_il[inside], m_i)
+                run.network = (e, y, noise, R_il)
+                drop = max(0, g1[b] - h - i0)
+                self.sums[b], self.first[b] = cs[drop:], i0 + drop
+            yield piece
 
 
 # the modes by name (``--mode``, a model's contract ``mode``), the default first

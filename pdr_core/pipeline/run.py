@@ -88,19 +88,14 @@ def batch_piece(seqs: list[Sequence], inits: list[InitialState], cfg: FilterConf
     return Piece(list(seqs), [i.index for i in inits], lens, 0, gyro, acc, t, clipped=lambda b: clipped_count(seqs[b], inits[b].index))
 
 
-def run_pieces(mode: MeasurementMode, ff, runs: list, pieces: Iterable[Piece], cfg: FilterConfig, first_pass: Iterable[Piece] | None = None):
+def run_pieces(mode: MeasurementMode, ff, runs: list, pieces: Iterable[Piece], cfg: FilterConfig):
     """The loop of every run, whole (one piece) or streamed (:func:`pdr_core.pipeline.stream.stream_run`): each
     piece through the mode (its measurements, the filter ``ff``, its counts:
-    :meth:`~pdr_core.model.modes.MeasurementMode.advance`); yields ``(piece, FilterOutput of the piece)``. Where the
-    mode looks ahead (:meth:`~pdr_core.model.modes.MeasurementMode.needs_look_ahead`) it first goes over
-    ``first_pass`` (the same pieces read again; default ``pieces`` itself, then a list)."""
-    if mode.needs_look_ahead(cfg):
-        if first_pass is None:
-            if not isinstance(pieces, (list, tuple)):
-                raise ValueError("run_pieces: a mode that looks ahead needs first_pass, or pieces as a list")
-            first_pass = pieces
-        mode.look_ahead(runs, first_pass, cfg)
-    for piece in pieces:
+    :meth:`~pdr_core.model.modes.MeasurementMode.advance`); yields ``(piece, FilterOutput of the piece)``. The
+    pieces are read once, in order, through the mode's look-ahead
+    (:meth:`~pdr_core.model.modes.MeasurementMode.look_ahead`: the velocity mode measures the network that far
+    ahead of the filter)."""
+    for piece in mode.look_ahead(runs, pieces, cfg):
         yield piece, mode.advance(ff, runs, piece, cfg)
 
 

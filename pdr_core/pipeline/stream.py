@@ -97,9 +97,8 @@ def stream_run(
             n_rows = 0
             ctx = mode.context_rows(cfg, rd.rate_hz)
             pieces = _pieces(rd, ini.index, n_piece, ctx, cfg, repair_max_s, notices)
-            # a mode that looks ahead reads the pieces twice (pdr_core.model.modes.VelocityMode.look_ahead)
-            again = _pieces(rd, ini.index, n_piece, ctx, cfg, repair_max_s, None)
-            for piece, out_piece in run_pieces(mode, ff, [run], pieces, cfg, first_pass=again):
+            # read once: a mode that looks ahead holds the pieces it needs (pdr_core.model.modes.VelocityMode.look_ahead)
+            for piece, out_piece in run_pieces(mode, ff, [run], pieces, cfg):
                 t = piece.t_s
                 est = estimates_of(out_piece)
                 sinks.append(t, est)
@@ -112,7 +111,7 @@ def stream_run(
                 if on_piece is not None:
                     on_piece(piece.r0 + len(t), rd.n - ini.index)  # the run's rows done, of its rows
             h = ff.health
-            del ff, pieces, again, piece, out_piece, est, t
+            del ff, pieces, piece, out_piece, est, t
             stop = int(h.stop_sample[0])
             res.status, res.n_gated, res.n_floored, res.stop_sample = h.status(0), int(h.n_gated[0]), int(h.n_floored[0]), stop
             res.extra["n_samples"] = n_rows
