@@ -174,6 +174,10 @@ class FilterConfig:
     # numpy_preintegrate (false: each inner step in turn, checked as computed); the same numbers to 1e-12
     numpy_block_max_b: int = 4
     numpy_preintegrate: bool = True
+    # a velocity run in pieces (streamed) measures the network of the pieces ahead in one background thread while
+    # the filter runs over the piece before (onnxruntime and the compiled loop release the GIL): the same numbers
+    # bit for bit; false: one after the other in the calling thread
+    network_thread: bool = True
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -234,6 +238,9 @@ class FilterConfig:
         if not isinstance(self.numpy_preintegrate, (bool, np.bool_)):
             raise ValueError("numpy_preintegrate must be true or false")
         object.__setattr__(self, "numpy_preintegrate", bool(self.numpy_preintegrate))
+        if not isinstance(self.network_thread, (bool, np.bool_)):
+            raise ValueError("network_thread must be true or false")
+        object.__setattr__(self, "network_thread", bool(self.network_thread))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, not {self.backend!r}")
         if self.backend == "numba" and importlib.util.find_spec("numba") is None:

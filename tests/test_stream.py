@@ -287,7 +287,8 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
     """A streamed velocity run measures the network only a window ahead of the filter (in 7 s pieces, a 30 s window
     on either side): its buffer of the network's sums never spans more than twice the window and two pieces of
     updates, far fewer than the run's; the directions it hands on are those held steady over the whole run's
-    measurements, bit for bit, and the result is the whole run's."""
+    measurements, bit for bit, and the result is the whole run's; with the network in a background thread
+    (cfg.network_thread, the default) or not, bit for bit."""
     from pdr_core.model import fusion, modes
 
     seq, _ = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement="pocket", seed=5))
@@ -305,8 +306,8 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
             self.measured, self.handed, self.held = [], [], []
             made.append(self)
 
-        def feed(self, piece):
-            super().feed(piece)
+        def feed(self, piece, meas):
+            super().feed(piece, meas)
             self.measured.append([tuple(np.array(x) for x in m) for m in self.pending[-1][1]])
             self.held.append(len(self.pending))
 
@@ -334,3 +335,11 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
     assert streamed.peak <= 2 * half + 2 * per_piece < 0.7 * n_updates
     assert 2 <= max(streamed.held) <= 2 + half // per_piece  # pieces held until the window after them is in
     assert not streamed.pending and streamed.sums[0].shape[0] - 1 <= half + per_piece  # all handed on, the rest dropped
+    # the network measured in the calling thread instead of a background one: the same numbers, bit for bit
+    assert cfg.network_thread
+    res_one = stream_run(path, adapter, cfg.replace(network_thread=False), tmp_path / "one.h5", init_mode="gt", piece_s=7.0)
+    with h5py.File(tmp_path / "out.h5") as f, h5py.File(tmp_path / "one.h5") as g:
+        for k in EST_FIELDS:
+            np.testing.assert_array_equal(g[f"est/{k}"][()], f[f"est/{k}"][()], err_msg=k)
+    assert json.dumps(res_one.fusion, sort_keys=True) == json.dumps(res.fusion, sort_keys=True)
+    np.testing.assert_array_equal(np.concatenate(made[2].handed), np.concatenate(streamed.handed))

@@ -315,7 +315,7 @@ def _update(X, bias, R_bi, P, y, R_rel, pseudo, noise, gate_chi2, scalar, codes,
     return event
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def work_arrays(B):
     """The work arrays of one loop over B recordings (allocated once; every entry read is written first, but for the
     zero diagonal of the skew matrix ws[0][11])."""
@@ -323,7 +323,7 @@ def work_arrays(B):
             np.empty((2, 3, 18)), np.empty((3, 3)), np.zeros((B, 18)), np.zeros(B, dtype=np.bool_))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def check_and_record(i, X, bias, R_bi, P, floor, R_out, v_out, p_out, R_bi_out, bias_out, P_diag):
     """The covariance check after step i (every diagonal entry at least the floor, their sum finite); where it passes
     for every recording, the step's outputs recorded. Returns whether it passed."""
@@ -392,7 +392,7 @@ def _aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated,
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def aid_row(X, bias, R_bi, P, H, innovation, var, at, gate_sigmas, take, gated):
     """One scalar aid row (:mod:`pdr_core.model.aids`) of every recording, in place: the arithmetic of
     :func:`pdr_core.filter.measurements.row_gain`, then ``P -= S K K^T`` and the retraction by ``K (y - h)`` where
@@ -410,7 +410,7 @@ AID_STEPS = 1  # StepSpeed: the speed from the steps, or zero horizontal velocit
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def aid_work(B):
     """The work arrays of :func:`aid_updates` for B recordings: H (B, 18), innovation, var, gate (B,), at (B,) bool,
     take, gated (B,) bool, K (B, 18), S (B,), PH, dx (18,)."""
@@ -524,7 +524,7 @@ def _steps_predict(X, e, j, steps, H, innovation, var, gate):
         gate[b] = gate_sigmas
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def aid_updates(e, X, bias, R_bi, P, kinds, yaw, steps, gated_any, aw, ws):
     """The shipped aids' rows at velocity update e (:mod:`pdr_core.model.aids`), in place, in the order of ``kinds``
     (``AID_YAW``, ``AID_STEPS``): each row's prediction, its update (:func:`_aid_row`) and the aid's counts, as
@@ -572,7 +572,7 @@ def aid_updates(e, X, bias, R_bi, P, kinds, yaw, steps, gated_any, aw, ws):
     return any_gated
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, ends, y_T, R_il_T, y_bad, hand_over,
                    g_w, q6, q_walk, floor, gate_chi2, scalar, R_out, v_out, p_out, R_bi_out, bias_out, P_diag, y_meas,
                    codes, gated, kinds, yaw, steps, stop, n_gated):
@@ -621,7 +621,7 @@ def velocity_steps(i, phase, e, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, 
     return DONE, L, e
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def paper_steps(i, X, bias, R_bi, P, gyro_T, acc_T, dt_T, noise_T, p_ext, span_T, y0_initial, n0, K, speed_cap, g_w, q6,
                 q_walk, floor, gate_chi2, scalar, R_out, v_out, R_bi_out, bias_out, P_diag, y_meas, codes, gated):
     """The paper mode's samples ``i..L-1`` of a piece, in place, until Python has work: each step propagated, then
@@ -683,7 +683,7 @@ def _quaternion(R, q):
         q[j] = sign * (q[j] / n)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def outputs(R_out, R_bi_out, v_w, q_wi, q_bi, v_body):
     """The derived outputs of a piece, batch-major: ``q_wi``, ``q_bi`` (B, L, 4) of the time-major R_out, R_bi_out
     (L, B, 3, 3) (:func:`_quaternion`) and the body-frame velocity ``v_body = (R_wi R_bi)^T v_w`` (B, L, 3) of v_w

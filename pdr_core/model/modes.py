@@ -20,6 +20,7 @@ Recordings are :class:`pdr_core.io.sequence.Sequence` objects, read by their att
 from __future__ import annotations
 
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -313,16 +314,31 @@ class VelocityMode(MeasurementMode):
 
     def look_ahead(self, runs: list[VelocityRun], pieces, cfg: FilterConfig):
         """The network's directions held steady over a centred window (``cfg.direction_window_s``) need the
-        updates up to that far ahead: the pieces go through a :class:`NetworkAhead`, which measures them as they
-        come and hands each on with ``run.network`` set once the window after it is measured (as they come when
-        the window is off)."""
+        updates up to that far ahead: the pieces go through a :class:`NetworkAhead`, which takes each piece's
+        network measurements (:meth:`network_of`) as they come and hands each piece on with ``run.network`` set
+        once the window after it is measured (as they come when the window is off). With ``cfg.network_thread``
+        the network of the piece after runs in one background thread while the pieces handed on are filtered
+        (the same calls on the same arrays: the same numbers)."""
         if not cfg.direction_window_s > 0:
             yield from pieces
             return
         ahead = NetworkAhead(self, runs, cfg)
-        for piece in pieces:
-            ahead.feed(piece)
-            yield from ahead.ready(ended=False)
+        if not cfg.network_thread:
+            for piece in pieces:
+                ahead.feed(piece, self.network_of(runs, piece, cfg))
+                yield from ahead.ready(ended=False)
+            yield from ahead.ready(ended=True)
+            return
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="pdr-network") as pool:
+            before = None  # (piece, the future of its network_of)
+            for piece in pieces:
+                job = (piece, pool.submit(self.network_of, runs, piece, cfg))
+                if before is not None:
+                    ahead.feed(before[0], before[1].result())
+                    yield from ahead.ready(ended=False)  # filtered while the network measures ``piece``
+                before = job
+            if before is not None:
+                ahead.feed(before[0], before[1].result())
         yield from ahead.ready(ended=True)
 
     def network_of(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> list[tuple]:
@@ -393,9 +409,9 @@ class VelocityMode(MeasurementMode):
 
 
 class NetworkAhead:
-    """The velocity mode's look-ahead over B runs: :meth:`feed` takes their pieces in order and measures the network
-    on each (:meth:`VelocityMode.network_of`); :meth:`ready` hands the pieces back in order, each with ``run.network``
-    set to its measurements, directions held steady as over the whole run
+    """The velocity mode's look-ahead over B runs: :meth:`feed` takes their pieces in order with the network's
+    measurements of each (:meth:`VelocityMode.network_of`); :meth:`ready` hands the pieces back in order, each with
+    ``run.network`` set to its measurements, directions held steady as over the whole run
     (:func:`pdr_core.model.fusion.steady_directions`, bit for bit: the running sums of
     :func:`pdr_core.model.direction.phone_sums` carried from piece to piece), once the updates within the window
     after its last are measured or the run has ended. Only the sums from the window before the next piece to hand
@@ -414,9 +430,9 @@ class NetworkAhead:
         """Recording ``b``'s updates measured so far (none in padding)."""
         return self.first[b] + len(self.sums[b]) - 1
 
-    def feed(self, piece: Piece) -> None:
-        """The network's measurements of ``piece`` (the runs' next) computed, their sums buffered."""
-        meas = self.mode.network_of(self.runs, piece, self.cfg)
+    def feed(self, piece: Piece, meas: list[tuple]) -> None:
+        """``piece`` (the runs' next) and its network measurements (:meth:`VelocityMode.network_of`) taken, their
+        sums buffered."""
         if self.half is None:
             self.half = fusion.direction_half_width(self.mode.adapter, meas[0][0], self.cfg, self.runs[0].rate_hz)
         g0 = [self._count(b) for b in range(len(self.runs))]
