@@ -55,6 +55,7 @@ IMU_UNITS = ("rad/s",) * 3 + ("m/s^2",) * 3
 ACC_MODES = ("linear", "raw")
 SPEED_SOURCES = ("fused", "network", "steps")
 BACKENDS = ("auto", "numpy", "numba")
+NETWORK_THREADS = ("auto", "on", "off")  # FilterConfig.network_thread
 
 
 def _triple(x: Any, name: str) -> tuple[float, float, float]:
@@ -174,10 +175,11 @@ class FilterConfig:
     # numpy_preintegrate (false: each inner step in turn, checked as computed); the same numbers to 1e-12
     numpy_block_max_b: int = 4
     numpy_preintegrate: bool = True
-    # a velocity run in pieces (streamed) measures the network of the pieces ahead in one background thread while
-    # the filter runs over the piece before (onnxruntime and the compiled loop release the GIL): the same numbers
-    # bit for bit; false: one after the other in the calling thread
-    network_thread: bool = True
+    # a velocity run in pieces (streamed, direction_window_s > 0) measures the network of the piece ahead in one
+    # background thread while the filter runs over the pieces before: "on", "off" (one after the other in the
+    # calling thread), "auto" (on with the compiled loop, which releases the GIL as onnxruntime does; off with the
+    # NumPy loop, whose many small calls hold it: the two threads would take turns); the same numbers bit for bit
+    network_thread: str = "auto"
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -238,9 +240,8 @@ class FilterConfig:
         if not isinstance(self.numpy_preintegrate, (bool, np.bool_)):
             raise ValueError("numpy_preintegrate must be true or false")
         object.__setattr__(self, "numpy_preintegrate", bool(self.numpy_preintegrate))
-        if not isinstance(self.network_thread, (bool, np.bool_)):
-            raise ValueError("network_thread must be true or false")
-        object.__setattr__(self, "network_thread", bool(self.network_thread))
+        if self.network_thread not in NETWORK_THREADS:
+            raise ValueError(f"network_thread must be one of {NETWORK_THREADS}, not {self.network_thread!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, not {self.backend!r}")
         if self.backend == "numba" and importlib.util.find_spec("numba") is None:

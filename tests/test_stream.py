@@ -4,6 +4,7 @@ velocity windows anywhere); errors in a later piece leave no output; pdr-run str
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -288,7 +289,7 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
     on either side): its buffer of the network's sums never spans more than twice the window and two pieces of
     updates, far fewer than the run's; the directions it hands on are those held steady over the whole run's
     measurements, bit for bit, and the result is the whole run's; with the network in a background thread
-    (cfg.network_thread, the default) or not, bit for bit."""
+    (cfg.network_thread "on") or not ("off"), bit for bit."""
     from pdr_core.model import fusion, modes
 
     seq, _ = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement="pocket", seed=5))
@@ -318,7 +319,7 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
 
     monkeypatch.setattr(modes, "NetworkAhead", Watched)
     ref = run_sequences([read_sequence(path)], adapter, cfg, init_mode="gt")[0]
-    res = stream_run(path, adapter, cfg, tmp_path / "out.h5", init_mode="gt", piece_s=7.0)
+    res = stream_run(path, adapter, cfg.replace(network_thread="on"), tmp_path / "out.h5", init_mode="gt", piece_s=7.0)
     # the network's float32 windows computed in pieces differ from the whole recording's (~1e-8 m, its variances
     # ~1e-6 relative), as they did before the look-ahead
     assert_file_equals_run(tmp_path / "out.h5", ref, tol=1e-6)
@@ -336,8 +337,9 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
     assert 2 <= max(streamed.held) <= 2 + half // per_piece  # pieces held until the window after them is in
     assert not streamed.pending and streamed.sums[0].shape[0] - 1 <= half + per_piece  # all handed on, the rest dropped
     # the network measured in the calling thread instead of a background one: the same numbers, bit for bit
-    assert cfg.network_thread
-    res_one = stream_run(path, adapter, cfg.replace(network_thread=False), tmp_path / "one.h5", init_mode="gt", piece_s=7.0)
+    assert cfg.network_thread == "auto" and modes.network_thread(cfg) == (importlib.util.find_spec("numba") is not None)
+    assert not modes.network_thread(cfg.replace(backend="numpy")) and modes.network_thread(cfg.replace(backend="numpy", network_thread="on"))
+    res_one = stream_run(path, adapter, cfg.replace(network_thread="off"), tmp_path / "one.h5", init_mode="gt", piece_s=7.0)
     with h5py.File(tmp_path / "out.h5") as f, h5py.File(tmp_path / "one.h5") as g:
         for k in EST_FIELDS:
             np.testing.assert_array_equal(g[f"est/{k}"][()], f[f"est/{k}"][()], err_msg=k)

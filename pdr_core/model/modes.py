@@ -28,7 +28,7 @@ import numpy as np
 
 from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
-from pdr_core.filter.fast import FastFilter
+from pdr_core.filter.fast import FastFilter, compiled_module
 from pdr_core.model import fusion
 from pdr_core.model.direction import directions_of_sums, phone_sums
 from pdr_core.model.steps import step_windows
@@ -181,6 +181,14 @@ class MeasurementMode:
         return out
 
 
+def network_thread(cfg: FilterConfig) -> bool:
+    """Whether the velocity mode measures the network in a background thread (``cfg.network_thread``; "auto": with
+    the compiled loop, :func:`pdr_core.filter.fast.compiled_module`)."""
+    if cfg.network_thread == "auto":
+        return compiled_module(cfg) is not None
+    return cfg.network_thread == "on"
+
+
 def run_rows(s, k: int, r0: int, n: int):
     """A recording's arrays that a piece's windows read: the context rows inside the run (none before its first
     sample), then the piece's, padded past its end with its last sample (the gyro with zeros) to ``n``:
@@ -316,14 +324,14 @@ class VelocityMode(MeasurementMode):
         """The network's directions held steady over a centred window (``cfg.direction_window_s``) need the
         updates up to that far ahead: the pieces go through a :class:`NetworkAhead`, which takes each piece's
         network measurements (:meth:`network_of`) as they come and hands each piece on with ``run.network`` set
-        once the window after it is measured (as they come when the window is off). With ``cfg.network_thread``
-        the network of the piece after runs in one background thread while the pieces handed on are filtered
-        (the same calls on the same arrays: the same numbers)."""
+        once the window after it is measured (as they come when the window is off). With a network thread
+        (:func:`network_thread`) the network of the piece after runs in one background thread while the pieces
+        handed on are filtered (the same calls on the same arrays: the same numbers)."""
         if not cfg.direction_window_s > 0:
             yield from pieces
             return
         ahead = NetworkAhead(self, runs, cfg)
-        if not cfg.network_thread:
+        if not network_thread(cfg):
             for piece in pieces:
                 ahead.feed(piece, self.network_of(runs, piece, cfg))
                 yield from ahead.ready(ended=False)
