@@ -80,10 +80,11 @@ class VelocityTrainConfig:
     gyro_bias_std_rad_s: float = 0.02
     acc_noise_std_m_s2: float = 0.05
     # the window's acceleration scaled by a random factor, log-uniform in this range, the target kept (people and
-    # placements differ in how hard the phone is shaken at one speed); (1, 1): off. (0.5, 2) the default since
-    # 2026-12-21: the museum left out 6.87 -> 5.90 m aligned, its distance error 0.33 -> 0.23, the malls within
-    # 0.1 m (docs/velocity.md, "The acceleration's amplitude")
-    acc_scale_range: tuple[float, float] = (0.5, 2.0)
+    # placements differ in how hard the phone is shaken at one speed); (1, 1): off. (0.5, 2) from 2026-12-21: the
+    # museum left out 6.87 -> 5.90 m aligned, its distance error 0.33 -> 0.23, the malls within 0.1 m
+    # (docs/velocity.md, "The acceleration's amplitude"); (0.33, 3) since 2026-12-24: the museum 5.24 -> 4.73 m
+    # (docs/results.md, "A wider acceleration scaling")
+    acc_scale_range: tuple[float, float] = (0.33, 3.0)
     # small random tilt of each window (L's up axis is an estimate); off: 1.5 deg (0.026) made the held-out
     # validation RMSE worse in the Guillaume fold (0.85 against 0.69 m/s after 15 epochs)
     tilt_std_rad: float = 0.0
