@@ -44,6 +44,8 @@ def test_toml(tmp_path):
         ("speed_cap_m_s = -1\n", "speed_cap_m_s must be a positive number"),
         ("q_acc = [-1, 1, 1]\n", "q_acc must not be negative"),
         ("this is = not toml [\n", "not valid TOML"),
+        ('network_thread = "sometimes"\n', "network_thread must be one of"),
+        ("yaw_disturbance_deg = -3\n", "yaw_disturbance_deg"),
     ],
 )
 def test_toml_errors(tmp_path, text, fragment):
