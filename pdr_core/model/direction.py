@@ -40,6 +40,13 @@ def phone_sums(y_l: np.ndarray, R_il: np.ndarray, before: np.ndarray | None = No
     return np.cumsum(np.concatenate([np.asarray(before, dtype=float)[None], v]), axis=0)
 
 
+def window_sums(sums: np.ndarray, i: np.ndarray, half_width: int, n: int, first: int = 0) -> np.ndarray:
+    """The sums (len(i), 3) of the phone-axis velocities of updates ``i - half_width .. i + half_width`` (clipped to
+    the run's ``0 .. n - 1``) from the running sums of :func:`phone_sums`, whose row 0 is the sum of the run's first
+    ``first`` updates."""
+    return sums[np.minimum(i + half_width + 1, n) - first] - sums[np.maximum(i - half_width, 0) - first]
+
+
 def directions_of_sums(y_l: np.ndarray, R_il: np.ndarray, m_i: np.ndarray) -> np.ndarray:
     """The velocities ``y_l`` (E, 3) in L with each horizontal direction that of ``m_i`` (E, 3) m/s, a sum of
     phone-axis velocities, brought into the window's L frame (the window's own where it has none); speeds and the
@@ -62,10 +69,7 @@ def smooth_directions(y_l: np.ndarray, R_il: np.ndarray, half_width: int) -> np.
     if half_width <= 0 or E == 0:
         return y
     R_il = np.asarray(R_il, dtype=float)
-    cs = phone_sums(y, R_il)
-    i = np.arange(E)
-    m_i = cs[np.minimum(i + half_width + 1, E)] - cs[np.maximum(i - half_width, 0)]
-    return directions_of_sums(y, R_il, m_i)
+    return directions_of_sums(y, R_il, window_sums(phone_sums(y, R_il), np.arange(E), half_width, E))
 
 
 def half_width_updates(direction_window_s: float, update_dt_s: float) -> int:

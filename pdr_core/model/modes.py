@@ -30,7 +30,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
 from pdr_core.filter.fast import FastFilter, compiled_module
 from pdr_core.model import fusion
-from pdr_core.model.direction import directions_of_sums, phone_sums
+from pdr_core.model.direction import directions_of_sums, phone_sums, window_sums
 from pdr_core.model.steps import step_windows
 from pdr_core.model.velocity import LearnedVelocity, device_yaw_offset
 
@@ -371,11 +371,9 @@ class VelocityMode(MeasurementMode):
         recs = []
         for run, s, k, L in zip(runs, piece.rows, piece.k, piece.lens):
             gyro, acc, grav, q, k_run = run_rows(s, k, r0, n)
-            net = None
+            net = None  # the piece's own network measurements, at its updates (NetworkAhead)
             if run.network is not None:
-                e = run.network[0]
-                j = slice(int(np.searchsorted(e, r0)), int(np.searchsorted(e, r0 + n)))
-                net = (e[j] - r0 + k_run, *(a[j] for a in run.network[1:]))
+                net = (run.network[0] - r0 + k_run, *run.network[1:])
             ends, rec = fusion.recording_updates(
                 self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, ends=None if ends_run is None else ends_run - r0 + k_run,
                 q_device_wxyz=q, heading=run.heading, n_e=n_e, history=run.history, network=net, n_samples=k_run + L,
@@ -462,8 +460,8 @@ class NetworkAhead:
                 return
             self.pending.popleft()
             for b, (run, (e, y, noise, R_il, inside)) in enumerate(zip(self.runs, meas)):
-                cs, i0, i = self.sums[b], self.first[b], np.arange(g0[b], g1[b])
-                m_i = cs[np.minimum(i + h + 1, self._count(b)) - i0] - cs[np.maximum(i - h, 0) - i0]
+                cs, i0 = self.sums[b], self.first[b]
+                m_i = window_sums(cs, np.arange(g0[b], g1[b]), h, self._count(b), i0)
                 y[inside] = directions_of_sums(y[inside], R_il[inside], m_i)
                 run.network = (e, y, noise, R_il)
                 drop = max(0, g1[b] - h - i0)
