@@ -145,6 +145,10 @@ class FilterConfig:
     # network's velocities in the phone's axes over the updates within direction_window_s on either side (a
     # centred window; 0: each window's own direction); pdr_core.model.direction
     direction_window_s: float = 0.0
+    # ... and where the phone is held in front (screen up, tilted up to 70 deg) and that mean points within 45 deg of its top edge (the
+    # y axis), the top edge's direction added to it with this weight times its length (0: none; 1: both alike);
+    # pdr_core.model.direction.top_edge_prior
+    flat_forward_weight: float = 0.0
     # the step measurement (pdr_core.model.steps): the window it looks at, Weinberg's constant (m per
     # (m/s^2)^(1/4), fitted on training walks: scripts/fit_step_length.py), the speed's standard deviation
     # step_speed_std_m_s + step_speed_rel_std * speed (a single window's scatter, 0.1 + 0.15 speed, times
@@ -224,7 +228,7 @@ class FilterConfig:
             if not (v > 0):  # inf allowed where it means "none"
                 raise ValueError(f"{name} must be a positive number")
             object.__setattr__(self, name, v)
-        for name in ("step_speed_rel_std", "speed_check_min_walk_s", "direction_window_s"):
+        for name in ("step_speed_rel_std", "speed_check_min_walk_s", "direction_window_s", "flat_forward_weight"):
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0")
@@ -302,7 +306,8 @@ class FilterConfig:
 # and the fusion (pdr_core.model.fusion): the network's velocity, the steps and, where the recording's orientation is
 # referenced to north, the phone's heading (5 deg, gated, with the magnetic-disturbance test; after 3 refusals in a
 # row the next 3 are taken: docs/results.md, "The heading gate"); the network's walking direction relative to the
-# phone averaged over 30 s on either side (docs/results.md, "The walking direction held steady")
+# phone averaged over 30 s on either side (docs/results.md, "The walking direction held steady"), a phone held in front
+# pointing its top edge forward as much (docs/results.md, "The phone's top edge")
 VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
     "acc_mode": "raw",
     "q_acc": (1e-1, 1e-1, 1e-1),
@@ -312,6 +317,7 @@ VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
     "yaw_aid_std_deg": 5.0,
     "yaw_aid_recover_after": 3,
     "direction_window_s": 30.0,
+    "flat_forward_weight": 1.0,
 }
 
 

@@ -188,8 +188,11 @@ def test_step_detection_counts_the_steps(f_step):
 
 
 def test_pdr_heads_the_right_way():
+    """A phone not held in front (tilted 80 deg: in a pocket, at the ear) walks at the offset that
+    walking_direction finds."""
     walk_yaw, offset = 0.6, 1.3  # walking direction in the reference world; phone-to-walk offset
-    t, acc, R_wi, _ = gait(duration_s=40.0, walk_yaw=lambda t: walk_yaw + 0.0 * t, offset=offset, seed=5)
+    t, acc, R_wi, _ = gait(duration_s=40.0, walk_yaw=lambda t: walk_yaw + 0.0 * t, offset=offset, tilt=(1.4, 0.2), seed=5)
+    assert not B.held_in_front(R_wi)
     n = len(t)
     # the phone's own world frame is yawed by 70 degrees from the reference world
     R_dev = rot_z(np.deg2rad(-70.0)) @ R_wi
@@ -208,6 +211,23 @@ def test_pdr_heads_the_right_way():
     # progress is monotone along the walking direction (interpolated between steps)
     along = (p[:, :2] - p[0, :2]) @ np.array([np.cos(walk_yaw), np.sin(walk_yaw)])
     assert np.all(np.diff(along) >= -1e-12)
+
+
+def test_pdr_of_a_phone_held_in_front_follows_its_top_edge():
+    """A phone held in front (screen up, pitched up to 60 deg) walks where its top edge points, 90 deg from its x
+    axis, whatever walking_direction would make of the gait: here a gait whose forward acceleration lags (the other
+    phase convention), which turns walking_direction's reading round by 180 deg."""
+    walk_yaw = 0.6
+    for tilt in ((0.3, 0.05), (1.0, 0.0)):
+        t, acc, R_wi, true_offset = gait(duration_s=40.0, walk_yaw=lambda t: walk_yaw + 0.0 * t, offset=0.5 * np.pi, tilt=tilt, seed=6, forward_leads=False)
+        assert B.held_in_front(R_wi) and abs(_wrap(true_offset - 0.5 * np.pi)) < 0.06
+        got, _ = B.walking_direction(acc[:2000], R_wi[:2000], RATE, 10.0)
+        assert abs(_wrap(got - true_offset)) > np.radians(150)  # what the offset's estimate would have done
+        seq = _seq(t, np.zeros((len(t), 3)), acc, rot_to_quat(R_wi))
+        d = B.step_heading_pdr(seq, _init(R_wi[0]))[-1, :2]
+        assert abs(_wrap(np.arctan2(d[1], d[0]) - walk_yaw)) < np.deg2rad(4.0), tilt
+    assert not B.held_in_front(np.array([rot_z(0.3) @ _rot_x(np.radians(75.0))] * 3))  # past FLAT_TILT_DEG
+    assert not B.held_in_front(np.array([_rot_x(np.pi)] * 3))  # face down
 
 
 def test_pdr_needs_the_device_orientation():

@@ -95,3 +95,67 @@ def test_running_sums_carried_from_piece_to_piece_are_the_whole_runs():
         parts.append(cs[1:])
     np.testing.assert_array_equal(np.concatenate(parts), whole)
     assert np.abs(whole[-1]).max() > 10.0  # sums that grew: the rounding of another order would show
+
+
+def _held(tilt_deg: float, E: int = 50, yaw_deg: float = 30.0, roll_deg: float = 0.0):
+    """E windows of a phone held in portrait, its top edge towards the walker's way (world yaw ``yaw_deg``), pitched
+    up by ``tilt_deg`` about its x axis (and rolled ``roll_deg`` about its y axis), each window's L frame with a
+    random yaw: ``R_il`` (E, 3, 3) and the top edge's horizontal direction in each L (E,) rad."""
+    rng = np.random.default_rng(7)
+    R_wi = Rotation.from_euler("ZXY", [yaw_deg - 90.0, tilt_deg, roll_deg], degrees=True).as_matrix()  # y axis at yaw
+    R_il = np.stack([R_wi.T @ Rotation.from_euler("z", rng.uniform(-np.pi, np.pi)).as_matrix() for _ in range(E)])
+    fwd_w = np.array([np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg)), 0.0])
+    fwd_l = np.einsum("eij,ei->ej", R_il, np.broadcast_to(R_wi.T @ fwd_w, (E, 3)))  # (R_wi R_il)^T fwd_w
+    return R_il, np.arctan2(fwd_l[:, 1], fwd_l[:, 0])
+
+
+def _at(R_il, psi_l, off_deg, speed=1.2):
+    """Velocities (E, 3) in L at ``off_deg`` from the directions ``psi_l``."""
+    a = psi_l + np.radians(off_deg)
+    return np.column_stack([speed * np.cos(a), speed * np.sin(a), np.zeros(len(a))])
+
+
+def _angle_deg(y, psi_l):
+    return np.degrees(np.angle(np.exp(1j * (np.arctan2(y[:, 1], y[:, 0]) - psi_l))))
+
+
+def test_a_phone_held_in_front_points_its_top_edge_forward():
+    """The top edge's prior (direction.top_edge_prior): a steady network direction 20 deg from the top edge of a
+    phone held in front is halved with the weight 1 (the two alike), and goes nearly all the way with a large one,
+    whatever the pitch up to FLAT_TILT_DEG (60 deg here) or a small roll; speeds kept."""
+    from pdr_core.model.direction import FLAT_TILT_DEG
+
+    assert FLAT_TILT_DEG == 70.0
+    for tilt, roll in ((0.0, 0.0), (60.0, 0.0), (45.0, 10.0)):
+        R_il, psi = _held(tilt, roll_deg=roll)
+        y = _at(R_il, psi, 20.0)
+        one = smooth_directions(y, R_il, 10, forward_weight=1.0)
+        big = smooth_directions(y, R_il, 10, forward_weight=100.0)
+        tol = 0.5 if roll == 0 else 4.0  # rolled 10 deg at a 45-deg pitch, the x axis's horizontal normal turns 7 deg from the top edge's
+        np.testing.assert_allclose(_angle_deg(one, psi), 10.0, atol=tol)
+        assert np.abs(_angle_deg(big, psi)).max() < 2 * tol
+        np.testing.assert_allclose(np.hypot(one[:, 0], one[:, 1]), 1.2, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(_angle_deg(smooth_directions(y, R_il, 10), psi), 20.0, atol=1e-9)  # weight 0
+
+
+def test_the_top_edge_prior_leaves_other_carries_alone():
+    """No pull where the phone is not held in front (upright at the ear or in a pocket: tilted past FLAT_TILT_DEG;
+    face down) nor where the network's direction is beyond FLAT_GATE_DEG from the top edge (a phone held in
+    landscape, or its top edge towards the walker)."""
+    from pdr_core.model.direction import directions_of_sums, phone_velocities
+
+    for tilt, off in ((80.0, 20.0), (90.0, 10.0), (180.0, 10.0), (0.0, 50.0), (0.0, 90.0), (30.0, 180.0)):
+        R_il, psi = _held(tilt)
+        y = _at(R_il, psi, off)
+        out = directions_of_sums(y, R_il, phone_velocities(y, R_il), forward_weight=1.0)
+        np.testing.assert_allclose(out, y, atol=1e-12)
+    R_il, psi = _held(0.0)
+    y = _at(R_il, psi, 40.0)  # inside the gate: pulled to 20 deg
+    np.testing.assert_allclose(_angle_deg(directions_of_sums(y, R_il, phone_velocities(y, R_il), 1.0), psi), 20.0, atol=1e-9)
+
+
+def test_the_top_edge_weight_in_the_configuration():
+    assert mode_defaults("velocity").flat_forward_weight == 1.0 and mode_defaults("paper").flat_forward_weight == 0.0
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="flat_forward_weight"):
+            FilterConfig(flat_forward_weight=bad)

@@ -46,6 +46,7 @@ def test_real_logs(real, logs):
         a = seq.attrs
         assert seq.name == name and a["source_format"] == "gsd" and a["device"] == "samsung SM-G930F"
         assert a["original_files"] == [f"logs/{name}.txt"] and a["logger"] == "GetSensorData 2.21"
+        assert a["heading_reference"] == "true north" and 3.95 < a["magnetic_declination_deg"] < 4.08  # the museum, June 2023
         assert a["raw_rate_hz"] == {"accelerometer": 50.0, "gyroscope": 50.0, "AHRS": 50.0} and seq.rate_hz == 200.0
         # the clock: SensorTimestamp + the sensor's median (AppTimestamp - SensorTimestamp)
         acc = raw(path, "ACCE")
@@ -100,6 +101,25 @@ def test_landmarks_in_metres():
     assert abs(far[1] - 300.0) < 1e-3 and -0.008 < far[2] < -0.006
 
 
+def test_magnetic_declination_and_the_turn_to_true_north():
+    from pdr_core.io.importers._geo import decimal_year, magnetic_declination, to_true_north
+
+    assert decimal_year(1686735345.765) == pytest.approx(2023.4504, abs=1e-4)  # 2023-06-14
+    d, model = magnetic_declination(49.4613, 11.1108, 1686735345.765)
+    assert 3.95 < d < 4.08 and model == "World Magnetic Model 2020 (pygeomag)"
+    assert magnetic_declination(49.4613, 11.1108, 1.3e9)[1] == "World Magnetic Model 2010 (pygeomag)"  # 2011
+    assert magnetic_declination(49.4613, 11.1108, 1.0e9) is None and magnetic_declination(49.4613, 11.1108, 1.95e9) is None  # 2001, 2031
+    assert magnetic_declination(float("nan"), 11.1, 1.7e9) is None and magnetic_declination(95.0, 11.1, 1.7e9) is None
+    # a heading a few degrees east of Boulder's magnetic north (declination about 8 deg east in 2025)
+    d, _ = magnetic_declination(40.015, -105.27, 1.75e9)
+    assert 7.0 < d < 8.5
+    q = Rotation.from_euler("ZXY", [[30.0, 20.0, 5.0], [-170.0, 0.0, 0.0]], degrees=True).as_quat()[:, [3, 0, 1, 2]]
+    turned = to_true_north(q, 4.0)
+    np.testing.assert_allclose(np.linalg.norm(turned, axis=1), 1.0, atol=1e-15)
+    R0, R1 = Rotation.from_quat(q[:, [1, 2, 3, 0]]), Rotation.from_quat(turned[:, [1, 2, 3, 0]])
+    np.testing.assert_allclose((R1 * R0.inv()).as_rotvec(), [[0, 0, -np.radians(4.0)]] * 2, atol=1e-12)  # -D about up
+
+
 # --- synthetic logs --------------------------------------------------------------------------------------------
 
 HEAD = """% LogFile created by the 'GetSensorData' App for Android.
@@ -149,9 +169,13 @@ def test_synthetic_clock_and_landmarks(tmp_path):
     inside = (u >= 0) & (u <= 0.02 * 599)
     np.testing.assert_allclose(seq.acc_m_s2[inside, 0], 0.1 * u[inside], atol=2e-5)
     np.testing.assert_allclose(seq.acc_m_s2[inside, 1], -0.05 * u[inside], atol=2e-5)
-    # the orientation on the AHRS's own offset
+    # the orientation on the AHRS's own offset, turned to true north by the declination at the GNSS fix: NOAA's
+    # World Magnetic Model 2020 gives 4.0 deg east there (49.46 N, 11.11 E) in June 2023
+    a = seq.attrs
+    assert a["heading_reference"] == "true north" and "true north" in a["q_device_frame"]
+    assert 3.95 < a["magnetic_declination_deg"] < 4.08 and "World Magnetic Model 2020" in a["declination_source"] and "1 GNSS fixes" in a["declination_source"]
     R = Rotation.from_quat(seq.q_device_wxyz[:, [1, 2, 3, 0]])
-    yaw_true = 0.3 * (seq.t_s - offs["AHRS"] - 1000.0)
+    yaw_true = 0.3 * (seq.t_s - offs["AHRS"] - 1000.0) - np.radians(a["magnetic_declination_deg"])
     err = np.angle(np.exp(1j * (R.as_euler("zyx")[:, 0] - yaw_true)))
     assert np.max(np.abs(err)) < 2e-5  # w = sqrt(1 - |xyz|^2) from 8 decimals: 1e-8 rad, 1e-5 rad near 180 degrees
     assert orientation_rate_error(seq)["world_from_phone"] < 1e-4
@@ -163,6 +187,25 @@ def test_synthetic_clock_and_landmarks(tmp_path):
     np.testing.assert_array_equal(seq.gt.floor, [0.0, 0.0, -1.0])
     r = read_sequence(write_sequence(seq, tmp_path / "w.h5"))
     assert r.gt.kind == "waypoints" and r.attrs["clock_offsets_s"] == offs
+
+
+def test_without_gnss_the_heading_stays_magnetic(tmp_path):
+    """A log without a usable GNSS fix (none, or one whose values are not numbers, or from before the magnetic
+    model's years) keeps the rotation vector's magnetic north, as logged."""
+    base = synthetic_log()
+    fix = "GNSS;0.2;1686739901.999;49.461279;11.111441;380.2;171.7;4.0;0.4;18;8"
+    ref = gsd.load(_write(tmp_path / "with.txt", base))
+    for name, text in (("none", base.replace(fix + "\n", "")), ("bad", base.replace(fix, "GNSS;0.2;x;49.46;11.11")), ("old", base.replace("1686739901.999", "946684800.0"))):
+        seq = gsd.load(_write(tmp_path / f"{name}.txt", text))
+        a = seq.attrs
+        assert a["heading_reference"] == "magnetic north" and "magnetic_declination_deg" not in a, name
+        turn = Rotation.from_quat(seq.q_device_wxyz[:, [1, 2, 3, 0]]) * Rotation.from_quat(ref.q_device_wxyz[:, [1, 2, 3, 0]]).inv()
+        np.testing.assert_allclose(np.degrees(turn.as_rotvec()[:, 2]), ref.attrs["magnetic_declination_deg"], atol=1e-9)  # only the turn
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
 
 
 def _edit(text: str, f) -> str:

@@ -25,6 +25,7 @@ from pdr_core.evaluation.heading import phone_yaw, walking_direction
 from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.metrics import waypoint_metrics, waypoints_in_span
 from pdr_core.evaluation.reference import ReferenceInit, rot_z
+from pdr_core.model.direction import FLAT_TILT_DEG
 from pdr_core.model.steps import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_PEAK_M_S2, STEP_MIN_SWING_M_S2  # noqa: F401 (defined once, there)
 
 # Weinberg constant (m per (m/s^2)^(1/4)): a generic value, not fitted to any recording. A typical walking
@@ -168,9 +169,11 @@ def step_heading_pdr(
     1. The phone's own orientation ``seq.q_device_wxyz`` is brought to the reference world by the yaw of
        ``init.R_wi R_dev(index)^T`` (its world frame differs from the reference's by a yaw).
     2. Steps: :func:`detect_steps` on :func:`step_signal`; each step is ``L = K (a_max - a_min)^(1/4)`` long.
-    3. Heading of a step: the circular mean of the phone's yaw since the previous step plus the
-       walking-direction offset of :func:`~pdr_core.evaluation.heading.walking_direction` over the first
-       ``heading_window_s`` after the first step.
+    3. Heading of a step: the circular mean of the phone's yaw since the previous step plus the walking direction
+       relative to the phone: its top edge (90 degrees from its x axis) when it is held in front over the recording
+       (:func:`held_in_front`: what the phone's own heading means), else the offset of
+       :func:`~pdr_core.evaluation.heading.walking_direction` over the first ``heading_window_s`` after the first
+       step.
     4. Positions advance by one step at each step sample, linearly in between; height stays at the start.
 
     Raises ``ValueError`` when the sequence has no device orientation.
@@ -186,6 +189,14 @@ def step_heading_pdr(
     R_wi = rot_z(d_yaw) @ R_dev
     acc = np.asarray(seq.acc_lin_m_s2, dtype=float)[i0:]
     return step_heading_track(t, acc, R_wi, rate, init.p_w, step_length_k, "weinberg", heading_window_s, gravity_m_s2)
+
+
+def held_in_front(R_wi: np.ndarray) -> bool:
+    """Whether a phone (world-from-phone ``R_wi`` (N, 3, 3)) is held in front, screen up: its z axis within
+    :data:`~pdr_core.model.direction.FLAT_TILT_DEG` of the vertical at the median sample (the velocity mode's
+    prior of the phone's top edge, :func:`~pdr_core.model.direction.top_edge_prior`)."""
+    R = np.asarray(R_wi, dtype=float)
+    return bool(len(R)) and float(np.median(R[:, 2, 2])) > float(np.cos(np.radians(FLAT_TILT_DEG)))
 
 
 def step_heading_track(
@@ -219,7 +230,10 @@ def step_heading_track(
     if len(idx) == 0:
         return p
     w = slice(idx[0], min(n, idx[0] + int(round(heading_window_s * rate))))
-    offset, _ = walking_direction(acc[w], R_wi[w], rate, heading_window_s)
+    if held_in_front(R_wi):  # the phone's top edge points the way: 90 deg from its x axis
+        offset = 0.5 * np.pi
+    else:
+        offset, _ = walking_direction(acc[w], R_wi[w], rate, heading_window_s)
     yaw = phone_yaw(R_wi)
     if step_model == "weinberg":
         length = step_length * np.maximum(swing, 0.0) ** 0.25

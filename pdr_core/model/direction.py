@@ -13,11 +13,22 @@ In the phone's axes the mean is taken in 3-D (``R_il v_L``), so the windows' cho
 L (x, or y near the vertical) does not matter; the mean is brought back into each window's L frame and its
 horizontal part kept. A phone that turns against the walker all along (a swinging hand, a front pocket) has no
 fixed direction: the mean is then the direction of the average phone attitude.
+
+A phone held in front of the walker (its screen up, its z axis within :data:`FLAT_TILT_DEG` of the vertical) points
+its top edge (its y axis; horizontally: its x axis's horizontal part turned 90 degrees) where the walker goes: the step-and-heading PDR's assumption, and what a phone's own
+heading (the azimuth of its y axis) means. There, when the mean direction is within :data:`FLAT_GATE_DEG` of the
+top edge (a phone held in portrait, not in landscape or reversed), the top edge's direction is added to the mean
+with ``forward_weight`` times the mean's length (:func:`top_edge_prior`; ``FilterConfig.flat_forward_weight``, 1:
+both count alike). On a phone the network never saw, its reading of the direction can carry an offset that no
+averaging removes (the museum's Galaxy S7: 10 degrees from the top edge, docs/results.md, "The phone's top edge").
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+FLAT_TILT_DEG = 70.0  # a phone whose z axis is within this of the vertical (screen up) is held in front (its top edge 0.34 or more horizontal)
+FLAT_GATE_DEG = 45.0  # the prior acts where the network's mean direction is within this of the phone's top edge
 
 
 def phone_velocities(y_l: np.ndarray, R_il: np.ndarray) -> np.ndarray:
@@ -47,12 +58,36 @@ def window_sums(sums: np.ndarray, i: np.ndarray, half_width: int, n: int, first:
     return sums[np.minimum(i + half_width + 1, n) - first] - sums[np.maximum(i - half_width, 0) - first]
 
 
-def directions_of_sums(y_l: np.ndarray, R_il: np.ndarray, m_i: np.ndarray) -> np.ndarray:
+def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, forward_weight: float) -> np.ndarray:
+    """The mean velocities ``m_l`` (E, 3) m/s in each window's L frame with the phone's top edge added where the
+    phone is held in front and the mean points within :data:`FLAT_GATE_DEG` of it (module notes): the top edge's
+    horizontal unit vector times ``forward_weight`` times the mean's horizontal length. ``R_il`` (E, 3, 3)
+    phone-from-L. A new array."""
+    m = np.array(m_l, dtype=float)
+    if not forward_weight > 0 or not len(m):
+        return m
+    R = np.asarray(R_il, dtype=float)
+    # the top edge's horizontal direction: the x axis's horizontal part turned 90 deg about the vertical (for a phone
+    # pitched up towards the eyes the y axis itself is far from horizontal, its horizontal part short and unsteady)
+    top = np.stack([-R[:, 0, 1], R[:, 0, 0]], axis=1)
+    n_top = np.hypot(top[:, 0], top[:, 1])
+    n_m = np.hypot(m[:, 0], m[:, 1])
+    flat = R[:, 2, 2] > np.cos(np.radians(FLAT_TILT_DEG))  # the phone's z axis near the vertical, screen up
+    with np.errstate(invalid="ignore", divide="ignore"):
+        near = (m[:, 0] * top[:, 0] + m[:, 1] * top[:, 1]) > np.cos(np.radians(FLAT_GATE_DEG)) * n_m * n_top
+    k = np.flatnonzero(flat & near & (n_top > 0) & (n_m > 0))
+    m[k, :2] += (forward_weight * n_m[k] / n_top[k])[:, None] * top[k]
+    return m
+
+
+def directions_of_sums(y_l: np.ndarray, R_il: np.ndarray, m_i: np.ndarray, forward_weight: float = 0.0) -> np.ndarray:
     """The velocities ``y_l`` (E, 3) in L with each horizontal direction that of ``m_i`` (E, 3) m/s, a sum of
-    phone-axis velocities, brought into the window's L frame (the window's own where it has none); speeds and the
-    third component kept; a new array."""
+    phone-axis velocities, brought into the window's L frame (the window's own where it has none), with the phone's
+    top edge added there (:func:`top_edge_prior`, ``forward_weight`` 0: none); speeds and the third component kept;
+    a new array."""
     y = np.array(y_l, dtype=float)
     m_l = np.einsum("eji,ej->ei", np.asarray(R_il, dtype=float), m_i)  # into each window's L frame
+    m_l = top_edge_prior(m_l, R_il, forward_weight)
     psi = np.arctan2(m_l[:, 1], m_l[:, 0])
     speed = np.hypot(y[:, 0], y[:, 1])
     ok = np.hypot(m_l[:, 0], m_l[:, 1]) > 0.0  # no direction at all around it: the window's own
@@ -60,16 +95,17 @@ def directions_of_sums(y_l: np.ndarray, R_il: np.ndarray, m_i: np.ndarray) -> np
     return y
 
 
-def smooth_directions(y_l: np.ndarray, R_il: np.ndarray, half_width: int) -> np.ndarray:
+def smooth_directions(y_l: np.ndarray, R_il: np.ndarray, half_width: int, forward_weight: float = 0.0) -> np.ndarray:
     """The network's velocities (E, 3) in L with each horizontal direction the mean direction of the phone-axis
-    velocities of the updates ``e - half_width .. e + half_width`` (fewer at the ends); speeds and the third
-    component kept; a new array. ``half_width`` 0: ``y_l`` unchanged (a copy)."""
+    velocities of the updates ``e - half_width .. e + half_width`` (fewer at the ends), the phone's top edge added
+    where it is held in front (:func:`top_edge_prior`); speeds and the third component kept; a new array.
+    ``half_width`` 0: ``y_l`` unchanged (a copy)."""
     y = np.array(y_l, dtype=float)
     E = len(y)
     if half_width <= 0 or E == 0:
         return y
     R_il = np.asarray(R_il, dtype=float)
-    return directions_of_sums(y, R_il, window_sums(phone_sums(y, R_il), np.arange(E), half_width, E))
+    return directions_of_sums(y, R_il, window_sums(phone_sums(y, R_il), np.arange(E), half_width, E), forward_weight)
 
 
 def half_width_updates(direction_window_s: float, update_dt_s: float) -> int:

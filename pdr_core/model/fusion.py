@@ -187,11 +187,12 @@ def direction_half_width(adapter, ends: np.ndarray | None, cfg, rate_hz: float) 
 
 def steady_directions(adapter, ends: np.ndarray, y_l: np.ndarray, R_il: np.ndarray, cfg, rate_hz: float, n_samples: int | None = None) -> np.ndarray:
     """The network's velocities with their directions held steady relative to the phone over
-    ``cfg.direction_window_s`` (:func:`~pdr_core.model.direction.smooth_directions`); the updates at or past
+    ``cfg.direction_window_s``, the phone's top edge added where it is held in front (``cfg.flat_forward_weight``,
+    :func:`~pdr_core.model.direction.smooth_directions`); the updates at or past
     ``n_samples`` (padding) neither move nor take part in a mean. A new array."""
     m = len(ends) if n_samples is None else int(np.searchsorted(ends, n_samples))
     k = direction_half_width(adapter, ends, cfg, rate_hz)
-    return np.concatenate([smooth_directions(y_l[:m], R_il[:m], k), np.array(y_l[m:], dtype=float)])
+    return np.concatenate([smooth_directions(y_l[:m], R_il[:m], k, cfg.flat_forward_weight), np.array(y_l[m:], dtype=float)])
 
 
 def recording_updates(

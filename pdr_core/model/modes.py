@@ -462,7 +462,7 @@ class NetworkAhead:
             for b, (run, (e, y, noise, R_il, inside)) in enumerate(zip(self.runs, meas)):
                 cs, i0 = self.sums[b], self.first[b]
                 m_i = window_sums(cs, np.arange(g0[b], g1[b]), h, self._count(b), i0)
-                y[inside] = directions_of_sums(y[inside], R_il[inside], m_i)
+                y[inside] = directions_of_sums(y[inside], R_il[inside], m_i, self.cfg.flat_forward_weight)
                 run.network = (e, y, noise, R_il)
                 drop = max(0, g1[b] - h - i0)
                 self.sums[b], self.first[b] = cs[drop:], i0 + drop

@@ -126,3 +126,47 @@ def haversine_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m: float = MEAN_E
     dp, dl = p2 - p1, np.radians(np.asarray(lon2_deg, dtype=float) - np.asarray(lon1_deg, dtype=float))
     a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
     return 2.0 * radius_m * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
+
+
+# --- the magnetic declination ------------------------------------------------------------------------------------
+
+# the World Magnetic Model's editions that pygeomag ships, by the first year each is valid for (five years each)
+WMM_EDITIONS = ((2010.0, "wmm/WMM_2010.COF"), (2015.0, "wmm/WMM_2015v2.COF"), (2020.0, "wmm/WMM_2020.COF"), (2025.0, "wmm/WMM_2025.COF"))
+
+
+def decimal_year(t_unix_s: float) -> float:
+    """A UNIX time (s) as a decimal year (UTC), e.g. 2023.45 for mid-June 2023."""
+    import datetime as _dt
+
+    t = _dt.datetime.fromtimestamp(float(t_unix_s), tz=_dt.timezone.utc)
+    start = _dt.datetime(t.year, 1, 1, tzinfo=_dt.timezone.utc)
+    end = _dt.datetime(t.year + 1, 1, 1, tzinfo=_dt.timezone.utc)
+    return t.year + (t - start).total_seconds() / (end - start).total_seconds()
+
+
+def magnetic_declination(lat_deg: float, lon_deg: float, t_unix_s: float, height_m: float = 0.0) -> tuple[float, str] | None:
+    """The magnetic declination at a place and time, ``(degrees east of true north, the model's name)``, from the
+    World Magnetic Model edition valid then (pygeomag: NOAA's model and coefficients in pure Python); None outside
+    the editions' years (2010-2029) or for a place that is not a number."""
+    if not (np.isfinite(lat_deg) and np.isfinite(lon_deg) and np.isfinite(t_unix_s)) or abs(lat_deg) > 90 or abs(lon_deg) > 180:
+        return None
+    year = decimal_year(t_unix_s)
+    edition = [(y0, f) for y0, f in WMM_EDITIONS if y0 <= year < y0 + 5.0]
+    if not edition:
+        return None
+    from pygeomag import GeoMag
+
+    y0, coefficients = edition[0]
+    d = GeoMag(coefficients_file=coefficients).calculate(glat=float(lat_deg), glon=float(lon_deg), alt=float(height_m) / 1000.0, time=year).d
+    return float(d), f"World Magnetic Model {int(y0)} (pygeomag)"
+
+
+def to_true_north(q_wxyz: np.ndarray, declination_deg: float) -> np.ndarray:
+    """World(east-north-up, magnetic north)-from-phone quaternions (N, 4) w x y z -> world(east-north-up, true
+    north)-from-phone: turned by the declination about the vertical (a heading ``D`` east of magnetic north is
+    ``D`` less counter-clockwise from east). A new array."""
+    q = np.asarray(q_wxyz, dtype=float)
+    a = -0.5 * np.radians(float(declination_deg))
+    c, s = np.cos(a), np.sin(a)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w], axis=1)

@@ -9,9 +9,12 @@ then ``;``-separated lines, the first field the line type. Read here:
   vector, ``w = sqrt(1 - x^2 - y^2 - z^2)``: world(east-north-up, magnetic north)-from-phone -> ``/imu/q_device``
   (its rate matches the gyro: tested);
 - ``POSI;Timestamp;Counter;Latitude;Longitude;floor ID;building ID``: the landmark the actor passed, at the
-  AppTimestamp when they passed it -> ``/gt`` with ``gt_kind = "waypoints"``.
+  AppTimestamp when they passed it -> ``/gt`` with ``gt_kind = "waypoints"``;
+- ``GNSS;AppTimestamp;Time (UNIX s);Latitude;Longitude;...``: the phone's satellite fixes, for the place and the
+  day of the walk only (the heading's magnetic declination, below); a line whose first four values are not numbers
+  is left out.
 
-Other lines (magnetometer, pressure, light, GNSS, WiFi, Bluetooth, sound...) are ignored.
+Other lines (magnetometer, pressure, light, WiFi, Bluetooth, sound...) are ignored.
 
 Time base: ``AppTimestamp`` (s from the start of the log; one clock for every line, the landmarks' included),
 with each IMU sample placed by its ``SensorTimestamp`` (the sensor's own clock: regular intervals, where
@@ -26,6 +29,10 @@ it (exact: geodetic -> ECEF at zero height -> east-north-up; the tangent plane's
 the geodesic one by less than 1 mm within 1 km), z NaN (the height is not logged); attributes
 ``origin_lat_deg``, ``origin_lon_deg``. The reference is true-north-referenced, the phone's orientation
 magnetic-north-referenced: they differ by the magnetic declination (about 4 degrees east in Nuremberg in 2023).
+Where the log has GNSS fixes, the orientation is turned to true north by the declination at their median position
+and time (:func:`~pdr_core.io.importers._geo.magnetic_declination`: the World Magnetic Model; attributes
+``magnetic_declination_deg``, ``declination_source``, ``heading_reference = "true north"``), so that the run's
+east-north track and the phone's heading share the reference's north; without fixes it stays magnetic.
 ``/gt/floor``: the log's floor ID (the IPIN 2023 museum: 0 = ground floor, -1, -2 below), attribute ``building``.
 """
 
@@ -48,7 +55,7 @@ from pdr_core.io.importers._sync import (
     interp_quat,
     uniform_clock,
 )
-from pdr_core.io.importers._geo import enu_from_geodetic
+from pdr_core.io.importers._geo import enu_from_geodetic, magnetic_declination, to_true_north
 from pdr_core.io.importers.xyz10 import rotation_vector_to_quat
 from pdr_core.io.sequence import Reference, Sequence, validate
 
@@ -93,9 +100,10 @@ def name_for(rec: Path, root: Path | None = None) -> str:
     return Path(rec).stem
 
 
-def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, str]]:
+def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, dict[str, str]]:
     """The IMU lines ``{ACCE|GYRO|AHRS: (n, 2 + k) [app_s, sensor_s, values...]}``, the landmarks (m, 5)
-    ``[t_s, lat_deg, lon_deg, floor, building]`` and the header's ``key: value`` pairs of a log.
+    ``[t_s, lat_deg, lon_deg, floor, building]``, the GNSS fixes (g, 3) ``[unix_s, lat_deg, lon_deg]`` and the
+    header's ``key: value`` pairs of a log.
 
     :class:`InputError` for a value that is not a number, a line with too few fields, or a log without IMU
     lines or landmarks.
@@ -110,6 +118,7 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, s
     rows: dict[str, list[list[str]]] = {k: [] for k in want}
     lines_of: dict[str, list[int]] = {k: [] for k in want}
     head: dict[str, str] = {}
+    gnss: list[list[float]] = []
     try:
         with open(path, "r", encoding="utf-8", errors="replace") as fh:
             for i, ln in enumerate(fh, 1):
@@ -122,6 +131,12 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, s
                         head.setdefault(m.group(1), m.group(2).strip())
                     continue
                 typ = ln[:4]
+                if typ == "GNSS" and ln[4:5] == ";":
+                    try:
+                        gnss.append([float(v) for v in ln.split(";")[2:5]])
+                    except ValueError:
+                        pass
+                    continue
                 if typ not in want or ln[4:5] != ";":
                     continue
                 c = ln.rstrip("\r\n").split(";")
@@ -151,7 +166,23 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, s
     posi = out.pop(POSI)
     if len(posi) == 0:
         raise InputError(path, "no POSI line: the log has no landmark to serve as the reference")
-    return out, posi[:, [0, 2, 3, 4, 5]], head
+    fixes = np.array([g for g in gnss if len(g) == 3], dtype=float).reshape(-1, 3)
+    return out, posi[:, [0, 2, 3, 4, 5]], fixes, head
+
+
+def true_north(gnss: np.ndarray) -> dict | None:
+    """The attributes of the turn to true north from a log's GNSS fixes (g, 3) ``[unix_s, lat_deg, lon_deg]``:
+    ``magnetic_declination_deg`` at their median position and time, and its ``declination_source``; None without
+    a usable fix or outside the magnetic model's years."""
+    ok = np.all(np.isfinite(gnss), axis=1) & (np.abs(gnss[:, 1]) <= 90) & (np.abs(gnss[:, 2]) <= 180) & (gnss[:, 0] > 0)
+    if not ok.any():
+        return None
+    t, lat, lon = np.median(gnss[ok], axis=0)
+    got = magnetic_declination(float(lat), float(lon), float(t))
+    if got is None:
+        return None
+    d, model = got
+    return {"magnetic_declination_deg": d, "declination_source": f"{model} at the median of the log's {int(ok.sum())} GNSS fixes ({lat:.4f}, {lon:.4f})"}
 
 
 def sensor_clock(path: Path, name: str, app_s: np.ndarray, sensor_s: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -167,7 +198,7 @@ def sensor_clock(path: Path, name: str, app_s: np.ndarray, sensor_s: np.ndarray)
 def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     """One GetSensorData log -> a validated :class:`Sequence` at ``rate_hz`` with its landmarks as the reference."""
     rec = Path(rec)
-    imu, posi, head = read_log(rec)
+    imu, posi, gnss, head = read_log(rec)
     report = SyncReport()
     t: dict[str, np.ndarray] = {}
     vals: dict[str, np.ndarray] = {}
@@ -183,6 +214,9 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
     t_u = uniform_clock(rec, {**{IMU_LINES[k][0]: (t[k][0], t[k][-1]) for k in IMU_LINES}, "gap-free span": span}, rate_hz)
     acc = interp_linear(t_u, t["ACCE"], vals["ACCE"])
     q_dev = interp_quat(t_u, t["AHRS"], rotation_vector_to_quat(vals["AHRS"][:, 3:6]))
+    north = true_north(gnss)
+    if north is not None:
+        q_dev = to_true_north(q_dev, north["magnetic_declination_deg"])
 
     # landmarks
     if not np.all(np.isfinite(posi[:, :3])):
@@ -225,8 +259,9 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         "clock_spread_s": {IMU_LINES[k][0]: spread[k] for k in IMU_LINES},
         "gt_time_offset_s": 0.0,
         "gt_frame": GT_FRAME,
-        "q_device_frame": "east-north-up, magnetic north (Android rotation vector)",
-        "heading_reference": "magnetic north",
+        "q_device_frame": "east-north-up, magnetic north (Android rotation vector)" if north is None else "east-north-up, true north (Android rotation vector turned by the magnetic declination)",
+        "heading_reference": "magnetic north" if north is None else "true north",
+        **(north or {}),
         "origin_lat_deg": lat0,
         "origin_lon_deg": lon0,
         "building": buildings[0] if len(buildings) == 1 else buildings,
