@@ -405,6 +405,14 @@ def test_synthetic_location_fixes(tmp_path):
     assert s.attrs["gps_fixes_outside_imu_span"] == 2 and s.attrs["gps_fixes_invalid"] == 1
     header_only = synthetic_export(tmp_path / "h", fixes=[])
     assert sl.load(header_only).gt is None
+    # Android's magnetic north turned to true north by the declination at the first fix (48 N, 2 E, late 2023: the
+    # World Magnetic Model's 1.5-2 deg east); an export without a fix keeps it
+    a = s.attrs
+    assert a["heading_reference"] == "true north" and 1.0 < a["magnetic_declination_deg"] < 2.5 and "first GPS fix" in a["declination_source"]
+    plain = sl.load(synthetic_export(tmp_path / "p"))
+    assert plain.attrs["heading_reference"] == "magnetic north" and "magnetic_declination_deg" not in plain.attrs
+    yaw = lambda q: np.unwrap(2 * np.arctan2(q[:, 3], q[:, 0]))  # noqa: E731 (the phone turns about z only)
+    np.testing.assert_allclose(yaw(s.q_device_wxyz) - yaw(plain.q_device_wxyz), -np.radians(a["magnetic_declination_deg"]), atol=1e-9)
 
 
 def test_synthetic_export_with_total_acceleration_and_no_accelerometer(tmp_path):

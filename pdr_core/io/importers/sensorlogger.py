@@ -17,7 +17,10 @@ not read. Conventions, each checked on the real exports (``docs/format.md``, sec
   ``+1`` otherwise, so that a phone at rest reads +9.81 m/s^2 along its up axis.
 - ``Orientation.csv`` (qw, qx, qy, qz) is world-from-phone with world z up, on both platforms. Android's world is
   east-north-up (magnetic north); iOS's is x-north-z-vertical (true north, y west), brought to east-north-up by a
-  +90 degree yaw. Its rotation rate equals the gyroscope's.
+  +90 degree yaw. Its rotation rate equals the gyroscope's. Android's is turned to true north (the GPS fixes')
+  where the export has a fix and its time: by the magnetic declination at the first fix
+  (:func:`~pdr_core.io.importers._geo.magnetic_declination`, the World Magnetic Model; attributes
+  ``magnetic_declination_deg``, ``declination_source``, ``heading_reference = "true north"``).
 - Streams come at different rates (Android: gyroscope 59 Hz, accelerometer 100 Hz); each is interpolated onto
   one uniform clock (linear for vectors, slerp for orientations) over the span where all of them exist.
 - ``Location.csv`` becomes a reference of kind ``gps``: the fixes, metres east and north of the first one
@@ -35,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers._geo import enu_from_geodetic
+from pdr_core.io.importers._geo import enu_from_geodetic, magnetic_declination, to_true_north
 from pdr_core.io.importers._sync import DEFAULT_RATE_HZ, MAX_GAP_S, SyncReport, clean_stream, gap_free_span, interp_linear, interp_quat, uniform_clock
 from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot
 from pdr_core.io.sequence import Reference, Sequence, validate
@@ -604,6 +607,14 @@ def _load(exp: _Export, rate_hz: float) -> Sequence:
     if exp.has("Location.csv") and exp.size("Location.csv") > 0:
         gt, gps_attrs = _gps_reference(exp, t, report)
         attrs.update(gps_attrs)
+    if q_dev is not None and platform != "ios" and gt is not None and unix is not None:
+        # Android's magnetic north turned to true north, the GPS reference's, by the declination at the first fix
+        got = magnetic_declination(attrs["gt_origin_lat_deg"], attrs["gt_origin_lon_deg"], unix + float(t[0]))
+        if got is not None:
+            q_dev = to_true_north(q_dev, got[0])
+            attrs["magnetic_declination_deg"], attrs["declination_source"] = got[0], f"{got[1]} at the first GPS fix"
+            attrs["heading_reference"] = "true north"
+            attrs["q_device_source"] = "Orientation.csv, Android rotation vector: east-north-up, magnetic north turned to true north by the magnetic declination"
     attrs["sync_report"] = report.summary()
     seq = Sequence(t_s=t, gyro_rad_s=gyro, acc_lin_m_s2=acc_lin, acc_m_s2=acc, q_device_wxyz=q_dev, gt=gt, attrs=attrs, name=name_for(rec, rec.parent))
     return validate(seq, rec)
