@@ -44,6 +44,21 @@ def test_matches_numpy_reference_and_chunks(model):
     np.testing.assert_allclose(chunked, n, rtol=1e-6)
 
 
+def test_one_intra_op_thread_by_default_and_the_same_numbers_with_more(model):
+    """onnxruntime runs on one intra-op thread unless told (its spinning pool competed with the filter beside it:
+    benchmarks/README.md, "onnxruntime's threads"); two threads or its own default give the same numbers."""
+    path, _, _ = model
+    gyro, acc = imu(B=3, N=3000, seed=4)
+    cfg = FilterConfig()
+    one = OnnxAdapter(path)
+    assert one.session.get_session_options().intra_op_num_threads == 1
+    n1 = one.noise_diag(gyro, acc, None, cfg, rate_hz=200.0)
+    for threads in (2, None):
+        other = OnnxAdapter(path, threads=threads)
+        assert other.session.get_session_options().intra_op_num_threads == (2 if threads else 0)
+        np.testing.assert_allclose(other.noise_diag(gyro, acc, None, cfg, rate_hz=200.0), n1, rtol=1e-6, atol=0)
+
+
 def test_constant_adapter():
     gyro, acc = imu()
     n = ConstantAdapter().noise_diag(gyro, acc, None, FilterConfig())

@@ -160,10 +160,18 @@ class ConstantAdapter:
         return {"adapter": "constant"}
 
 
-class OnnxAdapter:
-    """A noise-adapter model run by onnxruntime, checked against the contract when loaded."""
+# onnxruntime's intra-op threads: one. Its default (a spinning pool of one thread per core) competes with the
+# filter, which runs beside the network in a streamed run: the hour at 200 Hz compiled took 7.1-7.8 s with it,
+# 5.5-5.8 s with one thread, on this 2-core machine; the NumPy loop's hour, pdr-eval's batches and the paper mode
+# were the same or faster with one (benchmarks/README.md, "onnxruntime's threads"). None: onnxruntime's default.
+ONNX_THREADS = 1
 
-    def __init__(self, path: "str | os.PathLike[str]", chunk: int = DEFAULT_CHUNK, threads: int | None = None):
+
+class OnnxAdapter:
+    """A noise-adapter model run by onnxruntime, checked against the contract when loaded (``threads``: its
+    intra-op threads, :data:`ONNX_THREADS` by default)."""
+
+    def __init__(self, path: "str | os.PathLike[str]", chunk: int = DEFAULT_CHUNK, threads: int | None = ONNX_THREADS):
         import onnxruntime as ort
 
         self.path = Path(path)

@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterator, Sequence
 from pdr_core.about import __version__, install_hint
 from pdr_core.errors import InputError
 from pdr_core.io.sinks import remove_partial_outputs
-from pdr_core.model.adapter import ConstantAdapter, OnnxAdapter
+from pdr_core.model.adapter import ONNX_THREADS, ConstantAdapter, OnnxAdapter
 
 ENV_ADDRESS = "DASK_SCHEDULER_ADDRESS"  # the scheduler used when --scheduler is not given (and --workers is not)
 CONNECT_TIMEOUT_S = 5.0  # an address that does not answer within this is an error, not a hang
@@ -307,10 +307,11 @@ _ADAPTERS: dict[tuple, Any] = {}
 _ADAPTERS_MAX = 4
 
 
-def cached_adapter(model: "str | os.PathLike[str] | None", threads: int | None = None):
+def cached_adapter(model: "str | os.PathLike[str] | None", threads: int | None = ONNX_THREADS):
     """The adapter of ``model`` (None: the constant adapter), loaded once per process and kept for the next tasks
     (keyed by the file's path, size and modification time: a rewritten model is loaded again). ``threads``:
-    onnxruntime's threads (1 on a cluster's single-threaded workers; its results do not depend on it)."""
+    onnxruntime's intra-op threads (:data:`~pdr_core.model.adapter.ONNX_THREADS`, one; None: onnxruntime's own
+    default; its results do not depend on it)."""
 
     if model is None:
         return ConstantAdapter()
