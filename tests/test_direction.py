@@ -89,7 +89,7 @@ def test_running_sums_carried_from_piece_to_piece_are_the_whole_runs():
 
     y, R_il, _ = _windows(500, seed=3)
     whole = phone_sums(y, R_il)
-    parts, cs = [whole[:1]], np.zeros((1, 3))
+    parts, cs = [whole[:1]], np.zeros((1, whole.shape[1]))
     for a, b in ((0, 7), (7, 8), (8, 130), (130, 131), (131, 500)):
         cs = phone_sums(y[a:b], R_il[a:b], before=cs[-1])
         parts.append(cs[1:])
@@ -142,16 +142,34 @@ def test_the_top_edge_prior_leaves_other_carries_alone():
     """No pull where the phone is not held in front (upright at the ear or in a pocket: tilted past FLAT_TILT_DEG;
     face down) nor where the network's direction is beyond FLAT_GATE_DEG from the top edge (a phone held in
     landscape, or its top edge towards the walker)."""
-    from pdr_core.model.direction import directions_of_sums, phone_velocities
+    from pdr_core.model.direction import directions_of_sums, phone_sums, window_sums
 
+    own = lambda y, R: window_sums(phone_sums(y, R), np.arange(len(y)), 0, len(y))  # noqa: E731 (each window's own)
     for tilt, off in ((80.0, 20.0), (90.0, 10.0), (180.0, 10.0), (0.0, 50.0), (0.0, 90.0), (30.0, 180.0)):
         R_il, psi = _held(tilt)
         y = _at(R_il, psi, off)
-        out = directions_of_sums(y, R_il, phone_velocities(y, R_il), forward_weight=1.0)
+        out = directions_of_sums(y, R_il, own(y, R_il), forward_weight=1.0)
         np.testing.assert_allclose(out, y, atol=1e-12)
     R_il, psi = _held(0.0)
     y = _at(R_il, psi, 40.0)  # inside the gate: pulled to 20 deg
-    np.testing.assert_allclose(_angle_deg(directions_of_sums(y, R_il, phone_velocities(y, R_il), 1.0), psi), 20.0, atol=1e-9)
+    np.testing.assert_allclose(_angle_deg(directions_of_sums(y, R_il, own(y, R_il), 1.0), psi), 20.0, atol=1e-9)
+
+
+def test_the_top_edge_prior_judges_the_tilt_over_the_window():
+    """A phone swinging in a pocket, its z axis up to 25 deg above and below the horizontal (past FLAT_TILT_DEG's
+    70 deg from the vertical at the top of each swing, 0.42 > cos 70 deg): its windows' mean tilt is level, so no
+    window is pulled; averaged over one update only, the top of the swing would be."""
+    from pdr_core.model.direction import directions_of_sums, phone_sums, window_sums
+
+    E = 200
+    R_il = np.stack([_held(90.0 + 25.0 * np.sin(2 * np.pi * e / 10.0), E=1)[0][0] for e in range(E)])
+    psi = np.array([np.arctan2(R[0, 0], -R[0, 1]) for R in R_il])  # each window's top-edge direction in its L
+    y = _at(R_il, psi, 20.0)
+    sums = phone_sums(y, R_il)
+    steady = directions_of_sums(y, R_il, window_sums(sums, np.arange(E), 30, E), 1.0)
+    np.testing.assert_array_equal(steady, directions_of_sums(y, R_il, window_sums(sums, np.arange(E), 30, E), 0.0))
+    own = directions_of_sums(y, R_il, window_sums(sums, np.arange(E), 0, E), 1.0)
+    assert 0 < np.sum(np.abs(own - y).max(axis=1) > 1e-6) < E  # the tops of the swing only
 
 
 def test_the_top_edge_weight_in_the_configuration():

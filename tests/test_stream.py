@@ -284,15 +284,20 @@ def test_pdr_run_draws_a_long_recordings_progress_over_its_rows(recording, tmp_p
     assert bar.closed and bar.steps >= 1 and bar.n == bar.total == rows[0].extra["n_samples"]
 
 
-def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatch):
+@pytest.mark.parametrize("placement", ["pocket", "texting"])
+def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatch, placement):
     """A streamed velocity run measures the network only a window ahead of the filter (in 7 s pieces, a 30 s window
     on either side): its buffer of the network's sums never spans more than twice the window and two pieces of
     updates, far fewer than the run's; the directions it hands on are those held steady over the whole run's
-    measurements, bit for bit, and the result is the whole run's; with the network in a background thread
-    (cfg.network_thread "on") or not ("off"), bit for bit."""
+    measurements, bit for bit (a phone held in front: with its top edge's prior), and the result is the whole run's;
+    with the network in a background thread (cfg.network_thread "on") or not ("off"), bit for bit."""
     from pdr_core.model import fusion, modes
 
-    seq, _ = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement="pocket", seed=5))
+    from pdr_core.model import direction
+
+    if placement == "texting":  # the network reads this simulated gait's direction 80-110 deg off the phone's top edge:
+        monkeypatch.setattr(direction, "FLAT_GATE_DEG", 180.0)  # the gate opened, so that the top edge's prior acts
+    seq, _ = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement=placement, seed=5))
     path = tmp_path / "walk.h5"
     write_sequence(seq, path)
     adapter = load_adapter(Path(__file__).resolve().parents[1] / "models" / "velocity.onnx")
@@ -329,6 +334,9 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
     e, y, _, R_il, inside = (np.concatenate([m[0][j] for m in streamed.measured]) for j in range(5))
     assert inside.all() and len(streamed.handed) == len(streamed.measured) > 20
     np.testing.assert_array_equal(np.concatenate(streamed.handed), fusion.steady_directions(adapter, e, y, R_il, cfg, 200.0))
+    without = fusion.steady_directions(adapter, e, y, R_il, cfg.replace(flat_forward_weight=0.0), 200.0)
+    moved = np.abs(np.concatenate(streamed.handed) - without).max()
+    assert (moved > 1e-3) == (placement == "texting"), moved  # the top edge's prior acts on the phone held in front only
     half, ue = streamed.half, adapter.contract.update_every
     per_piece = int(np.ceil(7.0 * 200.0 / ue))
     n_updates = len(ref.t_s) // ue

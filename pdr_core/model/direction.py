@@ -14,7 +14,8 @@ L (x, or y near the vertical) does not matter; the mean is brought back into eac
 horizontal part kept. A phone that turns against the walker all along (a swinging hand, a front pocket) has no
 fixed direction: the mean is then the direction of the average phone attitude.
 
-A phone held in front of the walker (its screen up, its z axis within :data:`FLAT_TILT_DEG` of the vertical) points
+A phone held in front of the walker (its screen up, its z axis within :data:`FLAT_TILT_DEG` of the vertical on the
+average of the updates averaged: a phone swinging in a pocket passes it at the ends of its swing only) points
 its top edge (its y axis; horizontally: its x axis's horizontal part turned 90 degrees) where the walker goes: the step-and-heading PDR's assumption, and what a phone's own
 heading (the azimuth of its y axis) means. There, when the mean direction is within :data:`FLAT_GATE_DEG` of the
 top edge (a phone held in portrait, not in landscape or reversed), the top edge's direction is added to the mean
@@ -41,26 +42,31 @@ def phone_velocities(y_l: np.ndarray, R_il: np.ndarray) -> np.ndarray:
     return np.einsum("eij,ej->ei", np.asarray(R_il, dtype=float), v)
 
 
+SUM_COLUMNS = 5  # the running sums' columns: the phone-axis velocity (3, m/s), the phone's z axis's up part, 1
+
+
 def phone_sums(y_l: np.ndarray, R_il: np.ndarray, before: np.ndarray | None = None) -> np.ndarray:
-    """The running sums (E + 1, 3) m/s of the network's phone-axis velocities (:func:`phone_velocities`): row j the
-    sum of the first j. ``before`` (3,): the sum of the updates before these (a run's earlier pieces), then row 0,
-    each added in the whole run's order (the same numbers, bit for bit)."""
-    v = phone_velocities(y_l, R_il)
+    """The running sums (E + 1, 5) of the network's phone-axis velocities (:func:`phone_velocities`, m/s), of the
+    up component of the phone's z axis (``R_il[:, 2, 2]``) and of ones (the updates counted): row j the sum of the
+    first j. ``before`` (5,): the sums of the updates before these (a run's earlier pieces), then row 0, each added
+    in the whole run's order (the same numbers, bit for bit)."""
+    R_il = np.asarray(R_il, dtype=float)
+    v = np.concatenate([phone_velocities(y_l, R_il), R_il[:, 2, 2, None], np.ones((len(R_il), 1))], axis=1)
     if before is None:
-        return np.concatenate([np.zeros((1, 3)), np.cumsum(v, axis=0)])
+        return np.concatenate([np.zeros((1, SUM_COLUMNS)), np.cumsum(v, axis=0)])
     return np.cumsum(np.concatenate([np.asarray(before, dtype=float)[None], v]), axis=0)
 
 
 def window_sums(sums: np.ndarray, i: np.ndarray, half_width: int, n: int, first: int = 0) -> np.ndarray:
-    """The sums (len(i), 3) of the phone-axis velocities of updates ``i - half_width .. i + half_width`` (clipped to
-    the run's ``0 .. n - 1``) from the running sums of :func:`phone_sums`, whose row 0 is the sum of the run's first
-    ``first`` updates."""
+    """The sums (len(i), 5) of :func:`phone_sums` over the updates ``i - half_width .. i + half_width`` (clipped to the
+    run's ``0 .. n - 1``) from its running sums, whose row 0 is the sum of the run's first ``first`` updates."""
     return sums[np.minimum(i + half_width + 1, n) - first] - sums[np.maximum(i - half_width, 0) - first]
 
 
-def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, forward_weight: float) -> np.ndarray:
+def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, up_z: np.ndarray, forward_weight: float) -> np.ndarray:
     """The mean velocities ``m_l`` (E, 3) m/s in each window's L frame with the phone's top edge added where the
-    phone is held in front and the mean points within :data:`FLAT_GATE_DEG` of it (module notes): the top edge's
+    phone is held in front (``up_z`` (E,), the mean up component of its z axis over the updates averaged, above
+    ``cos(FLAT_TILT_DEG)``) and the mean points within :data:`FLAT_GATE_DEG` of it (module notes): the top edge's
     horizontal unit vector times ``forward_weight`` times the mean's horizontal length. ``R_il`` (E, 3, 3)
     phone-from-L. A new array."""
     m = np.array(m_l, dtype=float)
@@ -72,7 +78,7 @@ def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, forward_weight: float) -> 
     top = np.stack([-R[:, 0, 1], R[:, 0, 0]], axis=1)
     n_top = np.hypot(top[:, 0], top[:, 1])
     n_m = np.hypot(m[:, 0], m[:, 1])
-    flat = R[:, 2, 2] > np.cos(np.radians(FLAT_TILT_DEG))  # the phone's z axis near the vertical, screen up
+    flat = np.asarray(up_z, dtype=float) > np.cos(np.radians(FLAT_TILT_DEG))  # its z axis near the vertical, screen up
     with np.errstate(invalid="ignore", divide="ignore"):
         near = (m[:, 0] * top[:, 0] + m[:, 1] * top[:, 1]) > np.cos(np.radians(FLAT_GATE_DEG)) * n_m * n_top
     k = np.flatnonzero(flat & near & (n_top > 0) & (n_m > 0))
@@ -81,13 +87,15 @@ def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, forward_weight: float) -> 
 
 
 def directions_of_sums(y_l: np.ndarray, R_il: np.ndarray, m_i: np.ndarray, forward_weight: float = 0.0) -> np.ndarray:
-    """The velocities ``y_l`` (E, 3) in L with each horizontal direction that of ``m_i`` (E, 3) m/s, a sum of
-    phone-axis velocities, brought into the window's L frame (the window's own where it has none), with the phone's
-    top edge added there (:func:`top_edge_prior`, ``forward_weight`` 0: none); speeds and the third component kept;
-    a new array."""
+    """The velocities ``y_l`` (E, 3) in L with each horizontal direction that of ``m_i`` (E, 5), sums of
+    :func:`phone_sums` over some updates: their phone-axis velocity brought into the window's L frame (the window's
+    own direction where it has none), with the phone's top edge added where their mean tilt says it is held in front
+    (:func:`top_edge_prior`, ``forward_weight`` 0: none); speeds and the third component kept; a new array."""
     y = np.array(y_l, dtype=float)
-    m_l = np.einsum("eji,ej->ei", np.asarray(R_il, dtype=float), m_i)  # into each window's L frame
-    m_l = top_edge_prior(m_l, R_il, forward_weight)
+    m_i = np.asarray(m_i, dtype=float)
+    m_l = np.einsum("eji,ej->ei", np.asarray(R_il, dtype=float), m_i[:, :3])  # into each window's L frame
+    with np.errstate(invalid="ignore", divide="ignore"):
+        m_l = top_edge_prior(m_l, R_il, m_i[:, 3] / m_i[:, 4], forward_weight)
     psi = np.arctan2(m_l[:, 1], m_l[:, 0])
     speed = np.hypot(y[:, 0], y[:, 1])
     ok = np.hypot(m_l[:, 0], m_l[:, 1]) > 0.0  # no direction at all around it: the window's own

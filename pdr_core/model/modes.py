@@ -30,7 +30,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
 from pdr_core.filter.fast import FastFilter, compiled_module
 from pdr_core.model import fusion
-from pdr_core.model.direction import directions_of_sums, phone_sums, window_sums
+from pdr_core.model.direction import SUM_COLUMNS, directions_of_sums, phone_sums, window_sums
 from pdr_core.model.steps import step_windows
 from pdr_core.model.velocity import LearnedVelocity, device_yaw_offset
 
@@ -429,7 +429,7 @@ class NetworkAhead:
         self.half: int | None = None  # the window's half-width in updates (fusion.direction_half_width)
         self.pending: deque = deque()  # (piece, its network_of, each recording's run update number of its first)
         self.first = [0] * len(runs)  # each buffer's row 0: the sum of the run's first ``first`` updates
-        self.sums = [np.zeros((1, 3)) for _ in runs]  # (K + 1, 3) each recording's running sums, m/s (phone_sums)
+        self.sums = [np.zeros((1, SUM_COLUMNS)) for _ in runs]  # (K + 1, 5) each recording's running sums (phone_sums)
         self.peak = 0  # the most updates one recording's buffer spanned so far
 
     def _count(self, b: int) -> int:
