@@ -145,9 +145,9 @@ class FilterConfig:
     # network's velocities in the phone's axes over the updates within direction_window_s on either side (a
     # centred window; 0: each window's own direction); pdr_core.model.direction
     direction_window_s: float = 0.0
-    # ... and where the phone is held in front (screen up, tilted up to 70 deg) and that mean points within 45 deg of its top edge (the
-    # y axis), the top edge's direction added to it with this weight times its length (0: none; 1: both alike);
-    # pdr_core.model.direction.top_edge_prior
+    # ... and where the phone is held in front (screen up, tilted up to 70 deg on average over those updates) and that
+    # mean points within 45 deg of its top edge (the y axis), the top edge's direction added to it with this weight
+    # times its length (0: none; 1: both alike); pdr_core.model.direction.top_edge_prior
     flat_forward_weight: float = 0.0
     # the step measurement (pdr_core.model.steps): the window it looks at, Weinberg's constant (m per
     # (m/s^2)^(1/4), fitted on training walks: scripts/fit_step_length.py), the speed's standard deviation
