@@ -14,21 +14,22 @@ L (x, or y near the vertical) does not matter; the mean is brought back into eac
 horizontal part kept. A phone that turns against the walker all along (a swinging hand, a front pocket) has no
 fixed direction: the mean is then the direction of the average phone attitude.
 
-A phone held in front of the walker (its screen up, its z axis within :data:`FLAT_TILT_DEG` of the vertical on the
-average of the updates averaged: a phone swinging in a pocket passes it at the ends of its swing only) points
-its top edge (its y axis; horizontally: its x axis's horizontal part turned 90 degrees) where the walker goes: the step-and-heading PDR's assumption, and what a phone's own
-heading (the azimuth of its y axis) means. There, when the mean direction is within :data:`FLAT_GATE_DEG` of the
-top edge (a phone held in portrait, not in landscape or reversed), the top edge's direction is added to the mean
-with ``forward_weight`` times the mean's length (:func:`top_edge_prior`; ``FilterConfig.flat_forward_weight``, 1:
-both count alike). On a phone the network never saw, its reading of the direction can carry an offset that no
-averaging removes (the museum's Galaxy S7: 10 degrees from the top edge, docs/results.md, "The phone's top edge").
+A phone held in front of the walker (its screen up: its z axis within :data:`FLAT_TILT_DEG` of the vertical on the
+average of the updates averaged, which a phone swinging in a pocket passes at the ends of its swing only) points its
+top edge (its y axis; horizontally, its x axis's horizontal part turned 90 degrees) where the walker goes: the
+step-and-heading PDR's assumption, and what a phone's own heading (the azimuth of its y axis) means. There, when the
+mean direction is within :data:`FLAT_GATE_DEG` of the top edge (a phone held in portrait, not in landscape or
+reversed), the top edge's direction is added to the mean with ``forward_weight`` times the mean's length
+(:func:`top_edge_prior`; ``FilterConfig.flat_forward_weight``, 1: both count alike). On a phone the network never
+saw, its reading of the direction can carry an offset that no averaging removes (the museum's Galaxy S7: 10 degrees
+from the top edge, docs/results.md, "The phone's top edge and true north").
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-FLAT_TILT_DEG = 70.0  # a phone whose z axis is within this of the vertical (screen up) is held in front (its top edge 0.34 or more horizontal)
+FLAT_TILT_DEG = 70.0  # a phone whose z axis is within this of the vertical (screen up) is held in front
 FLAT_GATE_DEG = 45.0  # the prior acts where the network's mean direction is within this of the phone's top edge
 
 
