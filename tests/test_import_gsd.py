@@ -190,12 +190,18 @@ def test_synthetic_clock_and_landmarks(tmp_path):
 
 
 def test_without_gnss_the_heading_stays_magnetic(tmp_path):
-    """A log without a usable GNSS fix (none, or one whose values are not numbers, or from before the magnetic
-    model's years) keeps the rotation vector's magnetic north, as logged."""
+    """A log without a usable GNSS fix (none, one whose values are not numbers, one from before the magnetic model's
+    years, or the 0, 0 of a phone without a fix) keeps the rotation vector's magnetic north, as logged."""
     base = synthetic_log()
     fix = "GNSS;0.2;1686739901.999;49.461279;11.111441;380.2;171.7;4.0;0.4;18;8"
     ref = gsd.load(_write(tmp_path / "with.txt", base))
-    for name, text in (("none", base.replace(fix + "\n", "")), ("bad", base.replace(fix, "GNSS;0.2;x;49.46;11.11")), ("old", base.replace("1686739901.999", "946684800.0"))):
+    cases = (
+        ("none", base.replace(fix + "\n", "")),
+        ("bad", base.replace(fix, "GNSS;0.2;x;49.46;11.11")),
+        ("old", base.replace("1686739901.999", "946684800.0")),  # 2000: before the magnetic model's editions
+        ("null island", base.replace("49.461279;11.111441", "0.0;0.0")),  # no fix yet
+    )
+    for name, text in cases:
         seq = gsd.load(_write(tmp_path / f"{name}.txt", text))
         a = seq.attrs
         assert a["heading_reference"] == "magnetic north" and "magnetic_declination_deg" not in a, name

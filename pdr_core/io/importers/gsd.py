@@ -174,7 +174,8 @@ def true_north(gnss: np.ndarray) -> dict | None:
     """The attributes of the turn to true north from a log's GNSS fixes (g, 3) ``[unix_s, lat_deg, lon_deg]``:
     ``magnetic_declination_deg`` at their median position and time, and its ``declination_source``; None without
     a usable fix or outside the magnetic model's years."""
-    ok = np.all(np.isfinite(gnss), axis=1) & (np.abs(gnss[:, 1]) <= 90) & (np.abs(gnss[:, 2]) <= 180) & (gnss[:, 0] > 0)
+    lat, lon = gnss[:, 1], gnss[:, 2]
+    ok = np.all(np.isfinite(gnss), axis=1) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180) & ~((lat == 0) & (lon == 0)) & (gnss[:, 0] > 0)
     if not ok.any():
         return None
     t, lat, lon = np.median(gnss[ok], axis=0)
