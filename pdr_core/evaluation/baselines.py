@@ -25,7 +25,7 @@ from pdr_core.evaluation.heading import phone_yaw, walking_direction
 from pdr_core.filter.lie import quat_to_rot, so3_exp
 from pdr_core.evaluation.metrics import waypoint_metrics, waypoints_in_span
 from pdr_core.evaluation.reference import ReferenceInit, rot_z
-from pdr_core.model.direction import FLAT_TILT_DEG
+from pdr_core.model.direction import screen_up
 from pdr_core.model.steps import STEP_LOWPASS_S, STEP_MIN_INTERVAL_S, STEP_MIN_PEAK_M_S2, STEP_MIN_SWING_M_S2  # noqa: F401 (defined once, there)
 
 # Weinberg constant (m per (m/s^2)^(1/4)): a generic value, not fitted to any recording. A typical walking
@@ -196,7 +196,7 @@ def held_in_front(R_wi: np.ndarray) -> bool:
     :data:`~pdr_core.model.direction.FLAT_TILT_DEG` of the vertical at the median sample (the velocity mode's
     prior of the phone's top edge, :func:`~pdr_core.model.direction.top_edge_prior`)."""
     R = np.asarray(R_wi, dtype=float)
-    return bool(len(R)) and float(np.median(R[:, 2, 2])) > float(np.cos(np.radians(FLAT_TILT_DEG)))
+    return bool(len(R)) and bool(screen_up(np.median(R[:, 2, 2])))
 
 
 def step_heading_track(

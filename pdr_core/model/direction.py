@@ -64,6 +64,13 @@ def window_sums(sums: np.ndarray, i: np.ndarray, half_width: int, n: int, first:
     return sums[np.minimum(i + half_width + 1, n) - first] - sums[np.maximum(i - half_width, 0) - first]
 
 
+def screen_up(up_z: np.ndarray) -> np.ndarray:
+    """Whether a phone is held in front, screen up: the up component of its z axis ``up_z`` (a cosine; any shape)
+    above ``cos(FLAT_TILT_DEG)`` (NaN: no)."""
+    with np.errstate(invalid="ignore"):
+        return np.asarray(up_z, dtype=float) > np.cos(np.radians(FLAT_TILT_DEG))
+
+
 def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, up_z: np.ndarray, forward_weight: float) -> np.ndarray:
     """The mean velocities ``m_l`` (E, 3) m/s in each window's L frame with the phone's top edge added where the
     phone is held in front (``up_z`` (E,), the mean up component of its z axis over the updates averaged, above
@@ -79,7 +86,7 @@ def top_edge_prior(m_l: np.ndarray, R_il: np.ndarray, up_z: np.ndarray, forward_
     top = np.stack([-R[:, 0, 1], R[:, 0, 0]], axis=1)
     n_top = np.hypot(top[:, 0], top[:, 1])
     n_m = np.hypot(m[:, 0], m[:, 1])
-    flat = np.asarray(up_z, dtype=float) > np.cos(np.radians(FLAT_TILT_DEG))  # its z axis near the vertical, screen up
+    flat = screen_up(up_z)
     with np.errstate(invalid="ignore", divide="ignore"):
         near = (m[:, 0] * top[:, 0] + m[:, 1] * top[:, 1]) > np.cos(np.radians(FLAT_GATE_DEG)) * n_m * n_top
     k = np.flatnonzero(flat & near & (n_top > 0) & (n_m > 0))

@@ -51,7 +51,7 @@ class Job:
     adapter is used (``local_adapter``). Make one with :meth:`Job.of`."""
 
     model: str | None
-    threads: int | None  # onnxruntime's threads: 1 on a single-threaded worker, None in this process
+    threads: int | None  # onnxruntime's threads of the adapter a worker loads (cached_adapter): 1
     cfg: FilterConfig
     quiet: bool = False
     batch: int = 64
@@ -78,7 +78,7 @@ class Job:
         a streamed recording's bar where the tasks run in this process."""
         model = model_of(adapter)
         here = isinstance(executor, InProcess)
-        return cls(model=None if model is None else str(executor.where(model)), threads=None if here else 1, local_adapter=adapter if here else None, local_progress=progress if here else None, **settings)
+        return cls(model=None if model is None else str(executor.where(model)), threads=1, local_adapter=adapter if here else None, local_progress=progress if here else None, **settings)
 
     def adapter(self):
         return self.local_adapter if self.local_adapter is not None else cached_adapter(self.model, self.threads)

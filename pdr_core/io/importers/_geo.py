@@ -161,6 +161,16 @@ def magnetic_declination(lat_deg: float, lon_deg: float, t_unix_s: float, height
     return float(d), f"World Magnetic Model {int(y0)} (pygeomag)"
 
 
+def true_north_attrs(lat_deg: float, lon_deg: float, t_unix_s: float, where: str) -> dict | None:
+    """The attributes of a phone orientation turned to true north by :func:`magnetic_declination` at a place and
+    time: ``magnetic_declination_deg``, ``declination_source`` (the model "at" ``where``) and ``heading_reference =
+    "true north"``; None where there is no declination (outside the model's years)."""
+    got = magnetic_declination(lat_deg, lon_deg, t_unix_s)
+    if got is None:
+        return None
+    return {"magnetic_declination_deg": got[0], "declination_source": f"{got[1]} at {where}", "heading_reference": "true north"}
+
+
 def to_true_north(q_wxyz: np.ndarray, declination_deg: float) -> np.ndarray:
     """World(east-north-up, magnetic north)-from-phone quaternions (N, 4) w x y z -> world(east-north-up, true
     north)-from-phone: turned by the declination about the vertical (a heading ``D`` east of magnetic north is

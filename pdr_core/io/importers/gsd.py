@@ -55,7 +55,7 @@ from pdr_core.io.importers._sync import (
     interp_quat,
     uniform_clock,
 )
-from pdr_core.io.importers._geo import enu_from_geodetic, magnetic_declination, to_true_north
+from pdr_core.io.importers._geo import enu_from_geodetic, to_true_north, true_north_attrs
 from pdr_core.io.importers.xyz10 import rotation_vector_to_quat
 from pdr_core.io.sequence import Reference, Sequence, validate
 
@@ -171,19 +171,15 @@ def read_log(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray,
 
 
 def true_north(gnss: np.ndarray) -> dict | None:
-    """The attributes of the turn to true north from a log's GNSS fixes (g, 3) ``[unix_s, lat_deg, lon_deg]``:
-    ``magnetic_declination_deg`` at their median position and time, and its ``declination_source``; None without
-    a usable fix or outside the magnetic model's years."""
+    """The attributes of the turn to true north from a log's GNSS fixes (g, 3) ``[unix_s, lat_deg, lon_deg]``
+    (:func:`~pdr_core.io.importers._geo.true_north_attrs` at their median position and time); None without a usable
+    fix or outside the magnetic model's years."""
     lat, lon = gnss[:, 1], gnss[:, 2]
     ok = np.all(np.isfinite(gnss), axis=1) & (np.abs(lat) <= 90) & (np.abs(lon) <= 180) & ~((lat == 0) & (lon == 0)) & (gnss[:, 0] > 0)
     if not ok.any():
         return None
     t, lat, lon = np.median(gnss[ok], axis=0)
-    got = magnetic_declination(float(lat), float(lon), float(t))
-    if got is None:
-        return None
-    d, model = got
-    return {"magnetic_declination_deg": d, "declination_source": f"{model} at the median of the log's {int(ok.sum())} GNSS fixes ({lat:.4f}, {lon:.4f})"}
+    return true_north_attrs(float(lat), float(lon), float(t), f"the median of the log's {int(ok.sum())} GNSS fixes ({lat:.4f}, {lon:.4f})")
 
 
 def sensor_clock(path: Path, name: str, app_s: np.ndarray, sensor_s: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -261,8 +257,8 @@ def load(rec: Path, rate_hz: float = DEFAULT_RATE_HZ) -> Sequence:
         "gt_time_offset_s": 0.0,
         "gt_frame": GT_FRAME,
         "q_device_frame": "east-north-up, magnetic north (Android rotation vector)" if north is None else "east-north-up, true north (Android rotation vector turned by the magnetic declination)",
-        "heading_reference": "magnetic north" if north is None else "true north",
-        **(north or {}),
+        "heading_reference": "magnetic north",
+        **(north or {}),  # true north, with the declination
         "origin_lat_deg": lat0,
         "origin_lon_deg": lon0,
         "building": buildings[0] if len(buildings) == 1 else buildings,

@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from pdr_core.errors import InputError
-from pdr_core.io.importers._geo import enu_from_geodetic, magnetic_declination, to_true_north
+from pdr_core.io.importers._geo import enu_from_geodetic, to_true_north, true_north_attrs
 from pdr_core.io.importers._sync import DEFAULT_RATE_HZ, MAX_GAP_S, SyncReport, clean_stream, gap_free_span, interp_linear, interp_quat, uniform_clock
 from pdr_core.filter.lie import quat_mul, quat_normalize, quat_to_rot
 from pdr_core.io.sequence import Reference, Sequence, validate
@@ -609,12 +609,10 @@ def _load(exp: _Export, rate_hz: float) -> Sequence:
         attrs.update(gps_attrs)
     if q_dev is not None and platform != "ios" and gt is not None and unix is not None:
         # Android's magnetic north turned to true north, the GPS reference's, by the declination at the first fix
-        got = magnetic_declination(attrs["gt_origin_lat_deg"], attrs["gt_origin_lon_deg"], unix + float(t[0]))
-        if got is not None:
-            q_dev = to_true_north(q_dev, got[0])
-            attrs["magnetic_declination_deg"], attrs["declination_source"] = got[0], f"{got[1]} at the first GPS fix"
-            attrs["heading_reference"] = "true north"
-            attrs["q_device_source"] = "Orientation.csv, Android rotation vector: east-north-up, magnetic north turned to true north by the magnetic declination"
+        north = true_north_attrs(attrs["gt_origin_lat_deg"], attrs["gt_origin_lon_deg"], unix + float(t[0]), "the first GPS fix")
+        if north is not None:
+            q_dev = to_true_north(q_dev, north["magnetic_declination_deg"])
+            attrs.update(north, q_device_source="Orientation.csv, Android rotation vector: east-north-up, magnetic north turned to true north by the magnetic declination")
     attrs["sync_report"] = report.summary()
     seq = Sequence(t_s=t, gyro_rad_s=gyro, acc_lin_m_s2=acc_lin, acc_m_s2=acc, q_device_wxyz=q_dev, gt=gt, attrs=attrs, name=name_for(rec, rec.parent))
     return validate(seq, rec)
