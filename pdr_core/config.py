@@ -137,6 +137,12 @@ class FilterConfig:
     # disturbance test's threshold and the steps' weight")
     yaw_disturbance_deg: float = 8.0
     yaw_disturbance_window_s: float = 2.0
+    # the phone's heading held steady against its gyro: at each update the heading measured is the phone's, turned by
+    # the mean over the updates within yaw_aid_window_s on either side (a centred window; those the disturbance test
+    # passed) of how far the phone's heading turned away from its gyro since the run's start, less that turn at the
+    # update itself. The compass sets the mean heading, the gyro its changes within the window (0: the phone's heading
+    # as it is); pdr_core.model.fusion.compass_turn_rad, docs/results.md, "The phone's heading held steady"
+    yaw_aid_window_s: float = 0.0
     # velocity mode, the walker's speed: "fused" (the network's velocity and the step measurement, the network's
     # speed set aside where it disagrees with the steps persistently), "network" (the network alone), "steps" (the
     # network gives the direction, the steps the speed); pdr_core.model.fusion
@@ -228,7 +234,7 @@ class FilterConfig:
             if not (v > 0):  # inf allowed where it means "none"
                 raise ValueError(f"{name} must be a positive number")
             object.__setattr__(self, name, v)
-        for name in ("step_speed_rel_std", "speed_check_min_walk_s", "direction_window_s", "flat_forward_weight"):
+        for name in ("step_speed_rel_std", "speed_check_min_walk_s", "direction_window_s", "flat_forward_weight", "yaw_aid_window_s"):
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0")
@@ -307,7 +313,8 @@ class FilterConfig:
 # referenced to north, the phone's heading (5 deg, gated, with the magnetic-disturbance test; after 3 refusals in a
 # row the next 3 are taken: docs/results.md, "The heading gate"); the network's walking direction relative to the
 # phone averaged over 30 s on either side (docs/results.md, "The walking direction held steady"), a phone held in front
-# pointing its top edge forward as much (docs/results.md, "The phone's top edge")
+# pointing its top edge forward as much (docs/results.md, "The phone's top edge"), and the phone's heading held
+# steady against its gyro over 30 s on either side (docs/results.md, "The phone's heading held steady")
 VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
     "acc_mode": "raw",
     "q_acc": (1e-1, 1e-1, 1e-1),
@@ -318,6 +325,7 @@ VELOCITY_MODE_DEFAULTS: dict[str, Any] = {
     "yaw_aid_recover_after": 3,
     "direction_window_s": 30.0,
     "flat_forward_weight": 1.0,
+    "yaw_aid_window_s": 30.0,
 }
 
 

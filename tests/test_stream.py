@@ -185,8 +185,13 @@ def test_stream_equals_run_sequences_velocity(recording, tmp_path):
     stream_run(recording, adapter, cfg_yaw, tmp_path / "out_yaw.h5", init_mode="gt", piece_s=3.333)
     assert_file_equals_run(tmp_path / "out_yaw.h5", ref_yaw)
     assert np.abs(ref_yaw.est["q_wi"] - ref.est["q_wi"]).max() > 1e-3
-    # a gate so tight that updates are refused, with the recovery after 2 (its count carried from piece to piece)
-    cfg_rec = cfg_yaw.replace(yaw_aid_std_deg=0.05, yaw_aid_gate_sigmas=0.5, yaw_aid_recover_after=2)
+    # the phone's heading held steady against the gyro over 30 s on either side (the turn's running sum and its
+    # window carried across the pieces): it moved the heading, against the phone's heading as it is
+    ref_raw = run_sequences([read_sequence(recording)], adapter, cfg_yaw.replace(yaw_aid_window_s=0.0), init_mode="gt")[0]
+    assert cfg_yaw.yaw_aid_window_s == 30.0 and np.abs(ref_raw.est["q_wi"] - ref_yaw.est["q_wi"]).max() > 1e-4
+    # a gate so tight that updates are refused (against the phone's heading as it is), with the recovery after 2 (its
+    # count carried from piece to piece)
+    cfg_rec = cfg_yaw.replace(yaw_aid_std_deg=0.05, yaw_aid_gate_sigmas=0.5, yaw_aid_recover_after=2, yaw_aid_window_s=0.0)
     ref_rec = run_sequences([read_sequence(recording)], adapter, cfg_rec, init_mode="gt")[0]
     res_rec = stream_run(recording, adapter, cfg_rec, tmp_path / "out_rec.h5", init_mode="gt", piece_s=3.333)
     assert_file_equals_run(tmp_path / "out_rec.h5", ref_rec)

@@ -116,16 +116,21 @@ def test_a_right_phone_orientation_stops_the_heading_drift_and_a_wrong_one_is_ga
     seq.gyro_rad_s = seq.gyro_rad_s + np.array([0.0, 0.0, np.radians(0.5)])
     adapter = _ExactVelocity(truth)
     seq.attrs["heading_reference"] = "magnetic north"  # as an importer says of a rotation vector
-    cfg = replace(mode_defaults("velocity"), device_gyro_bias_min_z=np.inf, speed_source="network", yaw_aid_std_deg=np.inf)
+    # the phone's heading as it is (the window that holds it steady against the gyro: below)
+    cfg = replace(mode_defaults("velocity"), device_gyro_bias_min_z=np.inf, speed_source="network", yaw_aid_std_deg=np.inf, yaw_aid_window_s=0.0)
     ini = initial_state(seq, "gt")
     i0 = ini.index
     yaw_err = {}
-    for name, c, q in (("off", cfg, seq.q_device_wxyz), ("on", replace(cfg, yaw_aid_std_deg=3.0), seq.q_device_wxyz)):
-        seq.q_device_wxyz = q
+    for name, c in (("off", cfg), ("on", replace(cfg, yaw_aid_std_deg=3.0)), ("steady", replace(cfg, yaw_aid_std_deg=3.0, yaw_aid_window_s=30.0))):
         res = run_sequences([seq], adapter, c)[0]
         yaw_err[name] = _yaw_error_deg(quat_to_rot(res.est["q_wi"]), R_true[i0:])
     assert yaw_err["off"][-1] > 20.0, yaw_err["off"][-1]  # 0.5 deg/s for 90 s, less what tilt observes
     assert yaw_err["on"].max() < 5.0 and yaw_err["on"][-1] < 3.0, (yaw_err["on"].max(), yaw_err["on"][-1])
+    # held steady against the gyro over 30 s on either side, the compass still stops the drift where the window is
+    # whole; in the last 30 s the window is cut, and its mean lags the drift by up to the bias times 15 s (7.5 deg)
+    t_run = seq.t_s[i0:] - seq.t_s[0]
+    mid = (t_run > 30.0) & (t_run < 60.0)
+    assert yaw_err["steady"][mid].max() < 3.0 and yaw_err["steady"].max() < 7.5, (yaw_err["steady"][mid].max(), yaw_err["steady"].max())
     # a disturbed phone orientation: 60 deg off between 30 and 60 s
     n = len(seq.t_s)
     bad = (seq.t_s - seq.t_s[0] > 30.0) & (seq.t_s - seq.t_s[0] < 60.0)

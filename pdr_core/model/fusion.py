@@ -155,6 +155,62 @@ def heading_drift_rad(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, ends: n
     return np.where(idx >= 0, d[np.clip(idx, 0, None)], 0.0).sum(axis=1)
 
 
+def compass_less_gyro_rad(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, rate_hz: float, bg_rad_s: np.ndarray, first: int, before: float | None = None) -> np.ndarray:
+    """How far the phone's heading has turned away from its gyro (less ``bg_rad_s``) since the run's first sample, at
+    each row from ``first`` on (rows before it: a piece's context), rad: the running sum of :func:`heading_drift_rad`'s
+    per-sample terms. ``before``: that turn at row ``first - 1`` (the run's earlier pieces; the step from that row is
+    added to it, in the whole run's order: the same numbers); None: the run's start (0 at row ``first``)."""
+    lo = first if before is None else first - 1
+    R = quat_to_rot(np.asarray(q_device_wxyz, dtype=float)[lo:])
+    w = np.asarray(gyro_rad_s, dtype=float)[lo:] - bg_rad_s
+    d = yaw_of_rotation(R[1:] @ R[:-1].mT) - np.einsum("nj,nj->n", R[:-1, 2, :], w[:-1]) / rate_hz
+    c = np.cumsum(np.concatenate([[0.0 if before is None else float(before)], d]))
+    return c if before is None else c[1:]
+
+
+COMPASS_SUM_COLUMNS = 2  # the compass sums' columns: the turn away from the gyro where the test passed (rad), the count
+
+
+def compass_sums(turn_rad: np.ndarray, passed: np.ndarray, before: np.ndarray | None = None) -> np.ndarray:
+    """The running sums (E + 1, 2) of the updates' turn away from the gyro (:func:`compass_less_gyro_rad`) where the
+    disturbance test ``passed``, and of their count; ``before`` (2,): those of the updates before (a run's earlier
+    pieces), each added in the whole run's order (:func:`pdr_core.model.direction.phone_sums`'s arrangement)."""
+    ok = np.asarray(passed, dtype=bool)
+    v = np.stack([np.where(ok, turn_rad, 0.0), ok.astype(float)], axis=1)
+    return np.cumsum(np.concatenate([np.zeros((1, COMPASS_SUM_COLUMNS)) if before is None else np.asarray(before, dtype=float)[None], v]), axis=0)
+
+
+def compass_turn_rad(turn_rad: np.ndarray, m_i: np.ndarray) -> np.ndarray:
+    """The turn (E,) rad that holds the phone's heading steady against its gyro at each update: the mean of the turns
+    away from the gyro over its window (``m_i`` (E, 2), sums of :func:`compass_sums`) less its own turn ``turn_rad``;
+    0 where no update of the window passed the disturbance test (the phone's heading as it is)."""
+    m_i = np.asarray(m_i, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(m_i[:, 1] > 0, m_i[:, 0] / m_i[:, 1] - turn_rad, 0.0)
+
+
+STEADY_STEP_S = 0.1  # steady_heading_turn_rad: the phone's turn away from its gyro is averaged on this grid
+
+
+def steady_heading_turn_rad(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, rate_hz: float, bg_rad_s: np.ndarray, cfg) -> np.ndarray:
+    """The turn (N,) rad that holds a whole recording's heading steady against its gyro (``cfg.yaw_aid_window_s``),
+    for what looks at the recording before its run (its start, its gyro bias): at each sample the mean, over the
+    samples of a :data:`STEADY_STEP_S` grid within the window on either side where the disturbance test passes, of how
+    far the phone's heading has turned away from its gyro (:func:`compass_less_gyro_rad`), linearly interpolated from
+    that grid, less the turn at the sample itself; 0 where no grid sample of the window passes. A run's own updates
+    use :func:`compass_turn_rad` on its updates (the same rule on their grid)."""
+    n = len(q_device_wxyz)
+    turn = compass_less_gyro_rad(gyro_rad_s, q_device_wxyz, rate_hz, bg_rad_s, 0)
+    grid = np.arange(0, n, max(1, int(round(STEADY_STEP_S * rate_hz))))
+    passed = ~heading_disturbed(gyro_rad_s, q_device_wxyz, grid, rate_hz, bg_rad_s, cfg)
+    h = half_width_updates(cfg.yaw_aid_window_s, STEADY_STEP_S)
+    sums = compass_sums(turn[grid], passed)
+    m = sums[np.minimum(np.arange(len(grid)) + h + 1, len(grid))] - sums[np.maximum(np.arange(len(grid)) - h, 0)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(m[:, 1] > 0, m[:, 0] / m[:, 1], turn[grid])  # no sample passed: the turn itself (0 below)
+    return np.interp(np.arange(n), grid, mean) - turn
+
+
 def heading_disturbed(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, ends: np.ndarray, rate_hz: float, bg_rad_s: np.ndarray, cfg) -> np.ndarray:
     """The magnetic-disturbance test at the window ends (E,) bool: the :func:`heading_drift_rad` over the
     ``yaw_disturbance_window_s`` before each beyond ``yaw_disturbance_deg``."""
@@ -210,6 +266,7 @@ def recording_updates(
     history: SpeedHistory | None = None,
     network: tuple | None = None,
     n_samples: int | None = None,
+    compass: tuple | None = None,
 ) -> tuple[np.ndarray, RecordingUpdates]:
     """The measurements of one recording (arrays (N, 3) from the run's first sample) at ``ends`` (default every
     ``update_every`` samples), and the ends. ``bg_rad_s``: the gyro bias the run starts with (taken out of the
@@ -218,7 +275,9 @@ def recording_updates(
     ``history``: the consistency test's, for a piece after the first. ``network``: the network's measurements
     (:func:`network_measurements`, directions held steady), where already computed; else they are computed here, the
     directions held steady over these arrays (``n_samples``: the recording's own samples, the rest padding that no
-    mean reaches)."""
+    mean reaches). ``compass``: ``(turn (E,) rad, passed (E,) bool)``, the phone's heading held steady against its
+    gyro (:func:`compass_turn_rad`) and the disturbance test at every update, where the look-ahead computed them
+    (``cfg.yaw_aid_window_s``); None: the phone's heading as it is."""
     if network is None:
         ends, y, noise, R_il = network_measurements(adapter, gyro_rad_s, acc_m_s2, gravity_i, cfg, rate_hz, bg_rad_s, ends)
         y = steady_directions(adapter, ends, y, R_il, cfg, rate_hz, n_samples)
@@ -238,7 +297,12 @@ def recording_updates(
     dir_ok = net >= StepSpeed.MIN_DIRECTION_M_S
     y, noise, R_il = set_speed_aside(y, noise, R_il, lost, cfg.speed_lost_var_m2_s2, (R_dir, psi))
     sched, R_di = device_yaw(q_device_wxyz if heading else None, ends, cfg, n_e)
-    disturbed = sched & heading_disturbed(gyro_rad_s, q_device_wxyz, ends, rate_hz, bg_rad_s, cfg) if sched.any() else np.zeros(E_, dtype=bool)
+    if compass is not None and sched.any():
+        turn, passed = compass
+        R_di = _rz(np.asarray(turn, dtype=float)) @ R_di
+        disturbed = sched & ~np.asarray(passed, dtype=bool)
+    else:
+        disturbed = sched & heading_disturbed(gyro_rad_s, q_device_wxyz, ends, rate_hz, bg_rad_s, cfg) if sched.any() else np.zeros(E_, dtype=bool)
     yaw_at = sched & ~disturbed
     return ends, RecordingUpdates(y, noise, R_il, steps, lost, net, yaw_at, disturbed, R_di, history or SpeedHistory(), R_dir, dir_ok)
 

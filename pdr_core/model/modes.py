@@ -30,7 +30,7 @@ from pdr_core.config import FilterConfig, mode_defaults
 from pdr_core.errors import InputError
 from pdr_core.filter.fast import FastFilter, compiled_module
 from pdr_core.model import fusion
-from pdr_core.model.direction import SUM_COLUMNS, directions_of_sums, phone_sums, window_sums
+from pdr_core.model.direction import SUM_COLUMNS, directions_of_sums, half_width_updates, phone_sums, window_sums
 from pdr_core.model.steps import step_windows
 from pdr_core.model.velocity import LearnedVelocity, device_yaw_offset
 
@@ -93,6 +93,11 @@ class VelocityRun(RunState):
     # the network's measurements of the piece being measured, (ends (E,) the run's samples, y_l, noise, R_il),
     # directions held steady (VelocityMode.look_ahead); None: each piece computes its own
     network: tuple | None = None
+    # the phone's heading held steady against its gyro for the piece being measured, (turn (E,) rad, the disturbance
+    # test passed (E,)) (fusion.compass_turn_rad; VelocityMode.look_ahead), None: the phone's heading as it is; and the
+    # turn away from the gyro at the last row measured, that the next piece's running sum goes on from
+    compass: tuple | None = None
+    compass_before: float | None = None
 
 
 @dataclass
@@ -303,7 +308,10 @@ class VelocityMode(MeasurementMode):
     def start(self, seq, ini, cfg: FilterConfig) -> VelocityRun:
         q = seq.q_device_wxyz
         ref = fusion.heading_reference(seq.attrs, q is not None)
-        yaw0 = 0.0 if q is None else device_yaw_offset(ini.R_wi, q[ini.index])
+        # against the phone's heading as it was (a start turned as the phone's is held steady: the same offset)
+        turn = float(getattr(ini, "heading_turn_rad", 0.0))
+        R_wi = ini.R_wi if turn == 0.0 else fusion._rz(np.array(-turn)) @ ini.R_wi
+        yaw0 = 0.0 if q is None else device_yaw_offset(R_wi, q[ini.index])
         return VelocityRun(seq.rate_hz, ini.bg_rad_s, ref, fusion.uses_heading(cfg, ref), yaw0, cfg.speed_source)
 
     def new_filter(self, state0, P0: np.ndarray, cfg: FilterConfig, speed0_m_s: np.ndarray) -> FastFilter:
@@ -327,7 +335,7 @@ class VelocityMode(MeasurementMode):
         once the window after it is measured (as they come when the window is off). With a network thread
         (:func:`network_thread`) the network of the piece after runs in one background thread while the pieces
         handed on are filtered (the same calls on the same arrays: the same numbers)."""
-        if not cfg.direction_window_s > 0:
+        if not (cfg.direction_window_s > 0 or self._compass_window(runs, cfg)):
             yield from pieces
             return
         ahead = NetworkAhead(self, runs, cfg)
@@ -349,17 +357,32 @@ class VelocityMode(MeasurementMode):
                 ahead.feed(before[0], before[1].result())
         yield from ahead.ready(ended=True)
 
+    @staticmethod
+    def _compass_window(runs: list[VelocityRun], cfg: FilterConfig) -> bool:
+        """Whether the runs hold the phone's heading steady against the gyro (``cfg.yaw_aid_window_s``; a run that
+        fuses the heading)."""
+        return cfg.yaw_aid_window_s > 0 and any(r.heading for r in runs)
+
     def network_of(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> list[tuple]:
         """The network's measurements of each recording of ``piece`` at its updates,
-        ``(ends (E,) the run's samples, y_l, noise, R_il, inside (E,): not in the recording's padding)``."""
+        ``(ends (E,) the run's samples, y_l, noise, R_il, inside (E,): not in the recording's padding, compass)``;
+        ``compass``: where the run holds the phone's heading steady against the gyro, ``(turn away from the gyro
+        (E,) rad, the disturbance test passed (E,))`` (:func:`pdr_core.model.fusion.compass_less_gyro_rad`), else
+        None. Called on the pieces in order (the turn's running sum goes on from piece to piece)."""
         ends_run, _ = self._piece_ends(piece.r0, piece.n)
+        compass = self._compass_window(runs, cfg)
         out = []
         for b, (run, s, k) in enumerate(zip(runs, piece.rows, piece.k)):
-            gyro, acc, grav, _, k_run = run_rows(s, k, piece.r0, piece.n)
+            gyro, acc, grav, q, k_run = run_rows(s, k, piece.r0, piece.n)
             loc = None if ends_run is None else ends_run - piece.r0 + k_run
             ends, y, noise, R_il = fusion.network_measurements(self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, loc)
             e = ends - k_run + piece.r0
-            out.append((e, y, noise, R_il, e - piece.r0 < piece.lens[b]))
+            c = None
+            if compass and run.heading and q is not None:
+                turn = fusion.compass_less_gyro_rad(gyro, q, s.rate_hz, run.bg0_rad_s, k_run, run.compass_before if piece.r0 > 0 else None)
+                run.compass_before = float(turn[piece.lens[b] - 1])
+                c = (turn[ends - k_run], ~fusion.heading_disturbed(gyro, q, ends, s.rate_hz, run.bg0_rad_s, cfg))
+            out.append((e, y, noise, R_il, e - piece.r0 < piece.lens[b], c))
         return out
 
     def measure(self, runs: list[VelocityRun], piece: Piece, cfg: FilterConfig) -> Measurements:
@@ -376,7 +399,7 @@ class VelocityMode(MeasurementMode):
                 net = (run.network[0] - r0 + k_run, *run.network[1:])
             ends, rec = fusion.recording_updates(
                 self.adapter, gyro, acc, grav, cfg, s.rate_hz, run.bg0_rad_s, ends=None if ends_run is None else ends_run - r0 + k_run,
-                q_device_wxyz=q, heading=run.heading, n_e=n_e, history=run.history, network=net, n_samples=k_run + L,
+                q_device_wxyz=q, heading=run.heading, n_e=n_e, history=run.history, network=net, n_samples=k_run + L, compass=run.compass,
             )
             recs.append(rec)
         if ends_run is None:
@@ -419,17 +442,21 @@ class NetworkAhead:
     measurements of each (:meth:`VelocityMode.network_of`); :meth:`ready` hands the pieces back in order, each with
     ``run.network`` set to its measurements, directions held steady as over the whole run
     (:func:`pdr_core.model.fusion.steady_directions`, bit for bit: the running sums of
-    :func:`pdr_core.model.direction.phone_sums` carried from piece to piece), once the updates within the window
-    after its last are measured or the run has ended. Only the sums from the window before the next piece to hand
-    on are kept, so a recording's buffer spans at most twice the window and two pieces of updates (:attr:`peak`),
+    :func:`pdr_core.model.direction.phone_sums` carried from piece to piece), and ``run.compass`` to the phone's heading
+    held steady against its gyro (:func:`pdr_core.model.fusion.compass_turn_rad` on the running sums of
+    :func:`pdr_core.model.fusion.compass_sums`, ``cfg.yaw_aid_window_s``), once the updates within the longer window
+    after its last are measured or the run has ended. Only the sums from the window before the next piece to hand on
+    are kept, so a recording's buffer spans at most twice the window and two pieces of updates (:attr:`peak`),
     whatever the run's length. The updates in a batch's padding neither move nor count."""
 
     def __init__(self, mode: VelocityMode, runs: list[VelocityRun], cfg: FilterConfig) -> None:
         self.mode, self.runs, self.cfg = mode, runs, cfg
-        self.half: int | None = None  # the window's half-width in updates (fusion.direction_half_width)
+        self.half: int | None = None  # the direction window's half-width in updates (fusion.direction_half_width)
+        self.half_compass = 0  # the heading's window's, in updates
         self.pending: deque = deque()  # (piece, its network_of, each recording's run update number of its first)
         self.first = [0] * len(runs)  # each buffer's row 0: the sum of the run's first ``first`` updates
         self.sums = [np.zeros((1, SUM_COLUMNS)) for _ in runs]  # (K + 1, 5) each recording's running sums (phone_sums)
+        self.compass = [np.zeros((1, fusion.COMPASS_SUM_COLUMNS)) for _ in runs]  # (K + 1, 2) (compass_sums)
         self.peak = 0  # the most updates one recording's buffer spanned so far
 
     def _count(self, b: int) -> int:
@@ -440,32 +467,44 @@ class NetworkAhead:
         """``piece`` (the runs' next) and its network measurements (:meth:`VelocityMode.network_of`) taken, their
         sums buffered."""
         if self.half is None:
+            dt_s = fusion.update_interval_s(self.mode.adapter, meas[0][0], self.runs[0].rate_hz)
             self.half = fusion.direction_half_width(self.mode.adapter, meas[0][0], self.cfg, self.runs[0].rate_hz)
+            self.half_compass = half_width_updates(self.cfg.yaw_aid_window_s, dt_s)
         g0 = [self._count(b) for b in range(len(self.runs))]
-        for b, (_, y, _, R_il, inside) in enumerate(meas):
+        for b, (_, y, _, R_il, inside, compass) in enumerate(meas):
             cs = self.sums[b]
             self.sums[b] = np.concatenate([cs, phone_sums(y[inside], R_il[inside], before=cs[-1])[1:]])
+            hs = self.compass[b]
+            add = np.zeros((int(inside.sum()), fusion.COMPASS_SUM_COLUMNS)) if compass is None else fusion.compass_sums(compass[0][inside], compass[1][inside], before=hs[-1])[1:]
+            self.compass[b] = np.concatenate([hs, add])
         self.peak = max(self.peak, max(len(cs) - 1 for cs in self.sums))
         self.pending.append((piece, meas, g0))
 
     def ready(self, ended: bool):
-        """The fed pieces whose updates have the window after them measured (all that are left once ``ended``:
-        no piece comes after), in order, each with ``run.network`` set; the buffers then keep only the sums
-        from the window before the next."""
-        h = self.half
+        """The fed pieces whose updates have the windows after them measured (all that are left once ``ended``:
+        no piece comes after), in order, each with ``run.network`` and ``run.compass`` set; the buffers then keep
+        only the sums from the windows before the next."""
+        h, hc = self.half, self.half_compass
+        ahead = max(h, hc)
         while self.pending:
             piece, meas, g0 = self.pending[0]
             g1 = [g + int(m[4].sum()) for g, m in zip(g0, meas)]
-            if not ended and any(g + h > self._count(b) for b, g in enumerate(g1)):
+            if not ended and any(g + ahead > self._count(b) for b, g in enumerate(g1)):
                 return
             self.pending.popleft()
-            for b, (run, (e, y, noise, R_il, inside)) in enumerate(zip(self.runs, meas)):
+            for b, (run, (e, y, noise, R_il, inside, compass)) in enumerate(zip(self.runs, meas)):
                 cs, i0 = self.sums[b], self.first[b]
-                m_i = window_sums(cs, np.arange(g0[b], g1[b]), h, self._count(b), i0)
-                y[inside] = directions_of_sums(y[inside], R_il[inside], m_i, self.cfg.flat_forward_weight)
+                idx = np.arange(g0[b], g1[b])
+                if h > 0:
+                    y[inside] = directions_of_sums(y[inside], R_il[inside], window_sums(cs, idx, h, self._count(b), i0), self.cfg.flat_forward_weight)
                 run.network = (e, y, noise, R_il)
-                drop = max(0, g1[b] - h - i0)
-                self.sums[b], self.first[b] = cs[drop:], i0 + drop
+                run.compass = None
+                if compass is not None:
+                    turn = np.zeros(len(e))
+                    turn[inside] = fusion.compass_turn_rad(compass[0][inside], window_sums(self.compass[b], idx, hc, self._count(b), i0))
+                    run.compass = (turn, compass[1])
+                drop = max(0, g1[b] - ahead - i0)
+                self.sums[b], self.compass[b], self.first[b] = cs[drop:], self.compass[b][drop:], i0 + drop
             yield piece
 
 

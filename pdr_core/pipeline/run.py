@@ -21,7 +21,7 @@ from pdr_core.config import FilterConfig
 from pdr_core.evaluation.metrics import evaluate as eval_metrics
 from pdr_core.filter.iekf import make_state
 from pdr_core.filter.inputs import estimates_of
-from pdr_core.pipeline.init import InitialState, initial_covariance, initial_state, with_device_gyro_bias
+from pdr_core.pipeline.init import InitialState, initial_covariance, run_start
 from pdr_core.io.sequence import check_preconditions, clipped_count, read_sequence, Sequence
 from pdr_core.model import fusion
 from pdr_core.model.modes import MeasurementMode, Piece, mode_of, pad_rows
@@ -148,7 +148,7 @@ def run_sequences(
     inits = []
     for s in seqs:
         check_preconditions(s, cfg.rate_hz, mode, cfg.acc_mode)
-        inits.append(with_device_gyro_bias(initial_state(s, init_mode), s, cfg.device_gyro_bias_min_z))
+        inits.append(run_start(s, init_mode, cfg))
     groups = length_batches([len(s) for s in seqs], batch_size)  # similar lengths share a batch: little padding
     results: list[RunResult | None] = [None] * len(seqs)
     for g in progress(groups) if progress is not None else groups:

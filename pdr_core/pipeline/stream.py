@@ -36,7 +36,7 @@ from pdr_core.filter.inputs import estimates_of
 from pdr_core.io.sequence import REPAIR_MAX_S, Sequence, SequenceReader, check_preconditions, clipped_count
 from pdr_core.io.sinks import ResultSink, Sinks, TrajectorySink
 from pdr_core.model.modes import Piece, mode_of
-from pdr_core.pipeline.init import initial_covariance, initial_state, with_device_gyro_bias
+from pdr_core.pipeline.init import initial_covariance, run_start
 from pdr_core.pipeline.run import RunResult, filter_acc, run_pieces
 
 STREAM_MIN_S = 600.0  # pdr-run streams recordings longer than this (s)
@@ -83,7 +83,7 @@ def stream_run(
         n_piece = max(2, int(round(piece_s * rd.rate_hz)))
         head = rd.piece(0, min(rd.n, max(n_piece, int(round(INIT_HEAD_S * rd.rate_hz)))), repair_max_s, units=True, gt=True)
         check_preconditions(head, cfg.rate_hz, mode, cfg.acc_mode)
-        ini = with_device_gyro_bias(initial_state(head, init_mode), head, cfg.device_gyro_bias_min_z)
+        ini = run_start(head, init_mode, cfg)
         run = mode.start(head, ini, cfg)  # the heading aid: whether the run fuses it, its measured value
         del head  # (memory: the pieces are read on their own)
         state0 = make_state(R_wi=ini.R_wi[None], v_w=ini.v_w[None], p_w=ini.p_w[None], bg=ini.bg_rad_s[None], R_bi=ini.R_bi[None])
