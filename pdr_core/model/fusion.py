@@ -84,7 +84,8 @@ class RecordingUpdates:
     dir_ok: np.ndarray | None = None  # (E,) bool: the network gave a direction (speed >= StepSpeed.MIN_DIRECTION_M_S)
 
 
-def _rz(psi: np.ndarray) -> np.ndarray:
+def rot_z(psi: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) about the vertical by ``psi`` (...,) rad."""
     c, s = np.cos(psi), np.sin(psi)
     R = np.zeros(psi.shape + (3, 3))
     R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
@@ -95,7 +96,7 @@ def walking_frames(y_l: np.ndarray, R_il: np.ndarray) -> tuple[np.ndarray, np.nd
     """The network's L frames turned so that x lies along its measured velocity: ``(R_dir = R_il Rz(psi) (E, 3, 3),
     psi (E,))``."""
     psi = np.arctan2(y_l[:, 1], y_l[:, 0])
-    return np.asarray(R_il, dtype=float) @ _rz(psi), psi
+    return np.asarray(R_il, dtype=float) @ rot_z(psi), psi
 
 
 def set_speed_aside(y_l: np.ndarray, noise: np.ndarray, R_il: np.ndarray, lost: np.ndarray, var_m2_s2: float, frames=None):
@@ -299,7 +300,7 @@ def recording_updates(
     sched, R_di = device_yaw(q_device_wxyz if heading else None, ends, cfg, n_e)
     if compass is not None and sched.any():
         turn, passed = compass
-        R_di = _rz(np.asarray(turn, dtype=float)) @ R_di
+        R_di = rot_z(np.asarray(turn, dtype=float)) @ R_di
         disturbed = sched & ~np.asarray(passed, dtype=bool)
     else:
         disturbed = sched & heading_disturbed(gyro_rad_s, q_device_wxyz, ends, rate_hz, bg_rad_s, cfg) if sched.any() else np.zeros(E_, dtype=bool)
