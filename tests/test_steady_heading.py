@@ -145,3 +145,61 @@ def test_config_checks_the_window():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="yaw_aid_window_s"):
             FilterConfig(yaw_aid_window_s=bad)
+
+
+def test_streamed_turns_are_the_whole_runs_with_a_bounded_buffer(tmp_path, monkeypatch):
+    """Streamed in 7-s pieces, the turns the look-ahead hands on are the whole run's bit for bit and those of the
+    rule applied to the whole recording at once; the compass's sums span no more than the window and two pieces."""
+    from pathlib import Path
+
+    from pdr_core.io.sequence import read_sequence, write_sequence
+    from pdr_core.model import modes
+    from pdr_core.model.adapter import load_adapter
+    from pdr_core.model.direction import window_sums
+    from pdr_core.pipeline.stream import stream_run
+    from tests.test_stream import assert_file_equals_run
+
+    seq, truth = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement="hand", seed=5))
+    seq.q_device_wxyz, _ = _swinging_compass(seq, truth)
+    seq.attrs["heading_reference"] = "magnetic north"
+    path = tmp_path / "walk.h5"
+    write_sequence(seq, path)
+    adapter = load_adapter(Path(__file__).resolve().parents[1] / "models" / "velocity.onnx")
+    cfg = mode_defaults("velocity")
+    made = []
+
+    class Watched(modes.NetworkAhead):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.handed, self.ends, self.longest = [], [], 0
+            made.append(self)
+
+        def feed(self, piece, meas):
+            super().feed(piece, meas)
+            self.longest = max(self.longest, len(self.compass[0]) - 1)
+
+        def ready(self, ended):
+            for piece in super().ready(ended):
+                self.handed.append(np.array(self.runs[0].compass[0]))
+                self.ends.append(np.array(self.runs[0].network[0]))
+                yield piece
+
+    monkeypatch.setattr(modes, "NetworkAhead", Watched)
+    ref = run_sequences([read_sequence(path)], adapter, cfg, init_mode="device")[0]
+    res = stream_run(path, adapter, cfg, tmp_path / "out.h5", init_mode="device", piece_s=7.0)
+    assert_file_equals_run(tmp_path / "out.h5", ref, tol=1e-6)
+    assert res.fusion["heading_fused"] and res.init.heading_turn_rad == ref.init.heading_turn_rad != 0.0
+    whole, streamed = made
+    turns, ends = np.concatenate(streamed.handed), np.concatenate(streamed.ends)
+    np.testing.assert_array_equal(turns, np.concatenate(whole.handed))
+    # the rule on the whole recording at once: the turn away from the gyro at the updates, the test, the window's mean
+    i = res.init.index
+    s = read_sequence(path)
+    turn = fusion.compass_less_gyro_rad(s.gyro_rad_s[i:], s.q_device_wxyz[i:], s.rate_hz, res.init.bg_rad_s, 0)[ends]
+    passed = ~fusion.heading_disturbed(s.gyro_rad_s[i:], s.q_device_wxyz[i:], ends, s.rate_hz, res.init.bg_rad_s, cfg)
+    h = streamed.half_compass
+    want = fusion.compass_turn_rad(turn, window_sums(fusion.compass_sums(turn, passed), np.arange(len(ends)), h, len(ends)))
+    np.testing.assert_allclose(turns, want, rtol=0, atol=1e-12)
+    assert h == 300 and np.abs(turns).max() > np.radians(5.0) and not passed.all()  # the swing turned it; some refused
+    per_piece = int(np.ceil(7.0 * 200.0 / adapter.contract.update_every))
+    assert streamed.longest <= 2 * h + 2 * per_piece < 0.7 * len(ends) and whole.longest >= len(ends)
