@@ -118,7 +118,7 @@ def test_run_start_turns_the_phones_heading_and_keeps_the_aids_offset(walk):
     # (less the start's bias): about the mean compass error there (6 deg) less its first value (26 deg), the gyro's
     # own bias and noise (0.1 deg/s here) aside
     i = plain.index
-    assert a == fusion.steady_heading_turn_rad(seq.gyro_rad_s[i : i + 12001], q[i : i + 12001], seq.rate_hz, plain.bg_rad_s, cfg)[0]
+    assert a == fusion.steady_heading_turn_rad(seq.gyro_rad_s[i : i + 6001], q[i : i + 6001], seq.rate_hz, plain.bg_rad_s, cfg)[0]
     # the phone's turn away from its gyro is the compass's error (less its start's) and the gyro's own drift (what the
     # true orientation turns away from it): their mean on the 0.1-s grid over the first 30 s
     step = int(round(0.1 * seq.rate_hz))
@@ -153,11 +153,10 @@ def test_streamed_turns_are_the_whole_runs_with_a_bounded_buffer(tmp_path, monke
     from pathlib import Path
 
     from pdr_core.io.sequence import read_sequence, write_sequence
-    from pdr_core.model import modes
     from pdr_core.model.adapter import load_adapter
     from pdr_core.model.direction import window_sums
     from pdr_core.pipeline.stream import stream_run
-    from tests.test_stream import assert_file_equals_run
+    from tests.test_stream import assert_file_equals_run, watch_look_ahead
 
     seq, truth = simulate_walk(SimConfig(duration_s=150.0, n_turns=3, placement="hand", seed=5))
     seq.q_device_wxyz, _ = _swinging_compass(seq, truth)
@@ -166,32 +165,14 @@ def test_streamed_turns_are_the_whole_runs_with_a_bounded_buffer(tmp_path, monke
     write_sequence(seq, path)
     adapter = load_adapter(Path(__file__).resolve().parents[1] / "models" / "velocity.onnx")
     cfg = mode_defaults("velocity")
-    made = []
-
-    class Watched(modes.NetworkAhead):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            self.handed, self.ends, self.longest = [], [], 0
-            made.append(self)
-
-        def feed(self, piece, meas):
-            super().feed(piece, meas)
-            self.longest = max(self.longest, len(self.compass[0]) - 1)
-
-        def ready(self, ended):
-            for piece in super().ready(ended):
-                self.handed.append(np.array(self.runs[0].compass[0]))
-                self.ends.append(np.array(self.runs[0].network[0]))
-                yield piece
-
-    monkeypatch.setattr(modes, "NetworkAhead", Watched)
+    made = watch_look_ahead(monkeypatch)
     ref = run_sequences([read_sequence(path)], adapter, cfg, init_mode="device")[0]
     res = stream_run(path, adapter, cfg, tmp_path / "out.h5", init_mode="device", piece_s=7.0)
     assert_file_equals_run(tmp_path / "out.h5", ref, tol=1e-6)
     assert res.fusion["heading_fused"] and res.init.heading_turn_rad == ref.init.heading_turn_rad != 0.0
     whole, streamed = made
-    turns, ends = np.concatenate(streamed.handed), np.concatenate(streamed.ends)
-    np.testing.assert_array_equal(turns, np.concatenate(whole.handed))
+    turns, ends = np.concatenate(streamed.handed_turns), np.concatenate(streamed.handed_ends)
+    np.testing.assert_array_equal(turns, np.concatenate(whole.handed_turns))
     # the rule on the whole recording at once: the turn away from the gyro at the updates, the test, the window's mean
     i = res.init.index
     s = read_sequence(path)
@@ -202,4 +183,4 @@ def test_streamed_turns_are_the_whole_runs_with_a_bounded_buffer(tmp_path, monke
     np.testing.assert_allclose(turns, want, rtol=0, atol=1e-12)
     assert h == 300 and np.abs(turns).max() > np.radians(5.0) and not passed.all()  # the swing turned it; some refused
     per_piece = int(np.ceil(7.0 * 200.0 / adapter.contract.update_every))
-    assert streamed.longest <= 2 * h + 2 * per_piece < 0.7 * len(ends) and whole.longest >= len(ends)
+    assert streamed.compass_longest <= 2 * h + 2 * per_piece < 0.7 * len(ends) and whole.compass_longest >= len(ends)

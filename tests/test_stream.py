@@ -289,6 +289,40 @@ def test_pdr_run_draws_a_long_recordings_progress_over_its_rows(recording, tmp_p
     assert bar.closed and bar.steps >= 1 and bar.n == bar.total == rows[0].extra["n_samples"]
 
 
+def watch_look_ahead(monkeypatch) -> list:
+    """Every :class:`pdr_core.model.modes.NetworkAhead` made from now on, in a list, each keeping its pieces'
+    measurements as measured (``measured``), the pieces it held (``held``), and per piece handed on its first
+    recording's directions (``handed``), update samples (``handed_ends``) and steady-heading turns (``handed_turns``,
+    where set), and the longest its compass sums grew (``compass_longest``)."""
+    from pdr_core.model import modes
+
+    made = []
+
+    class Watched(modes.NetworkAhead):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.measured, self.handed, self.held, self.handed_ends, self.handed_turns, self.compass_longest = [], [], [], [], [], 0
+            made.append(self)
+
+        def feed(self, piece, meas):
+            super().feed(piece, meas)
+            self.measured.append([tuple(np.array(x) for x in m) for m in self.pending[-1][1]])
+            self.held.append(len(self.pending))
+            self.compass_longest = max(self.compass_longest, len(self.compass[0]) - 1)
+
+        def ready(self, ended):
+            for piece in super().ready(ended):
+                run = self.runs[0]
+                self.handed.append(np.array(run.network[1]))
+                self.handed_ends.append(np.array(run.network[0]))
+                if run.compass is not None:
+                    self.handed_turns.append(np.array(run.compass[0]))
+                yield piece
+
+    monkeypatch.setattr(modes, "NetworkAhead", Watched)
+    return made
+
+
 @pytest.mark.parametrize("placement", ["pocket", "texting"])
 def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatch, placement):
     """A streamed velocity run measures the network only a window ahead of the filter (in 7 s pieces, a 30 s window
@@ -307,27 +341,7 @@ def test_stream_looks_ahead_by_pieces_with_a_bounded_buffer(tmp_path, monkeypatc
     write_sequence(seq, path)
     adapter = load_adapter(Path(__file__).resolve().parents[1] / "models" / "velocity.onnx")
     cfg = mode_defaults("velocity")
-    made = []
-
-    class Watched(modes.NetworkAhead):
-        """Keeps each piece's measurements as measured and as handed on."""
-
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            self.measured, self.handed, self.held = [], [], []
-            made.append(self)
-
-        def feed(self, piece, meas):
-            super().feed(piece, meas)
-            self.measured.append([tuple(np.array(x) for x in m) for m in self.pending[-1][1]])
-            self.held.append(len(self.pending))
-
-        def ready(self, ended):
-            for piece in super().ready(ended):
-                self.handed.append(np.array(self.runs[0].network[1]))
-                yield piece
-
-    monkeypatch.setattr(modes, "NetworkAhead", Watched)
+    made = watch_look_ahead(monkeypatch)
     ref = run_sequences([read_sequence(path)], adapter, cfg, init_mode="gt")[0]
     res = stream_run(path, adapter, cfg.replace(network_thread="on"), tmp_path / "out.h5", init_mode="gt", piece_s=7.0)
     # the network's float32 windows computed in pieces differ from the whole recording's (~1e-8 m, its variances

@@ -33,7 +33,7 @@ def _write_header(fh, res) -> None:
     # strict JSON (pdr_core.strict_json): a missing figure is null; in config, null is an infinite setting ("off")
     fh.attrs["config"] = strict_json.dumps(res.config.to_dict())
     fh.attrs["adapter"] = strict_json.dumps(res.adapter)
-    fh.attrs["init"] = strict_json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note, "bg_rad_s": [float(x) for x in res.init.bg_rad_s], "heading_turn_rad": float(getattr(res.init, "heading_turn_rad", 0.0))})
+    fh.attrs["init"] = strict_json.dumps({"method": res.init.method, "index": res.init.index, "note": res.init.note, "bg_rad_s": [float(x) for x in res.init.bg_rad_s], "heading_turn_rad": float(res.init.heading_turn_rad)})
 
 
 class ResultAppender:

@@ -25,7 +25,7 @@ import numpy as np
 
 from pdr_core.filter.lie import quat_to_rot
 from pdr_core.model.aids import DeviceYaw, StepSpeed
-from pdr_core.model.direction import half_width_updates, smooth_directions
+from pdr_core.model.direction import half_width_updates, smooth_directions, window_sums
 from pdr_core.model.steps import StepWindows, step_windows
 from pdr_core.model.velocity import LearnedVelocity, dense_noise, device_yaw, yaw_of_rotation
 
@@ -205,8 +205,7 @@ def steady_heading_turn_rad(gyro_rad_s: np.ndarray, q_device_wxyz: np.ndarray, r
     grid = np.arange(0, n, max(1, int(round(STEADY_STEP_S * rate_hz))))
     passed = ~heading_disturbed(gyro_rad_s, q_device_wxyz, grid, rate_hz, bg_rad_s, cfg)
     h = half_width_updates(cfg.yaw_aid_window_s, STEADY_STEP_S)
-    sums = compass_sums(turn[grid], passed)
-    m = sums[np.minimum(np.arange(len(grid)) + h + 1, len(grid))] - sums[np.maximum(np.arange(len(grid)) - h, 0)]
+    m = window_sums(compass_sums(turn[grid], passed), np.arange(len(grid)), h, len(grid))
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(m[:, 1] > 0, m[:, 0] / m[:, 1], turn[grid])  # no sample passed: the turn itself (0 below)
     return np.interp(np.arange(n), grid, mean) - turn

@@ -309,7 +309,7 @@ class VelocityMode(MeasurementMode):
         q = seq.q_device_wxyz
         ref = fusion.heading_reference(seq.attrs, q is not None)
         # against the phone's heading as it was (a start turned as the phone's is held steady: the same offset)
-        turn = float(getattr(ini, "heading_turn_rad", 0.0))
+        turn = float(ini.heading_turn_rad)
         R_wi = ini.R_wi if turn == 0.0 else fusion.rot_z(np.array(-turn)) @ ini.R_wi
         yaw0 = 0.0 if q is None else device_yaw_offset(R_wi, q[ini.index])
         return VelocityRun(seq.rate_hz, ini.bg_rad_s, ref, fusion.uses_heading(cfg, ref), yaw0, cfg.speed_source)

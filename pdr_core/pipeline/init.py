@@ -88,35 +88,24 @@ def with_device_gyro_bias(ini: InitialState, seq: Sequence, min_z: float) -> Ini
     return replace(ini, bg_rad_s=np.array(est.bg_rad_s), note=f"{ini.note}; gyro bias {found} from the phone's orientation")
 
 
-def _steady_turn(seq: Sequence, cfg: FilterConfig, i: int, bg_rad_s: np.ndarray, n: int | None = None) -> np.ndarray | None:
-    """The turn (rad) holding ``seq``'s heading steady against its gyro over its ``n`` samples from sample ``i`` (default
-    all; :func:`pdr_core.model.fusion.steady_heading_turn_rad`), where the run does (``cfg.yaw_aid_window_s``, a phone
-    heading that the run fuses); else None."""
-    from pdr_core.model import fusion
-
-    q = seq.q_device_wxyz
-    j = len(seq) if n is None else min(len(seq), i + n)
-    if not cfg.yaw_aid_window_s > 0 or q is None or j - i < 2 or not fusion.uses_heading(cfg, fusion.heading_reference(seq.attrs, True)):
-        return None
-    return fusion.steady_heading_turn_rad(seq.gyro_rad_s[i:j], q[i:j], seq.rate_hz, bg_rad_s, cfg)
-
-
 def with_steady_heading(ini: InitialState, seq: Sequence, cfg: FilterConfig) -> InitialState:
     """``ini`` with its heading held steady against the gyro as the run holds the phone's (``cfg.yaw_aid_window_s``;
     :func:`pdr_core.model.fusion.compass_turn_rad`), where its heading is the phone's own (the device and waypoint
     starts) and the run fuses the phone's heading: turned by the steady turn at its first sample
     (:func:`pdr_core.model.fusion.steady_heading_turn_rad`, ``ini.bg_rad_s`` taken out of the gyro). Without it the
     run would start on the phone's heading of its first sample and only then be drawn to the steady one."""
+    from pdr_core.model import fusion
     from pdr_core.model.velocity import yaw_of_rotation
 
-    i = ini.index
-    if seq.q_device_wxyz is None or abs(float(yaw_of_rotation(ini.R_wi @ quat_to_rot(seq.q_device_wxyz[i]).T))) > 1e-9:
-        return ini  # no phone heading, or a start not on it (a reference's)
-    n = int(round(2 * cfg.yaw_aid_window_s * seq.rate_hz)) + 1  # what the first sample's window reads, and more
-    turn = _steady_turn(seq, cfg, i, ini.bg_rad_s, n)
-    if turn is None:
+    q, i = seq.q_device_wxyz, ini.index
+    if not cfg.yaw_aid_window_s > 0 or q is None or not fusion.uses_heading(cfg, fusion.heading_reference(seq.attrs, True)):
         return ini
-    a = float(turn[0])
+    if abs(float(yaw_of_rotation(ini.R_wi @ quat_to_rot(q[i]).T))) > 1e-9:
+        return ini  # a start not on the phone's heading (a reference's)
+    j = min(len(seq), i + int(round(cfg.yaw_aid_window_s * seq.rate_hz)) + 1)  # what the first sample's window reads
+    if j - i < 2:
+        return ini
+    a = float(fusion.steady_heading_turn_rad(seq.gyro_rad_s[i:j], q[i:j], seq.rate_hz, ini.bg_rad_s, cfg)[0])
     note = f"{ini.note}; heading turned by {np.degrees(a):.1f} deg, the phone's held steady against its gyro"
     return replace(ini, R_wi=rot_z(a) @ ini.R_wi, heading_turn_rad=a, note=note)
 
